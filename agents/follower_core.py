@@ -1,0 +1,76 @@
+"""One follower's local control system (Fig. 1): its observers and its MPC, with no I/O.
+
+The reference simulation (``sim/reference.py``) and the follower process (``agents/follower.py``) both drive
+this class, so the distributed run computes exactly what the reference computes. It knows only what the paper
+lets follower i know: its own state, its in-neighbours' messages, and, if pinned, the leader's messages and its
+own displacement Delta_i; otherwise the relative displacements Delta_ij to its in-neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.mpc import ControlDecision, FormationMpc
+from agents.observer import NeighbourEstimate, ObserverState, observer_step
+from agents.scenario import LEADER_ID, Scenario
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """What a node transmits on tx/<j>: its estimates at time ``stamp_s`` (the leader sends xi_0, S_0)."""
+
+    source: int
+    stamp_s: float
+    leader_state_estimate: np.ndarray
+    dynamics_matrix_estimate: np.ndarray
+    displacement_estimate: np.ndarray
+
+
+class FollowerCore:
+    """Observers (eqs. 9-15) and MPC (problem 16) of follower i."""
+
+    def __init__(self, scenario: Scenario, agent_id: int, *, mpc: FormationMpc | None = None) -> None:
+        self.scenario = scenario
+        self.id = agent_id
+        self.spec = scenario.agent(agent_id)
+        self.state_dim = self.spec.initial_state.shape[0]
+        self.in_sources = tuple(e.source for e in scenario.in_edges(agent_id))
+        # Delta_i if pinned, Delta_ij = Delta_i - Delta_j per follower in-neighbour: all i may know.
+        self._relative_displacement = {
+            j: (self.spec.displacement if j == LEADER_ID else self.spec.displacement - scenario.agent(j).displacement)
+            for j in self.in_sources
+        }
+        self.observer = ObserverState.initial(
+            self.state_dim, self.spec.initial_dynamics_gain, self.spec.initial_displacement_gain
+        )
+        self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc)
+        self.step_s = scenario.timing.observer_step_s
+
+    def own_estimate(self, stamp_s: float) -> Estimate:
+        """The message this follower sends on tx/<i>."""
+        o = self.observer
+        return Estimate(self.id, stamp_s, o.leader_state_estimate, o.dynamics_matrix_estimate, o.displacement_estimate)
+
+    def neighbour(self, message: Estimate, weight: float, now_s: float) -> NeighbourEstimate:
+        """Turn a received message and its edge weight into the observer's held neighbour value."""
+        if message.source == LEADER_ID:
+            target = self._relative_displacement[LEADER_ID]  # b_i (Delta_hat_i - Delta_i)
+        else:
+            target = message.displacement_estimate + self._relative_displacement[message.source]
+        return NeighbourEstimate(weight, message.leader_state_estimate, message.dynamics_matrix_estimate, target,
+                                 age_s=max(0.0, now_s - message.stamp_s))
+
+    def step_observer(self, neighbours: list[NeighbourEstimate]) -> None:
+        """Advance the observers by h with the given held neighbour values."""
+        self.observer = observer_step(
+            self.observer, neighbours, self.spec.leader_state_gain, self.step_s,
+            substeps=self.scenario.observer.substeps,
+            delay_compensation=self.scenario.observer.delay_compensation,
+        )
+
+    def decide(self, state: np.ndarray) -> ControlDecision:
+        """The MPC decision at an MPC instant from the measured state x_i."""
+        o = self.observer
+        return self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate, o.displacement_estimate)

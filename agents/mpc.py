@@ -1,0 +1,256 @@
+"""The Lyapunov-constrained MPC of problem (16), built once per follower as a parametric CasADi NLP.
+
+    min_U  int_{t_k}^{t_k+T} |s^p|_Q^2 + |u^p|_R^2 dt                                              (16a)
+    s^p    = sum_{l=0}^{r-2} lambda_l (x^p_{l+1} - xi^p_{0,l+1} - Delta_hat_{l+1}) + (x^p_r - xi^p_{0,r} - Delta_hat_r)  (16b)
+    x^p'   = chained integrators with x^p_r' = f(x^p) + G(x^p) u^p,  x^p(t_k) = x_i(t_k)            (16c, e)
+    xi^p'  = S_hat_i(t_k) xi^p,  xi^p(t_k) = xi_hat_i(t_k)                                           (16d, f)
+    u^p in Omega_u                                                                                   (16h)
+    (16g)  s^T(t_k) ( sum_l lambda_l e_{l+2}(t_k) + a(x(t_k), u^p(t_k)) - xi^p_{0,r}'(t_k) ) <= -c |s(t_k)|^2
+
+Discretisation (docs/paper-notes.md): the input is N = T / delta moves, each held for delta (eq. 18 holds the
+applied input for delta, DESIGN section 10); x^p by RK4 with ``substeps_per_move`` steps per move; xi^p is
+linear, so it is computed exactly (exp(S_hat tau)) in numpy and passed as a parameter; the cost integral by
+Simpson's rule on the RK4 grid (exact for u, which is piecewise constant).
+
+Every call returns a ``ControlDecision`` saying where the input came from. The solver is not asked to solve an
+infeasible problem: if no input in the box meets (16g) (checked with ``model.steepest_input``), Lemma 1's
+control is applied and counted. A solver failure, a solution outside the box or breaking (16g), or (if a
+wall-clock budget is set) a slow solve all fall back to Lemma 1 too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from agents.control import (
+    LYAPUNOV_TOLERANCE,
+    FallbackResult,
+    TrackingTerms,
+    feasible_control,
+    lyapunov_margin,
+    tracking_terms,
+)
+from agents.models import CasadiOps, FollowerModel
+from agents.observer import leader_prediction
+from agents.scenario import AgentSpec, MpcOptions, Timing
+
+# A solution may sit on a bound up to the solver's tolerance; beyond this it is not applied.
+BOUND_TOLERANCE = 1e-7
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence C-level stdout: qpOASES prints its licence banner when built, whatever its print level."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).fflush(None)  # flush C stdio while it still points at /dev/null
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+@dataclass(frozen=True, eq=False)
+class ControlDecision:
+    """The input to apply over [t_k, t_k + delta) and how it was obtained."""
+
+    input: np.ndarray
+    """u_i(t_k) (m,), always inside the input box."""
+    source: str
+    """'mpc', or the fallback's reason: 'infeasible', 'solver_failed', 'timeout', 'invalid_solution'."""
+    solve_s: float
+    """Wall time spent in the NLP solver (0 when it was not called)."""
+    iterations: int
+    lyapunov_feasible: bool
+    meets_lyapunov: bool
+    sliding_norm: float
+
+    @property
+    def fallback(self) -> bool:
+        return self.source != "mpc"
+
+
+class FormationMpc:
+    """Problem (16) for one follower; call ``decide`` at every MPC instant t_k."""
+
+    def __init__(self, spec: AgentSpec, timing: Timing, options: MpcOptions, *, tight: bool = False) -> None:
+        """Build the NLP once. ``tight`` builds an IPOPT reference with strict tolerances (benchmarks, tests)."""
+        self.spec = spec
+        self.model: FollowerModel = spec.model()
+        self.options = options
+        self.moves = timing.moves
+        self.move_s = timing.mpc_period_s
+        self.substeps = options.substeps_per_move
+        self.grid_points = self.moves * self.substeps + 1
+        self.wall_budget_s: float | None = None
+        self._warm_u: np.ndarray | None = None
+        self._warm_lam_x: np.ndarray | None = None
+        self._warm_lam_g: np.ndarray | None = None
+        self._build(tight)
+
+    # ------------------------------------------------------------------------------------------------
+    def _build(self, tight: bool) -> None:
+        model, spec = self.model, self.spec
+        r, n, m = model.order, model.output_dim, model.input_dim
+        rn = r * n
+        ops = CasadiOps()
+        u_moves = ca.SX.sym("u", m, self.moves)
+        x0 = ca.SX.sym("x0", rn)
+        leader = ca.SX.sym("leader", rn, self.grid_points)  # xi^p at the RK4 grid (16d, f)
+        displacement = ca.SX.sym("displacement", rn)
+        sliding0 = ca.SX.sym("s0", n)  # s(t_k) and b of (16g), evaluated in numpy
+        drift0 = ca.SX.sym("b0", n)
+        q_weight = ca.DM(spec.state_weight)
+        r_weight = ca.DM(spec.input_weight)
+        lambdas = [float(v) for v in spec.sliding_lambdas]
+
+        def rhs(x: ca.SX, u: ca.SX) -> ca.SX:
+            top = model.highest_derivative(x, u, ops)
+            return ca.vertcat(x[n:], top) if r > 1 else top
+
+        def sliding(x: ca.SX, xi: ca.SX) -> ca.SX:
+            e = x - xi - displacement
+            s = e[(r - 1) * n: r * n]
+            for l in range(r - 1):
+                s = s + lambdas[l] * e[l * n:(l + 1) * n]
+            return s
+
+        tau = self.move_s / self.substeps
+        x = x0
+        stage = [ca.mtimes([sliding(x, leader[:, 0]).T, q_weight, sliding(x, leader[:, 0])])]
+        for k in range(self.moves):
+            u = u_moves[:, k]
+            for _ in range(self.substeps):
+                k1 = rhs(x, u)
+                k2 = rhs(x + 0.5 * tau * k1, u)
+                k3 = rhs(x + 0.5 * tau * k2, u)
+                k4 = rhs(x + tau * k3, u)
+                x = x + (tau / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+                j = len(stage)
+                s = sliding(x, leader[:, j])
+                stage.append(ca.mtimes([s.T, q_weight, s]))
+        # Simpson's rule on each pair of grid intervals (substeps is even) or the trapezoid rule otherwise.
+        cost = 0
+        if self.substeps % 2 == 0:
+            for j in range(0, len(stage) - 1, 2):
+                cost += (tau / 3.0) * (stage[j] + 4 * stage[j + 1] + stage[j + 2])
+        else:
+            for j in range(len(stage) - 1):
+                cost += 0.5 * tau * (stage[j] + stage[j + 1])
+        for k in range(self.moves):
+            cost += self.move_s * ca.mtimes([u_moves[:, k].T, r_weight, u_moves[:, k]])
+        # (16g) on the first move only.
+        lyapunov = ca.dot(sliding0, drift0 + model.highest_derivative(x0, u_moves[:, 0], ops)) + \
+            spec.control_gain * ca.dot(sliding0, sliding0)
+        params = ca.vertcat(x0, ca.vec(leader), displacement, sliding0, drift0)
+        nlp = {"x": ca.vec(u_moves), "p": params, "f": cost, "g": lyapunov}
+        if self.options.solver == "ipopt" or tight:
+            opts = {
+                "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.tol": 1e-10 if tight else 1e-8, "ipopt.max_iter": 500,
+            }
+            self._solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
+        else:
+            opts = {
+                "qpsol": "qpoases", "print_header": False, "print_iteration": False, "print_time": False,
+                "print_status": False, "max_iter": self.options.max_iterations, "error_on_fail": False,
+                "qpsol_options": {"printLevel": "none", "error_on_fail": False},
+                "tol_pr": 1e-8, "tol_du": 1e-8, "min_step_size": 1e-12,
+            }
+            with _quiet_stdout():
+                self._solver = ca.nlpsol("mpc", "sqpmethod", nlp, opts)
+        self._lbx = np.tile(self.model.input_lower, self.moves)
+        self._ubx = np.tile(self.model.input_upper, self.moves)
+
+    # ------------------------------------------------------------------------------------------------
+    def decide(
+        self,
+        state: np.ndarray,
+        leader_state_estimate: np.ndarray,
+        dynamics_matrix_estimate: np.ndarray,
+        displacement_estimate: np.ndarray,
+    ) -> ControlDecision:
+        """Solve (16) at t_k from x_i(t_k) and the observer's estimates; never returns an input outside the box."""
+        model, spec, opts = self.model, self.spec, self.options
+        terms = tracking_terms(model, state, leader_state_estimate, dynamics_matrix_estimate,
+                               displacement_estimate, spec.sliding_lambdas)
+        fallback = feasible_control(model, state, terms, spec.control_gain, opts.fallback_switching_gain,
+                                    opts.fallback_saturation_lower)
+        sliding_norm = float(np.linalg.norm(terms.sliding))
+        if not fallback.lyapunov_feasible:
+            self._remember(fallback.input)
+            return self._from_fallback(fallback, "infeasible", 0.0, 0, sliding_norm)
+
+        leader = leader_prediction(dynamics_matrix_estimate, leader_state_estimate,
+                                   self.move_s / self.substeps, self.grid_points)
+        params = np.concatenate([state, leader.reshape(-1), displacement_estimate, terms.sliding, terms.drift])
+        x_init = self._warm_start(fallback.input)
+        args = {"x0": x_init, "p": params, "lbx": self._lbx, "ubx": self._ubx, "lbg": -np.inf, "ubg": 0.0}
+        if self._warm_lam_x is not None:
+            args["lam_x0"] = self._warm_lam_x
+            args["lam_g0"] = self._warm_lam_g
+        started = time.perf_counter()
+        try:
+            solution = self._solver(**args)
+            stats = self._solver.stats()
+        except RuntimeError:
+            elapsed = time.perf_counter() - started
+            self._remember(fallback.input)
+            return self._from_fallback(fallback, "solver_failed", elapsed, 0, sliding_norm)
+        elapsed = time.perf_counter() - started
+        iterations = int(stats.get("iter_count", 0))
+        u_all = np.asarray(solution["x"]).reshape(-1)
+        if not stats.get("success", False) or not np.all(np.isfinite(u_all)):
+            self._remember(fallback.input)
+            return self._from_fallback(fallback, "solver_failed", elapsed, iterations, sliding_norm)
+        if self.wall_budget_s is not None and elapsed > self.wall_budget_s:
+            self._remember(fallback.input)
+            return self._from_fallback(fallback, "timeout", elapsed, iterations, sliding_norm)
+        u_first = u_all[: model.input_dim]
+        inside = np.all(u_all >= self._lbx - BOUND_TOLERANCE) and np.all(u_all <= self._ubx + BOUND_TOLERANCE)
+        applied = model.saturate(u_first)  # removes sub-tolerance excursions only
+        meets = lyapunov_margin(model, state, applied, terms, spec.control_gain) <= max(
+            LYAPUNOV_TOLERANCE, 1e-7 * (1.0 + sliding_norm**2)
+        )
+        if not inside or not meets:
+            self._remember(fallback.input)
+            return self._from_fallback(fallback, "invalid_solution", elapsed, iterations, sliding_norm)
+        self._warm_u = np.clip(u_all, self._lbx, self._ubx)
+        self._warm_lam_x = np.asarray(solution["lam_x"]).reshape(-1)
+        self._warm_lam_g = np.asarray(solution["lam_g"]).reshape(-1)
+        return ControlDecision(applied, "mpc", elapsed, iterations, True, True, sliding_norm)
+
+    def _warm_start(self, fallback_input: np.ndarray) -> np.ndarray:
+        """The last solution shifted by one move (its last move repeated), or the fallback held."""
+        m = self.model.input_dim
+        if self._warm_u is None:
+            return np.tile(fallback_input, self.moves)
+        return np.concatenate([self._warm_u[m:], self._warm_u[-m:]])
+
+    def _remember(self, applied: np.ndarray) -> None:
+        self._warm_u = np.tile(applied, self.moves)
+        self._warm_lam_x = None
+        self._warm_lam_g = None
+
+    @staticmethod
+    def _from_fallback(fallback: FallbackResult, source: str, elapsed: float, iterations: int,
+                       sliding_norm: float) -> ControlDecision:
+        return ControlDecision(fallback.input, source, elapsed, iterations, fallback.lyapunov_feasible,
+                               fallback.meets_lyapunov, sliding_norm)
+
+
+__all__ = ["ControlDecision", "FormationMpc", "TrackingTerms"]

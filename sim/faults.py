@@ -1,0 +1,134 @@
+"""Link faults: the paper's time-varying edge weights (eq. 4) and radio-like network faults.
+
+Everything here is a pure, seeded function of (scenario, seed, edge, time), so the reference simulation and the
+proxy compute the same weights for the same run: a fault is reproducible from its seed alone.
+
+Weight faults keep Assumption 2 (a faulty weight keeps its nominal sign): scenarios are checked at load and
+runtime changes are refused (``FaultRequestError``) when a weight could reach zero or below.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agents.errors import SwarmError
+from agents.scenario import Edge, NetworkFault, Scenario, WeightFault
+
+
+class FaultRequestError(SwarmError, ValueError):
+    """A runtime fault request is malformed or would break Assumption 2; nothing was changed."""
+
+
+class SampleHoldSignal:
+    """rand([0, 1]) of the paper's examples: seeded uniform samples held for ``hold_s`` each."""
+
+    def __init__(self, seed: tuple[int, ...], hold_s: float) -> None:
+        self._rng = np.random.default_rng(list(seed))
+        self._hold_s = hold_s
+        self._values = np.empty(0)
+
+    def __call__(self, t_s: float) -> float:
+        k = max(0, int(math.floor(t_s / self._hold_s + 1e-9)))
+        while k >= self._values.size:
+            self._values = np.concatenate([self._values, self._rng.random(1024)])
+        return float(self._values[k])
+
+
+@dataclass
+class EdgeFaults:
+    """The faults active on one edge: weight faults (scheduled and runtime) and a network fault."""
+
+    edge: Edge
+    weight_faults: list[tuple[WeightFault, SampleHoldSignal | None]] = field(default_factory=list)
+    runtime_scale: float = 1.0
+    network: list[NetworkFault] = field(default_factory=list)
+    runtime_network: NetworkFault | None = None
+
+    def weight(self, t_s: float) -> float:
+        """a_ij^f(t) (or b_i^f(t)): the nominal weight changed by every active weight fault."""
+        value = self.edge.weight
+        for fault, signal in self.weight_faults:
+            if not fault.start_s <= t_s < fault.stop_s:
+                continue
+            if fault.kind == "sin_rand":
+                assert signal is not None
+                value += fault.amplitude * math.sin(t_s) * signal(t_s)  # a + 0.5 sin(t) rand (Sec. V)
+            elif fault.kind == "fading":
+                value *= fault.scale
+            else:
+                value += fault.bias
+        return value * self.runtime_scale
+
+    def network_at(self, t_s: float) -> NetworkFault | None:
+        """The network fault in force at t_s (a runtime one overrides the scheduled ones)."""
+        if self.runtime_network is not None:
+            return self.runtime_network
+        active = [f for f in self.network if f.start_s <= t_s < f.stop_s]
+        return active[-1] if active else None
+
+
+class LinkFaults:
+    """All edges' faults for one run."""
+
+    def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
+        self.seed = scenario.seed if seed is None else seed
+        self.edges: dict[str, EdgeFaults] = {e.name: EdgeFaults(e) for e in scenario.edges}
+        for index, fault in enumerate(scenario.weight_faults):
+            for name, faults in self.edges.items():
+                if fault.edge in ("all", name):
+                    e = faults.edge
+                    signal = (
+                        SampleHoldSignal((self.seed, e.source, e.target, index), fault.hold_s)
+                        if fault.kind == "sin_rand" else None
+                    )
+                    faults.weight_faults.append((fault, signal))
+        for fault in scenario.network_faults:
+            for name, faults in self.edges.items():
+                if fault.edge in ("all", name):
+                    faults.network.append(fault)
+
+    def weight(self, edge_name: str, t_s: float) -> float:
+        return self.edges[edge_name].weight(t_s)
+
+    def lowest_weight(self, edge_name: str, scale: float | None = None) -> float:
+        """The lowest weight the edge's faults can produce (with a proposed runtime scale)."""
+        faults = self.edges[edge_name]
+        low = faults.edge.weight
+        for fault, _ in faults.weight_faults:
+            low = min(low, fault.weight_range(low)[0])
+        return low * (faults.runtime_scale if scale is None else scale)
+
+    def set_runtime(self, edge_names: list[str], *, weight_scale: float | None = None,
+                    network: NetworkFault | None = None) -> None:
+        """Apply a runtime fault to edges atomically: validate all first, then change (or raise, changing nothing)."""
+        for name in edge_names:
+            if name not in self.edges:
+                raise FaultRequestError(f"unknown edge {name!r}; edges: {', '.join(sorted(self.edges))}")
+        if weight_scale is not None:
+            if not math.isfinite(weight_scale) or weight_scale <= 0.0:
+                raise FaultRequestError(
+                    f"weight scale {weight_scale} would make weights zero or negative: Assumption 2 keeps every"
+                    " faulty weight's sign (use --drop or --cut-s for an outage)"
+                )
+            if weight_scale > 1.0:
+                raise FaultRequestError(f"a fading scale lies in (0, 1], got {weight_scale}")
+            for name in edge_names:
+                if self.lowest_weight(name, weight_scale) <= 0.0:
+                    raise FaultRequestError(f"edge {name}: its weight could reach zero (Assumption 2)")
+        for name in edge_names:
+            faults = self.edges[name]
+            if weight_scale is not None:
+                faults.runtime_scale = weight_scale
+            if network is not None:
+                faults.runtime_network = replace(network, edge=name)
+
+    def clear_runtime(self, edge_names: list[str]) -> None:
+        for name in edge_names:
+            if name not in self.edges:
+                raise FaultRequestError(f"unknown edge {name!r}")
+        for name in edge_names:
+            self.edges[name].runtime_scale = 1.0
+            self.edges[name].runtime_network = None

@@ -1,0 +1,183 @@
+"""A run's results: log.csv, summary.json and the figures, the same for `swarm reproduce` and `swarm up`.
+
+log.csv has one row per follower per MPC instant (columns in ``RunLog.columns``); summary.json the figures a
+user checks first (final errors, input bound violations, solver statistics); figures/*.png the paper's plots.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.follower_core import FollowerCore
+from agents.mpc import ControlDecision
+from agents.scenario import Scenario
+from sim.faults import LinkFaults
+
+# An applied input counts as outside its bounds only beyond float rounding.
+BOUND_SLACK = 1e-9
+
+
+def errors(scenario: Scenario, agent_id: int, state: np.ndarray | None, leader_state: np.ndarray,
+           xi_hat: np.ndarray, s_hat: np.ndarray, delta_hat: np.ndarray) -> dict[str, float]:
+    """The four error norms of the log (formation error over the full state, eq. 5)."""
+    spec = scenario.agent(agent_id)
+    out = {
+        "leader_state_error": float(np.linalg.norm(xi_hat - leader_state)),
+        "dynamics_error": float(np.linalg.norm(s_hat - scenario.leader_dynamics_matrix)),
+        "displacement_error": float(np.linalg.norm(delta_hat - spec.displacement)),
+    }
+    out["formation_error"] = (
+        float(np.linalg.norm(state - leader_state - spec.displacement)) if state is not None else math.nan
+    )
+    return out
+
+
+class RunLog:
+    """Rows of a run, in memory until written."""
+
+    def __init__(self, scenario: Scenario, seed: int, mode: str) -> None:
+        self.scenario = scenario
+        self.seed = seed
+        self.mode = mode
+        self.rows: list[dict[str, Any]] = []
+        self.edge_names = [e.name for e in scenario.edges]
+        m = scenario.agents[0].input_lower.shape[0]
+        rn = scenario.leader_initial_state.shape[0]
+        self.columns = (
+            ["t_s", "agent", "formation_error", "leader_state_error", "dynamics_error", "displacement_error"]
+            + [f"u_{j}" for j in range(m)]
+            + ["fallback", "source", "solve_ms", "sliding_norm", "lyapunov_feasible", "c_S", "c_Delta"]
+            + [f"x_{j}" for j in range(rn)] + [f"xi0_{j}" for j in range(rn)] + [f"xi_hat_{j}" for j in range(rn)]
+            + [f"w_{name}" for name in self.edge_names]
+        )
+
+    def record(self, t_s: float, follower: FollowerCore, state: np.ndarray, leader_state: np.ndarray,
+               decision: ControlDecision, faults: LinkFaults | None, held: Mapping[str, Any] | None) -> None:
+        """One row at an MPC instant (reference simulation: weights from the fault model)."""
+        o = follower.observer
+        weights = {name: faults.weight(name, max(0.0, t_s - follower.step_s)) for name in self.edge_names} if faults else {}
+        self.add_row(t_s, follower.id, state, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
+                     o.displacement_estimate, decision.input, decision.source, decision.solve_s,
+                     decision.sliding_norm, decision.lyapunov_feasible, o.dynamics_gain, o.displacement_gain, weights)
+
+    def record_observers(self, t_s: float, followers: Iterable[FollowerCore], leader_state: np.ndarray,
+                         faults: LinkFaults) -> None:
+        """Rows of an observers-only run (no states, no inputs)."""
+        for f in followers:
+            o = f.observer
+            weights = {name: faults.weight(name, max(0.0, t_s - f.step_s)) for name in self.edge_names}
+            self.add_row(t_s, f.id, None, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
+                         o.displacement_estimate, None, "", 0.0, math.nan, True, o.dynamics_gain,
+                         o.displacement_gain, weights)
+
+    def add_row(self, t_s: float, agent_id: int, state: np.ndarray | None, leader_state: np.ndarray,
+                xi_hat: np.ndarray, s_hat: np.ndarray, delta_hat: np.ndarray, u: np.ndarray | None, source: str,
+                solve_s: float, sliding_norm: float, feasible: bool, c_s: float, c_delta: float,
+                weights: Mapping[str, float]) -> None:
+        """Append one row from raw values (the recorder of `swarm up` builds rows from messages)."""
+        m = self.scenario.agents[0].input_lower.shape[0]
+        rn = leader_state.shape[0]
+        row: dict[str, Any] = {"t_s": round(t_s, 9), "agent": agent_id}
+        row.update(errors(self.scenario, agent_id, state, leader_state, xi_hat, s_hat, delta_hat))
+        for j in range(m):
+            row[f"u_{j}"] = float(u[j]) if u is not None else math.nan
+        row["fallback"] = int(source not in ("mpc", ""))
+        row["source"] = source
+        row["solve_ms"] = solve_s * 1000.0
+        row["sliding_norm"] = sliding_norm
+        row["lyapunov_feasible"] = int(bool(feasible))
+        row["c_S"] = c_s
+        row["c_Delta"] = c_delta
+        for j in range(rn):
+            row[f"x_{j}"] = float(state[j]) if state is not None else math.nan
+            row[f"xi0_{j}"] = float(leader_state[j])
+            row[f"xi_hat_{j}"] = float(xi_hat[j])
+        for name in self.edge_names:
+            row[f"w_{name}"] = weights.get(name, math.nan)
+        self.rows.append(row)
+
+    # ------------------------------------------------------------------------------------------------
+    def summary(self, duration_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """summary.json's content."""
+        agents = []
+        for spec in self.scenario.agents:
+            rows = [r for r in self.rows if r["agent"] == spec.id]
+            if not rows:
+                agents.append({"id": spec.id, "rows": 0})
+                continue
+            last = rows[-1]
+            m = spec.input_lower.shape[0]
+            violations = sum(
+                1 for r in rows for j in range(m)
+                if not math.isnan(r[f"u_{j}"]) and not (
+                    spec.input_lower[j] - BOUND_SLACK <= r[f"u_{j}"] <= spec.input_upper[j] + BOUND_SLACK
+                )
+            )
+            solve_ms = [r["solve_ms"] for r in rows if r["source"] == "mpc"]
+            sources: dict[str, int] = {}
+            for r in rows:
+                if r["source"]:
+                    sources[r["source"]] = sources.get(r["source"], 0) + 1
+            agents.append({
+                "id": spec.id,
+                "formation_error_final": last["formation_error"],
+                "leader_state_error_final": last["leader_state_error"],
+                "dynamics_error_final": last["dynamics_error"],
+                "displacement_error_final": last["displacement_error"],
+                "input_bound_violations": violations,
+                "mpc_solves": sum(1 for r in rows if r["source"] and r["source"] != "infeasible"),
+                "mpc_fallbacks": sum(r["fallback"] for r in rows),
+                "fallbacks_by_reason": {k: v for k, v in sources.items() if k != "mpc"},
+                "lyapunov_infeasible_instants": sources.get("infeasible", 0),
+                "mpc_solve_ms_p50": float(np.percentile(solve_ms, 50)) if solve_ms else math.nan,
+                "mpc_solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms else math.nan,
+                "nan_values": sum(1 for r in rows for k in ("formation_error", "leader_state_error") if
+                                  isinstance(r[k], float) and math.isnan(r[k])),
+            })
+        out: dict[str, Any] = {
+            "scenario": self.scenario.name, "seed": self.seed, "duration_s": duration_s, "mode": self.mode,
+            "agents": agents,
+        }
+        if extra:
+            out.update(extra)
+        return out
+
+    def write(self, out_dir: Path, duration_s: float, extra: Mapping[str, Any] | None = None,
+              figures: bool = True) -> dict[str, Any]:
+        """Write log.csv, summary.json and (optionally) figures/ into out_dir; returns the summary."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with (out_dir / "log.csv").open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=self.columns)
+            writer.writeheader()
+            for row in self.rows:
+                writer.writerow({k: _fmt(v) for k, v in row.items()})
+        summary = self.summary(duration_s, extra)
+        (out_dir / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
+        if figures:
+            from sim.figures import write_figures
+
+            write_figures(self, out_dir / "figures")
+        return summary
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return repr(value)  # shortest round-trip: the log keeps every bit
+    return value
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_json_safe(v) for v in value]
+    return value
