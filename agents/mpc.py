@@ -1,7 +1,8 @@
 """The Lyapunov-constrained MPC of problem (16), built once per follower as a parametric CasADi NLP.
 
     min_U  int_{t_k}^{t_k+T} |s^p|_Q^2 + |u^p|_R^2 dt                                              (16a)
-    s^p    = sum_{l=0}^{r-2} lambda_l (x^p_{l+1} - xi^p_{0,l+1} - Delta_hat_{l+1}) + (x^p_r - xi^p_{0,r} - Delta_hat_r)  (16b)
+    s^p    = sum_{l=0}^{r-2} lambda_l (x^p_{l+1} - xi^p_{0,l+1} - Delta_hat_{l+1})
+             + (x^p_r - xi^p_{0,r} - Delta_hat_r)                                                     (16b)
     x^p'   = chained integrators with x^p_r' = f(x^p) + G(x^p) u^p,  x^p(t_k) = x_i(t_k)            (16c, e)
     xi^p'  = S_hat_i(t_k) xi^p,  xi^p(t_k) = xi_hat_i(t_k)                                           (16d, f)
     u^p in Omega_u                                                                                   (16h)

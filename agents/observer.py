@@ -138,8 +138,7 @@ def observer_step(
     w_displacement = sum(nb.weight * nb.displacement_target for nb in neighbours)
     if delay_compensation:
         w_leader = sum(
-            nb.weight * (expm(s_hat * nb.age_s) @ nb.leader_state_estimate if nb.age_s > 0.0 else nb.leader_state_estimate)
-            for nb in neighbours
+            nb.weight * _propagated(s_hat, nb.leader_state_estimate, nb.age_s) for nb in neighbours
         )
     else:
         w_leader = sum(nb.weight * nb.leader_state_estimate for nb in neighbours)
@@ -172,6 +171,11 @@ def observer_step(
         s_start = s_end
     displacement = (w_displacement + phi_displacement * eps_displacement0) / degree
     return ObserverState(xi, s_start, displacement, c_dynamics, c_displacement)
+
+
+def _propagated(s_hat: np.ndarray, value: np.ndarray, age_s: float) -> np.ndarray:
+    """A neighbour's leader-state estimate carried over its age with the local dynamics estimate."""
+    return expm(s_hat * age_s) @ value if age_s > 0.0 else value
 
 
 def _rk4_held(xi, w, s0, s_mid, s1, c_xi, degree, tau):  # type: ignore[no-untyped-def]

@@ -479,12 +479,14 @@ def _parse_agent(raw: Any, index: int, defaults: _Table, state_dim: int) -> Agen
     for j in range(m):
         if lower[j] >= upper[j]:
             raise ScenarioError(
-                a.key("input_lower"), f"lower bound above upper: input_lower[{j}] = {lower[j]} >= input_upper[{j}] = {upper[j]}"
+                a.key("input_lower"),
+                f"lower bound above upper: input_lower[{j}] = {lower[j]} >= input_upper[{j}] = {upper[j]}",
             )
         if not lower[j] < 0.0 < upper[j]:
             raise ScenarioError(
                 a.key("input_lower"),
-                f"eq. (3) needs 0 strictly inside the input box (u_lower, u_upper in R^n+); input {j} is [{lower[j]}, {upper[j]}]",
+                f"eq. (3) needs 0 strictly inside the input box (u_lower, u_upper in R^n+);"
+                f" input {j} is [{lower[j]}, {upper[j]}]",
             )
     displacement = a.vector("displacement", state_dim)
     if np.any(displacement[n:] != 0.0):

@@ -29,14 +29,15 @@ in NED is R(q) [0, 0, -1] = C r.
 Thrust
 ------
 SET_ATTITUDE_TARGET.thrust is collective thrust normalized to [0, 1]; PX4's MPC_THR_HOVER (ArduPilot's
-MOT_THST_HOVER) is the normalized thrust that holds the vehicle. The bridge maps linearly (a documented choice,
-see docs/field.md):
+MOT_THST_HOVER) is the normalized thrust that holds the vehicle. The bridge maps linearly (a documented
+choice, see docs/field.md):
 
     T = T_hover * (m*g + u_F) / (m*g),      u_F = (T / T_hover - 1) * m*g,
 
-then clips T to [0, 1]. ArduPilot multiplies the commanded throttle by 1 / cos(tilt) when ATC_ANGLE_BOOST is on
-(``AC_AttitudeControl_Multi::get_throttle_boosted``, applied by GUIDED's thrust path); the paper's F already acts
-along the tilted body axis, so for ArduPilot the bridge pre-multiplies by cos(tilt) = cos(phi) cos(theta) = r_z.
+then clips T to [0, 1]. ArduPilot multiplies the commanded throttle by 1 / cos(tilt) when ATC_ANGLE_BOOST is
+on (``AC_AttitudeControl_Multi::get_throttle_boosted``, applied by GUIDED's thrust path); the paper's F
+already acts along the tilted body axis, so for ArduPilot the bridge pre-multiplies by
+cos(tilt) = cos(phi) cos(theta) = r_z.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def ned_to_nwu(vector_ned: np.ndarray) -> np.ndarray:
 def follower_state_nwu_from_local_position_ned(
     x_m: float, y_m: float, z_m: float, vx_mps: float, vy_mps: float, vz_mps: float
 ) -> np.ndarray:
-    """The follower state x_i (6,) = [position (m); velocity (m/s)] in NWU from LOCAL_POSITION_NED's fields."""
+    """The follower state x_i (6,) = [position (m); velocity (m/s)] in NWU from LOCAL_POSITION_NED."""
     position_ned_m = np.array([x_m, y_m, z_m], dtype=float)
     velocity_ned_mps = np.array([vx_mps, vy_mps, vz_mps], dtype=float)
     return np.concatenate([ned_to_nwu(position_ned_m), ned_to_nwu(velocity_ned_mps)])
@@ -96,17 +97,17 @@ def thrust_direction_nwu(phi_rad: float, theta_rad: float, psi_rad: float) -> np
 
 
 def euler_ned_frd_from_paper(phi_rad: float, theta_rad: float, psi_rad: float) -> tuple[float, float, float]:
-    """NED/FRD ZYX Euler angles (roll, pitch, yaw) in rad of the paper's NWU/FLU attitude (phi, theta, psi)."""
+    """NED/FRD ZYX Euler angles (roll, pitch, yaw) in rad of the paper's attitude (phi, theta, psi)."""
     return phi_rad, -theta_rad, -psi_rad
 
 
 def paper_euler_from_ned_frd(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float]:
-    """The paper's (phi, theta, psi) in rad from NED/FRD ZYX Euler angles; inverse of `euler_ned_frd_from_paper`."""
+    """The paper's (phi, theta, psi) in rad from NED/FRD ZYX Euler angles (inverse of the above)."""
     return roll_rad, -pitch_rad, -yaw_rad
 
 
 def quaternion_from_euler_ned_frd(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """Unit quaternion [w, x, y, z] (4,) of the body FRD attitude in NED: q = q_z(yaw) q_y(pitch) q_x(roll)."""
+    """Unit quaternion [w, x, y, z] (4,) of the body FRD attitude in NED: q_z(yaw) q_y(pitch) q_x(roll)."""
     cr, sr = math.cos(roll_rad / 2.0), math.sin(roll_rad / 2.0)
     cp, sp = math.cos(pitch_rad / 2.0), math.sin(pitch_rad / 2.0)
     cy, sy = math.cos(yaw_rad / 2.0), math.sin(yaw_rad / 2.0)
@@ -157,7 +158,7 @@ def attitude_quaternion_ned_frd_from_paper(phi_rad: float, theta_rad: float, psi
 
 
 def paper_euler_from_quaternion_ned_frd(q_wxyz: np.ndarray) -> tuple[float, float, float]:
-    """The paper's (phi, theta, psi) in rad from an ATTITUDE_QUATERNION / SET_ATTITUDE_TARGET q [w, x, y, z]."""
+    """The paper's (phi, theta, psi) in rad from an ATTITUDE_QUATERNION / SET_ATTITUDE_TARGET q."""
     return paper_euler_from_ned_frd(*euler_ned_frd_from_quaternion(q_wxyz))
 
 
@@ -172,7 +173,7 @@ def thrust_normalized_from_deviation(
 def thrust_deviation_from_normalized(
     thrust_normalized: float, mass_kg: float, gravity_mps2: float, hover_thrust_normalized: float
 ) -> float:
-    """The deviation from hover u_F in N of a normalized thrust T; inverse of `thrust_normalized_from_deviation`."""
+    """The deviation from hover u_F in N of a normalized thrust T (inverse of the above)."""
     weight_n = mass_kg * gravity_mps2
     return (thrust_normalized / hover_thrust_normalized - 1.0) * weight_n
 
@@ -219,7 +220,9 @@ def setpoint_from_paper_input(
     if not np.all(np.isfinite(u)):
         raise ValueError(f"input u must be finite, got {u.tolist()}")
     thrust_deviation_n, phi_rad, theta_rad, psi_rad = (float(v) for v in u)
-    thrust = thrust_normalized_from_deviation(thrust_deviation_n, mass_kg, gravity_mps2, hover_thrust_normalized)
+    thrust = thrust_normalized_from_deviation(
+        thrust_deviation_n, mass_kg, gravity_mps2, hover_thrust_normalized
+    )
     if tilt_compensation:
         thrust *= math.cos(phi_rad) * math.cos(theta_rad)  # = r_z, the cosine of the tilt
     thrust_clipped, was_clipped = clip_thrust_normalized(thrust)
@@ -232,7 +235,9 @@ def setpoint_from_paper_input(
     )
 
 
-def level_hover_setpoint(hover_thrust_normalized: float, yaw_paper_rad: float = 0.0) -> AttitudeThrustSetpoint:
+def level_hover_setpoint(
+    hover_thrust_normalized: float, yaw_paper_rad: float = 0.0
+) -> AttitudeThrustSetpoint:
     """Level attitude at the given paper yaw psi with hover thrust: u = [0, 0, 0, psi]."""
     q = attitude_quaternion_ned_frd_from_paper(0.0, 0.0, yaw_paper_rad)
     return AttitudeThrustSetpoint(

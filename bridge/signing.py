@@ -1,11 +1,11 @@
 """MAVLink 2 signing: the secret key from a file and a signing timestamp that never goes backwards.
 
-A signed frame carries (link_id, 48-bit timestamp in 10 us units since 2015-01-01 00:00 UTC, 6-byte truncated
-SHA-256 of key + frame). A receiver drops a frame whose timestamp is not newer than the last one it accepted on
-that (link_id, system, component) stream, so a sender that restarts must resume above every timestamp it used
-before, even if its wall clock went back (no RTC on a companion computer, NTP step). pymavlink starts from the
-wall clock and adds one per signed frame; this module persists the last timestamp (plus a margin that covers
-the frames sent between two saves) and starts from max(wall clock, persisted + 1).
+A signed frame carries (link_id, 48-bit timestamp in 10 us units since 2015-01-01 00:00 UTC, 6-byte
+truncated SHA-256 of key + frame). A receiver drops a frame whose timestamp is not newer than the last one it
+accepted on that (link_id, system, component) stream, so a sender that restarts must resume above every
+timestamp it used before, even if its wall clock went back (no RTC on a companion computer, NTP step).
+pymavlink starts from the wall clock and adds one per signed frame; this module persists the last timestamp
+(plus a margin that covers the frames sent between two saves) and starts from max(wall clock, persisted + 1).
 
 The key is 32 bytes, read from a file holding either the 32 raw bytes or 64 hex characters (whitespace
 ignored). It is never logged; error messages name the file, never its content.
@@ -27,7 +27,7 @@ _LOG = logging.getLogger(__name__)
 SIGNING_KEY_LENGTH_BYTES = 32
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01 00:00:00 UTC, the MAVLink signing epoch
 SIGNING_TICKS_PER_S = 100_000  # the timestamp counts 10 us ticks
-# Persisted = used + margin: more ticks than the frames a link signs between two saves (pymavlink adds 1 per frame).
+# Persisted = used + margin, the margin above the frames signed between two saves (pymavlink adds 1 a frame).
 SIGNING_TIMESTAMP_SAVE_MARGIN_TICKS = 100_000
 
 

@@ -11,6 +11,7 @@ links (``mavudp.recv_msg`` bypasses it).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import struct
@@ -27,7 +28,7 @@ _FLUSH_INTERVAL_S = 1.0
 
 
 class TlogWriter:
-    """Appends timestamped frames to a .tlog file; thread-safe; a write error disables it and is logged once."""
+    """Appends timestamped frames to a .tlog file; thread-safe; a write error is logged once and stops it."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
@@ -61,8 +62,6 @@ class TlogWriter:
 
     def _close_locked(self) -> None:
         if self._file is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self._file.close()
-            except OSError:
-                pass
             self._file = None

@@ -39,7 +39,8 @@ class ProgressBar:
         elapsed = time.monotonic() - self.started
         if self.tty:
             filled = int(30 * fraction)
-            sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {100 * fraction:5.1f}% {elapsed:5.1f}s")
+            bar = "#" * filled + "." * (30 - filled)
+            sys.stderr.write(f"\r{self.label} [{bar}] {100 * fraction:5.1f}% {elapsed:5.1f}s")
             if fraction >= 1.0:
                 sys.stderr.write("\n")
             sys.stderr.flush()
@@ -57,7 +58,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else scenario.seed
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-reference-seed{seed}"
     started = time.monotonic()
-    result = run_reference(scenario, seed=seed, duration_s=duration, progress=ProgressBar(f"reproduce {scenario.name}"))
+    progress = ProgressBar(f"reproduce {scenario.name}")
+    result = run_reference(scenario, seed=seed, duration_s=duration, progress=progress)
     summary = result.log.write(out, duration, extra={"wall_s": round(time.monotonic() - started, 3)},
                                figures=not args.no_figures)
     _print_summary(summary, out)
@@ -65,7 +67,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _print_summary(summary: dict, out: Path) -> None:  # type: ignore[type-arg]
-    print(f"{summary['scenario']} ({summary['mode']}, seed {summary['seed']}, {summary['duration_s']} s): results in {out}")
+    run = f"{summary['scenario']} ({summary['mode']}, seed {summary['seed']}, {summary['duration_s']} s)"
+    print(f"{run}: results in {out}")
     print(f"{'agent':>5} {'formation':>10} {'leader':>10} {'dynamics':>10} {'displace':>10} {'viol':>5} "
           f"{'solves':>6} {'fallbk':>6} {'p50 ms':>7} {'p99 ms':>7}")
     for a in summary["agents"]:

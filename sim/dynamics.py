@@ -77,7 +77,8 @@ class Plant:
 
     def uav_acceleration(self, u: np.ndarray) -> np.ndarray:
         """v' = -g e3 + (m g + u_F) / m * (body z axis), NWU world frame, ZYX Euler angles (phi, theta, psi)."""
-        thrust_n, phi, theta, psi = float(u[0]) + self.mass_kg * self.gravity_mps2, float(u[1]), float(u[2]), float(u[3])
+        thrust_n = float(u[0]) + self.mass_kg * self.gravity_mps2
+        phi, theta, psi = float(u[1]), float(u[2]), float(u[3])
         rotation = _rot_z(psi) @ _rot_y(theta) @ _rot_x(phi)
         return rotation[:, 2] * (thrust_n / self.mass_kg) - np.array([0.0, 0.0, self.gravity_mps2])
 

@@ -31,7 +31,7 @@ class SampleHoldSignal:
         self._values = np.empty(0)
 
     def __call__(self, t_s: float) -> float:
-        k = max(0, int(math.floor(t_s / self._hold_s + 1e-9)))
+        k = max(0, math.floor(t_s / self._hold_s + 1e-9))
         while k >= self._values.size:
             self._values = np.concatenate([self._values, self._rng.random(1024)])
         return float(self._values[k])

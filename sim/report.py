@@ -62,7 +62,9 @@ class RunLog:
                decision: ControlDecision, faults: LinkFaults | None, held: Mapping[str, Any] | None) -> None:
         """One row at an MPC instant (reference simulation: weights from the fault model)."""
         o = follower.observer
-        weights = {name: faults.weight(name, max(0.0, t_s - follower.step_s)) for name in self.edge_names} if faults else {}
+        weights = (
+            {name: faults.weight(name, max(0.0, t_s - follower.step_s)) for name in self.edge_names} if faults else {}
+        )
         self.add_row(t_s, follower.id, state, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
                      o.displacement_estimate, decision.input, decision.source, decision.solve_s,
                      decision.sliding_norm, decision.lyapunov_feasible, o.dynamics_gain, o.displacement_gain, weights)
