@@ -68,6 +68,7 @@ class FollowerCore:
             self.observer, neighbours, self.spec.leader_state_gain, self.step_s,
             substeps=self.scenario.observer.substeps,
             delay_compensation=self.scenario.observer.delay_compensation,
+            adaptive_gains=self.scenario.observer.adaptive_gains,
         )
 
     def decide(self, state: np.ndarray) -> ControlDecision:

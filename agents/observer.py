@@ -87,13 +87,17 @@ def expm(matrix: np.ndarray) -> np.ndarray:
     return result
 
 
-def _adaptive_decay(phi_sq_scale: float, degree: float, gain: float, tau: float) -> tuple[float, float]:
+def _adaptive_decay(phi_sq_scale: float, degree: float, gain: float, tau: float,
+                    adaptive: bool = True) -> tuple[float, float]:
     """Advance (phi, c) of phi' = -d (c + e phi^2) phi, c' = e phi^2 from phi = 1 over tau; returns (phi, c).
 
     ``phi_sq_scale`` is e = |eps(0)|^2. Midpoint exponential rule: the decay rate is evaluated at the half step.
+    With ``adaptive`` False the gain is a constant c (the fixed-gain observer, S' = -c eps): phi = exp(-d c tau).
     """
     if phi_sq_scale == 0.0 or degree == 0.0:
         return 1.0, gain
+    if not adaptive:
+        return math.exp(-degree * gain * tau), gain
     rate0 = degree * (gain + phi_sq_scale)
     phi_half = math.exp(-0.5 * rate0 * tau)
     gain_half = gain + phi_sq_scale * (1.0 - math.exp(-rate0 * tau)) / (2.0 * rate0)
@@ -110,6 +114,7 @@ def observer_step(
     step_s: float,
     substeps: int = 1,
     delay_compensation: bool = False,
+    adaptive_gains: bool = True,
 ) -> ObserverState:
     """Advance follower i's observers over one step h with neighbours held (eqs. 9-15).
 
@@ -120,6 +125,7 @@ def observer_step(
         step_s: h.
         substeps: integration substeps within h.
         delay_compensation: propagate neighbours' leader-state estimates with S_hat_i (see module docstring).
+        adaptive_gains: False freezes c_S, c_Delta at their current values (the fixed-gain comparison observer).
 
     Returns:
         The state at the end of the step. Pure: the input state is not modified.
@@ -157,10 +163,12 @@ def observer_step(
     c_xi = leader_state_gain
     for _ in range(substeps):
         # S_hat over the substep: S_hat = (w_S + phi eps_S(0)) / d, phi from the adaptive decay.
-        phi_next, c_dynamics = _adaptive_decay(e_dynamics * phi_dynamics**2, degree, c_dynamics, tau)
+        phi_next, c_dynamics = _adaptive_decay(e_dynamics * phi_dynamics**2, degree, c_dynamics, tau, adaptive_gains)
         phi_dynamics *= phi_next
         s_end = (w_dynamics + phi_dynamics * eps_dynamics0) / degree
-        phi_next, c_displacement = _adaptive_decay(e_displacement * phi_displacement**2, degree, c_displacement, tau)
+        phi_next, c_displacement = _adaptive_decay(
+            e_displacement * phi_displacement**2, degree, c_displacement, tau, adaptive_gains
+        )
         phi_displacement *= phi_next
         s_mid = 0.5 * (s_start + s_end)
         # eq. (9) by RK4: xi' = S_hat xi - c_xi (d xi - w_xi); with compensation w_xi' = S_hat w_xi.

@@ -160,6 +160,8 @@ class ObserverOptions:
     delay_compensation: bool = True
     """Propagate each neighbour's leader-state estimate over the message's age with exp(S_hat_i age), and
     with S_hat_i over the step, instead of holding it constant (beyond the paper; docs/architecture.md)."""
+    adaptive_gains: bool = True
+    """The paper's adaptive c_S, c_Delta (eqs. 12, 14); False keeps them at c_S0, c_Delta0 (fixed-gain observer)."""
 
 
 @dataclass(frozen=True)
@@ -649,7 +651,10 @@ def _parse_observer(o: _Table) -> ObserverOptions:
     substeps = o.integer("substeps", 1)
     if substeps < 1:
         raise ScenarioError(o.key("substeps"), "must be >= 1")
-    options = ObserverOptions(substeps=substeps, delay_compensation=o.boolean("delay_compensation", True))
+    options = ObserverOptions(
+        substeps=substeps, delay_compensation=o.boolean("delay_compensation", True),
+        adaptive_gains=o.boolean("adaptive_gains", True),
+    )
     o.finish()
     return options
 

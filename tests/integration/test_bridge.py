@@ -1,0 +1,523 @@
+"""MavlinkVehicleLink against a scripted MAVLink peer on loopback UDP (real sockets, free ports).
+
+The peer (`FakeAutopilot`, written here with pymavlink, independent of bridge/ and sim/) behaves like the
+parts of PX4 / ArduPilot the bridge relies on (see /work/shared/MAVLINK-NOTES.md): heartbeats from component
+1 with PX4's or ArduCopter's mode encoding, COMMAND_ACK for every COMMAND_LONG, PARAM_VALUE answers, PX4's
+offboard-loss failsafe (leave OFFBOARD for AUTO.LOITER once setpoints stop for COM_OF_LOSS_T while armed),
+ArduPilot's silence until SET_MESSAGE_INTERVAL, and the project's lockstep protocol. It records everything
+the bridge sends. Its heartbeat is 4 Hz instead of 1 Hz only to keep the file fast.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import random
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402  (after MAVLINK20)
+
+from agents.errors import VehicleLost  # noqa: E402
+from bridge.link import HandshakeTimeout, MavlinkVehicleLink  # noqa: E402
+
+MAV = mavutil.mavlink
+MASS_KG = 2.618
+G_MPS2 = 9.81
+PX4_OFFBOARD = 6 << 16
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+PX4_POSITION_NED = ((1.0, 2.0, -3.0), (0.1, 0.2, -0.3))  # (x, y, z) m, (vx, vy, vz) m/s, fixed in realtime
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def lockstep_position_ned(t_s: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The fake's lockstep trajectory: constant velocity (0.5, -0.2, -0.1) m/s NED from (0, 0, -1) m."""
+    return (0.5 * t_s, -0.2 * t_s, -1.0 - 0.1 * t_s), (0.5, -0.2, -0.1)
+
+
+def rotate_by_quaternion(q: list[float], v: np.ndarray) -> np.ndarray:
+    """v' = q v q* (Hamilton), body FRD -> NED for SET_ATTITUDE_TARGET.q; written out independently."""
+    w, x, y, z = (float(c) for c in q)
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return r @ v
+
+
+def paper_r(phi: float, theta: float, psi: float) -> np.ndarray:
+    """r(phi, theta, psi) of the paper (NWU), straight from its formula."""
+    return np.array(
+        [
+            math.cos(psi) * math.sin(theta) * math.cos(phi) + math.sin(psi) * math.sin(phi),
+            math.sin(psi) * math.sin(theta) * math.cos(phi) - math.cos(psi) * math.sin(phi),
+            math.cos(theta) * math.cos(phi),
+        ]
+    )
+
+
+class FakeAutopilot:
+    """A scripted PX4 / ArduPilot on a udpout socket toward the bridge (which listens, as on PX4's API port)."""
+
+    def __init__(
+        self,
+        bridge_port: int,
+        *,
+        autopilot: str = "px4",
+        params: dict[str, tuple[float, int]] | None = None,
+        lockstep: bool = False,
+        signing_key: bytes | None = None,
+        heartbeat_hz: float = 4.0,
+        telemetry_hz: float = 30.0,
+        offboard_loss_s: float = 1.0,
+    ) -> None:
+        self.autopilot = autopilot
+        self.params = dict(params or {})
+        self.lockstep = lockstep
+        self.heartbeat_period_s = 1.0 / heartbeat_hz
+        self.telemetry_period_s = 1.0 / telemetry_hz
+        self.offboard_loss_s = offboard_loss_s
+        self.conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{bridge_port}", source_system=1, source_component=1
+        )
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None, link_id=7)
+        self.lock = threading.Lock()
+        self.received: list[tuple[float, Any]] = []
+        self.bad_data: list[Any] = []
+        self.custom_mode = 0 if autopilot == "px4" else 0  # PX4: main mode 0 at boot; ArduCopter: STABILIZE
+        self.armed = False
+        self.heartbeats_on = True
+        self.telemetry_on = autopilot == "px4"  # ArduPilot streams nothing until asked
+        self.mute = False  # lockstep: receive but do not answer
+        self.sim_time_ms = 0
+        self.last_setpoint_s: float | None = None
+        self.failsafes = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    # What the bridge sent.
+    def messages(self, msg_type: str, since_s: float = 0.0) -> list[tuple[float, Any]]:
+        with self.lock:
+            return [(t, m) for t, m in self.received if m.get_type() == msg_type and t >= since_s]
+
+    def commands(self, command: int) -> list[tuple[float, Any]]:
+        return [(t, m) for t, m in self.messages("COMMAND_LONG") if m.command == command]
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2.0)
+        self.conn.close()
+
+    # The vehicle.
+    def _in_control_mode(self) -> bool:
+        if self.autopilot == "px4":
+            return (self.custom_mode >> 16) & 0xFF == 6
+        return self.custom_mode == 20
+
+    def _send_heartbeat(self) -> None:
+        base_mode = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        autopilot = MAV.MAV_AUTOPILOT_PX4 if self.autopilot == "px4" else MAV.MAV_AUTOPILOT_ARDUPILOTMEGA
+        self.conn.mav.heartbeat_send(
+            MAV.MAV_TYPE_QUADROTOR,
+            autopilot,
+            base_mode,
+            self.custom_mode,
+            MAV.MAV_STATE_ACTIVE if self.armed else MAV.MAV_STATE_STANDBY,
+        )
+
+    def _send_telemetry(self) -> None:
+        if self.lockstep:
+            (x, y, z), (vx, vy, vz) = lockstep_position_ned(self.sim_time_ms / 1000.0)
+            stamp_ms = self.sim_time_ms
+        else:
+            (x, y, z), (vx, vy, vz) = PX4_POSITION_NED
+            stamp_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
+        self.conn.mav.local_position_ned_send(stamp_ms, x, y, z, vx, vy, vz)
+        self.conn.mav.attitude_quaternion_send(stamp_ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def _ack(self, msg: Any, result: int) -> None:
+        self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _param_value(self, name: str) -> None:
+        value, param_type = self.params[name]
+        self.conn.mav.param_value_send(name.encode(), value, param_type, len(self.params), 0)
+
+    def _on_message(self, msg: Any) -> None:
+        msg_type = msg.get_type()
+        if msg_type == "BAD_DATA":
+            self.bad_data.append(msg)
+            return
+        now_s = time.monotonic()
+        with self.lock:
+            self.received.append((now_s, msg))
+        if msg_type == "COMMAND_LONG":
+            if msg.command == MAV.MAV_CMD_DO_SET_MODE:
+                if self.autopilot == "px4":
+                    self.custom_mode = (int(msg.param2) << 16) | (int(msg.param3) << 24)
+                else:
+                    self.custom_mode = int(msg.param2)
+                self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
+            elif msg.command == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.armed = msg.param1 == 1.0
+                self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
+            elif msg.command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
+                if int(msg.param1) == MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                    self.telemetry_period_s = msg.param2 / 1e6
+                    self.telemetry_on = True
+                self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
+            else:
+                self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED)
+        elif msg_type == "PARAM_REQUEST_READ":
+            if msg.param_id in self.params:
+                self._param_value(msg.param_id)
+        elif msg_type == "PARAM_SET":
+            self.params[msg.param_id] = (msg.param_value, msg.param_type)
+            self._param_value(msg.param_id)
+        elif msg_type == "SET_ATTITUDE_TARGET":
+            self.last_setpoint_s = now_s
+            if self.lockstep and not self.mute:
+                # Advance from sim time to the stamp under the latched setpoint, latch, answer stamped.
+                self.sim_time_ms = max(self.sim_time_ms, msg.time_boot_ms)
+                self._send_telemetry()
+
+    def _run(self) -> None:
+        next_heartbeat_s = next_telemetry_s = time.monotonic()
+        while not self.stop.is_set():
+            readable, _, _ = select.select([self.conn.port], [], [], 0.005)
+            if readable:
+                while (msg := self.conn.recv_msg()) is not None:
+                    self._on_message(msg)
+            now_s = time.monotonic()
+            if self.heartbeats_on and now_s >= next_heartbeat_s:
+                self._send_heartbeat()
+                next_heartbeat_s = now_s + self.heartbeat_period_s
+            if self.telemetry_on and not self.lockstep and now_s >= next_telemetry_s:
+                self._send_telemetry()
+                next_telemetry_s = now_s + self.telemetry_period_s
+            # PX4: armed in OFFBOARD and no setpoint for COM_OF_LOSS_T -> failsafe to AUTO.LOITER (Hold).
+            stream_lost = self.last_setpoint_s is None or now_s - self.last_setpoint_s > self.offboard_loss_s
+            if self.autopilot == "px4" and self.armed and self._in_control_mode() and stream_lost:
+                self.custom_mode = PX4_AUTO_LOITER
+                self.failsafes += 1
+
+
+@pytest.fixture
+def closer() -> Iterator[contextlib.ExitStack]:
+    with contextlib.ExitStack() as stack:
+        yield stack
+
+
+def make_pair(
+    closer: contextlib.ExitStack, *, peer: dict[str, Any] | None = None, **link_settings: Any
+) -> tuple[MavlinkVehicleLink, FakeAutopilot]:
+    port = free_udp_port()
+    settings: dict[str, Any] = {
+        "url": f"udpin:127.0.0.1:{port}",
+        "autopilot": "px4",
+        "mass_kg": MASS_KG,
+        "gravity_mps2": G_MPS2,
+        "pre_stream_s": 0.3,
+    }
+    settings.update(link_settings)
+    link = MavlinkVehicleLink(**settings)
+    closer.callback(link.close)
+    peer_args: dict[str, Any] = {"params": {"MPC_THR_HOVER": (0.42, MAV.MAV_PARAM_TYPE_REAL32)}}
+    peer_args.update(peer or {})
+    fake = FakeAutopilot(port, autopilot=settings["autopilot"], **peer_args)
+    closer.callback(fake.close)
+    return link, fake
+
+
+def test_start_without_a_vehicle_times_out_naming_the_step(closer: contextlib.ExitStack) -> None:
+    link = MavlinkVehicleLink(url=f"udpin:127.0.0.1:{free_udp_port()}", autopilot="px4", mass_kg=MASS_KG)
+    closer.callback(link.close)
+    with pytest.raises(HandshakeTimeout) as excinfo:
+        link.start(timeout_s=0.5)
+    assert excinfo.value.step == "heartbeat"
+    assert isinstance(excinfo.value, VehicleLost)
+
+
+def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.ExitStack) -> None:
+    link, fake = make_pair(closer, pre_stream_s=1.0)  # the default, PX4's > 1 s of proof of life
+    link.start(timeout_s=10.0)
+
+    # Order: setpoints streamed (for pre_stream_s) before DO_SET_MODE(1, 6, 0), then ARM(1).
+    setpoints = fake.messages("SET_ATTITUDE_TARGET")
+    (t_mode, set_mode), = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    (t_arm, arm), = fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert setpoints and setpoints[0][0] < t_mode < t_arm
+    assert (set_mode.param1, set_mode.param2, set_mode.param3) == (1.0, 6.0, 0.0)
+    assert arm.param1 == 1.0
+    before_mode = [t for t, _ in setpoints if t < t_mode]
+    assert before_mode[-1] - before_mode[0] >= 0.9 and len(before_mode) >= 18
+    status = link.status()
+    assert status["engaged"] and status["mode"] == "OFFBOARD" and status["armed"]
+    assert status["hover_thrust"] == pytest.approx(0.42, abs=1e-7)  # a float32 parameter
+    assert status["hover_thrust_source"] == "MPC_THR_HOVER"
+    # The bridge announces itself as an onboard computer, component 191.
+    hb = [m for _, m in fake.messages("HEARTBEAT")]
+    assert hb and hb[0].type == MAV.MAV_TYPE_ONBOARD_CONTROLLER and hb[0].get_srcComponent() == 191
+
+    # u_F = 0, level: hover thrust, identity quaternion, type_mask 7, at >= 20 Hz.
+    link.command(np.zeros(4))
+    t0 = time.monotonic()
+    time.sleep(2.05)
+    window = [m for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t0 + 0.02)]
+    times = [t for t, _ in fake.messages("SET_ATTITUDE_TARGET", since_s=t0 + 0.02)]
+    rate_hz = (len(times) - 1) / (times[-1] - times[0])
+    assert rate_hz >= 19.5  # 20 Hz schedule; 0.5 Hz for receive jitter at the window's two ends
+    assert all(m.type_mask == 7 for m in window)
+    assert all(m.thrust == pytest.approx(0.42, abs=1e-6) for m in window)  # float32 on the wire
+    assert all(np.allclose(m.q, [1, 0, 0, 0], atol=1e-7) for m in window)
+    stamps = [m.time_boot_ms for m in window]
+    assert stamps == sorted(stamps) and stamps[-1] - stamps[0] == pytest.approx(1000 * (times[-1] - times[0]), abs=60)
+
+    # A tilted command: q rotates body -z (FRD) onto r() mapped to NED; thrust = T_hover (mg + u_F) / mg.
+    u = np.array([1.5, 0.1, 0.2, 0.3])
+    t1 = time.monotonic()
+    link.command(u)
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t1)) >= 3, 1.0)
+    for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t1):
+        assert np.linalg.norm(m.q) == pytest.approx(1.0, abs=1e-6)
+        r_ned = paper_r(*u[1:]) * np.array([1.0, -1.0, -1.0])
+        np.testing.assert_allclose(rotate_by_quaternion(m.q, np.array([0.0, 0.0, -1.0])), r_ned, atol=1e-6)
+        assert m.thrust == pytest.approx(0.42 * (MASS_KG * G_MPS2 + 1.5) / (MASS_KG * G_MPS2), abs=1e-6)
+
+    # Telemetry: LOCAL_POSITION_NED (1, 2, -3), (0.1, 0.2, -0.3) is NWU (1, -2, 3), (0.1, -0.2, 0.3).
+    np.testing.assert_allclose(link.state(), [1.0, -2.0, 3.0, 0.1, -0.2, 0.3], atol=1e-6)
+
+
+def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contextlib.ExitStack) -> None:
+    link, fake = make_pair(closer, heartbeat_timeout_s=0.6)
+    link.start(timeout_s=10.0)
+    u_old = np.array([2.0, 0.05, 0.0, 0.0])
+    link.command(u_old)
+
+    fake.heartbeats_on = fake.telemetry_on = False  # the vehicle falls silent
+    assert wait_for(lambda: link.status()["lost"], 1.5)
+    t_lost = time.monotonic()
+    assert link.state() is None
+    link.command(u_old)  # dropped: nobody to send to
+    time.sleep(0.5)
+    assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06) == []
+    assert fake.failsafes > 0  # PX4 left OFFBOARD because the stream stopped
+
+    fake.heartbeats_on = True  # back, but no position telemetry yet
+    assert wait_for(lambda: not link.status()["lost"], 1.0)
+    assert link.status()["needs_reengage"]  # not re-engaged by itself (auto_reengage=False)
+    link.command(u_old)  # dropped: no fresh state since the vehicle came back
+    time.sleep(0.4)
+    assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06) == []
+    assert link.status()["commands_dropped"] >= 2
+
+    fake.telemetry_on = True
+    assert wait_for(lambda: link.state() is not None, 1.0)
+    time.sleep(0.2)
+    assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06) == []  # still nothing until command()
+    u_new = np.array([-1.0, 0.0, 0.1, 0.0])
+    link.command(u_new)
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06)) >= 5, 1.0)
+    expected = 0.42 * (MASS_KG * G_MPS2 - 1.0) / (MASS_KG * G_MPS2)
+    assert all(m.thrust == pytest.approx(expected, abs=1e-6)
+               for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06))
+    assert len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 1  # no re-engage behind the operator's back
+    assert link.status()["needs_reengage"] and not link.status()["engaged"]
+
+
+def test_auto_reengage_after_the_failsafe(closer: contextlib.ExitStack) -> None:
+    link, fake = make_pair(closer, heartbeat_timeout_s=0.6, auto_reengage=True)
+    link.start(timeout_s=10.0)
+    fake.heartbeats_on = fake.telemetry_on = False
+    assert wait_for(lambda: link.status()["lost"], 1.5)
+    assert wait_for(lambda: fake.failsafes > 0, 1.5)
+    fake.heartbeats_on = fake.telemetry_on = True
+    assert wait_for(lambda: link.state() is not None, 1.5)
+    link.command(np.zeros(4))
+    assert wait_for(lambda: link.status()["engaged"], 3.0)
+    modes = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    assert len(modes) == 2 and modes[1][1].param2 == 6.0
+    # Setpoints were streaming again before the second mode request, as PX4 requires.
+    resumed = [t for t, _ in fake.messages("SET_ATTITUDE_TARGET") if modes[0][0] < t < modes[1][0]]
+    assert resumed and modes[1][0] - resumed[-1] < 0.2
+    assert not link.status()["needs_reengage"]
+
+
+def test_ardupilot_guided_nogps_path(closer: contextlib.ExitStack) -> None:
+    params = {
+        "GUID_OPTIONS": (0.0, MAV.MAV_PARAM_TYPE_INT32),
+        "MOT_THST_HOVER": (0.35, MAV.MAV_PARAM_TYPE_REAL32),
+        "ATC_ANGLE_BOOST": (1.0, MAV.MAV_PARAM_TYPE_INT8),
+    }
+    link, fake = make_pair(closer, autopilot="ardupilot", peer={"params": params})
+    link.start(timeout_s=10.0)
+
+    reads = [m.param_id for _, m in fake.messages("PARAM_REQUEST_READ")]
+    assert "GUID_OPTIONS" in reads and "MOT_THST_HOVER" in reads
+    (_, param_set), = fake.messages("PARAM_SET")
+    assert (param_set.param_id, param_set.param_value, param_set.param_type) == (
+        "GUID_OPTIONS", 8.0, MAV.MAV_PARAM_TYPE_INT32,
+    )
+    intervals = {int(m.param1): m.param2 for _, m in fake.commands(MAV.MAV_CMD_SET_MESSAGE_INTERVAL)}
+    assert intervals[MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(1e6 / 50.0)
+    (t_mode, set_mode), = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    (t_arm, _), = fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert (set_mode.param1, set_mode.param2) == (1.0, 20.0) and t_mode < t_arm
+    status = link.status()
+    assert status["mode"] == "GUIDED_NOGPS" and status["armed"]
+    assert status["hover_thrust"] == pytest.approx(0.35, abs=1e-7)
+    assert status["tilt_compensation"]
+
+    u = np.array([1.0, 0.2, -0.1, 0.4])
+    t1 = time.monotonic()
+    link.command(u)
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t1)) >= 3, 1.0)
+    for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t1):
+        assert m.type_mask & 0b111 == 0b111 and not m.type_mask & (64 | 128)  # all rates ignored; thrust, q used
+        assert abs(np.linalg.norm(m.q) - 1.0) < 1e-3  # ArduPilot's is_unit_length()
+        # Thrust as thrust, hover MOT_THST_HOVER, pre-divided by ArduPilot's 1/cos(tilt) angle boost.
+        weight = MASS_KG * G_MPS2
+        assert m.thrust == pytest.approx(0.35 * (weight + 1.0) / weight * math.cos(0.2) * math.cos(-0.1), abs=1e-6)
+
+
+def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
+    closer: contextlib.ExitStack,
+) -> None:
+    link, fake = make_pair(closer, lockstep=True, lockstep_timeout_s=0.6, peer={"lockstep": True})
+    link.start(timeout_s=10.0)
+    assert {m.time_boot_ms for _, m in fake.messages("SET_ATTITUDE_TARGET")} == {0}  # handshake at sim time 0
+
+    # No background stream in lockstep.
+    t_idle = time.monotonic()
+    time.sleep(0.3)
+    assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_idle) == []
+
+    t1 = time.monotonic()
+    link.tick(0.05)
+    (_, sent), = fake.messages("SET_ATTITUDE_TARGET", since_s=t1)
+    assert sent.time_boot_ms == 50 and fake.sim_time_ms == 50
+    (x, y, z), (vx, vy, vz) = lockstep_position_ned(0.05)
+    np.testing.assert_allclose(link.state(), [x, -y, -z, vx, -vy, -vz], atol=1e-6)
+
+    # command() latches at the current stamp without advancing the vehicle.
+    t2 = time.monotonic()
+    link.command(np.array([2.0, 0.0, 0.0, 0.0]))
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t2)) == 1, 1.0)
+    (_, latched), = fake.messages("SET_ATTITUDE_TARGET", since_s=t2)
+    assert latched.time_boot_ms == 50 and fake.sim_time_ms == 50
+    assert latched.thrust == pytest.approx(0.42 * (MASS_KG * G_MPS2 + 2.0) / (MASS_KG * G_MPS2), abs=1e-6)
+
+    link.tick(0.1)
+    assert fake.sim_time_ms == 100
+    assert fake.messages("SET_ATTITUDE_TARGET")[-1][1].thrust == pytest.approx(latched.thrust)
+    np.testing.assert_allclose(link.state()[:3], [0.05, 0.02, 1.01], atol=1e-6)
+
+    fake.mute = True  # the vehicle stops answering: the tick must not hang
+    with pytest.raises(VehicleLost):
+        link.tick(0.15)
+
+
+def test_signing_outgoing_frames_verify_with_the_shared_key(closer: contextlib.ExitStack, tmp_path: Path) -> None:
+    key = bytes(random.Random(1).getrandbits(8) for _ in range(32))
+    key_path = tmp_path / "swarm.key"
+    key_path.write_text(key.hex() + "\n")
+    key_path.chmod(0o600)
+    link, fake = make_pair(closer, signing_key_path=key_path, peer={"signing_key": key})
+    link.start(timeout_s=10.0)  # the peer rejects unsigned frames, so the handshake itself proves signing
+    link.command(np.zeros(4))
+    time.sleep(0.2)
+    sent = fake.messages("SET_ATTITUDE_TARGET") + fake.messages("COMMAND_LONG") + fake.messages("HEARTBEAT")
+    assert sent and all(m.get_signed() for _, m in sent)
+    assert fake.bad_data == []
+    link.close()
+    assert int((tmp_path / "swarm.key.timestamp").read_text()) > 0
+
+
+def test_signing_with_a_wrong_key_is_rejected(closer: contextlib.ExitStack, tmp_path: Path) -> None:
+    key_path = tmp_path / "swarm.key"
+    key_path.write_bytes(bytes(range(32)))  # 32 raw bytes
+    key_path.chmod(0o600)
+    link, fake = make_pair(closer, signing_key_path=key_path, peer={"signing_key": bytes(32)})
+    with pytest.raises(HandshakeTimeout) as excinfo:
+        link.start(timeout_s=0.8)
+    assert excinfo.value.step == "heartbeat"
+    assert link.status()["bad_signature"] > 0
+    assert any("signature" in str(m.reason) for m in fake.bad_data)
+
+
+def test_garbage_input_is_counted_and_harmless(closer: contextlib.ExitStack) -> None:
+    link, fake = make_pair(closer)
+    port = int(link.settings.url.rsplit(":", 1)[1])
+    link.start(timeout_s=10.0)
+    encoder = MAV.MAVLink(None, srcSystem=1, srcComponent=1)
+    frame = bytearray(encoder.heartbeat_encode(2, 12, 0, 0, 0).pack(encoder))
+    bad_crc = bytearray(frame)
+    bad_crc[-1] ^= 0xFF
+    rng = random.Random(3)
+    noise = bytes(b for b in (rng.getrandbits(8) for _ in range(400)) if b not in (0xFD, 0xFE))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+        for datagram in (noise, bytes(bad_crc), bytes(frame[:8]), b"\xfd" + bytes(30), bytes(rng.getrandbits(8)
+                         for _ in range(2000))):
+            attacker.sendto(datagram, ("127.0.0.1", port))
+        time.sleep(0.3)
+    status = link.status()
+    assert status["garbage"] >= 1 and status["bad_crc"] >= 1 and status["truncated"] >= 1
+    assert status["io_errors"] == 0 and not status["lost"] and link.state() is not None
+    # The link keeps working: a command still reaches the vehicle.
+    t1 = time.monotonic()
+    link.command(np.zeros(4))
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t1)) >= 2, 1.0)
+
+
+def test_tlog_has_both_directions_and_reads_back_with_pymavlink(
+    closer: contextlib.ExitStack, tmp_path: Path
+) -> None:
+    tlog_path = tmp_path / "follower1.tlog"
+    t_before = time.time()
+    link, _fake = make_pair(closer, tlog_path=tlog_path)
+    link.start(timeout_s=10.0)
+    link.command(np.zeros(4))
+    time.sleep(0.2)
+    link.close()
+    t_after = time.time()
+
+    log = mavutil.mavlink_connection(str(tlog_path))
+    seen: dict[tuple[str, int, int], int] = {}
+    while (msg := log.recv_msg()) is not None:
+        assert msg.get_type() != "BAD_DATA"
+        assert t_before - 0.01 <= msg._timestamp <= t_after + 0.01
+        key = (msg.get_type(), msg.get_srcSystem(), msg._link)
+        seen[key] = seen.get(key, 0) + 1
+    log.close()
+    assert seen[("HEARTBEAT", 1, 0)] >= 1  # from the vehicle, received
+    assert seen[("LOCAL_POSITION_NED", 1, 0)] >= 1
+    assert seen[("SET_ATTITUDE_TARGET", 255, 1)] >= 5  # from the bridge, sent
+    assert seen[("COMMAND_LONG", 255, 1)] >= 2
