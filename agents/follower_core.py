@@ -8,24 +8,12 @@ own displacement Delta_i; otherwise the relative displacements Delta_ij to its i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from agents.estimate import Estimate
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, observer_step
 from agents.scenario import LEADER_ID, Scenario
-
-
-@dataclass(frozen=True, eq=False)
-class Estimate:
-    """What a node transmits on tx/<j>: its estimates at time ``stamp_s`` (the leader sends xi_0, S_0)."""
-
-    source: int
-    stamp_s: float
-    leader_state_estimate: np.ndarray
-    dynamics_matrix_estimate: np.ndarray
-    displacement_estimate: np.ndarray
 
 
 class FollowerCore:

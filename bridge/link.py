@@ -277,7 +277,9 @@ class MavlinkVehicleLink:
         self._log = logger if logger is not None else _LOG
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
-        self._send_lock = threading.Lock()
+        # Held across choosing a setpoint and sending it, so an older setpoint never goes out after a newer
+        # one (command() and the stream thread both send). Order: _send_lock, then _lock.
+        self._send_lock = threading.RLock()
         self._stop = threading.Event()
         self._io_thread: threading.Thread | None = None
         self._reengage_thread: threading.Thread | None = None
@@ -435,9 +437,7 @@ class MavlinkVehicleLink:
         """
         s = self.settings
         with self._lock:
-            hover = (
-                self._hover_thrust
-            )  # the vehicle's value once start() has read it, else the configured one
+            hover = self._hover_thrust  # the vehicle's value once start() read it, else the configured one
         if hover is None:
             raise LinkSetupError(
                 "command", "hover thrust unknown: call start() first or configure hover_thrust"
@@ -449,49 +449,54 @@ class MavlinkVehicleLink:
             hover_thrust_normalized=hover,
             tilt_compensation=self._tilt_compensation,
         )
-        now_s = time.monotonic()
-        with self._lock:
-            if self._lost:
-                self._counts["commands_dropped"] += 1
-                return
-            if self._awaiting_fresh_command:
-                fresh = (
-                    self._state_received_s is not None
-                    and self._returned_s is not None
-                    and self._state_received_s > self._returned_s
-                )
-                if not fresh:
+        with self._send_lock:
+            now_s = time.monotonic()
+            with self._lock:
+                if not self._accept_command_locked():
                     self._counts["commands_dropped"] += 1
                     return
-                self._awaiting_fresh_command = False
-                self._log.info(
-                    "vehicle %s: fresh telemetry and a new command; streaming resumes",
-                    self._vehicle.system_id,
+                self._held = setpoint
+                self._held_is_neutral = False
+                if setpoint.thrust_clipped:
+                    self._counts["thrust_clips"] += 1
+                if self._started and not s.lockstep:
+                    self._stream_active = True
+                    self._next_setpoint_s = now_s + 1.0 / s.stream_rate_hz
+                stamp_ms = self._lockstep_stamp_ms if s.lockstep else self._time_boot_ms(now_s)
+                can_send = self._started and self._vehicle.system_id is not None
+                want_reengage = (
+                    self._needs_reengage
+                    and s.auto_reengage
+                    and now_s >= self._next_reengage_s
+                    and (self._reengage_thread is None or not self._reengage_thread.is_alive())
                 )
-            self._held = setpoint
-            self._held_is_neutral = False
-            if setpoint.thrust_clipped:
-                self._counts["thrust_clips"] += 1
-            if self._started and not s.lockstep:
-                self._stream_active = True
-                self._next_setpoint_s = now_s + 1.0 / s.stream_rate_hz
-            stamp_ms = self._lockstep_stamp_ms if s.lockstep else self._time_boot_ms(now_s)
-            can_send = self._started and self._vehicle.system_id is not None
-            want_reengage = (
-                self._needs_reengage
-                and s.auto_reengage
-                and now_s >= self._next_reengage_s
-                and (self._reengage_thread is None or not self._reengage_thread.is_alive())
-            )
-            if want_reengage:
-                self._next_reengage_s = now_s + _REENGAGE_BACKOFF_S
-        if can_send:
-            self._send_setpoint(setpoint, stamp_ms)
+                if want_reengage:
+                    self._next_reengage_s = now_s + _REENGAGE_BACKOFF_S
+            if can_send:
+                self._send_setpoint(setpoint, stamp_ms)
         if want_reengage:
             thread = threading.Thread(target=self._reengage_worker, name="mavlink-reengage", daemon=True)
             with self._lock:
                 self._reengage_thread = thread
             thread.start()
+
+    def _accept_command_locked(self) -> bool:
+        """False while lost, and after a return until telemetry newer than the return has arrived."""
+        if self._lost:
+            return False
+        if self._awaiting_fresh_command:
+            fresh = (
+                self._state_received_s is not None
+                and self._returned_s is not None
+                and self._state_received_s > self._returned_s
+            )
+            if not fresh:
+                return False
+            self._awaiting_fresh_command = False
+            self._log.info(
+                "vehicle %s: fresh telemetry and a new command; streaming resumes", self._vehicle.system_id
+            )
+        return True
 
     def reengage(self, timeout_s: float) -> None:
         """Put the vehicle back under control (mode + arm) after a lost link, streaming the held command.
@@ -1042,14 +1047,19 @@ class MavlinkVehicleLink:
                 self._stop.wait(0.05)
 
     def _stream_due(self, now_s: float) -> None:
+        with self._send_lock:
+            self._stream_due_send_locked(now_s)
+
+    def _stream_due_send_locked(self, now_s: float) -> None:
         period_s = 1.0 / self.settings.stream_rate_hz
         with self._lock:
             streaming = self._stream_active or self._handshake_stream
             if not streaming or self._held is None or now_s < self._next_setpoint_s:
                 return
-            # Keep the schedule (no drift); after a stall, restart it rather than send a burst.
+            # Keep the schedule (no drift: the mean rate stays stream_rate_hz through a short stall, by
+            # catching up one extra setpoint); after a longer stall, restart it rather than send a burst.
             self._next_setpoint_s += period_s
-            if self._next_setpoint_s < now_s:
+            if self._next_setpoint_s < now_s - period_s:
                 self._next_setpoint_s = now_s + period_s
             if self._held_is_neutral:
                 # Face where the vehicle faces (known once attitude telemetry arrives): a level setpoint at a

@@ -91,11 +91,11 @@ def _passthrough(module: str) -> Callable[[list[str]], int]:
 PASSTHROUGH = {
     "vehicle": "sim.vehicle",
     "agent": "sim.agent_main",
+    "leader": "agents.leader",
     "up": "sim.launch",
     "status": "sim.admin",
     "fault": "sim.admin_fault",
     "proxy": "sim.proxy",
-    "leader": "sim.agent_main_leader",
     "recorder": "sim.recorder",
     "bench": "sim.bench_cli",
 }

@@ -64,8 +64,9 @@ class EdgeFaults:
 
     def network_at(self, t_s: float) -> NetworkFault | None:
         """The network fault in force at t_s (a runtime one overrides the scheduled ones)."""
-        if self.runtime_network is not None:
-            return self.runtime_network
+        runtime = self.runtime_network
+        if runtime is not None and runtime.start_s <= t_s < runtime.stop_s:
+            return runtime
         active = [f for f in self.network if f.start_s <= t_s < f.stop_s]
         return active[-1] if active else None
 

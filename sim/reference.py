@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.follower_core import Estimate, FollowerCore
+from agents.estimate import Estimate
+from agents.follower_core import FollowerCore
 from agents.leader import VirtualLeader
 from agents.scenario import LEADER_ID, Scenario
 from sim.dynamics import Plant

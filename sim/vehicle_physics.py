@@ -14,24 +14,25 @@ Equations::
                                                          u_hover = MPC_THR_HOVER
     =>  v' = [0, 0, g] - (g u / u_hover) * R(q_actual)[:, 2]     (the mass cancels)
 
-The largest thrust is therefore ``F_max = m g / u_hover`` (u = 1), e.g. 2 m g for the default hover thrust 0.5.
+The largest thrust is therefore ``F_max = m g / u_hover`` (u = 1): 2 m g for the default hover thrust 0.5.
 
 Attitude response: ``q_actual`` follows the commanded attitude ``q_cmd`` with a first-order lag of time
 constant ``tau`` acting on the rotation itself (not on Euler angles): the rotation error shrinks along the
-geodesic (great circle) as ``exp(-t / tau)``, i.e. ``q_actual(t) = slerp(q_actual(0), q_cmd, 1 - exp(-t / tau))``
-for a constant command. With ``tau = 0`` the commanded attitude is applied instantly.
+geodesic (great circle) as ``exp(-t / tau)``, i.e.
+``q_actual(t) = slerp(q_actual(0), q_cmd, 1 - exp(-t / tau))`` for a constant command. With ``tau = 0`` the
+commanded attitude is applied instantly.
 
-Integration: with ``tau = 0`` and no commanded body rates, attitude and thrust are constant over a step, so the
-acceleration is constant and the update ``v += a dt; p += v dt + a dt^2 / 2`` is exact. Otherwise the step is cut
-into substeps of at most ``MAX_SUBSTEP_S`` (2 ms); inside each, the acceleration is evaluated at the substep's
-midpoint attitude (known in closed form) and held (midpoint rule, second order, unconditionally stable since the
-translational part has no feedback).
+Integration: with ``tau = 0`` and no commanded body rates, attitude and thrust are constant over a step, so
+the acceleration is constant and the update ``v += a dt; p += v dt + a dt^2 / 2`` is exact. Otherwise the step
+is cut into substeps of at most ``MAX_SUBSTEP_S`` (2 ms); inside each, the acceleration is evaluated at the
+substep's midpoint attitude (known in closed form) and held (midpoint rule, second order, unconditionally
+stable since the translational part has no feedback).
 
-Ground contact (a flat ground at NED down coordinate ``ground_down_m``; ``None`` disables it): when the vehicle
-is at the ground (``p_d >= ground_down_m``) and its net vertical acceleration points down, into the ground
-(``a_d >= 0``), it rests: ``p_d`` is clamped to the ground and the whole velocity is zero (no sliding). It lifts
-off as soon as the net acceleration points up. A vehicle reaching the ground in flight stops there (a fully
-inelastic impact, found at the exact crossing time of the constant-acceleration parabola).
+Ground contact (a flat ground at NED down coordinate ``ground_down_m``; ``None`` disables it): when the
+vehicle is at the ground (``p_d >= ground_down_m``) and its net vertical acceleration points down, into the
+ground (``a_d >= 0``), it rests: ``p_d`` is clamped to the ground and the whole velocity is zero (no sliding).
+It lifts off as soon as the net acceleration points up. A vehicle reaching the ground in flight stops there (a
+fully inelastic impact, found at the exact crossing time of the constant-acceleration parabola).
 """
 
 from __future__ import annotations
@@ -48,9 +49,9 @@ _GROUND_EPS_M = 1e-9
 """Distance to the ground below which the vehicle counts as touching it (absorbs rounding)."""
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # Quaternion helpers, all [w, x, y, z], NED -> FRD (body attitude)
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -175,9 +176,9 @@ def lag_body_rates(q_actual: np.ndarray, q_cmd: np.ndarray, lag_s: float) -> np.
     return quat_to_rotvec(quat_multiply(quat_conjugate(q_actual), q_cmd)) / lag_s
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # Parameters, state, actuation
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -254,7 +255,7 @@ class Actuation:
     thrust: float
     """Normalized collective thrust; clipped to [0, 1] when applied."""
     body_rates_radps: np.ndarray | None = None
-    """(3,) commanded body rates FRD [rad/s] (the commanded attitude rotates at these); None: hold attitude."""
+    """(3,) commanded body rates FRD [rad/s] (the commanded attitude rotates at them); None: hold it."""
 
 
 def specific_thrust_mps2(thrust: float, params: PhysicsParams) -> float:
@@ -270,9 +271,9 @@ def acceleration_ned(attitude_q: np.ndarray, thrust: float, params: PhysicsParam
     return a
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 # Integration
-# --------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------
 
 
 def _first_ground_crossing(p_d: float, v_d: float, a_d: float, ground: float, dt: float) -> float | None:
@@ -299,7 +300,7 @@ def _first_ground_crossing(p_d: float, v_d: float, a_d: float, ground: float, dt
 def _advance_constant_acceleration(
     p: np.ndarray, v: np.ndarray, a: np.ndarray, dt: float, ground: float | None
 ) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Exact motion under a constant acceleration for dt, with the ground contact rule. Returns (p, v, on_ground)."""
+    """Exact motion under a constant acceleration for dt with the ground rule -> (p, v, on_ground)."""
     if ground is None:
         return p + v * dt + a * (0.5 * dt * dt), v + a * dt, False
     if p[2] >= ground - _GROUND_EPS_M and v[2] >= -_GROUND_EPS_M:
@@ -331,8 +332,8 @@ def advance(
 ) -> tuple[VehicleState, Actuation]:
     """Integrate the truth model for dt_s under a held actuation.
 
-    Returns the new state and the actuation at the end of the step (the commanded attitude moves only when body
-    rates are commanded). Exact for zero lag without body rates; otherwise midpoint substeps of <= 2 ms.
+    Returns the new state and the actuation at the end of the step (the commanded attitude moves only when
+    body rates are commanded). Exact for zero lag without body rates; otherwise midpoint substeps of <= 2 ms.
     """
     if dt_s < 0.0 or not math.isfinite(dt_s):
         raise ValueError(f"dt_s must be finite and >= 0, got {dt_s!r}")

@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402  (after MAVLINK20)
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: it picks the wire version at import time
+from pymavlink import mavutil
 
-from agents.errors import VehicleLost  # noqa: E402
-from bridge.link import HandshakeTimeout, MavlinkVehicleLink  # noqa: E402
+from agents.errors import VehicleLost
+from bridge.link import HandshakeTimeout, MavlinkVehicleLink
 
 MAV = mavutil.mavlink
 MASS_KG = 2.618
@@ -83,8 +83,21 @@ def paper_r(phi: float, theta: float, psi: float) -> np.ndarray:
     )
 
 
+def setpoints_since_command(fake: FakeAutopilot, t_command_s: float, count: int) -> list[Any]:
+    """The SET_ATTITUDE_TARGETs of a new (tilted) command, after the level ones still in flight at the call.
+
+    Frames sent just before command() may be received just after it; none may follow the first new one.
+    """
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t_command_s)) >= count + 2, 1.0)
+    msgs = [m for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t_command_s)]
+    is_level = [bool(np.allclose(m.q, [1, 0, 0, 0], atol=1e-6)) for m in msgs]
+    first_new = is_level.index(False)
+    assert not any(is_level[first_new:]), "a setpoint older than the command was sent after it"
+    return msgs[first_new:]
+
+
 class FakeAutopilot:
-    """A scripted PX4 / ArduPilot on a udpout socket toward the bridge (which listens, as on PX4's API port)."""
+    """A scripted PX4 / ArduPilot on udpout toward the bridge, which listens (as on PX4's API port)."""
 
     def __init__(
         self,
@@ -112,7 +125,7 @@ class FakeAutopilot:
         self.lock = threading.Lock()
         self.received: list[tuple[float, Any]] = []
         self.bad_data: list[Any] = []
-        self.custom_mode = 0 if autopilot == "px4" else 0  # PX4: main mode 0 at boot; ArduCopter: STABILIZE
+        self.custom_mode = 0  # PX4: no main mode yet; ArduCopter: 0 = STABILIZE
         self.armed = False
         self.heartbeats_on = True
         self.telemetry_on = autopilot == "px4"  # ArduPilot streams nothing until asked
@@ -144,7 +157,9 @@ class FakeAutopilot:
         return self.custom_mode == 20
 
     def _send_heartbeat(self) -> None:
-        base_mode = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        base_mode = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+            MAV.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        )
         autopilot = MAV.MAV_AUTOPILOT_PX4 if self.autopilot == "px4" else MAV.MAV_AUTOPILOT_ARDUPILOTMEGA
         self.conn.mav.heartbeat_send(
             MAV.MAV_TYPE_QUADROTOR,
@@ -272,8 +287,8 @@ def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.Exit
 
     # Order: setpoints streamed (for pre_stream_s) before DO_SET_MODE(1, 6, 0), then ARM(1).
     setpoints = fake.messages("SET_ATTITUDE_TARGET")
-    (t_mode, set_mode), = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
-    (t_arm, arm), = fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM)
+    ((t_mode, set_mode),) = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    ((t_arm, arm),) = fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM)
     assert setpoints and setpoints[0][0] < t_mode < t_arm
     assert (set_mode.param1, set_mode.param2, set_mode.param3) == (1.0, 6.0, 0.0)
     assert arm.param1 == 1.0
@@ -290,23 +305,26 @@ def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.Exit
     # u_F = 0, level: hover thrust, identity quaternion, type_mask 7, at >= 20 Hz.
     link.command(np.zeros(4))
     t0 = time.monotonic()
-    time.sleep(2.05)
-    window = [m for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t0 + 0.02)]
-    times = [t for t, _ in fake.messages("SET_ATTITUDE_TARGET", since_s=t0 + 0.02)]
-    rate_hz = (len(times) - 1) / (times[-1] - times[0])
-    assert rate_hz >= 19.5  # 20 Hz schedule; 0.5 Hz for receive jitter at the window's two ends
-    assert all(m.type_mask == 7 for m in window)
-    assert all(m.thrust == pytest.approx(0.42, abs=1e-6) for m in window)  # float32 on the wire
-    assert all(np.allclose(m.q, [1, 0, 0, 0], atol=1e-7) for m in window)
-    stamps = [m.time_boot_ms for m in window]
-    assert stamps == sorted(stamps) and stamps[-1] - stamps[0] == pytest.approx(1000 * (times[-1] - times[0]), abs=60)
+    time.sleep(2.1)
+    window = fake.messages("SET_ATTITUDE_TARGET", since_s=t0 + 0.05)
+    window = [(t, m) for t, m in window if t <= t0 + 2.05]  # a 2 s window of receive times
+    msgs = [m for _, m in window]
+    # The bridge's schedule is exactly 20 Hz (its stamps); what arrives may jitter by a few tens of ms on a
+    # busy machine, so the window may lose one frame at each edge: >= 38 in 2 s, never a gap near 0.5 s.
+    stamps = [m.time_boot_ms for m in msgs]
+    assert stamps == sorted(stamps)
+    assert (len(stamps) - 1) / (stamps[-1] - stamps[0]) * 1000.0 >= 19.9
+    assert len(window) >= 38
+    assert max(np.diff([t for t, _ in window])) < 0.2
+    assert all(m.type_mask == 7 for m in msgs)
+    assert all(m.thrust == pytest.approx(0.42, abs=1e-6) for m in msgs)  # float32 on the wire
+    assert all(np.allclose(m.q, [1, 0, 0, 0], atol=1e-7) for m in msgs)
 
     # A tilted command: q rotates body -z (FRD) onto r() mapped to NED; thrust = T_hover (mg + u_F) / mg.
     u = np.array([1.5, 0.1, 0.2, 0.3])
     t1 = time.monotonic()
     link.command(u)
-    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t1)) >= 3, 1.0)
-    for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t1):
+    for m in setpoints_since_command(fake, t1, 3):
         assert np.linalg.norm(m.q) == pytest.approx(1.0, abs=1e-6)
         r_ned = paper_r(*u[1:]) * np.array([1.0, -1.0, -1.0])
         np.testing.assert_allclose(rotate_by_quaternion(m.q, np.array([0.0, 0.0, -1.0])), r_ned, atol=1e-6)
@@ -327,9 +345,8 @@ def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contex
     t_lost = time.monotonic()
     assert link.state() is None
     link.command(u_old)  # dropped: nobody to send to
-    time.sleep(0.5)
+    assert wait_for(lambda: fake.failsafes > 0, 1.5)  # PX4 left OFFBOARD: the stream stopped for > 1 s
     assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06) == []
-    assert fake.failsafes > 0  # PX4 left OFFBOARD because the stream stopped
 
     fake.heartbeats_on = True  # back, but no position telemetry yet
     assert wait_for(lambda: not link.status()["lost"], 1.0)
@@ -347,8 +364,10 @@ def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contex
     link.command(u_new)
     assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06)) >= 5, 1.0)
     expected = 0.42 * (MASS_KG * G_MPS2 - 1.0) / (MASS_KG * G_MPS2)
-    assert all(m.thrust == pytest.approx(expected, abs=1e-6)
-               for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06))
+    assert all(
+        m.thrust == pytest.approx(expected, abs=1e-6)
+        for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t_lost + 0.06)
+    )
     assert len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 1  # no re-engage behind the operator's back
     assert link.status()["needs_reengage"] and not link.status()["engaged"]
 
@@ -382,14 +401,16 @@ def test_ardupilot_guided_nogps_path(closer: contextlib.ExitStack) -> None:
 
     reads = [m.param_id for _, m in fake.messages("PARAM_REQUEST_READ")]
     assert "GUID_OPTIONS" in reads and "MOT_THST_HOVER" in reads
-    (_, param_set), = fake.messages("PARAM_SET")
+    ((_, param_set),) = fake.messages("PARAM_SET")
     assert (param_set.param_id, param_set.param_value, param_set.param_type) == (
-        "GUID_OPTIONS", 8.0, MAV.MAV_PARAM_TYPE_INT32,
+        "GUID_OPTIONS",
+        8.0,
+        MAV.MAV_PARAM_TYPE_INT32,
     )
     intervals = {int(m.param1): m.param2 for _, m in fake.commands(MAV.MAV_CMD_SET_MESSAGE_INTERVAL)}
     assert intervals[MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(1e6 / 50.0)
-    (t_mode, set_mode), = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
-    (t_arm, _), = fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM)
+    ((t_mode, set_mode),) = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    ((t_arm, _),) = fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM)
     assert (set_mode.param1, set_mode.param2) == (1.0, 20.0) and t_mode < t_arm
     status = link.status()
     assert status["mode"] == "GUIDED_NOGPS" and status["armed"]
@@ -399,13 +420,16 @@ def test_ardupilot_guided_nogps_path(closer: contextlib.ExitStack) -> None:
     u = np.array([1.0, 0.2, -0.1, 0.4])
     t1 = time.monotonic()
     link.command(u)
-    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t1)) >= 3, 1.0)
-    for _, m in fake.messages("SET_ATTITUDE_TARGET", since_s=t1):
-        assert m.type_mask & 0b111 == 0b111 and not m.type_mask & (64 | 128)  # all rates ignored; thrust, q used
+    for m in setpoints_since_command(fake, t1, 3):
+        assert m.type_mask & 0b111 == 0b111 and not m.type_mask & (
+            64 | 128
+        )  # all rates ignored; thrust, q used
         assert abs(np.linalg.norm(m.q) - 1.0) < 1e-3  # ArduPilot's is_unit_length()
         # Thrust as thrust, hover MOT_THST_HOVER, pre-divided by ArduPilot's 1/cos(tilt) angle boost.
         weight = MASS_KG * G_MPS2
-        assert m.thrust == pytest.approx(0.35 * (weight + 1.0) / weight * math.cos(0.2) * math.cos(-0.1), abs=1e-6)
+        assert m.thrust == pytest.approx(
+            0.35 * (weight + 1.0) / weight * math.cos(0.2) * math.cos(-0.1), abs=1e-6
+        )
 
 
 def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
@@ -422,7 +446,7 @@ def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
 
     t1 = time.monotonic()
     link.tick(0.05)
-    (_, sent), = fake.messages("SET_ATTITUDE_TARGET", since_s=t1)
+    ((_, sent),) = fake.messages("SET_ATTITUDE_TARGET", since_s=t1)
     assert sent.time_boot_ms == 50 and fake.sim_time_ms == 50
     (x, y, z), (vx, vy, vz) = lockstep_position_ned(0.05)
     np.testing.assert_allclose(link.state(), [x, -y, -z, vx, -vy, -vz], atol=1e-6)
@@ -431,7 +455,7 @@ def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
     t2 = time.monotonic()
     link.command(np.array([2.0, 0.0, 0.0, 0.0]))
     assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t2)) == 1, 1.0)
-    (_, latched), = fake.messages("SET_ATTITUDE_TARGET", since_s=t2)
+    ((_, latched),) = fake.messages("SET_ATTITUDE_TARGET", since_s=t2)
     assert latched.time_boot_ms == 50 and fake.sim_time_ms == 50
     assert latched.thrust == pytest.approx(0.42 * (MASS_KG * G_MPS2 + 2.0) / (MASS_KG * G_MPS2), abs=1e-6)
 
@@ -445,7 +469,9 @@ def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
         link.tick(0.15)
 
 
-def test_signing_outgoing_frames_verify_with_the_shared_key(closer: contextlib.ExitStack, tmp_path: Path) -> None:
+def test_signing_outgoing_frames_verify_with_the_shared_key(
+    closer: contextlib.ExitStack, tmp_path: Path
+) -> None:
     key = bytes(random.Random(1).getrandbits(8) for _ in range(32))
     key_path = tmp_path / "swarm.key"
     key_path.write_text(key.hex() + "\n")
@@ -470,7 +496,8 @@ def test_signing_with_a_wrong_key_is_rejected(closer: contextlib.ExitStack, tmp_
         link.start(timeout_s=0.8)
     assert excinfo.value.step == "heartbeat"
     assert link.status()["bad_signature"] > 0
-    assert any("signature" in str(m.reason) for m in fake.bad_data)
+    # The bridge never took the unverifiable sender for a peer, so it sent it nothing at all.
+    assert fake.received == []
 
 
 def test_garbage_input_is_counted_and_harmless(closer: contextlib.ExitStack) -> None:
@@ -484,8 +511,13 @@ def test_garbage_input_is_counted_and_harmless(closer: contextlib.ExitStack) -> 
     rng = random.Random(3)
     noise = bytes(b for b in (rng.getrandbits(8) for _ in range(400)) if b not in (0xFD, 0xFE))
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
-        for datagram in (noise, bytes(bad_crc), bytes(frame[:8]), b"\xfd" + bytes(30), bytes(rng.getrandbits(8)
-                         for _ in range(2000))):
+        for datagram in (
+            noise,
+            bytes(bad_crc),
+            bytes(frame[:8]),
+            b"\xfd" + bytes(30),
+            bytes(rng.getrandbits(8) for _ in range(2000)),
+        ):
             attacker.sendto(datagram, ("127.0.0.1", port))
         time.sleep(0.3)
     status = link.status()

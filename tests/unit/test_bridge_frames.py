@@ -1,8 +1,8 @@
 """Property tests of bridge.frames: the NWU/FLU <-> NED/FRD, attitude and thrust conventions.
 
 References the numbers are checked against (independent of the module under test):
-- The paper's model v' = -g_vec + r(phi, theta, psi) F / m, with r = R_z(psi) R_y(theta) R_x(phi) e3 built here
-  from elementary rotation matrices.
+- The paper's model v' = -g_vec + r(phi, theta, psi) F / m, with r = R_z(psi) R_y(theta) R_x(phi) e3 built
+  here from elementary rotation matrices.
 - MAVLink SET_ATTITUDE_TARGET.q: "Attitude quaternion (w, x, y, z order, zero-rotation is 1, 0, 0, 0) from
   MAV_FRAME_LOCAL_NED to MAV_FRAME_BODY_FRD"; PX4 builds it as matrix::Quatf(Eulerf(roll, pitch, yaw)), the
   Hamilton quaternion of R_z(yaw) R_y(pitch) R_x(roll) taking FRD vectors to NED. The test rotates vectors by
@@ -98,7 +98,9 @@ def test_quaternions_are_unit_and_euler_round_trips(rng: np.random.Generator) ->
         phi, theta, psi = random_paper_angles(rng)
         q = frames.attitude_quaternion_ned_frd_from_paper(phi, theta, psi)
         assert abs(np.linalg.norm(q) - 1.0) < 1e-14
-        np.testing.assert_allclose(frames.paper_euler_from_quaternion_ned_frd(q), (phi, theta, psi), atol=1e-9)
+        np.testing.assert_allclose(
+            frames.paper_euler_from_quaternion_ned_frd(q), (phi, theta, psi), atol=1e-9
+        )
         roll, pitch, yaw = frames.euler_ned_frd_from_paper(phi, theta, psi)
         assert (roll, pitch, yaw) == (phi, -theta, -psi)
         np.testing.assert_allclose(
@@ -114,7 +116,9 @@ def test_rotation_matrix_is_the_conjugated_paper_rotation(rng: np.random.Generat
         phi, theta, psi = random_paper_angles(rng)
         r_nwu_flu = rot_z(psi) @ rot_y(theta) @ rot_x(phi)
         q = frames.attitude_quaternion_ned_frd_from_paper(phi, theta, psi)
-        np.testing.assert_allclose(frames.rotation_ned_from_frd(q), C_NWU_NED @ r_nwu_flu @ C_NWU_NED, atol=1e-12)
+        np.testing.assert_allclose(
+            frames.rotation_ned_from_frd(q), C_NWU_NED @ r_nwu_flu @ C_NWU_NED, atol=1e-12
+        )
         # and r() is the third column of R_NWU<-FLU: the body up axis in the world.
         np.testing.assert_allclose(frames.thrust_direction_nwu(phi, theta, psi), r_nwu_flu[:, 2], atol=1e-12)
 
@@ -137,7 +141,9 @@ def paper_acceleration_nwu(u: np.ndarray, mass_kg: float, g: float) -> np.ndarra
     return -np.array([0.0, 0.0, g]) + r * (mass_kg * g + u_f) / mass_kg
 
 
-def autopilot_acceleration_ned(setpoint: frames.AttitudeThrustSetpoint, mass_kg: float, g: float, hover: float):
+def autopilot_acceleration_ned(
+    setpoint: frames.AttitudeThrustSetpoint, mass_kg: float, g: float, hover: float
+):
     """What a PX4-like vehicle does with the setpoint: force T/T_hover * m g along body -z, gravity +D."""
     force_n = setpoint.thrust_normalized / hover * mass_kg * g
     direction_ned = rotate_by_quaternion(np.array(setpoint.q_ned_frd), np.array([0.0, 0.0, -1.0]))
@@ -150,7 +156,9 @@ def test_setpoint_reproduces_the_paper_model(rng: np.random.Generator) -> None:
         phi, theta, psi = random_paper_angles(rng)
         # Deviations small enough that T stays inside [0, 1] (no clip): |u_F| < m g (1/hover - 1).
         u = np.array([rng.uniform(-4.0, 4.0), phi, theta, psi])
-        setpoint = frames.setpoint_from_paper_input(u, mass_kg=mass_kg, gravity_mps2=g, hover_thrust_normalized=hover)
+        setpoint = frames.setpoint_from_paper_input(
+            u, mass_kg=mass_kg, gravity_mps2=g, hover_thrust_normalized=hover
+        )
         assert not setpoint.thrust_clipped
         np.testing.assert_allclose(
             autopilot_acceleration_ned(setpoint, mass_kg, g, hover),
@@ -164,7 +172,9 @@ def test_pitch_forward_accelerates_north() -> None:
     u = np.array([0.0, 0.0, 0.2, 0.0])  # theta > 0 at psi = 0
     assert paper_acceleration_nwu(u, mass_kg, g)[0] > 0.0  # the paper's model: +x (North)
     assert frames.thrust_direction_nwu(0.0, 0.2, 0.0)[0] > 0.0
-    setpoint = frames.setpoint_from_paper_input(u, mass_kg=mass_kg, gravity_mps2=g, hover_thrust_normalized=hover)
+    setpoint = frames.setpoint_from_paper_input(
+        u, mass_kg=mass_kg, gravity_mps2=g, hover_thrust_normalized=hover
+    )
     assert autopilot_acceleration_ned(setpoint, mass_kg, g, hover)[0] > 0.0  # NED North
     # In FRD terms this is nose down: NED pitch < 0.
     assert frames.euler_ned_frd_from_quaternion(np.array(setpoint.q_ned_frd))[1] < 0.0
@@ -174,7 +184,9 @@ def test_positive_roll_accelerates_toward_minus_y_east() -> None:
     mass_kg, g, hover = 2.618, 9.81, 0.5
     u = np.array([0.0, 0.2, 0.0, 0.0])  # phi > 0
     assert paper_acceleration_nwu(u, mass_kg, g)[1] < 0.0  # toward -y (East)
-    setpoint = frames.setpoint_from_paper_input(u, mass_kg=mass_kg, gravity_mps2=g, hover_thrust_normalized=hover)
+    setpoint = frames.setpoint_from_paper_input(
+        u, mass_kg=mass_kg, gravity_mps2=g, hover_thrust_normalized=hover
+    )
     assert autopilot_acceleration_ned(setpoint, mass_kg, g, hover)[1] > 0.0  # NED East
     # Right wing down in FRD: NED roll > 0.
     assert frames.euler_ned_frd_from_quaternion(np.array(setpoint.q_ned_frd))[0] > 0.0
@@ -184,7 +196,9 @@ def test_positive_paper_yaw_turns_left_toward_west() -> None:
     # psi = +90 deg (NWU, counter-clockwise seen from above) faces West: NED yaw -90 deg; pitching forward
     # then accelerates West (+y NWU, -E NED).
     u = np.array([0.0, 0.0, 0.2, math.pi / 2])
-    setpoint = frames.setpoint_from_paper_input(u, mass_kg=1.0, gravity_mps2=9.81, hover_thrust_normalized=0.5)
+    setpoint = frames.setpoint_from_paper_input(
+        u, mass_kg=1.0, gravity_mps2=9.81, hover_thrust_normalized=0.5
+    )
     yaw_ned = frames.euler_ned_frd_from_quaternion(np.array(setpoint.q_ned_frd))[2]
     assert yaw_ned == pytest.approx(-math.pi / 2, abs=1e-12)
     assert autopilot_acceleration_ned(setpoint, 1.0, 9.81, 0.5)[1] < 0.0
@@ -193,13 +207,21 @@ def test_positive_paper_yaw_turns_left_toward_west() -> None:
 def test_hover_thrust_maps_to_zero_deviation_and_back(rng: np.random.Generator) -> None:
     mass_kg, g = 2.618, 9.81
     for hover in (0.3, 0.5, 0.71):
-        assert frames.thrust_normalized_from_deviation(0.0, mass_kg, g, hover) == pytest.approx(hover, abs=1e-15)
-        assert frames.thrust_deviation_from_normalized(hover, mass_kg, g, hover) == pytest.approx(0.0, abs=1e-12)
+        assert frames.thrust_normalized_from_deviation(0.0, mass_kg, g, hover) == pytest.approx(
+            hover, abs=1e-15
+        )
+        assert frames.thrust_deviation_from_normalized(hover, mass_kg, g, hover) == pytest.approx(
+            0.0, abs=1e-12
+        )
         # Linear: the full weight more doubles the thrust.
-        assert frames.thrust_normalized_from_deviation(mass_kg * g, mass_kg, g, hover) == pytest.approx(2 * hover)
+        assert frames.thrust_normalized_from_deviation(mass_kg * g, mass_kg, g, hover) == pytest.approx(
+            2 * hover
+        )
         for u_f in rng.uniform(-20.0, 20.0, size=50):
             t = frames.thrust_normalized_from_deviation(u_f, mass_kg, g, hover)
-            assert frames.thrust_deviation_from_normalized(t, mass_kg, g, hover) == pytest.approx(u_f, abs=1e-9)
+            assert frames.thrust_deviation_from_normalized(t, mass_kg, g, hover) == pytest.approx(
+                u_f, abs=1e-9
+            )
 
 
 def test_thrust_clips_to_unit_interval_and_reports_it() -> None:
@@ -227,7 +249,9 @@ def test_tilt_compensation_undoes_an_angle_boost(rng: np.random.Generator) -> No
     for _ in range(100):
         phi, theta, psi = (rng.uniform(-0.6, 0.6) for _ in range(3))
         u = np.array([1.0, phi, theta, psi])
-        plain = frames.setpoint_from_paper_input(u, mass_kg=2.0, gravity_mps2=9.81, hover_thrust_normalized=0.4)
+        plain = frames.setpoint_from_paper_input(
+            u, mass_kg=2.0, gravity_mps2=9.81, hover_thrust_normalized=0.4
+        )
         comp = frames.setpoint_from_paper_input(
             u, mass_kg=2.0, gravity_mps2=9.81, hover_thrust_normalized=0.4, tilt_compensation=True
         )

@@ -1,0 +1,253 @@
+"""The follower process: one follower's observers and MPC on the bus, driving its vehicle through a link.
+
+Lockstep (DESIGN section 3): on ``rx/<i>/clock`` tick k the follower (k > 0) advances its observers from
+t_{k-1} to t_k with what its in-neighbours sent in tick k - 1 (delivered before the clock), advances its
+vehicle to t_k, decides a new input at MPC instants, and publishes its tick-k estimate on ``tx/<i>``, which
+is also its acknowledgement of the tick. Realtime: the same steps on the monotonic clock every h, reading the
+newest delivery of each in-neighbour; a missing or late message means the observer keeps what it last had.
+
+Every received message is validated (``agents.wire``); failures are counted per reason and never reach the
+math. A status message (``status/<i>``) at every MPC instant carries what the recorder logs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from agents import wire
+from agents.bus import Bus
+from agents.errors import SwarmError, WireError
+from agents.estimate import Estimate
+from agents.follower_core import FollowerCore
+from agents.mpc import ControlDecision
+from agents.runtime import RunSettings, StopFlag, incarnation
+from agents.scenario import LEADER_ID
+from agents.vehicle_link import VehicleLink
+
+log = logging.getLogger("swarm.follower")
+
+
+class Follower:
+    """Follower i as a process: ``run`` until the end of the run or a stop signal."""
+
+    def __init__(self, core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings, stop: StopFlag,
+                 *, wall_budget: bool = True) -> None:
+        self.core = core
+        self.bus = bus
+        self.link = link
+        self.settings = settings
+        self.stop = stop
+        self.keys = settings.keys
+        self.id = core.id
+        self.step_s = core.step_s
+        self.ticks_per_mpc = core.scenario.timing.ticks_per_mpc
+        self.decoder = wire.EstimateDecoder(core.state_dim)
+        self.held: dict[int, tuple[Estimate, float]] = {}
+        self.incarnation = incarnation()
+        self.sequence = 0
+        self.received = 0
+        self.rejected: dict[str, int] = {}
+        self.missed_deadlines = 0
+        self.fallbacks = 0
+        self.last_decision: ControlDecision | None = None
+        self.last_tick = -1
+        if settings.mode == "realtime" and wall_budget:
+            core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
+        self._latest: dict[int, bytes] = {}
+        self._latest_lock = threading.Lock()
+
+    # ----------------------------------------------------------------------------------------- receive
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def _take(self, source: int, payload: bytes) -> None:
+        """Validate a delivery from ``source`` and hold it for the observer."""
+        self.received += 1
+        try:
+            if self.settings.links == "direct":
+                message = self.decoder.decode(payload, source)
+                weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
+            else:
+                delivery = wire.decode_delivery(payload, self.decoder, source, self.id)
+                message, weight = delivery.estimate, delivery.weight
+        except WireError as exc:
+            self._reject(exc.reason)
+            return
+        self.held[source] = (message.estimate, weight)
+
+    def _source_of(self, key: str) -> int | None:
+        tail = key.rsplit("/", 1)[1]
+        if not tail.isdigit() or int(tail) not in self.core.in_sources:
+            self._reject("source")
+            return None
+        return int(tail)
+
+    # --------------------------------------------------------------------------------------------- step
+    def _neighbours(self, now_s: float) -> list[Any]:
+        return [self.core.neighbour(message, weight, now_s) for source in self.core.in_sources
+                if (held := self.held.get(source)) is not None for message, weight in [held]]
+
+    def _publish(self, tick: int, t_s: float) -> None:
+        self.sequence += 1
+        payload = wire.encode_estimate(self.core.own_estimate(t_s), self.incarnation, self.sequence, tick)
+        self.bus.put(self.keys.tx(self.id), payload)
+
+    def _control(self, tick: int, t_s: float) -> None:
+        state = self.link.state()
+        if state is None or not np.all(np.isfinite(state)):
+            log.warning("t=%.2f: no fresh vehicle state: holding the last command", t_s)
+            return
+        decision = self.core.decide(state)
+        self.link.command(decision.input)
+        self.last_decision = decision
+        self.fallbacks += int(decision.fallback)
+        o = self.core.observer
+        status = {
+            "agent": self.id, "t": t_s, "tick": tick, "pid": os.getpid(),
+            "x": state.tolist(), "xi": o.leader_state_estimate.tolist(),
+            "S": o.dynamics_matrix_estimate.reshape(-1).tolist(), "D": o.displacement_estimate.tolist(),
+            "u": decision.input.tolist(), "source": decision.source, "solve_ms": decision.solve_s * 1000.0,
+            "sliding": decision.sliding_norm, "feasible": decision.lyapunov_feasible,
+            "cS": o.dynamics_gain, "cD": o.displacement_gain,
+            "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},
+            "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
+            "missed_deadlines": self.missed_deadlines, "vehicle": _jsonable(self.link.status()),
+        }
+        self.bus.put(self.keys.status(self.id), wire.encode_map("status", status))
+
+    # ---------------------------------------------------------------------------------------------- run
+    def run(self) -> str:
+        """Take part in the run; returns why it stopped."""
+        self.bus.token(self.keys.alive(self.id))
+        if self.settings.mode == "lockstep":
+            return self._run_lockstep()
+        return self._run_realtime()
+
+    def _run_lockstep(self) -> str:
+        inbox: queue.Queue[tuple[str, bytes]] = self.bus.subscribe_queue(f"{self.keys.rx(self.id, '*')}")
+        joined = False
+        last_join = 0.0
+        while not self.stop.stopped:
+            if not joined and time.monotonic() - last_join > 0.2:
+                # Announce until the proxy's clock arrives (the first samples after declaring can be lost).
+                self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation))
+                last_join = time.monotonic()
+            try:
+                key, payload = inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if not key.endswith("/clock"):
+                source = self._source_of(key)
+                if source is not None:
+                    self._take(source, payload)
+                continue
+            try:
+                clock = wire.decode_map(payload, "clock")
+                tick, end = int(clock["tick"]), bool(clock.get("end", False))
+            except (WireError, KeyError, TypeError, ValueError):
+                self._reject("malformed")
+                continue
+            if end:
+                self.stop.set("end of run")
+                break
+            if tick <= self.last_tick:
+                continue  # a resynchronisation clock for someone else's join
+            t_s = tick * self.step_s
+            if joined and tick == self.last_tick + 1 and tick > 0:
+                self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
+            elif joined:
+                log.warning("clock jumped from tick %d to %d: observers hold", self.last_tick, tick)
+            joined = True
+            self.link.tick(t_s)
+            if tick % self.ticks_per_mpc == 0 or self.last_decision is None:
+                self._control(tick, t_s)
+            self.last_tick = tick
+            self._publish(tick, t_s)
+        return self.stop.reason
+
+    def _run_realtime(self) -> str:
+        def on_delivery(key: str, payload: bytes) -> None:
+            tail = key.rsplit("/", 1)[1]
+            if tail.isdigit():
+                with self._latest_lock:
+                    if int(tail) in self._latest:
+                        self.rejected["superseded"] = self.rejected.get("superseded", 0) + 1
+                    self._latest[int(tail)] = payload
+
+        pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
+        self.bus.subscribe(pattern, on_delivery)
+        tick = max(0, math.floor((time.monotonic() - self.settings.epoch) / self.step_s))
+        first = True
+        mpc_period = self.ticks_per_mpc * self.step_s
+        next_mpc = math.ceil(tick * self.step_s / mpc_period - 1e-9) * mpc_period
+        end_s = self.settings.duration_s
+        while not self.stop.stopped:
+            t_s = tick * self.step_s
+            if t_s > end_s + 1e-9:
+                self.stop.set("end of run")
+                break
+            wait = self.settings.epoch + t_s - time.monotonic()
+            if wait > 0 and self.stop.event.wait(wait):
+                break
+            with self._latest_lock:
+                fresh, self._latest = self._latest, {}
+            for source, payload in fresh.items():
+                if source in self.core.in_sources:
+                    self._take(source, payload)
+                elif source != self.id:
+                    self._reject("source")
+            if not first:
+                self.core.step_observer(self._neighbours(t_s - self.step_s))
+            first = False
+            self.link.tick(t_s)
+            if t_s >= next_mpc - 1e-9:
+                started = time.monotonic()
+                self._control(tick, t_s)
+                if time.monotonic() - started > mpc_period or time.monotonic() - self.settings.epoch > t_s + mpc_period:
+                    self.missed_deadlines += 1
+                next_mpc += mpc_period
+            self._publish(-1, t_s)
+            tick += 1
+            behind = math.floor((time.monotonic() - self.settings.epoch) / self.step_s) - tick
+            if behind > 0:
+                # Late: skip to now rather than replay the past (the observer steps h at a time regardless).
+                tick += behind
+        return self.stop.reason
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def run_follower(core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings, stop: StopFlag) -> str:
+    """Start the vehicle link, run the follower, always close the link; returns why it stopped."""
+    try:
+        link.start(timeout_s=30.0)
+    except SwarmError as exc:
+        log.error("follower %d: vehicle not ready: %s", core.id, exc)
+        raise
+    try:
+        return Follower(core, bus, link, settings, stop).run()
+    finally:
+        link.close()
+
+
+__all__ = ["LEADER_ID", "Follower", "run_follower"]

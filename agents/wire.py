@@ -1,0 +1,196 @@
+"""The wire format: versioned msgpack maps, the only place values become bytes (and back).
+
+Arrays travel as ``[shape, raw little-endian float64 bytes]``. Decoding validates everything before a value
+may reach the math: size, msgpack well-formedness, schema version, message kind, field types, array shapes
+against the scenario, finite values, the source id against the key it arrived on, and the (incarnation,
+sequence) pair against the last one accepted from that source (stale, replayed or reordered messages are
+dropped). Every rejection raises ``WireError`` with a short reason; receivers count them per reason.
+
+Message kinds:
+  est    an estimate on tx/<j>: src, inc (sender incarnation: start time in ns, so a restarted sender is newer),
+         seq, tick (lockstep tick, -1 in realtime), t (sender time, s), xi, S, D (xi_hat_j, S_hat_j, Delta_hat_j)
+  join   a participant announcing itself on tx/<j> (lockstep) before it has a tick
+  rx     what the proxy delivers on rx/<i>/<j>: edge "j-i", w (the edge weight at forwarding), ft (forwarding time)
+         and est (the estimate's bytes, as sent)
+  clock  a lockstep tick from the proxy: tick, t
+  status a follower's or the leader's report at MPC instants (free-form map, validated by the recorder)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from agents.errors import WireError
+from agents.estimate import Estimate
+
+VERSION = 1
+MAX_MESSAGE_BYTES = 65536
+
+REASONS = (
+    "oversized", "malformed", "version", "kind", "type", "shape", "non_finite", "source", "stale", "weight", "edge",
+)
+
+
+def _pack_array(a: np.ndarray) -> list[Any]:
+    return [list(a.shape), np.ascontiguousarray(a, dtype="<f8").tobytes()]
+
+
+def _unpack_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    if not (isinstance(value, list) and len(value) == 2 and isinstance(value[1], bytes)):
+        raise WireError("type", f"{name} is not [shape, bytes]")
+    if not isinstance(value[0], list) or tuple(value[0]) != shape:
+        raise WireError("shape", f"{name} has shape {value[0]!r}, expected {list(shape)}")
+    if len(value[1]) != 8 * math.prod(shape):
+        raise WireError("shape", f"{name} carries {len(value[1])} bytes for shape {list(shape)}")
+    array = np.frombuffer(value[1], dtype="<f8").reshape(shape).astype(float)
+    if not np.all(np.isfinite(array)):
+        raise WireError("non_finite", f"{name} has non-finite values")
+    return array
+
+
+def _loads(data: bytes) -> dict[str, Any]:
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError("oversized", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=MAX_MESSAGE_BYTES)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise WireError("malformed", type(exc).__name__) from None
+    if not isinstance(obj, dict):
+        raise WireError("malformed", "not a map")
+    if obj.get("v") != VERSION:
+        raise WireError("version", f"schema version {obj.get('v')!r}, expected {VERSION}")
+    return obj
+
+
+def _number(obj: dict[str, Any], key: str) -> float:
+    value = obj.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise WireError("type", f"{key} is not a number")
+    if not math.isfinite(value):
+        raise WireError("non_finite", key)
+    return float(value)
+
+
+def _integer(obj: dict[str, Any], key: str) -> int:
+    value = obj.get(key)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise WireError("type", f"{key} is not an integer")
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class WireEstimate:
+    """A decoded, validated estimate with its transport fields."""
+
+    estimate: Estimate
+    incarnation: int
+    sequence: int
+    tick: int
+
+
+def encode_estimate(estimate: Estimate, incarnation: int, sequence: int, tick: int) -> bytes:
+    """Bytes for tx/<j>."""
+    return msgpack.packb({
+        "v": VERSION, "k": "est", "src": estimate.source, "inc": incarnation, "seq": sequence, "tick": tick,
+        "t": float(estimate.stamp_s), "xi": _pack_array(estimate.leader_state_estimate),
+        "S": _pack_array(estimate.dynamics_matrix_estimate), "D": _pack_array(estimate.displacement_estimate),
+    }, use_bin_type=True)
+
+
+def encode_join(source: int, incarnation: int) -> bytes:
+    return msgpack.packb({"v": VERSION, "k": "join", "src": source, "inc": incarnation}, use_bin_type=True)
+
+
+def encode_delivery(edge: str, weight: float, forward_s: float, estimate_bytes: bytes) -> bytes:
+    """Bytes for rx/<i>/<j>: the sender's estimate as sent, stamped with the edge weight."""
+    return msgpack.packb({"v": VERSION, "k": "rx", "edge": edge, "w": float(weight), "ft": float(forward_s),
+                          "est": estimate_bytes}, use_bin_type=True)
+
+
+def encode_clock(tick: int, t_s: float) -> bytes:
+    return msgpack.packb({"v": VERSION, "k": "clock", "tick": tick, "t": float(t_s)}, use_bin_type=True)
+
+
+def encode_map(kind: str, body: dict[str, Any]) -> bytes:
+    """Free-form messages (status, events, admin); arrays must already be lists."""
+    return msgpack.packb({"v": VERSION, "k": kind, **body}, use_bin_type=True)
+
+
+def decode_map(data: bytes, kind: str) -> dict[str, Any]:
+    """Decode a free-form message of the given kind (version and kind checked)."""
+    obj = _loads(data)
+    if obj.get("k") != kind:
+        raise WireError("kind", f"expected {kind}, got {obj.get('k')!r}")
+    return obj
+
+
+def peek_kind(data: bytes) -> tuple[str, dict[str, Any]]:
+    """Decode any message far enough to know its kind (version checked)."""
+    obj = _loads(data)
+    kind = obj.get("k")
+    if not isinstance(kind, str):
+        raise WireError("kind", "no kind")
+    return kind, obj
+
+
+class EstimateDecoder:
+    """Validates estimates from a fixed set of sources with known shapes, remembering the last accepted order."""
+
+    def __init__(self, state_dim: int) -> None:
+        self.state_dim = state_dim
+        self._last: dict[int, tuple[int, int]] = {}
+
+    def decode(self, data: bytes, expected_source: int, *, obj: dict[str, Any] | None = None) -> WireEstimate:
+        """Decode an ``est`` message that arrived on the key of ``expected_source``; raises WireError."""
+        obj = _loads(data) if obj is None else obj
+        if obj.get("k") != "est":
+            raise WireError("kind", f"expected est, got {obj.get('k')!r}")
+        source = _integer(obj, "src")
+        if source != expected_source:
+            raise WireError("source", f"message claims source {source} on the key of {expected_source}")
+        incarnation, sequence, tick = _integer(obj, "inc"), _integer(obj, "seq"), _integer(obj, "tick")
+        stamp = _number(obj, "t")
+        rn = self.state_dim
+        xi = _unpack_array(obj.get("xi"), (rn,), "xi")
+        s_hat = _unpack_array(obj.get("S"), (rn, rn), "S")
+        delta = _unpack_array(obj.get("D"), (rn,), "D")
+        order = (incarnation, sequence)
+        last = self._last.get(source)
+        if last is not None and order <= last:
+            raise WireError("stale", f"sequence {order} not after {last}")
+        self._last[source] = order
+        return WireEstimate(Estimate(source, stamp, xi, s_hat, delta), incarnation, sequence, tick)
+
+    def forget(self, source: int) -> None:
+        self._last.pop(source, None)
+
+
+@dataclass(frozen=True, eq=False)
+class Delivery:
+    """A validated rx message: the estimate and the weight of the edge that carried it."""
+
+    estimate: WireEstimate
+    weight: float
+    forward_s: float
+
+
+def decode_delivery(data: bytes, decoder: EstimateDecoder, source: int, target: int) -> Delivery:
+    """Decode rx/<target>/<source>; the embedded estimate is validated by ``decoder``."""
+    obj = _loads(data)
+    if obj.get("k") != "rx":
+        raise WireError("kind", f"expected rx, got {obj.get('k')!r}")
+    if obj.get("edge") != f"{source}-{target}":
+        raise WireError("edge", f"edge {obj.get('edge')!r} on the key of {source}-{target}")
+    weight = _number(obj, "w")
+    if weight <= 0.0:
+        raise WireError("weight", f"edge weight {weight} <= 0 breaks Assumption 2")
+    forward = _number(obj, "ft")
+    inner = obj.get("est")
+    if not isinstance(inner, bytes):
+        raise WireError("type", "est is not bytes")
+    return Delivery(decoder.decode(inner, source), weight, forward)

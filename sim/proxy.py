@@ -1,0 +1,453 @@
+"""The fault-injecting proxy: the swarm's Zenoh router, the channel of every edge, and the lockstep clock.
+
+For every directed edge (j, i) of the scenario (pinning edges (0, i) included) the proxy takes what node j
+publishes on ``tx/<j>``, validates it, decides its fate on that link (``sim.network.fate``: loss, delay with
+jitter, duplication, reordering, outage, corruption) and delivers it on ``rx/<i>/<j>`` stamped with the edge's
+weight at forwarding time (the paper's faulty weight a_ij^f(t), eq. 4). Faults come from the scenario's
+schedule and from ``swarm fault`` requests on the ``proxy/faults`` queryable; every change is logged with
+its time and published on ``proxy/events``.
+
+Time (DESIGN section 3):
+  lockstep  the proxy is the clock. Tick k is complete when every participant (leader and followers) has sent
+            its tick-k estimate; the proxy then delivers what is due by tick k + 1 and sends ``rx/<i>/clock``
+            (k + 1) to each participant on the same key space, after its deliveries, so a follower that sees the
+            clock has everything of that tick. Delays count in ticks. Participants that die (their liveliness
+            token goes) leave the tick set; a (re)starting participant sends ``join`` and is resynchronised.
+  realtime  forward on receipt, or at receipt + delay from a timer heap; the run's monotonic clock is shared
+            through ``--epoch`` (one host; see docs/architecture.md for several).
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import itertools
+import json
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from agents import wire
+from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
+from agents.errors import WireError
+from agents.scenario import NetworkFault, Scenario, load_scenario
+from sim.faults import FaultRequestError, LinkFaults
+from sim.network import fate
+
+log = logging.getLogger("swarm.proxy")
+
+NETWORK_FIELDS = ("drop", "delay_ms", "jitter_ms", "duplicate", "reorder", "corrupt")
+
+
+@dataclass
+class ProxyStats:
+    """Counters the proxy reports (status table, summary.json ``messages``)."""
+
+    received: int = 0
+    forwarded: int = 0
+    dropped_by_fault: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    corrupted: int = 0
+    duplicated: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "received": self.received, "forwarded": self.forwarded, "dropped_by_fault": dict(self.dropped_by_fault),
+            "rejected": dict(self.rejected), "corrupted": self.corrupted, "duplicated": self.duplicated,
+        }
+
+
+def parse_fault_request(request: dict[str, Any], faults: LinkFaults, now_s: float) -> tuple[list[str], dict[str, Any]]:
+    """Validate a `swarm fault set` request; returns the edges and the changes. Raises FaultRequestError."""
+    edge = request.get("edge")
+    if edge == "all":
+        edges = sorted(faults.edges)
+    elif isinstance(edge, str) and edge in faults.edges:
+        edges = [edge]
+    else:
+        raise FaultRequestError(f"unknown edge {edge!r}; edges are J-I (link from J to I, 0 = leader): "
+                                f"{', '.join(sorted(faults.edges))}, or all")
+    changes: dict[str, Any] = {}
+    for name in NETWORK_FIELDS:
+        if request.get(name) is None:
+            continue
+        value = request[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise FaultRequestError(f"--{name.replace('_', '-')} must be a finite number, got {value!r}")
+        if name in ("drop", "duplicate", "reorder", "corrupt") and not 0.0 <= value <= 1.0:
+            raise FaultRequestError(f"--{name} is a probability: it must lie in [0, 1], got {value}")
+        if name in ("delay_ms", "jitter_ms") and value < 0.0:
+            raise FaultRequestError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+        changes[name] = float(value)
+    if request.get("cut_s") is not None:
+        cut = request["cut_s"]
+        if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not math.isfinite(cut) or cut <= 0.0:
+            raise FaultRequestError(f"--cut-s must be a positive duration in seconds, got {cut!r}")
+        changes["cut_s"] = float(cut)
+    if request.get("weight_scale") is not None:
+        scale = request["weight_scale"]
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+            raise FaultRequestError(f"--weight-scale must be a number, got {scale!r}")
+        changes["weight_scale"] = float(scale)
+    if not changes:
+        raise FaultRequestError("nothing to set: give at least one of --drop --delay-ms --jitter-ms "
+                                "--weight-scale --cut-s --duplicate --reorder --corrupt")
+    return edges, changes
+
+
+class Proxy:
+    """The proxy's state and loop; ``run`` until stopped."""
+
+    def __init__(self, scenario: Scenario, bus: Bus, keys: KeySpace, *, mode: str, seed: int,
+                 duration_s: float, epoch: float, join_timeout_s: float = 120.0, tick_timeout_s: float = 10.0):
+        self.scenario = scenario
+        self.bus = bus
+        self.keys = keys
+        self.mode = mode
+        self.seed = seed
+        self.step_s = scenario.timing.observer_step_s
+        self.total_ticks = round(duration_s / self.step_s)
+        self.epoch = epoch
+        self.join_timeout_s = join_timeout_s
+        self.tick_timeout_s = tick_timeout_s
+        self.faults = LinkFaults(scenario, seed)
+        self.fault_lock = threading.Lock()
+        self.stats = ProxyStats()
+        self.events: list[dict[str, Any]] = []
+        self.out_edges: dict[int, list[str]] = {}
+        for e in scenario.edges:
+            self.out_edges.setdefault(e.source, []).append(e.name)
+        self.rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 7])
+                     for name, f in self.faults.edges.items()}
+        self.corrupt_rng = np.random.default_rng([seed, 99])
+        self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
+        self.participants = set(range(0, scenario.num_followers + 1))
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.stop_event = threading.Event()
+        self.stop_reason = "end of run"
+        self.tick = -1
+        self._order = itertools.count()
+        self._pending: list[tuple[float, int, str, bytes]] = []  # realtime: (due time, order, edge, estimate bytes)
+        self._lockstep_queue: list[tuple[int, int, str, bytes]] = []  # lockstep: (due tick, order, edge, bytes)
+        self.expected: set[int] = set()
+        self.joined: set[int] = set()
+        self.alive: set[int] = set()
+
+    # ---------------------------------------------------------------------------------------------- time
+    def now_s(self) -> float:
+        """The run's time: the tick's time in lockstep, the shared monotonic clock in realtime."""
+        if self.mode == "lockstep":
+            return max(0, self.tick) * self.step_s
+        return time.monotonic() - self.epoch
+
+    # ------------------------------------------------------------------------------------------- admin
+    def handle_admin(self, payload: bytes) -> bytes:
+        """The ``proxy/faults`` queryable: JSON requests {op: list|set|clear, ...}."""
+        try:
+            request = json.loads(payload.decode() or "{}")
+            if not isinstance(request, dict):
+                raise FaultRequestError("a request is a JSON object")
+            op = request.get("op", "list")
+            with self.fault_lock:
+                if op == "list":
+                    return json.dumps({"ok": True, **self.describe()}).encode()
+                if op == "set":
+                    self._set(request)
+                elif op == "clear":
+                    self._clear(request)
+                else:
+                    raise FaultRequestError(f"unknown op {op!r} (list, set, clear)")
+                return json.dumps({"ok": True, **self.describe()}).encode()
+        except (FaultRequestError, ValueError) as exc:
+            return json.dumps({"ok": False, "error": str(exc)}).encode()
+
+    def _set(self, request: dict[str, Any]) -> None:
+        now = self.now_s()
+        edges, changes = parse_fault_request(request, self.faults, now)
+        network = None
+        net_changes = {k: v for k, v in changes.items() if k in NETWORK_FIELDS or k == "cut_s"}
+        if net_changes:
+            # Merge with what is already set at runtime on the (first) edge; a cut lasts cut_s from now.
+            base = self.faults.edges[edges[0]].runtime_network or NetworkFault(edge=edges[0], start_s=now)
+            fields = {k: v for k, v in net_changes.items() if k != "cut_s"}
+            network = replace(base, start_s=now, **fields)
+            if "cut_s" in net_changes:
+                network = replace(network, cut=True, stop_s=now + net_changes["cut_s"])
+        self.faults.set_runtime(edges, weight_scale=changes.get("weight_scale"), network=network)
+        self._event("set", edges, changes, now)
+
+    def _clear(self, request: dict[str, Any]) -> None:
+        edge = request.get("edge")
+        edges = sorted(self.faults.edges) if edge == "all" else [edge]
+        self.faults.clear_runtime(edges)  # raises on an unknown edge, changing nothing
+        self._event("clear", edges, {}, self.now_s())
+
+    def _event(self, op: str, edges: list[str], changes: dict[str, Any], now: float) -> None:
+        event = {"t_s": round(now, 6), "op": op, "edges": edges, "changes": changes}
+        self.events.append(event)
+        log.warning("fault %s at t=%.3f s on %s: %s", op, now, ",".join(edges), changes or "-")
+        self.bus.put(self.keys.events, wire.encode_map("event", event))
+
+    def describe(self) -> dict[str, Any]:
+        now = self.now_s()
+        edges = []
+        for name in sorted(self.faults.edges):
+            f = self.faults.edges[name]
+            network = f.network_at(now)
+            edges.append({
+                "edge": name, "nominal_weight": f.edge.weight, "weight_now": f.weight(now),
+                "runtime_weight_scale": f.runtime_scale,
+                "network_now": None if network is None else {
+                    **{k: getattr(network, k) for k in NETWORK_FIELDS}, "cut": network.cut,
+                    "until_s": None if math.isinf(network.stop_s) else network.stop_s,
+                },
+                "scheduled_weight_faults": [wf.kind for wf, _ in f.weight_faults],
+            })
+        return {"t_s": now, "mode": self.mode, "tick": self.tick, "edges": edges, "events": self.events[-50:],
+                "stats": self.stats.as_dict()}
+
+    # ---------------------------------------------------------------------------------------- forwarding
+    def _reject(self, reason: str) -> None:
+        self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + 1
+
+    def _route(self, source: int, payload: bytes, now: float) -> None:
+        """Decide the fate of a validated estimate on each out-edge of its source."""
+        for name in self.out_edges.get(source, []):
+            with self.fault_lock:
+                outcome = fate(self.faults.edges[name].network_at(now), self.rngs[name])
+            if not outcome.delays_s:
+                self.stats.dropped_by_fault[outcome.reason] = self.stats.dropped_by_fault.get(outcome.reason, 0) + 1
+                continue
+            body = self._corrupt(payload) if outcome.corrupt else payload
+            self.stats.duplicated += len(outcome.delays_s) - 1
+            for delay_s in outcome.delays_s:
+                if self.mode == "lockstep":
+                    due = self.tick + 1 + max(0, math.ceil(delay_s / self.step_s - 1e-9))
+                    heapq.heappush(self._lockstep_queue, (due, next(self._order), name, body))
+                elif delay_s <= 0.0:
+                    self._forward(name, body, now)
+                else:
+                    heapq.heappush(self._pending, (now + delay_s, next(self._order), name, body))
+
+    def _corrupt(self, payload: bytes) -> bytes:
+        self.stats.corrupted += 1
+        data = bytearray(payload)
+        for index in self.corrupt_rng.integers(0, len(data), size=max(1, len(data) // 50)):
+            data[int(index)] ^= 0xFF
+        return bytes(data)
+
+    def _forward(self, edge_name: str, payload: bytes, forward_s: float) -> None:
+        source, target = (int(v) for v in edge_name.split("-"))
+        with self.fault_lock:
+            weight = self.faults.weight(edge_name, forward_s)
+        self.bus.put(self.keys.rx(target, source), wire.encode_delivery(edge_name, weight, forward_s, payload))
+        self.stats.forwarded += 1
+
+    def _accept(self, key: str, payload: bytes) -> tuple[str, int, Any] | None:
+        """Validate a tx sample; returns (kind, source, decoded) or None (counted)."""
+        self.stats.received += 1
+        try:
+            node = int(key.rsplit("/", 1)[1])
+        except ValueError:
+            self._reject("source")
+            return None
+        if node not in self.participants:
+            self._reject("source")
+            return None
+        try:
+            kind, obj = wire.peek_kind(payload)
+            if kind == "join":
+                if obj.get("src") != node:
+                    raise WireError("source", "join from another node's key")
+                self.decoder.forget(node)  # a restarted sender starts a new (incarnation, sequence) order
+                return "join", node, obj
+            return "est", node, self.decoder.decode(payload, node, obj=obj)
+        except WireError as exc:
+            self._reject(exc.reason)
+            return None
+
+    # --------------------------------------------------------------------------------------------- loops
+    def on_alive(self, key: str, alive: bool) -> None:
+        name = key.rsplit("/", 1)[1]
+        if not name.isdigit():
+            return
+        node = int(name)
+        if alive:
+            self.alive.add(node)
+        else:
+            self.alive.discard(node)
+            self.inbox.put(("__gone__", str(node).encode()))
+
+    def run(self) -> None:
+        """Serve until the end of the run (lockstep) or until stopped."""
+        self.bus.subscribe_queue(f"{self.keys.root}/tx/*", self.inbox)
+        self.bus.watch_alive(f"{self.keys.root}/alive/*", self.on_alive)
+        self.bus.serve(self.keys.faults, self.handle_admin)
+        self.bus.token(self.keys.alive("proxy"))
+        log.info("proxy up: mode %s, %d edges, endpoint %s, keys %s/**", self.mode, len(self.faults.edges),
+                 self.bus.endpoint, self.keys.root)
+        if self.mode == "lockstep":
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+
+    def _run_realtime(self) -> None:
+        last_stats = 0.0
+        while not self.stop_event.is_set():
+            now = self.now_s()
+            timeout = 0.05
+            if self._pending:
+                timeout = max(0.0, min(timeout, self._pending[0][0] - now))
+            try:
+                key, payload = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                key = ""
+            now = self.now_s()
+            if key and key != "__gone__":
+                accepted = self._accept(key, payload)
+                if accepted is not None and accepted[0] == "est":
+                    self._route(accepted[1], payload, now)
+            while self._pending and self._pending[0][0] <= now:
+                _, _, name, body = heapq.heappop(self._pending)
+                self._forward(name, body, now)
+            if now - last_stats > 1.0:
+                last_stats = now
+                self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
+
+    def _run_lockstep(self) -> None:
+        # Phase 1: every participant says it is there.
+        deadline = time.monotonic() + self.join_timeout_s
+        while self.joined != self.participants and not self.stop_event.is_set():
+            if time.monotonic() > deadline:
+                missing = sorted(self.participants - self.joined)
+                self.stop_reason = f"participants {missing} never joined"
+                log.error("lockstep: %s", self.stop_reason)
+                return
+            try:
+                key, payload = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if key == "__gone__":
+                continue
+            accepted = self._accept(key, payload)
+            if accepted is not None and accepted[0] == "join":
+                self.joined.add(accepted[1])
+        self.expected = set(self.joined)
+        self.tick = 0
+        self._send_clock(self.expected)
+        received: set[int] = set()
+        tick_started = time.monotonic()
+        while not self.stop_event.is_set():
+            if received >= self.expected:
+                if self.tick >= self.total_ticks:
+                    self.stop_reason = "end of run"
+                    self._send_clock(self.participants, end=True)
+                    return
+                self._advance()
+                received = set()
+                tick_started = time.monotonic()
+                continue
+            try:
+                key, payload = self.inbox.get(timeout=0.2)
+            except queue.Empty:
+                if time.monotonic() - tick_started > self.tick_timeout_s:
+                    missing = sorted(self.expected - received)
+                    log.warning("tick %d: no estimate from %s in %.0f s: leaving them out", self.tick, missing,
+                                self.tick_timeout_s)
+                    self.expected -= set(missing)
+                continue
+            if key == "__gone__":
+                node = int(payload)
+                if node in self.expected:
+                    log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.tick, node)
+                    self.expected.discard(node)
+                continue
+            accepted = self._accept(key, payload)
+            if accepted is None:
+                continue
+            kind, node, decoded = accepted
+            if kind == "join":
+                # A (re)started participant: tell it the current tick; it joins the tick set with its estimate.
+                log.warning("tick %d: participant %d (re)joined", self.tick, node)
+                self._send_clock({node})
+                continue
+            if decoded.tick != self.tick:
+                self._reject("stale")
+                continue
+            if node not in self.expected:
+                self.expected.add(node)
+            if node in received:
+                continue
+            received.add(node)
+            self._route(node, payload, self.now_s())
+
+    def _advance(self) -> None:
+        """Close tick k: deliver what is due by k + 1 (stamped at forwarding time t_k), then clock k + 1."""
+        forward_s = self.tick * self.step_s
+        next_tick = self.tick + 1
+        while self._lockstep_queue and self._lockstep_queue[0][0] <= next_tick:
+            _, _, name, body = heapq.heappop(self._lockstep_queue)
+            self._forward(name, body, forward_s)
+        self.tick = next_tick
+        if self.tick % self.scenario.timing.ticks_per_mpc == 0:
+            self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
+        self._send_clock(self.participants)
+
+    def _send_clock(self, nodes: set[int], end: bool = False) -> None:
+        payload = wire.encode_map("clock", {"tick": self.tick, "t": self.tick * self.step_s, "end": end})
+        for node in sorted(nodes):
+            self.bus.put(self.keys.rx_clock(node), payload)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm proxy", description="The fault-injecting Zenoh router of a swarm.")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--run", required=True, help="run id (key space <prefix>/<run>)")
+    p.add_argument("--prefix", default="swarm")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
+    p.add_argument("--router", help="use an external router at this endpoint instead of embedding one")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=float)
+    p.add_argument("--epoch", type=float, help="the run's time origin on the monotonic clock (realtime)")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s proxy %(levelname)s %(message)s")
+    scenario = load_scenario(args.scenario)
+    keys = KeySpace(args.prefix, args.run)
+    endpoint = args.router or args.listen
+    with Bus(endpoint, router=args.router is None) as bus:
+        proxy = Proxy(scenario, bus, keys, mode=args.mode,
+                      seed=scenario.seed if args.seed is None else args.seed,
+                      duration_s=args.duration or scenario.timing.duration_s,
+                      epoch=args.epoch if args.epoch is not None else time.monotonic())
+
+        def stop(signum: int, _frame: object) -> None:
+            proxy.stop_reason = f"signal {signal.Signals(signum).name}"
+            proxy.stop_event.set()
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+        proxy.run()
+        if proxy.mode == "lockstep" and not proxy.stop_event.is_set():
+            # Stay up (as the router) until the launcher stops us, so the others can finish and report.
+            proxy.stop_event.wait()
+        log.info("proxy stopping: %s; %s", proxy.stop_reason, json.dumps(proxy.stats.as_dict()))
+        bus.put(keys.status("proxy"), wire.encode_map("proxy", proxy.describe()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""The recorder: writes a distributed run's log from what crosses the network.
+
+It subscribes to every follower's ``status/<i>`` (one per MPC instant), the proxy's ``status/proxy`` and
+``proxy/events``, and on stop writes the same results as ``swarm reproduce`` (log.csv, summary.json, figures)
+plus ``messages`` (sent, delivered, dropped by fault, rejected by reason) and ``events.jsonl`` (fault changes).
+The leader's state in the log is the truth xi_0(t), computed here exactly as the reference does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents import wire
+from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
+from agents.errors import WireError
+from agents.leader import VirtualLeader
+from agents.observer import expm
+from agents.runtime import StopFlag
+from agents.scenario import Scenario, load_scenario
+from sim.report import RunLog
+
+log = logging.getLogger("swarm.recorder")
+
+
+class LeaderTruth:
+    """xi_0(t): on the tick grid by the leader's own iteration (bit-identical to the reference)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.step_s = scenario.timing.observer_step_s
+        self.matrix = scenario.leader_dynamics_matrix
+        self.initial = scenario.leader_initial_state
+        self._cache: dict[int, np.ndarray] = {}
+        self._leader = VirtualLeader(self.matrix, self.initial, self.step_s)
+
+    def at(self, t_s: float) -> np.ndarray:
+        tick = round(t_s / self.step_s)
+        if tick < self._leader.tick:
+            self._leader = VirtualLeader(self.matrix, self.initial, self.step_s)
+        while self._leader.tick < tick:
+            self._leader.advance()
+        state = self._leader.state
+        rest = t_s - tick * self.step_s
+        return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state
+
+
+class Recorder:
+    """Collects statuses; ``write`` produces the run's results."""
+
+    def __init__(self, scenario: Scenario, seed: int, mode: str) -> None:
+        self.scenario = scenario
+        self.seed = seed
+        self.mode = mode
+        self.statuses: list[dict[str, Any]] = []
+        self.proxy: dict[str, Any] = {}
+        self.events: list[dict[str, Any]] = []
+        self.rejected: dict[str, int] = {}
+        self.last_by_agent: dict[int, dict[str, Any]] = {}
+
+    def take(self, key: str, payload: bytes) -> None:
+        try:
+            kind, obj = wire.peek_kind(payload)
+        except WireError as exc:
+            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            return
+        if key.endswith("/proxy/events") and kind == "event":
+            self.events.append(obj)
+        elif key.endswith("/status/proxy") and kind == "proxy":
+            self.proxy = obj
+        elif kind == "status" and self._valid_status(key, obj):
+            self.statuses.append(obj)
+            self.last_by_agent[int(obj["agent"])] = obj
+        else:
+            self.rejected["kind"] = self.rejected.get("kind", 0) + 1
+
+    def _valid_status(self, key: str, obj: dict[str, Any]) -> bool:
+        rn = self.scenario.leader_initial_state.shape[0]
+        m = self.scenario.agents[0].input_lower.shape[0]
+        try:
+            agent = int(obj["agent"])
+            ok = (
+                str(agent) == key.rsplit("/", 1)[1] and 1 <= agent <= self.scenario.num_followers
+                and len(obj["x"]) == rn and len(obj["xi"]) == rn and len(obj["S"]) == rn * rn
+                and len(obj["D"]) == rn and len(obj["u"]) == m
+                and all(np.isfinite(np.asarray(obj[k], dtype=float)).all() for k in ("x", "xi", "S", "D", "u"))
+            )
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            self.rejected["shape"] = self.rejected.get("shape", 0) + 1
+        return ok
+
+    def run_log(self) -> RunLog:
+        run = RunLog(self.scenario, self.seed, self.mode)
+        truth = LeaderTruth(self.scenario)
+        rn = self.scenario.leader_initial_state.shape[0]
+        ordered = sorted(self.statuses, key=lambda s: (round(float(s["t"]), 9), int(s["agent"])))
+        weights_at: dict[float, dict[str, float]] = {}
+        for s in ordered:
+            weights_at.setdefault(round(float(s["t"]), 9), {}).update(s.get("weights", {}))
+        for s in ordered:
+            t = float(s["t"])
+            run.add_row(
+                t, int(s["agent"]), np.asarray(s["x"], dtype=float), truth.at(t), np.asarray(s["xi"], dtype=float),
+                np.asarray(s["S"], dtype=float).reshape(rn, rn), np.asarray(s["D"], dtype=float),
+                np.asarray(s["u"], dtype=float), str(s["source"]), float(s["solve_ms"]) / 1000.0,
+                float(s["sliding"]), bool(s["feasible"]), float(s["cS"]), float(s["cD"]), weights_at[round(t, 9)],
+            )
+        return run
+
+    def messages(self) -> dict[str, Any]:
+        stats = self.proxy.get("stats", {})
+        followers = {str(a): {"received": s.get("received", 0), "rejected": s.get("rejected", {})}
+                     for a, s in sorted(self.last_by_agent.items())}
+        rejected_by_followers: dict[str, int] = {}
+        for f in followers.values():
+            for reason, count in f["rejected"].items():
+                rejected_by_followers[reason] = rejected_by_followers.get(reason, 0) + count
+        return {
+            "sent": stats.get("received", 0), "delivered": stats.get("forwarded", 0),
+            "dropped_by_fault": stats.get("dropped_by_fault", {}), "corrupted": stats.get("corrupted", 0),
+            "duplicated": stats.get("duplicated", 0),
+            "rejected_by_proxy": stats.get("rejected", {}), "rejected_by_followers": rejected_by_followers,
+            "rejected_by_recorder": dict(self.rejected), "per_follower": followers,
+        }
+
+    def write(self, out: Path, duration_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        out.mkdir(parents=True, exist_ok=True)
+        with (out / "events.jsonl").open("w") as handle:
+            for event in self.events:
+                handle.write(json.dumps({k: v for k, v in event.items() if k != "v"}) + "\n")
+        info = {"messages": self.messages(), "fault_events": [
+            {k: v for k, v in e.items() if k not in ("v", "k")} for e in self.events]}
+        info.update(extra or {})
+        return self.run_log().write(out, duration_s, extra=info)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="swarm recorder", description="Record a running swarm's log.")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--run", required=True)
+    p.add_argument("--prefix", default="swarm")
+    p.add_argument("--router", default=DEFAULT_ENDPOINT)
+    p.add_argument("--mode", default="lockstep")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=float)
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--log-level", default="INFO")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s recorder %(levelname)s %(message)s")
+    scenario = load_scenario(args.scenario)
+    seed = scenario.seed if args.seed is None else args.seed
+    keys = KeySpace(args.prefix, args.run)
+    stop = StopFlag().install()
+    recorder = Recorder(scenario, seed, args.mode)
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    with Bus(args.router) as bus:
+        bus.subscribe_queue(f"{keys.root}/status/*", inbox)
+        bus.subscribe_queue(keys.events, inbox)
+        bus.token(keys.alive("recorder"))
+        while not stop.stopped:
+            try:
+                key, payload = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            recorder.take(key, payload)
+        time.sleep(0.3)  # the last statuses in flight
+        while not inbox.empty():
+            recorder.take(*inbox.get_nowait())
+    duration = args.duration or scenario.timing.duration_s
+    summary = recorder.write(args.out, duration)
+    log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, len(recorder.statuses), args.out)
+    return 0 if summary else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
