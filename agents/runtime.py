@@ -55,4 +55,4 @@ class StopFlag:
 
 def incarnation() -> int:
     """A number that grows across restarts of a process (wall-clock ns at start, pid to break ties)."""
-    return time.time_ns() * 100 + os.getpid() % 100
+    return (time.time_ns() // 1000) * 100 + os.getpid() % 100  # < 2**63 until the year 2262

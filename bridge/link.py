@@ -83,6 +83,8 @@ _INTEGER_PARAM_TYPES = frozenset(
     }
 )
 _EXPECTED_AUTOPILOT = {"px4": _MAV.MAV_AUTOPILOT_PX4, "ardupilot": _MAV.MAV_AUTOPILOT_ARDUPILOTMEGA}
+# What the follower needs from ArduPilot, which sends nothing on a link until asked.
+_ARDUPILOT_STREAMS = (_MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
 _HOVER_PARAM = {"px4": "MPC_THR_HOVER", "ardupilot": "MOT_THST_HOVER"}
 _CONTROL_MODE_NAME = {"px4": "OFFBOARD", "ardupilot": "GUIDED_NOGPS"}
 
@@ -343,11 +345,12 @@ class MavlinkVehicleLink:
         """
         if self._closed:
             raise LinkSetupError("start", "the link is closed")
-        if self._started:
+        if self._engaged:
             return
         s = self.settings
         deadline = time.monotonic() + timeout_s
-        self._open(deadline)
+        if self._conn is None:  # a start() that failed after connecting may be retried on the same socket
+            self._open(deadline)
         self._started = True
         try:
             self._wait_heartbeat(deadline)
@@ -617,25 +620,24 @@ class MavlinkVehicleLink:
     def _open(self, deadline: float) -> None:
         s = self.settings
         url = s.url
+        # Local problems (key file) before any socket is opened.
+        key = load_signing_key(s.signing_key_path) if s.signing_key_path is not None else None
         if url.startswith("tcp:"):
             host, _, port = url[4:].rpartition(":")
             self._tcp_address = (host, int(port))
+        ids = {"source_system": s.source_system, "source_component": s.source_component}
         while True:
             try:
                 if url.startswith("tcp:"):
                     # retries=0: one attempt, no pymavlink sleeps or prints; we retry until the deadline.
-                    conn = mavutil.mavlink_connection(
-                        url, source_system=s.source_system, source_component=s.source_component, retries=0
-                    )
+                    conn = mavutil.mavlink_connection(url, retries=0, **ids)
                 elif url.startswith(("udpin:", "udpout:", "udp:", "udpbcast:")):
-                    conn = mavutil.mavlink_connection(
-                        url, source_system=s.source_system, source_component=s.source_component
-                    )
+                    conn = mavutil.mavlink_connection(url, **ids)
                 else:
-                    conn = mavutil.mavlink_connection(
-                        url, baud=s.baud, source_system=s.source_system, source_component=s.source_component
-                    )
+                    conn = mavutil.mavlink_connection(url, baud=s.baud, **ids)  # a serial device
                 break
+            except ImportError as exc:  # pyserial is an optional dependency of pymavlink
+                raise LinkSetupError("connect", f"cannot open {url}: {exc}") from exc
             except (OSError, ValueError) as exc:
                 if not url.startswith("tcp:") or isinstance(exc, ValueError):
                     raise LinkSetupError("connect", f"cannot open {url}: {exc}") from exc
@@ -644,8 +646,8 @@ class MavlinkVehicleLink:
                 time.sleep(0.5)
         conn.mav.robust_parsing = True  # malformed input becomes BAD_DATA (counted), never an exception
         self._conn = conn
-        if s.signing_key_path is not None:
-            key = load_signing_key(s.signing_key_path)
+        if key is not None:
+            assert s.signing_key_path is not None
             ts_path = s.signing_timestamp_path or s.signing_key_path.with_name(
                 s.signing_key_path.name + ".timestamp"
             )
@@ -739,7 +741,7 @@ class MavlinkVehicleLink:
     def _request_ardupilot_streams(self, deadline: float) -> None:
         # ArduPilot sends nothing on a link until asked; these are the messages the follower needs.
         interval_us = 1e6 / self.settings.telemetry_rate_hz
-        for msg_id in (_MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
+        for msg_id in _ARDUPILOT_STREAMS:
             result = self._command_long(
                 _MAV.MAV_CMD_SET_MESSAGE_INTERVAL,
                 [float(msg_id), interval_us],
@@ -1021,6 +1023,7 @@ class MavlinkVehicleLink:
     def _io_loop(self) -> None:
         next_heartbeat_s = time.monotonic()
         next_signing_save_s = time.monotonic() + _SIGNING_SAVE_PERIOD_S
+        next_stream_request_s = time.monotonic()
         while not self._stop.is_set():
             try:
                 now_s = time.monotonic()
@@ -1037,6 +1040,9 @@ class MavlinkVehicleLink:
                     self._save_signing_timestamp()
                     next_signing_save_s = now_s + _SIGNING_SAVE_PERIOD_S
                 self._watchdog(now_s)
+                if now_s >= next_stream_request_s:
+                    self._rerequest_streams_if_needed()
+                    next_stream_request_s = now_s + 1.0
                 self._stream_due(now_s)
             except Exception:  # the link must outlive any one bad input or transient socket error
                 with self._lock:
@@ -1045,6 +1051,41 @@ class MavlinkVehicleLink:
                 if first:
                     self._log.exception("MAVLink I/O error (further ones are only counted)")
                 self._stop.wait(0.05)
+
+    def _rerequest_streams_if_needed(self) -> None:
+        """ArduPilot after a return without telemetry (e.g. it rebooted): ask for the streams again.
+
+        Fire and forget (no ack wait on the I/O thread); repeated each second until telemetry flows.
+        """
+        if self.settings.autopilot != "ardupilot":
+            return
+        with self._lock:
+            needed = (
+                self._awaiting_fresh_command
+                and not self._lost
+                and self._returned_s is not None
+                and (self._state_received_s is None or self._state_received_s <= self._returned_s)
+            )
+            target = self._vehicle.system_id
+        if not needed or target is None:
+            return
+        interval_us = 1e6 / self.settings.telemetry_rate_hz
+        for msg_id in _ARDUPILOT_STREAMS:
+            self._send(
+                self._conn.mav.command_long_encode(
+                    target,
+                    self.settings.target_component,
+                    _MAV.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    0,
+                    float(msg_id),
+                    interval_us,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                )
+            )
 
     def _stream_due(self, now_s: float) -> None:
         with self._send_lock:

@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="plant checkpoint file (in-process plants survive restarts)")
     p.add_argument("--tlog", type=Path, help="write the MAVLink link's .tlog here")
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file")
+    p.add_argument("--auto-reengage", action="store_true",
+                   help="re-enter offboard and re-arm by itself after a failsafe (simulation only)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -60,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             source_system=200 + args.id, hover_thrust=scenario.vehicles.hover_thrust,
             lockstep=args.mode == "lockstep", tlog_path=str(args.tlog) if args.tlog else None,
             signing_key_path=str(args.signing_key) if args.signing_key else None,
+            auto_reengage=args.auto_reengage,
         )
     else:
         from sim.plant_link import PlantLink

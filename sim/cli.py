@@ -72,6 +72,9 @@ def _print_summary(summary: dict, out: Path) -> None:  # type: ignore[type-arg]
     print(f"{'agent':>5} {'formation':>10} {'leader':>10} {'dynamics':>10} {'displace':>10} {'viol':>5} "
           f"{'solves':>6} {'fallbk':>6} {'p50 ms':>7} {'p99 ms':>7}")
     for a in summary["agents"]:
+        if "formation_error_final" not in a:
+            print(f"{a['id']:>5}  (no data)")
+            continue
         print(f"{a['id']:>5} {a['formation_error_final']:10.3e} {a['leader_state_error_final']:10.3e} "
               f"{a['dynamics_error_final']:10.3e} {a['displacement_error_final']:10.3e} "
               f"{a['input_bound_violations']:>5} {a['mpc_solves']:>6} {a['mpc_fallbacks']:>6} "

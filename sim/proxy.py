@@ -441,6 +441,9 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, stop)
         signal.signal(signal.SIGINT, stop)
         proxy.run()
+        if proxy.stop_reason != "end of run" and not proxy.stop_event.is_set():
+            log.error("proxy stopping: %s", proxy.stop_reason)
+            return 1
         if proxy.mode == "lockstep" and not proxy.stop_event.is_set():
             # Stay up (as the router) until the launcher stops us, so the others can finish and report.
             proxy.stop_event.wait()

@@ -103,6 +103,7 @@ class FakeAutopilot:
         self,
         bridge_port: int,
         *,
+        url: str | None = None,
         autopilot: str = "px4",
         params: dict[str, tuple[float, int]] | None = None,
         lockstep: bool = False,
@@ -118,7 +119,7 @@ class FakeAutopilot:
         self.telemetry_period_s = 1.0 / telemetry_hz
         self.offboard_loss_s = offboard_loss_s
         self.conn = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{bridge_port}", source_system=1, source_component=1
+            url or f"udpout:127.0.0.1:{bridge_port}", source_system=1, source_component=1
         )
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None, link_id=7)
@@ -144,6 +145,12 @@ class FakeAutopilot:
 
     def commands(self, command: int) -> list[tuple[float, Any]]:
         return [(t, m) for t, m in self.messages("COMMAND_LONG") if m.command == command]
+
+    def drop_tcp_client(self) -> None:
+        """tcpin only: close the accepted connection, as a restarting SITL does; it accepts again later."""
+        port, self.conn.port = self.conn.port, None
+        self.conn.fd = self.conn.listen.fileno()
+        port.close()
 
     def close(self) -> None:
         self.stop.set()
@@ -227,7 +234,7 @@ class FakeAutopilot:
     def _run(self) -> None:
         next_heartbeat_s = next_telemetry_s = time.monotonic()
         while not self.stop.is_set():
-            readable, _, _ = select.select([self.conn.port], [], [], 0.005)
+            readable, _, _ = select.select([self.conn.fd], [], [], 0.005)
             if readable:
                 while (msg := self.conn.recv_msg()) is not None:
                     self._on_message(msg)
@@ -432,6 +439,30 @@ def test_ardupilot_guided_nogps_path(closer: contextlib.ExitStack) -> None:
         )
 
 
+def test_ardupilot_over_tcp_reconnects(closer: contextlib.ExitStack) -> None:
+    # ArduPilot SITL serves MAVLink on TCP 5760 + 10 i; the bridge is the TCP client.
+    port = free_udp_port()  # also free for TCP in practice on loopback; the fake binds it first
+    params = {
+        "GUID_OPTIONS": (8.0, MAV.MAV_PARAM_TYPE_INT32),  # already thrust-as-thrust: no PARAM_SET
+        "MOT_THST_HOVER": (0.4, MAV.MAV_PARAM_TYPE_REAL32),
+        "ATC_ANGLE_BOOST": (0.0, MAV.MAV_PARAM_TYPE_INT8),
+    }
+    fake = FakeAutopilot(port, url=f"tcpin:127.0.0.1:{port}", autopilot="ardupilot", params=params)
+    closer.callback(fake.close)
+    link = MavlinkVehicleLink(
+        url=f"tcp:127.0.0.1:{port}", autopilot="ardupilot", mass_kg=MASS_KG, pre_stream_s=0.3
+    )
+    closer.callback(link.close)
+    link.start(timeout_s=10.0)
+    assert fake.messages("PARAM_SET") == []
+    assert not link.status()["tilt_compensation"]  # ATC_ANGLE_BOOST = 0
+    link.command(np.zeros(4))
+    fake.drop_tcp_client()
+    t_drop = time.monotonic()
+    assert wait_for(lambda: len(fake.messages("SET_ATTITUDE_TARGET", since_s=t_drop + 0.1)) >= 3, 4.0)
+    assert link.state() is not None and link.status()["io_errors"] == 0
+
+
 def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
     closer: contextlib.ExitStack,
 ) -> None:
@@ -553,3 +584,56 @@ def test_tlog_has_both_directions_and_reads_back_with_pymavlink(
     assert seen[("LOCAL_POSITION_NED", 1, 0)] >= 1
     assert seen[("SET_ATTITUDE_TARGET", 255, 1)] >= 5  # from the bridge, sent
     assert seen[("COMMAND_LONG", 255, 1)] >= 2
+
+
+def test_settings_are_validated_and_name_the_field(tmp_path: Path) -> None:
+    from bridge.link import LinkConfigError, LinkSettings
+
+    settings = LinkSettings(
+        url="udpin:0.0.0.0:14540", autopilot="px4", mass_kg=2.0, tlog_path=str(tmp_path / "a")
+    )
+    assert isinstance(settings.tlog_path, Path)  # strings are accepted for paths
+    for bad, field_name in (
+        ({"autopilot": "inav"}, "autopilot"),
+        ({"mass_kg": 0.0}, "mass_kg"),
+        ({"stream_rate_hz": 10.0}, "stream_rate_hz"),  # below the 20 Hz floor unless lowered
+        ({"min_stream_rate_hz": 2.0, "stream_rate_hz": 2.0}, "min_stream_rate_hz"),  # PX4 needs > 2 Hz
+        ({"hover_thrust": 1.2}, "hover_thrust"),
+    ):
+        fields = {"url": "udpin:0.0.0.0:14540", "autopilot": "px4", "mass_kg": 2.0, **bad}
+        with pytest.raises(LinkConfigError) as excinfo:
+            LinkSettings(**fields)
+        assert excinfo.value.field_name == field_name
+    assert LinkSettings(url="x", autopilot="px4", mass_kg=1.0, min_stream_rate_hz=5.0, stream_rate_hz=5.0)
+    with pytest.raises(TypeError):
+        MavlinkVehicleLink(url="x", autopilot="px4", mass_kg=1.0, no_such_setting=1)
+
+
+def test_signing_key_files_and_timestamp_store(tmp_path: Path) -> None:
+    from bridge.signing import (
+        SigningKeyError,
+        SigningTimestampStore,
+        load_signing_key,
+        signing_timestamp_from_unix,
+    )
+
+    key = bytes(range(32))
+    (tmp_path / "raw").write_bytes(key)
+    (tmp_path / "hex").write_text(" " + key.hex().upper() + "\n")
+    (tmp_path / "short").write_text("abcd")
+    assert load_signing_key(tmp_path / "raw") == key
+    assert load_signing_key(tmp_path / "hex") == key
+    with pytest.raises(SigningKeyError) as excinfo:
+        load_signing_key(tmp_path / "short")
+    assert "abcd" not in str(excinfo.value)  # the message names the file, never the content
+    with pytest.raises(SigningKeyError):
+        load_signing_key(tmp_path / "missing")
+
+    store = SigningTimestampStore(tmp_path / "ts")
+    now_ticks = signing_timestamp_from_unix(time.time())
+    assert store.load() is None and store.initial_timestamp() >= now_ticks
+    future = now_ticks + 10**9  # as if the clock went back by ~3 h after the last run
+    store.save(future)
+    assert store.initial_timestamp() > future  # resumes above everything used before
+    store.save(future - 5)
+    assert store.load() >= future  # never lowered

@@ -1,0 +1,422 @@
+"""`swarm up`: start a whole swarm as separate processes, supervise it, show its status, write its results.
+
+Processes (started by module name, each with its own log under <out>/logs/): the proxy (which embeds the Zenoh
+router unless --router names an external one), the recorder, one simulated MAVLink vehicle per UAV follower
+(`swarm vehicle`; Example 2 by default), the leader, and one follower per agent. A follower, leader or vehicle
+that dies is restarted with exponential backoff and counted; the proxy is the router and the clock, so its
+death ends the run. On Ctrl-C, SIGTERM or the end of the run every child is stopped within 5 s (SIGTERM, then
+SIGKILL); children also get SIGKILL from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so none
+is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents import wire
+from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
+from agents.errors import SwarmError, WireError
+from agents.scenario import Scenario, load_scenario
+from sim.cli import resolve_scenario
+
+log = logging.getLogger("swarm.up")
+
+STOP_GRACE_S = 4.0  # SIGTERM -> SIGKILL; the whole stop stays within 5 s
+MAX_RESTARTS = 8  # a child that keeps dying is broken, not unlucky: give up on the run
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port nothing listens on right now (loopback)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:
+    # Linux: the child gets SIGKILL if the launcher dies, even by SIGKILL (no orphans).
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    restartable: bool
+    essential: bool = False
+    process: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    finished: bool = False
+    exit_codes: list[int] = field(default_factory=list)
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        handle = self.log_path.open("ab")
+        self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                        preexec_fn=_die_with_parent)
+        handle.close()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None and self.process.poll() is None else None
+
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+
+class StatusBoard:
+    """What the launcher knows of the swarm from the network (statuses, liveliness)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        from sim.recorder import LeaderTruth
+
+        self.scenario = scenario
+        self.truth = LeaderTruth(scenario)
+        self.lock = threading.Lock()
+        self.last: dict[int, dict[str, Any]] = {}
+        self.alive: set[str] = set()
+        self.proxy: dict[str, Any] = {}
+
+    def take(self, key: str, payload: bytes) -> None:
+        try:
+            kind, obj = wire.peek_kind(payload)
+        except WireError:
+            return
+        with self.lock:
+            if kind == "status" and isinstance(obj.get("agent"), int):
+                self.last[obj["agent"]] = obj
+            elif kind == "proxy":
+                self.proxy = obj
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        with self.lock:
+            (self.alive.add if alive else self.alive.discard)(key.rsplit("/", 1)[1])
+
+    def rows(self, children: dict[str, Child]) -> list[dict[str, Any]]:
+        out = []
+        with self.lock:
+            for spec in self.scenario.agents:
+                s = self.last.get(spec.id)
+                child = children.get(f"follower{spec.id}")
+                row: dict[str, Any] = {
+                    "agent": spec.id, "alive": str(spec.id) in self.alive,
+                    "pid": child.pid if child else None, "restarts": child.restarts if child else 0,
+                }
+                if s is not None:
+                    rn = self.scenario.leader_initial_state.shape[0]
+                    xi0 = self.truth.at(float(s["t"]))
+                    row.update({
+                        "t_s": float(s["t"]),
+                        "formation_error": float(np.linalg.norm(np.asarray(s["x"]) - xi0 - spec.displacement)),
+                        "leader_state_error": float(np.linalg.norm(np.asarray(s["xi"]) - xi0)),
+                        "dynamics_error": float(np.linalg.norm(
+                            np.asarray(s["S"]).reshape(rn, rn) - self.scenario.leader_dynamics_matrix)),
+                        "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
+                        "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
+                        "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
+                        "dropped": max(0, int(s["received"]) - 0) if False else None,
+                        "vehicle": s.get("vehicle", {}),
+                    })
+                out.append(row)
+        return out
+
+
+def format_table(rows: list[dict[str, Any]], header: str) -> str:
+    """The live status table."""
+    lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
+                     f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
+                     f"{'msgs in':>7} {'reject':>6}"]
+    for r in rows:
+        def num(key: str, fmt: str) -> str:
+            v = r.get(key)
+            return format(v, fmt) if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)) \
+                else "-"
+        lines.append(
+            f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {str(r.get('pid') or '-'):>7} {r['restarts']:>3} "
+            f"{num('t_s', '7.2f')} {num('formation_error', '10.3e')} {num('leader_state_error', '10.3e')} "
+            f"{num('dynamics_error', '10.3e')} {num('displacement_error', '10.3e')} {num('solve_ms', '8.3f')} "
+            f"{num('fallbacks', '6d')} {num('messages_in', '7d')} {num('rejected', '6d')}"
+        )
+    return "\n".join(lines)
+
+
+class Launcher:
+    """Builds, starts, supervises and stops a swarm."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.scenario_path = resolve_scenario(args.scenario)
+        self.scenario = load_scenario(self.scenario_path)
+        self.seed = args.seed if args.seed is not None else self.scenario.seed
+        self.mode = args.mode or self.scenario.runtime.mode
+        self.duration = args.duration if args.duration is not None else self.scenario.timing.duration_s
+        self.out = Path(args.out) if args.out else Path("runs") / f"{self.scenario.name}-{self.mode}-seed{self.seed}"
+        self.run_id = args.run or f"{self.scenario.name}-{os.getpid()}-{int(time.time()) % 100000}"
+        self.keys = KeySpace(args.prefix, self.run_id)
+        self.external_router = args.router
+        self.endpoint = args.router or args.listen
+        vehicles = args.vehicles or ("sim" if self.scenario.agents[0].model_name == "uav" else "plant")
+        self.vehicles = vehicles if self.scenario.agents[0].model_name == "uav" else "plant"
+        self.children: dict[str, Child] = {}
+        self.stop_reason = ""
+        self.stop_event = threading.Event()
+        self.board = StatusBoard(self.scenario)
+        self.started = time.monotonic()
+        self.epoch = 0.0
+
+    # ------------------------------------------------------------------------------------------ build
+    def _py(self, module: str, *rest: str) -> list[str]:
+        return [sys.executable, "-m", module, *rest]
+
+    def build(self) -> None:
+        common = ["--scenario", str(self.scenario_path), "--run", self.run_id, "--prefix", self.args.prefix]
+        logs = self.out / "logs"
+        startup_s = 4.0 if self.vehicles == "sim" else 2.5
+        self.epoch = time.monotonic() + startup_s
+        timing = ["--mode", self.mode, "--duration", str(self.duration), "--epoch", repr(self.epoch)]
+        proxy = ["--seed", str(self.seed), *timing, "--log-level", self.args.log_level]
+        proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
+        self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
+                                       restartable=False, essential=True)
+        self.children["recorder"] = Child("recorder", self._py(
+            "sim.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),
+            "--duration", str(self.duration), "--out", str(self.out)), logs / "recorder.log", restartable=True)
+        for spec in self.scenario.agents:
+            agent_args = [*common[:2], "--run", self.run_id, "--prefix", self.args.prefix, "--id", str(spec.id),
+                          "--router", self.endpoint, *timing, "--log-level", self.args.log_level]
+            if self.vehicles == "sim":
+                api_port, api_local, gcs_local = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), \
+                    free_port(socket.SOCK_DGRAM)
+                from bridge.frames import local_position_ned_from_follower_state_nwu
+
+                ned = local_position_ned_from_follower_state_nwu(spec.initial_state)
+                vehicle = [
+                    "--instance", str(spec.id), "--sysid", str(spec.id), "--api-remote-port", str(api_port),
+                    "--api-local-port", str(api_local), "--gcs-local-port", str(gcs_local),
+                    "--init-ned", ",".join(repr(v) for v in ned[:3]), "--init-vel-ned", ",".join(repr(v) for v in ned[3:]),
+                    "--mass-kg", repr(float(spec.model_params.get("mass_kg", 2.618))),
+                    "--gravity", repr(float(spec.model_params.get("gravity_mps2", 9.81))),
+                    "--hover-thrust", repr(self.scenario.vehicles.hover_thrust),
+                    "--attitude-lag-s", repr(self.scenario.vehicles.attitude_lag_s),
+                    "--seed", str(self.seed * 100 + spec.id), "--stats-file", str(self.out / f"vehicle{spec.id}.json"),
+                ]
+                if self.mode == "lockstep":
+                    # The paper's UAVs start at z = 0 and dip a few cm below early on: keep the ground 1 m under.
+                    vehicle += ["--lockstep", "--ground-down-m", "1.0"]
+                if self.args.no_gcs:
+                    vehicle.append("--no-gcs")
+                self.children[f"vehicle{spec.id}"] = Child(
+                    f"vehicle{spec.id}", self._py("sim.vehicle", *vehicle), logs / f"vehicle{spec.id}.log",
+                    restartable=True)
+                agent_args += ["--vehicle", f"udpin:127.0.0.1:{api_port}", "--auto-reengage",
+                               "--tlog", str(self.out / f"follower{spec.id}.tlog")]
+            else:
+                agent_args += ["--checkpoint", str(self.out / f"plant{spec.id}.json")]
+            self.children[f"follower{spec.id}"] = Child(
+                f"follower{spec.id}", self._py("sim.agent_main", *agent_args), logs / f"follower{spec.id}.log",
+                restartable=True)
+        self.children["leader"] = Child("leader", self._py(
+            "agents.leader", *common, "--router", self.endpoint, *timing, "--log-level", self.args.log_level),
+            logs / "leader.log", restartable=True)
+
+    # -------------------------------------------------------------------------------------------- run
+    def _wait_for_router(self, timeout_s: float = 15.0) -> None:
+        host_port = self.endpoint.split("/", 1)[1]
+        host, port = host_port.rsplit(":", 1)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if not self.children["proxy"].running():
+                raise SwarmError(f"the proxy exited at start; see {self.children['proxy'].log_path}")
+            try:
+                with socket.create_connection((host, int(port)), timeout=0.2):
+                    return
+            except OSError:
+                time.sleep(0.05)
+        raise SwarmError(f"the router at {self.endpoint} did not come up within {timeout_s} s")
+
+    def status_json(self) -> dict[str, Any]:
+        return {
+            "run": self.run_id, "key_prefix": self.keys.root, "router": self.endpoint, "mode": self.mode,
+            "scenario": self.scenario.name, "seed": self.seed, "out": str(self.out),
+            "elapsed_s": round(time.monotonic() - self.started, 3),
+            "processes": {name: {"pid": c.pid, "restarts": c.restarts, "running": c.running()}
+                          for name, c in self.children.items()},
+            "agents": self.board.rows(self.children), "proxy": self.board.proxy.get("stats", {}),
+        }
+
+    def run(self) -> int:
+        self.out.mkdir(parents=True, exist_ok=True)
+        for name in ("log.csv", "summary.json"):
+            (self.out / name).unlink(missing_ok=True)
+        self.build()
+        order = ["proxy", "recorder"] + [n for n in self.children if n.startswith("vehicle")] + ["leader"] + \
+            [n for n in self.children if n.startswith("follower")]
+        self.children["proxy"].start()
+        self._wait_for_router()
+        bus = Bus(self.endpoint)
+        try:
+            bus.subscribe(f"{self.keys.root}/status/*", self.board.take)
+            bus.watch_alive(f"{self.keys.root}/alive/*", self.board.on_alive)
+            bus.serve(self.keys.launcher, lambda _req: json.dumps(self.status_json()).encode())
+            for name in order[1:]:
+                self.children[name].start()
+            print(f"swarm up: {self.scenario.name}, {self.mode}, seed {self.seed}, {len(self.scenario.agents)} followers"
+                  f" ({self.vehicles} vehicles); router {self.endpoint}; keys {self.keys.root}/**; results -> {self.out}",
+                  flush=True)
+            code = self._supervise()
+        finally:
+            self._stop_all()
+            bus.close()
+        self._finish()
+        return code
+
+    def _supervise(self) -> int:
+        last_table = 0.0
+        tty = sys.stdout.isatty() and not self.args.quiet
+        participants = [n for n in self.children if n.startswith(("follower", "leader"))]
+        hard_deadline = self.epoch + self.duration + (60.0 if self.mode == "realtime" else 600.0)
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            for name, child in self.children.items():
+                if child.finished or child.process is None or child.running():
+                    if child.process is None and now >= child.next_start and child.restarts:
+                        child.start()
+                    continue
+                code = child.process.returncode
+                child.exit_codes.append(code)
+                if code == 0 and name in participants:
+                    child.finished = True  # the run ended for it
+                    continue
+                if child.essential:
+                    self.stop_reason = f"{name} exited with code {code} (see {child.log_path})"
+                    return 1
+                if child.restartable and child.restarts >= MAX_RESTARTS:
+                    self.stop_reason = f"{name} died {child.restarts + 1} times (see {child.log_path})"
+                    return 1
+                if child.restartable and not self.stop_event.is_set():
+                    child.restarts += 1
+                    delay = min(8.0, 0.5 * 2 ** (child.restarts - 1))
+                    log.warning("%s exited with code %s: restart %d in %.1f s", name, code, child.restarts, delay)
+                    print(f"swarm up: {name} exited with code {code}; restart {child.restarts} in {delay:.1f} s",
+                          flush=True)
+                    child.process = None
+                    child.next_start = now + delay
+            if all(self.children[n].finished for n in participants):
+                self.stop_reason = "end of run"
+                return 0
+            if now > hard_deadline:
+                self.stop_reason = "the run did not finish in time"
+                return 1
+            if not self.args.quiet and now - last_table > (1.0 if tty else 10.0):
+                last_table = now
+                header = f"[{now - self.started:6.1f} s] {self.scenario.name} {self.mode} run {self.run_id}"
+                table = format_table(self.board.rows(self.children), header)
+                if tty:
+                    sys.stdout.write("\x1b[H\x1b[J" + table + "\n")
+                else:
+                    sys.stdout.write(table + "\n")
+                sys.stdout.flush()
+            self.stop_event.wait(0.1)
+        return 130
+
+    def _stop_all(self) -> None:
+        """SIGTERM in dependency order (participants, recorder, vehicles, proxy), then SIGKILL; within 5 s."""
+        groups = [
+            [n for n in self.children if n.startswith(("follower", "leader"))],
+            ["recorder"], [n for n in self.children if n.startswith("vehicle")], ["proxy"],
+        ]
+        deadline = time.monotonic() + STOP_GRACE_S
+        for group in groups:
+            for name in group:
+                child = self.children[name]
+                if child.running():
+                    child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+            for name in group:
+                child = self.children[name]
+                if child.process is None:
+                    continue
+                try:
+                    child.process.wait(timeout=max(0.05, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.warning("%s did not stop on SIGTERM: SIGKILL", name)
+                    child.process.kill()
+                    child.process.wait()
+
+    def _finish(self) -> None:
+        summary_path = self.out / "summary.json"
+        wall = time.monotonic() - self.started
+        if not summary_path.exists():
+            print(f"swarm up: stopped ({self.stop_reason}); the recorder wrote no results (see {self.out}/logs)")
+            return
+        summary = json.loads(summary_path.read_text())
+        summary["mode"] = self.mode
+        summary["wall_s"] = round(wall, 3)
+        summary["stop_reason"] = self.stop_reason
+        summary["router"] = self.endpoint
+        summary["key_prefix"] = self.keys.root
+        summary["restarts"] = {name: c.restarts for name, c in self.children.items()}
+        for agent in summary.get("agents", []):
+            agent["restarts"] = self.children[f"follower{agent['id']}"].restarts
+        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        from sim.cli import _print_summary
+
+        print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
+        _print_summary(summary, self.out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm up", description=__doc__.split("\n")[0])
+    p.add_argument("scenario", nargs="?", default="ex2", help="ex1, ex2 or a scenario .toml (default ex2)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), help="default: the scenario's (lockstep)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", help="results directory (default runs/<scenario>-<mode>-seed<N>)")
+    p.add_argument("--router", help="use an external Zenoh router at this endpoint (e.g. tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"endpoint of the embedded router ({DEFAULT_ENDPOINT})")
+    p.add_argument("--prefix", default="swarm", help="Zenoh key prefix (swarms sharing a router need different runs)")
+    p.add_argument("--run", help="run id (default: generated)")
+    p.add_argument("--vehicles", choices=("plant", "sim"), help="UAVs: simulated MAVLink vehicles (default) or plants")
+    p.add_argument("--no-gcs", action="store_true", help="simulated vehicles open no GCS link (UDP 14550)")
+    p.add_argument("--quiet", action="store_true", help="no live table")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level="WARNING", format="%(asctime)s up %(levelname)s %(message)s")
+    launcher = Launcher(args)
+
+    def stop(signum: int, _frame: object) -> None:
+        launcher.stop_reason = f"signal {signal.Signals(signum).name}"
+        launcher.stop_event.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    return launcher.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
