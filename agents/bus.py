@@ -114,7 +114,11 @@ class Bus:
             with self._lock:
                 publisher = self._publishers.get(key)
                 if publisher is None:
-                    publisher = self.session.declare_publisher(key)
+                    # express: send at once instead of waiting to batch (latency is the lockstep tick's cost);
+                    # block: never drop under load, or lockstep would lose determinism.
+                    publisher = self.session.declare_publisher(
+                        key, express=True, congestion_control=zenoh.CongestionControl.BLOCK
+                    )
                     self._publishers[key] = publisher
         publisher.put(payload)
 

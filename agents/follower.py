@@ -56,6 +56,7 @@ class Follower:
         self.received = 0
         self.rejected: dict[str, int] = {}
         self.missed_deadlines = 0
+        self.superseded = 0
         self.fallbacks = 0
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
@@ -119,13 +120,14 @@ class Follower:
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
             "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},
             "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
-            "missed_deadlines": self.missed_deadlines, "vehicle": _jsonable(self.link.status()),
+            "missed_deadlines": self.missed_deadlines, "superseded": self.superseded, "vehicle": _jsonable(self.link.status()),
         }
         self.bus.put(self.keys.status(self.id), wire.encode_map("status", status))
 
     # ---------------------------------------------------------------------------------------------- run
     def run(self) -> str:
         """Take part in the run; returns why it stopped."""
+        self.stop.in_setup = False
         self.bus.token(self.keys.alive(self.id))
         if self.settings.mode == "lockstep":
             return self._run_lockstep()
@@ -145,29 +147,45 @@ class Follower:
             except queue.Empty:
                 continue
             if not key.endswith("/clock"):
-                source = self._source_of(key)
-                if source is not None:
-                    self._take(source, payload)
+                # In lockstep the proxy delivers inside the clock message: anything else is not from it.
+                self.received += 1
+                self._reject("unexpected")
                 continue
             try:
                 clock = wire.decode_map(payload, "clock")
                 tick, end = int(clock["tick"]), bool(clock.get("end", False))
+                bundle = clock.get("rx", {})
+                if not isinstance(bundle, dict):
+                    raise TypeError("rx")
             except (WireError, KeyError, TypeError, ValueError):
                 self._reject("malformed")
                 continue
+            for source_text, deliveries in bundle.items():
+                source = self._source_of(f"/{source_text}")
+                if source is None or not isinstance(deliveries, list):
+                    continue
+                for delivery in deliveries:
+                    if isinstance(delivery, bytes):
+                        self._take(source, delivery)
+                    else:
+                        self._reject("type")
             if end:
                 self.stop.set("end of run")
                 break
             if tick <= self.last_tick:
                 continue  # a resynchronisation clock for someone else's join
+            if joined and tick != self.last_tick + 1:
+                self._reject("sequence")  # the proxy's clock only ever moves by one tick
+                continue
             t_s = tick * self.step_s
-            if joined and tick == self.last_tick + 1 and tick > 0:
+            if joined and tick > 0:
                 self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
-            elif joined:
-                log.warning("clock jumped from tick %d to %d: observers hold", self.last_tick, tick)
+            elif tick > 0:
+                log.warning("joined the run at tick %d (t = %.2f s) with fresh estimates", tick, t_s)
             joined = True
-            self.link.tick(t_s)
             if tick % self.ticks_per_mpc == 0 or self.last_decision is None:
+                # The input is held over delta (eq. 18): the vehicle only needs to reach t_k when it is measured.
+                self.link.tick(t_s)
                 self._control(tick, t_s)
             self.last_tick = tick
             self._publish(tick, t_s)
@@ -179,7 +197,7 @@ class Follower:
             if tail.isdigit():
                 with self._latest_lock:
                     if int(tail) in self._latest:
-                        self.rejected["superseded"] = self.rejected.get("superseded", 0) + 1
+                        self.superseded += 1  # a newer message came before the loop read this one: not an error
                     self._latest[int(tail)] = payload
 
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")

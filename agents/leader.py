@@ -45,6 +45,7 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
     keys = settings.keys
     inc, seq = incarnation(), 0
     bus.token(keys.alive(LEADER_ID))
+    stop.in_setup = False
 
     def publish(tick: int) -> None:
         nonlocal seq

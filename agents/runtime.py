@@ -34,11 +34,16 @@ class StopFlag:
     def __init__(self) -> None:
         self.event = threading.Event()
         self.reason = "end of run"
+        self.in_setup = True
+        """Until a process's loop starts (connecting, a vehicle handshake) a signal exits at once."""
 
     def install(self) -> StopFlag:
         def handler(signum: int, _frame: object) -> None:
             self.reason = f"signal {signal.Signals(signum).name}"
             self.event.set()
+            if self.in_setup:
+                log.warning("stopping during set-up: %s", self.reason)
+                raise SystemExit(0)
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)

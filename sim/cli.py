@@ -85,7 +85,8 @@ def _passthrough(module: str) -> Callable[[list[str]], int]:
     def run(argv: list[str]) -> int:
         import importlib
 
-        return int(importlib.import_module(module).main(argv))
+        name, _, function = module.partition(":")
+        return int(getattr(importlib.import_module(name), function or "main")(argv))
 
     return run
 
@@ -96,8 +97,8 @@ PASSTHROUGH = {
     "agent": "sim.agent_main",
     "leader": "agents.leader",
     "up": "sim.launch",
-    "status": "sim.admin",
-    "fault": "sim.admin_fault",
+    "status": "sim.admin:status_main",
+    "fault": "sim.admin:fault_main",
     "proxy": "sim.proxy",
     "recorder": "sim.recorder",
     "bench": "sim.bench_cli",

@@ -37,7 +37,6 @@ from sim.cli import resolve_scenario
 
 log = logging.getLogger("swarm.up")
 
-STOP_GRACE_S = 4.0  # SIGTERM -> SIGKILL; the whole stop stays within 5 s
 MAX_RESTARTS = 8  # a child that keeps dying is broken, not unlucky: give up on the run
 
 
@@ -154,7 +153,7 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
             return format(v, fmt) if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)) \
                 else "-"
         lines.append(
-            f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {str(r.get('pid') or '-'):>7} {r['restarts']:>3} "
+            f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
             f"{num('t_s', '7.2f')} {num('formation_error', '10.3e')} {num('leader_state_error', '10.3e')} "
             f"{num('dynamics_error', '10.3e')} {num('displacement_error', '10.3e')} {num('solve_ms', '8.3f')} "
             f"{num('fallbacks', '6d')} {num('messages_in', '7d')} {num('rejected', '6d')}"
@@ -215,7 +214,8 @@ class Launcher:
                 vehicle = [
                     "--instance", str(spec.id), "--sysid", str(spec.id), "--api-remote-port", str(api_port),
                     "--api-local-port", str(api_local), "--gcs-local-port", str(gcs_local),
-                    "--init-ned", ",".join(repr(v) for v in ned[:3]), "--init-vel-ned", ",".join(repr(v) for v in ned[3:]),
+                    "--init-ned", ",".join(repr(float(v)) for v in ned[:3]),
+                    "--init-vel-ned", ",".join(repr(float(v)) for v in ned[3:]),
                     "--mass-kg", repr(float(spec.model_params.get("mass_kg", 2.618))),
                     "--gravity", repr(float(spec.model_params.get("gravity_mps2", 9.81))),
                     "--hover-thrust", repr(self.scenario.vehicles.hover_thrust),
@@ -342,13 +342,18 @@ class Launcher:
         return 130
 
     def _stop_all(self) -> None:
-        """SIGTERM in dependency order (participants, recorder, vehicles, proxy), then SIGKILL; within 5 s."""
+        """SIGTERM in dependency order (participants, recorder, vehicles, proxy), then SIGKILL.
+
+        Interrupted (Ctrl-C, SIGTERM, a failure): everything is down within 5 s, each group with its share of
+        the time. At the normal end of a run the recorder may take longer: it is writing the results.
+        """
         groups = [
-            [n for n in self.children if n.startswith(("follower", "leader"))],
-            ["recorder"], [n for n in self.children if n.startswith("vehicle")], ["proxy"],
+            ([n for n in self.children if n.startswith(("follower", "leader"))], 1.5),
+            (["recorder"], 1.8 if self.stop_reason != "end of run" else 60.0),
+            ([n for n in self.children if n.startswith("vehicle")], 0.6), (["proxy"], 0.6),
         ]
-        deadline = time.monotonic() + STOP_GRACE_S
-        for group in groups:
+        for group, share_s in groups:
+            deadline = time.monotonic() + share_s
             for name in group:
                 child = self.children[name]
                 if child.running():

@@ -244,12 +244,16 @@ class Proxy:
             data[int(index)] ^= 0xFF
         return bytes(data)
 
-    def _forward(self, edge_name: str, payload: bytes, forward_s: float) -> None:
-        source, target = (int(v) for v in edge_name.split("-"))
+    def _delivery(self, edge_name: str, payload: bytes, forward_s: float) -> bytes:
+        """The rx message of an estimate on an edge, stamped with the edge's weight at forwarding time."""
         with self.fault_lock:
             weight = self.faults.weight(edge_name, forward_s)
-        self.bus.put(self.keys.rx(target, source), wire.encode_delivery(edge_name, weight, forward_s, payload))
         self.stats.forwarded += 1
+        return wire.encode_delivery(edge_name, weight, forward_s, payload)
+
+    def _forward(self, edge_name: str, payload: bytes, forward_s: float) -> None:
+        source, target = (int(v) for v in edge_name.split("-"))
+        self.bus.put(self.keys.rx(target, source), self._delivery(edge_name, payload, forward_s))
 
     def _accept(self, key: str, payload: bytes) -> tuple[str, int, Any] | None:
         """Validate a tx sample; returns (kind, source, decoded) or None (counted)."""
@@ -390,21 +394,30 @@ class Proxy:
             self._route(node, payload, self.now_s())
 
     def _advance(self) -> None:
-        """Close tick k: deliver what is due by k + 1 (stamped at forwarding time t_k), then clock k + 1."""
+        """Close tick k: deliver what is due by k + 1 (stamped at forwarding time t_k) with clock k + 1.
+
+        In lockstep each participant's deliveries of the tick travel inside its clock message (one message per
+        participant per tick instead of one per edge: the tick's cost is per-message overhead); each delivery
+        is the same rx message, validated the same way, as on rx/<i>/<j> in realtime.
+        """
         forward_s = self.tick * self.step_s
         next_tick = self.tick + 1
+        bundles: dict[int, dict[str, list[bytes]]] = {}
         while self._lockstep_queue and self._lockstep_queue[0][0] <= next_tick:
             _, _, name, body = heapq.heappop(self._lockstep_queue)
-            self._forward(name, body, forward_s)
+            source, target = name.split("-")
+            bundles.setdefault(int(target), {}).setdefault(source, []).append(self._delivery(name, body, forward_s))
         self.tick = next_tick
         if self.tick % self.scenario.timing.ticks_per_mpc == 0:
             self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
-        self._send_clock(self.participants)
+        self._send_clock(self.participants, bundles=bundles)
 
-    def _send_clock(self, nodes: set[int], end: bool = False) -> None:
-        payload = wire.encode_map("clock", {"tick": self.tick, "t": self.tick * self.step_s, "end": end})
+    def _send_clock(self, nodes: set[int], end: bool = False,
+                    bundles: dict[int, dict[str, list[bytes]]] | None = None) -> None:
+        body = {"tick": self.tick, "t": self.tick * self.step_s, "end": end}
         for node in sorted(nodes):
-            self.bus.put(self.keys.rx_clock(node), payload)
+            rx = (bundles or {}).get(node, {})
+            self.bus.put(self.keys.rx_clock(node), wire.encode_map("clock", {**body, "rx": rx}))
 
 
 def build_parser() -> argparse.ArgumentParser:

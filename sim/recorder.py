@@ -166,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         bus.subscribe_queue(f"{keys.root}/status/*", inbox)
         bus.subscribe_queue(keys.events, inbox)
         bus.token(keys.alive("recorder"))
+        stop.in_setup = False
         while not stop.stopped:
             try:
                 key, payload = inbox.get(timeout=0.2)

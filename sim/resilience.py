@@ -722,7 +722,19 @@ def findings(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
                                            SETTLE_PATHS),
         "delay_compensation": delay_compensation_verdict(records),
         "diverged": diverged_runs(records),
+        "tuning": tuning_summary(records),
     }
+
+
+def tuning_summary(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per example, the median time until all three errors stay below 1e-4 for each fixed gain tried."""
+    groups = group(records)
+    out: dict[str, dict[str, float]] = {}
+    for example in EXAMPLES:
+        for observer in observers_of(records, example, "tuning"):
+            runs = groups[(example, "tuning", "paper faults", observer)]
+            out.setdefault(example, {})[observer.split("=")[1]] = stat(runs, "all.t_0.0001")
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -736,6 +748,7 @@ STYLE = {
     euler(ADAPTIVE).name: {"color": "tab:purple", "marker": "x", "ls": ":"},
     euler(FIXED_TUNED).name: {"color": "tab:red", "marker": "x", "ls": ":"},
 }
+DELAY_COLORS = {0.0: "tab:gray", 50.0: "tab:olive", 200.0: "tab:red"}
 NOT_SETTLED_Y = 60.0
 """Where a run that did not settle (or diverged) is drawn on the settling-time axes."""
 
@@ -912,7 +925,8 @@ def write_figures(result: BenchResult, out_dir: Path) -> list[Path]:
     if "fading" in sweeps or "onoff" in sweeps:
         _fault_signal_figure(plt, save)
     if "fading" in sweeps:
-        _timeseries_figure(plt, result, examples, save, "fading", "eps=0.01")
+        deepest = min(r["parameter"] for r in records if r["sweep"] == "fading")
+        _timeseries_figure(plt, result, examples, save, "fading", f"eps={deepest:g}")
     return paths
 
 
@@ -952,8 +966,8 @@ def _network_figure(plt, result: BenchResult, examples: Sequence[str], save) -> 
             r = groups[(example, "network", case, ADAPTIVE.name)][0]
             by_delay.setdefault(r["delay_ms"], []).append(case)
         ax = axes[row][0]
-        for (delay, delay_cases), color in zip(sorted(by_delay.items()), ("tab:gray", "tab:olive", "tab:red"),
-                                               strict=False):
+        for delay, delay_cases in sorted(by_delay.items()):
+            color = DELAY_COLORS.get(delay, "tab:brown")
             losses = [groups[(example, "network", c, ADAPTIVE.name)][0]["loss"] for c in delay_cases]
             for observer, ls in ((ADAPTIVE.name, "-"), (uncompensated(ADAPTIVE).name, "--")):
                 floors = [max(stat(groups[(example, "network", c, observer)], "leader_state.floor"), 1e-13)
@@ -1213,6 +1227,10 @@ def _claims(found: dict[str, Any]) -> list[str]:
         losses = ", ".join(f"{d['loss']:g}" for d in target)
         lines.append(f"- **Issue 5 target** (Example 2, 200 ms delay, floor down >= 10x): {verdict}; the smallest "
                      f"ratio over losses {{{losses}}} and seeds is {worst:.1e}.")
+    for example, times in found["tuning"].items():
+        lines.append(f"- **Tuning, {example}** (paper faults, time until all three < 1e-4, median): "
+                     + ", ".join(f"c = {c}: {_t(v)} s" for c, v in times.items())
+                     + f"; the chosen c = {TUNED_GAIN:g}.")
     product = [d for d in found["diverged"] if "Euler" not in d["observer"]]
     counterfactual = sorted({(d["example"], d["case"], d["observer"]) for d in found["diverged"]
                              if "Euler" in d["observer"]})

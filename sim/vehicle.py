@@ -68,6 +68,10 @@ UNSIGNED_ALLOWED_MSG_IDS = frozenset({MAV.MAVLINK_MSG_ID_HEARTBEAT, MAV.MAVLINK_
 CONTROL_DT_S = 0.01  # internal position controller period (auto modes), in physics time
 OFFBOARD_CHUNK_S = 0.05  # longest physics chunk while no internal controller runs (exact integration anyway)
 MAX_PEERS_PER_LINK = 16
+MAX_DATAGRAM_BYTES = 1400  # frames sent in one tick share a datagram up to this size (below the Ethernet MTU)
+MIN_TICK_S = 0.002
+MAX_TICK_S = 0.02
+HOUSEKEEPING_PERIOD_S = 0.05  # longest sleep: failsafe and timers are checked at least this often
 PEER_EXPIRY_S = 30.0
 FLIGHT_SW_VERSION = (
     (1 << 24) | (15 << 16) | (0 << 8) | 255
@@ -651,6 +655,8 @@ class Autopilot:
 
     def advance_to(self, t_s: float) -> None:
         """Integrate the world and run the autopilot up to physics time t_s (no-op if t_s <= t)."""
+        if not self.armed and self.state.on_ground and self.t < t_s:
+            self.t = t_s  # resting, disarmed: nothing moves (the common idle case, kept cheap)
         while self.t < t_s:
             self._update_modes()
             remaining = t_s - self.t
@@ -1027,6 +1033,38 @@ class NodeConfig:
     """PX4 SITL instance number (only reported)."""
 
 
+SYS_STATUS_SENSORS = (
+    MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | MAV.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | MAV.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | MAV.MAV_SYS_STATUS_SENSOR_GPS
+    | MAV.MAV_SYS_STATUS_AHRS
+    | MAV.MAV_SYS_STATUS_SENSOR_BATTERY
+    | MAV.MAV_SYS_STATUS_PREARM_CHECK
+)
+"""SYS_STATUS present / enabled bits (and healthy, except PREARM_CHECK while not armable)."""
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """Telemetry values derived from one physics state (plain floats, shared by all messages of a tick)."""
+
+    t_ms: int
+    state: VehicleState
+    applied: Actuation
+    home: np.ndarray
+    p: tuple[float, float, float]
+    v: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+    euler: tuple[float, float, float]
+    rates: tuple[float, ...]
+    lat: float
+    lon: float
+    alt: float
+    home_alt: float
+
+
 class _Stream:
     __slots__ = ("interval_s", "next_due")
 
@@ -1075,8 +1113,10 @@ class VehicleNode:
         self._last_proof_wall: float | None = None
         self._sim_ms = 0  # lockstep physics time [ms]
         self._noise_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._snap: _Snapshot | None = None
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
+        self._outbox: dict[tuple[_Link, tuple[str, int]], list[bytes]] = {}
         autopilot.set_origin_altitude(config.origin.alt_m)
 
     # ---------------------------------------------------------------- lifecycle
@@ -1087,6 +1127,8 @@ class VehicleNode:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
                 sock.setblocking(False)
+                # room for bursts (the kernel caps this at net.core.rmem_max)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                 sock.bind(link_cfg.bind_addr)
             except OSError:
                 sock.close()
@@ -1193,7 +1235,13 @@ class VehicleNode:
                 self.autopilot.advance_to(now)
             self._send_due_streams(now)
             self._flush_statustexts()
-            timeout = max(0.0, min(self._next_due(now), now + 0.05) - self._now())
+            self._flush_outbox()
+            # wake on a grid of the fastest stream's period so that streams falling due within one tick go
+            # out together (one wakeup, one datagram per peer): wakeups dominate the CPU use of a process
+            # that mostly sleeps
+            tick = self._tick_s()
+            wake = min(math.ceil(self._next_due(now) / tick - 1e-9) * tick, now + HOUSEKEEPING_PERIOD_S)
+            timeout = max(0.0, wake - self._now())
             try:
                 readable, _, _ = select.select(readers, [], [], timeout)
             except InterruptedError:  # pragma: no cover - PEP 475 retries, kept for clarity
@@ -1204,6 +1252,7 @@ class VehicleNode:
                         self._wake_r.recv(4096)
                     continue
                 self._drain_socket(by_sock[sock])
+        self._flush_outbox()
         logger.info("stopping: %s", self.stop_reason)
         return self.stop_reason
 
@@ -1225,6 +1274,14 @@ class VehicleNode:
             cfg.noise_std,
         )
 
+    def _tick_s(self) -> float:
+        """Scheduling grid: the shortest active stream interval, kept within [2 ms, 20 ms]."""
+        shortest = min(
+            (st.interval_s for link in self._links for st in link.streams.values() if st.interval_s > 0.0),
+            default=MAX_TICK_S,
+        )
+        return min(MAX_TICK_S, max(MIN_TICK_S, shortest))
+
     def _next_due(self, now: float) -> float:
         nxt = now + 1.0
         for link in self._links:
@@ -1245,6 +1302,7 @@ class VehicleNode:
                 return
             self.counters["rx_datagrams"] += 1
             self.handle_datagram(link, data, (addr[0], addr[1]))
+            self._flush_outbox()  # answers leave at once (lockstep clients wait for them)
 
     # ---------------------------------------------------------------- receive path
 
@@ -1604,6 +1662,7 @@ class VehicleNode:
     # ---------------------------------------------------------------- send path
 
     def _send(self, link: _Link, msg: Any, destinations: Sequence[tuple[str, int]]) -> None:
+        """Pack once (one sequence number, one signature) and queue the frame for each destination."""
         try:
             buf = msg.pack(link.mav)
         except Exception:  # a value out of a field's range: a bug, but never fatal
@@ -1612,12 +1671,29 @@ class VehicleNode:
             return
         link.mav.seq = (link.mav.seq + 1) % 256
         for dest in destinations:
-            try:
-                link.sock.sendto(buf, dest)
-                self.counters["tx_messages"] += 1
-            except OSError as exc:
-                self.counters["tx_error"] += 1
-                logger.debug("send to %s:%d failed: %s", *dest, exc)
+            self._outbox.setdefault((link, dest), []).append(buf)
+            self.counters["tx_messages"] += 1
+
+    def _flush_outbox(self) -> None:
+        """Send the queued frames, several per UDP datagram (up to MAX_DATAGRAM_BYTES), as PX4 does on UDP."""
+        if not self._outbox:
+            return
+        outbox, self._outbox = self._outbox, {}
+        for (link, dest), frames in outbox.items():
+            chunk: list[bytes] = []
+            size = 0
+            for frame in [*frames, b""]:
+                if chunk and (not frame or size + len(frame) > MAX_DATAGRAM_BYTES):
+                    try:
+                        link.sock.sendto(b"".join(chunk), dest)
+                        self.counters["tx_datagrams"] += 1
+                    except OSError as exc:
+                        self.counters["tx_error"] += 1
+                        logger.debug("send to %s:%d failed: %s", *dest, exc)
+                    chunk, size = [], 0
+                if frame:
+                    chunk.append(frame)
+                    size += len(frame)
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self._links:
@@ -1628,10 +1704,11 @@ class VehicleNode:
             self._statustext(severity, text)
 
     def _send_due_streams(self, now: float) -> None:
+        horizon = now + 1e-4  # due within rounding of the tick grid
         for link in self._links:
             dests: list[tuple[str, int]] | None = None
             for msg_id, stream in link.streams.items():
-                if stream.interval_s <= 0.0 or stream.next_due > now:
+                if stream.interval_s <= 0.0 or stream.next_due > horizon:
                     continue
                 # keep the phase but never try to catch up a backlog of missed slots
                 stream.next_due = max(stream.next_due + stream.interval_s, now)
@@ -1658,46 +1735,72 @@ class VehicleNode:
             self._noise_cache = cache
         return state.position_ned_m + cache[1], state.velocity_ned_mps + cache[2]
 
+    def _snapshot(self) -> _Snapshot:
+        """Derived telemetry values of the current state, computed once (many messages share them)."""
+        ap = self.autopilot
+        t_ms = self.time_boot_ms() & 0xFFFFFFFF
+        snap = self._snap
+        if (
+            snap is not None
+            and snap.t_ms == t_ms
+            and snap.state is ap.state
+            and snap.applied is ap.applied
+            and snap.home is ap.home_ned
+        ):
+            return snap
+        p, v = self._measured()
+        q = ap.state.attitude_q
+        roll, pitch, yaw = quat_to_euler(q)
+        lat, lon, alt = self.config.origin.to_global(p)
+        snap = _Snapshot(
+            t_ms=t_ms,
+            state=ap.state,
+            applied=ap.applied,
+            home=ap.home_ned,
+            p=(float(p[0]), float(p[1]), float(p[2])),
+            v=(float(v[0]), float(v[1]), float(v[2])),
+            q=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            euler=(roll, pitch, yaw),
+            rates=tuple(float(x) for x in ap.body_rates()),
+            lat=lat,
+            lon=lon,
+            alt=alt,
+            home_alt=self.config.origin.alt_m - float(ap.home_ned[2]),
+        )
+        self._snap = snap
+        return snap
+
     def _build(self, msg_id: int, link: _Link | None = None) -> Any:
         """The current content of a telemetry message, or None if this vehicle cannot produce it."""
         mav = (link or self._links[0]).mav
         ap = self.autopilot
-        t_ms = self.time_boot_ms() & 0xFFFFFFFF
-        state = ap.state
-        q = state.attitude_q
         if msg_id == MAV.MAVLINK_MSG_ID_HEARTBEAT:
             return mav.heartbeat_encode(
                 MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, ap.base_mode, ap.custom_mode, ap.system_status
             )
+        sn = self._snapshot()
+        t_ms, p, v, q, w = sn.t_ms, sn.p, sn.v, sn.q, sn.rates
+        lat, lon, alt = sn.lat, sn.lon, sn.alt
         if msg_id == MAV.MAVLINK_MSG_ID_ATTITUDE:
-            roll, pitch, yaw = quat_to_euler(q)
-            w = ap.body_rates()
+            roll, pitch, yaw = sn.euler
             return mav.attitude_encode(t_ms, roll, pitch, yaw, w[0], w[1], w[2])
         if msg_id == MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            w = ap.body_rates()
             return mav.attitude_quaternion_encode(t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2])
         if msg_id == MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            p, v = self._measured()
             return mav.local_position_ned_encode(t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
         if msg_id == MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            p, v = self._measured()
-            lat, lon, alt = self.config.origin.to_global(p)
-            _, _, home_alt = self.config.origin.to_global(ap.home_ned)
-            _, _, yaw = quat_to_euler(q)
             return mav.global_position_int_encode(
                 t_ms,
                 round(lat * 1e7),
                 round(lon * 1e7),
                 round(alt * 1000.0),
-                round((alt - home_alt) * 1000.0),
+                round((alt - sn.home_alt) * 1000.0),
                 _clamp_i16(v[0] * 100.0),
                 _clamp_i16(v[1] * 100.0),
                 _clamp_i16(v[2] * 100.0),
-                round(math.degrees(yaw) * 100.0) % 36000,
+                round(math.degrees(sn.euler[2]) * 100.0) % 36000,
             )
         if msg_id == MAV.MAVLINK_MSG_ID_GPS_RAW_INT:
-            p, v = self._measured()
-            lat, lon, alt = self.config.origin.to_global(p)
             ground_speed = math.hypot(v[0], v[1])
             cog = round(math.degrees(math.atan2(v[1], v[0])) * 100.0) % 36000 if ground_speed > 0.1 else 65535
             return mav.gps_raw_int_encode(
@@ -1718,34 +1821,22 @@ class VehicleNode:
                 0,
             )
         if msg_id == MAV.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = (
-                MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO
-                | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                | MAV.MAV_SYS_STATUS_SENSOR_3D_MAG
-                | MAV.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-                | MAV.MAV_SYS_STATUS_SENSOR_GPS
-                | MAV.MAV_SYS_STATUS_AHRS
-                | MAV.MAV_SYS_STATUS_SENSOR_BATTERY
-                | MAV.MAV_SYS_STATUS_PREARM_CHECK
+            health = SYS_STATUS_SENSORS
+            armable = ap.arming_denied_reason(ap.nav, self._signal_ok()) is None
+            if not armable or ap.nav == NavState.TERMINATION:
+                health &= ~MAV.MAV_SYS_STATUS_PREARM_CHECK  # bit 28 healthy only while armable, as on PX4
+            return mav.sys_status_encode(
+                SYS_STATUS_SENSORS, SYS_STATUS_SENSORS, health, 100, 16200, 100, 100, 0, 0, 0, 0, 0, 0
             )
-            health = sensors
-            if (
-                ap.arming_denied_reason(ap.nav, self._signal_ok()) is not None
-                or ap.nav == NavState.TERMINATION
-            ):
-                health &= (
-                    ~MAV.MAV_SYS_STATUS_PREARM_CHECK
-                )  # bit 28 set only while armable (PX4 SYS_STATUS.hpp)
-            return mav.sys_status_encode(sensors, sensors, health, 100, 16200, 100, 100, 0, 0, 0, 0, 0, 0)
         if msg_id == MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mav.extended_sys_state_encode(MAV.MAV_VTOL_STATE_MC, ap.landed_state)
         if msg_id == MAV.MAVLINK_MSG_ID_HOME_POSITION:
             home = ap.home_ned
-            lat, lon, alt = self.config.origin.to_global(home)
+            home_lat, home_lon, home_alt = self.config.origin.to_global(home)
             return mav.home_position_encode(
-                round(lat * 1e7),
-                round(lon * 1e7),
-                round(alt * 1000.0),
+                round(home_lat * 1e7),
+                round(home_lon * 1e7),
+                round(home_alt * 1000.0),
                 home[0],
                 home[1],
                 home[2],
@@ -1756,25 +1847,19 @@ class VehicleNode:
                 int(ap.t * 1e6),
             )
         if msg_id == MAV.MAVLINK_MSG_ID_ALTITUDE:
-            p, _ = self._measured()
-            _, _, alt = self.config.origin.to_global(p)
-            _, _, home_alt = self.config.origin.to_global(ap.home_ned)
             ground = ap.physics.ground_down_m
-            clearance = -1.0 if ground is None else ground - float(p[2])
+            clearance = -1.0 if ground is None else ground - p[2]
             return mav.altitude_encode(
-                int(ap.t * 1e6), alt, alt, -float(p[2]), alt - home_alt, math.nan, clearance
+                int(ap.t * 1e6), alt, alt, -p[2], alt - sn.home_alt, math.nan, clearance
             )
         if msg_id == MAV.MAVLINK_MSG_ID_VFR_HUD:
-            p, v = self._measured()
-            _, _, alt = self.config.origin.to_global(p)
-            _, _, yaw = quat_to_euler(q)
             return mav.vfr_hud_encode(
                 0.0,
                 math.hypot(v[0], v[1]),
-                round(math.degrees(yaw)) % 360,
+                round(math.degrees(sn.euler[2])) % 360,
                 round(100.0 * ap.applied.thrust) if ap.armed else 0,
                 alt,
-                -float(v[2]),
+                -v[2],
             )
         if msg_id == MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET:
             applied = ap.applied

@@ -1,10 +1,10 @@
 """The simulated vehicle (``python -m sim.vehicle``) as a real process, driven over loopback UDP.
 
-The client here is written with pymavlink alone (mavutil connections, as a ground station or companion computer
-would use them), independent of sim/ and bridge/; one test drives the vehicle with MAVSDK, a standard client
-library. Expected behaviour is PX4's (docs/vehicle.md cites the PX4 sources): ports, heartbeat encoding, command
-results, the offboard handshake and failsafe, parameters, message requests, signing, and this project's lockstep
-protocol. Every test starts its own vehicle on free ports and always stops it.
+The client here is written with pymavlink alone (mavutil connections, as a ground station or companion
+computer would use them), independent of sim/ and bridge/; one test drives the vehicle with MAVSDK, a standard
+client library. Expected behaviour is PX4's (docs/vehicle.md cites the PX4 sources): ports, heartbeat
+encoding, command results, the offboard handshake and failsafe, parameters, message requests, signing, and
+this project's lockstep protocol. Every test starts its own vehicle on free ports and always stops it.
 """
 
 from __future__ import annotations
@@ -168,10 +168,14 @@ class Client:
     def set_mode(self, main: int, sub: int = 0) -> Any:
         return self.command(MAV.MAV_CMD_DO_SET_MODE, 1, main, sub)
 
-    def setpoint(self, thrust: float, q: tuple[float, ...] = LEVEL, mask: int = ATTITUDE_AND_THRUST, t_ms: int = 0):
+    def setpoint(
+        self, thrust: float, q: tuple[float, ...] = LEVEL, mask: int = ATTITUDE_AND_THRUST, t_ms: int = 0
+    ):
         self.conn.mav.set_attitude_target_send(t_ms, 1, 1, mask, list(q), 0.0, 0.0, 0.0, thrust)
 
-    def stream(self, seconds: float, thrust: float, q: tuple[float, ...] = LEVEL, rate_hz: float = 20.0) -> Any:
+    def stream(
+        self, seconds: float, thrust: float, q: tuple[float, ...] = LEVEL, rate_hz: float = 20.0
+    ) -> Any:
         """Stream setpoints for a while (receiving meanwhile); returns the last LOCAL_POSITION_NED."""
         last = None
         deadline = time.monotonic() + seconds
@@ -185,7 +189,9 @@ class Client:
         return last
 
     def wait_mode(self, custom_mode: int, timeout_s: float = 4.0) -> Any:
-        return self.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode == custom_mode, timeout_s)
+        return self.wait(
+            "HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode == custom_mode, timeout_s
+        )
 
 
 @pytest.fixture
@@ -202,7 +208,7 @@ def connect() -> Iterator[Callable[..., Client]]:
         client.close()
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 def test_heartbeat_identifies_a_px4_quadrotor_on_both_links(spawn, connect) -> None:
@@ -220,7 +226,13 @@ def test_heartbeat_identifies_a_px4_quadrotor_on_both_links(spawn, connect) -> N
     assert gcs.wait("HEARTBEAT", timeout_s=5.0).get_srcSystem() == 4
     # the API link carries the high-rate telemetry
     kinds = {m.get_type() for m in api.drain(1.2)}
-    assert {"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "SYS_STATUS"} <= kinds
+    assert {
+        "ATTITUDE",
+        "ATTITUDE_QUATERNION",
+        "LOCAL_POSITION_NED",
+        "GLOBAL_POSITION_INT",
+        "SYS_STATUS",
+    } <= kinds
     assert {"GPS_RAW_INT", "EXTENDED_SYS_STATE", "ALTITUDE", "VFR_HUD"} <= kinds
     assert vehicle.stop() == 0
 
@@ -293,7 +305,9 @@ def test_arming_in_offboard_without_stream_is_refused(spawn, connect) -> None:
     assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1).result != MAV.MAV_RESULT_ACCEPTED
     # in Hold it is armable: the prearm bit comes back
     assert c.set_mode(4, 3).result == MAV.MAV_RESULT_ACCEPTED
-    status = c.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health & MAV.MAV_SYS_STATUS_PREARM_CHECK)
+    status = c.wait(
+        "SYS_STATUS", lambda m: m.onboard_control_sensors_health & MAV.MAV_SYS_STATUS_PREARM_CHECK
+    )
     assert vehicle.stop() == 0
 
 
@@ -444,7 +458,8 @@ def test_lockstep_takeoff_hold_land_and_auto_disarm(spawn, connect) -> None:
     vehicle = spawn("--lockstep")
     c = connect(vehicle.api_remote)
     c.wait("HEARTBEAT", timeout_s=10.0)
-    assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == MAV.MAV_RESULT_ACCEPTED  # Hold on the ground
+    # armed in Hold on the ground: it stays there, motors idle
+    assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == MAV.MAV_RESULT_ACCEPTED
     assert c.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan).result == 0
 
     def advance_to(t_end_ms: int, start_ms: int) -> Any:
@@ -517,8 +532,10 @@ def test_garbage_is_counted_and_never_crashes_the_vehicle(spawn, connect) -> Non
     unknown_id = bytes([0xFD, 1, 0, 0, 7, 245, 190, 0x60, 0xEA, 0x00, 0x55, 0x12, 0x34])  # msgid 60000
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
         target = ("127.0.0.1", vehicle.api_local)
-        for _ in range(300):
+        for i in range(300):
             raw.sendto(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))), target)
+            if i % 50 == 49:
+                time.sleep(0.02)  # paced: a loopback burst could overflow the socket buffer and drop datagrams
         for cut in (1, 5, 11, len(cmd) - 1):
             raw.sendto(cmd[:cut], target)
         raw.sendto(bytes(bad_crc), target)
@@ -527,6 +544,7 @@ def test_garbage_is_counted_and_never_crashes_the_vehicle(spawn, connect) -> Non
         raw.sendto(b"", target)
         raw.sendto(b"\xfd" * 2000, target)
     # still alive and answering
+    c.drain(0.3)
     ack = c.command(MAV.MAV_CMD_REQUEST_MESSAGE, 242)
     assert ack.result == MAV.MAV_RESULT_ACCEPTED
     assert vehicle.proc.poll() is None
@@ -576,7 +594,10 @@ def test_mavsdk_discovers_arms_and_flies_offboard_attitude(spawn) -> None:
             telemetry, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
             health = await asyncio.wait_for(first(telemetry.subscribe_health()), 10.0)
             assert health.is_armable and health.is_global_position_ok and health.is_local_position_ok
-            assert await asyncio.wait_for(first(telemetry.subscribe_landed_state()), 5.0) == LandedState.ON_GROUND
+            assert (
+                await asyncio.wait_for(first(telemetry.subscribe_landed_state()), 5.0)
+                == LandedState.ON_GROUND
+            )
             position = await asyncio.wait_for(first(telemetry.subscribe_position()), 5.0)
             assert position.latitude_deg == pytest.approx(47.397742, abs=1e-6)
             euler = await asyncio.wait_for(first(telemetry.subscribe_attitude_euler()), 5.0)
@@ -584,7 +605,9 @@ def test_mavsdk_discovers_arms_and_flies_offboard_attitude(spawn) -> None:
             await action.arm()
             await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.6))
             await offboard.start()
-            assert await asyncio.wait_for(first(telemetry.subscribe_flight_mode()), 5.0) == FlightMode.OFFBOARD
+            assert (
+                await asyncio.wait_for(first(telemetry.subscribe_flight_mode()), 5.0) == FlightMode.OFFBOARD
+            )
             await asyncio.sleep(1.5)
             pv = await asyncio.wait_for(first(telemetry.subscribe_position_velocity_ned()), 5.0)
             assert pv.position.down_m < -0.5 and pv.velocity.down_m_s < -0.5  # climbing

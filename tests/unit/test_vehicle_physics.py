@@ -99,7 +99,9 @@ def test_quaternion_conventions_round_trip() -> None:
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(quat_from_rotation_matrix(r), q, atol=1e-12)
     # body x axis (forward) at yaw 90 deg, level, points East
-    np.testing.assert_allclose(quat_to_rotation_matrix(quat_from_euler(0, 0, math.pi / 2))[:, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        quat_to_rotation_matrix(quat_from_euler(0, 0, math.pi / 2))[:, 0], [0, 1, 0], atol=1e-12
+    )
 
 
 def test_exact_integration_matches_the_closed_form_over_many_steps() -> None:
@@ -175,7 +177,8 @@ def test_vehicle_rests_on_the_ground_until_thrust_lifts_it() -> None:
 
 def test_falling_vehicle_stops_at_the_ground_at_the_exact_time() -> None:
     params = PhysicsParams(ground_down_m=0.0)
-    s0 = VehicleState.initial((0.0, 0.0, -4.905), (3.0, 0.0, 0.0), params=params)  # 1 s free fall to the ground
+    # 1 s of free fall to the ground, flying North at 3 m/s
+    s0 = VehicleState.initial((0.0, 0.0, -4.905), (3.0, 0.0, 0.0), params=params)
     s1, _ = advance(s0, Actuation(LEVEL, 0.0), 0.999, params)
     assert not s1.on_ground
     assert s1.position_ned_m[2] == pytest.approx(-4.905 + 0.5 * G * 0.999**2, rel=1e-12)
