@@ -166,9 +166,6 @@ class EstimateDecoder:
         self._last[source] = order
         return WireEstimate(Estimate(source, stamp, xi, s_hat, delta), incarnation, sequence, tick)
 
-    def forget(self, source: int) -> None:
-        self._last.pop(source, None)
-
 
 @dataclass(frozen=True, eq=False)
 class Delivery:

@@ -135,8 +135,7 @@ class StatusBoard:
                         "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
                         "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
                         "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
-                        "dropped": max(0, int(s["received"]) - 0) if False else None,
-                        "vehicle": s.get("vehicle", {}),
+                        "weights": s.get("weights", {}), "vehicle": s.get("vehicle", {}),
                     })
                 out.append(row)
         return out

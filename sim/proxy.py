@@ -139,6 +139,7 @@ class Proxy:
         self._lockstep_queue: list[tuple[int, int, str, bytes]] = []  # lockstep: (due tick, order, edge, bytes)
         self.expected: set[int] = set()
         self.joined: set[int] = set()
+        self.join_incarnation: dict[int, int] = {}
         self.alive: set[int] = set()
 
     # ---------------------------------------------------------------------------------------------- time
@@ -271,7 +272,14 @@ class Proxy:
             if kind == "join":
                 if obj.get("src") != node:
                     raise WireError("source", "join from another node's key")
-                self.decoder.forget(node)  # a restarted sender starts a new (incarnation, sequence) order
+                incarnation = obj.get("inc")
+                if isinstance(incarnation, bool) or not isinstance(incarnation, int):
+                    raise WireError("type", "join without an integer incarnation")
+                # A restarted sender has a larger incarnation; an older one is a replay. Estimates keep their
+                # (incarnation, sequence) order across joins, so a replayed join cannot reopen old sequences.
+                if incarnation < self.join_incarnation.get(node, -1):
+                    raise WireError("stale", f"join of an older incarnation of node {node}")
+                self.join_incarnation[node] = incarnation
                 return "join", node, obj
             return "est", node, self.decoder.decode(payload, node, obj=obj)
         except WireError as exc:

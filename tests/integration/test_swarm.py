@@ -1,0 +1,167 @@
+"""The distributed swarm as real processes over Zenoh on loopback (issue 3's acceptance tests)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from agents.scenario import load_scenario
+from sim.reference import run_reference
+from tests.integration.swarm_helpers import ROOT, Swarm, read_log, run_ids_alive
+
+pytestmark = pytest.mark.slow
+
+EX1 = ROOT / "deploy" / "scenarios" / "ex1.toml"
+EX2 = ROOT / "deploy" / "scenarios" / "ex2.toml"
+SKIP = {"solve_ms", "source"}  # wall-clock measurements; 'source' is compared separately
+
+
+def _reference_rows(path: Path, duration: float, tmp: Path) -> list[dict[str, str]]:
+    scenario = load_scenario(path)
+    result = run_reference(scenario, duration_s=duration)
+    result.log.write(tmp, duration, figures=False)
+    return read_log(tmp / "log.csv")
+
+
+def _max_differences(a: list[dict[str, str]], b: list[dict[str, str]]) -> dict[str, float]:
+    assert len(a) == len(b) and len(a) > 0
+    worst: dict[str, float] = {}
+    for ra, rb in zip(a, b, strict=True):
+        assert (ra["t_s"], ra["agent"]) == (rb["t_s"], rb["agent"])
+        for key, value in ra.items():
+            if key in SKIP:
+                continue
+            va, vb = float(value), float(rb[key])
+            if math.isnan(va) and math.isnan(vb):
+                continue
+            worst[key] = max(worst.get(key, 0.0), abs(va - vb))
+    return worst
+
+
+@pytest.fixture(scope="module")
+def ex1_lockstep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ex1-lockstep")
+    Swarm(out, str(EX1), "--mode", "lockstep").wait(120)
+    return out
+
+
+def test_ex1_lockstep_equals_the_reference(ex1_lockstep: Path, tmp_path: Path) -> None:
+    # Same discrete scheme, same float64 arithmetic, values carried bit-exactly by msgpack: every logged value
+    # must agree within 1e-9 (measured: ~1e-14, from the order of float sums only).
+    distributed = read_log(ex1_lockstep / "log.csv")
+    reference = _reference_rows(EX1, load_scenario(EX1).timing.duration_s, tmp_path)
+    worst = _max_differences(distributed, reference)
+    assert max(worst.values()) < 1e-9, sorted(worst.items(), key=lambda kv: -kv[1])[:5]
+    assert [r["source"] for r in distributed] == [r["source"] for r in reference]
+    summary = json.loads((ex1_lockstep / "summary.json").read_text())
+    assert summary["mode"] == "lockstep" and summary["scenario"] == "ex1"
+    assert all(a["restarts"] == 0 for a in summary["agents"])
+    assert summary["messages"]["delivered"] > 0 and summary["messages"]["rejected_by_followers"] == {}
+    assert (ex1_lockstep / "figures" / "formation_errors.png").exists()
+
+
+def test_same_seed_gives_identical_logs(ex1_lockstep: Path, tmp_path: Path) -> None:
+    Swarm(tmp_path, str(EX1), "--mode", "lockstep").wait(120)
+    a, b = read_log(ex1_lockstep / "log.csv"), read_log(tmp_path / "log.csv")
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        assert {k: v for k, v in ra.items() if k != "solve_ms"} == {k: v for k, v in rb.items() if k != "solve_ms"}
+
+
+def test_ex2_lockstep_through_mavlink_vehicles_matches_the_reference(tmp_path: Path) -> None:
+    # Every follower flies its own `swarm vehicle` through MAVLink. LOCAL_POSITION_NED carries float32, so the
+    # state the MPC sees is rounded to ~1e-6 relative (|x| <= 20 m: ~2e-6 m) at every MPC instant; the stable
+    # closed loop keeps that from growing. Tolerances: states and errors 1e-3, inputs 5e-2 (an input can move
+    # within the solver's tolerance when the state moves by 1e-6 near an active bound). Measured: see notes.
+    out = tmp_path / "run"
+    Swarm(out, str(EX2), "--mode", "lockstep", "--duration", "30").wait(240)
+    distributed = read_log(out / "log.csv")
+    reference = _reference_rows(EX2, 30.0, tmp_path / "ref")
+    worst = _max_differences(distributed, reference)
+    for key, value in worst.items():
+        bound = 5e-2 if key.startswith("u_") else 1e-3
+        if key.startswith(("xi_hat", "c_", "xi0", "w_")) or key.endswith(("dynamics_error", "displacement_error")):
+            bound = 1e-6  # the observers do not see the vehicle at all
+        assert value < bound, (key, value)
+    summary = json.loads((out / "summary.json").read_text())
+    for agent in summary["agents"]:
+        assert agent["formation_error_final"] < 2e-2
+        assert agent["input_bound_violations"] == 0
+    assert all((out / f"follower{i}.tlog").stat().st_size > 1000 for i in range(1, 6))
+
+
+def test_runtime_faults_change_weights_and_an_outage_delays_convergence(tmp_path: Path) -> None:
+    swarm = Swarm(tmp_path / "run", str(EX2), "--mode", "realtime", "--duration", "22", "--vehicles", "plant")
+    try:
+        swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 1.0 for a in s["agents"]), 30, "the run to start")
+        # Bad requests change nothing and say why.
+        bad = swarm.fault("set", "--edge", "1-2", "--drop", "1.5")
+        assert bad.returncode == 2 and "[0, 1]" in bad.stderr
+        assert "Assumption 2" in swarm.fault("set", "--edge", "1-2", "--weight-scale", "0").stderr
+        assert "unknown edge" in swarm.fault("set", "--edge", "2-1", "--drop", "0.1").stderr
+        # Fading on 1 -> 2: follower 2 must receive half its weight (1 + 0.5 sin(t) rand, so within [0.25, 0.75]).
+        assert swarm.fault("set", "--edge", "1-2", "--weight-scale", "0.5").returncode == 0
+        status = swarm.wait_until(
+            lambda s: 0.2 < s["agents"][1].get("weights", {}).get("1-2", 9) < 0.8, 10, "faded weight on 1-2")
+        # Outage on 1 -> 3, the only in-edge of follower 3, while the estimates are still converging.
+        assert swarm.fault("set", "--edge", "1-3", "--cut-s", "5").returncode == 0
+        cut_at = status["elapsed_s"]
+        during = swarm.wait_until(lambda s: s["elapsed_s"] > cut_at + 4.0, 10, "the outage to last")
+        # Follower 3 now holds follower 1's estimate from the cut and converges to that stale value; follower 1,
+        # pinned, keeps converging (rate ~1/s): after 4 s their errors are more than 10x apart.
+        three, one = during["agents"][2], during["agents"][0]
+        assert three["dynamics_error"] > 10 * one["dynamics_error"], (three, one)
+        assert swarm.fault("clear", "--all").returncode == 0
+        cleared = swarm.wait_until(lambda s: 0.5 < s["agents"][1].get("weights", {}).get("1-2", 0), 10, "weights back")
+        assert cleared["agents"][1]["weights"]["1-2"] >= 0.5
+        swarm.wait(60)
+    finally:
+        swarm.kill()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    three = summary["agents"][2]
+    assert three["dynamics_error_final"] < 1e-4  # reconverged after the outage
+    ops = [e["op"] for e in summary["fault_events"]]
+    assert ops == ["set", "set", "clear"]
+    assert summary["messages"]["dropped_by_fault"].get("cut", 0) > 50  # ~5 s at 50 Hz
+
+
+def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
+    swarm = Swarm(tmp_path / "run", str(EX2), "--mode", "realtime", "--duration", "24", "--vehicles", "plant")
+    try:
+        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 2.0 for a in s["agents"]), 30, "the run")
+        pid = status["processes"]["follower4"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        swarm.wait_until(lambda s: s["processes"]["follower4"]["restarts"] == 1
+                         and s["processes"]["follower4"]["pid"] not in (None, pid), 20, "the restart")
+        swarm.wait(60)
+    finally:
+        swarm.kill()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    four = summary["agents"][3]
+    assert four["restarts"] == 1
+    # Restarted with fresh (zero) estimates at ~3 s; ~20 s later they have reconverged (realtime floor ~1e-2).
+    assert four["dynamics_error_final"] < 1e-3 and four["leader_state_error_final"] < 0.1
+    assert four["formation_error_final"] < 0.2
+
+
+def test_sigterm_to_the_launcher_leaves_no_process(tmp_path: Path) -> None:
+    swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "realtime", "--duration", "300")
+    try:
+        swarm.wait_until(lambda s: all(a["alive"] for a in s["agents"]), 30, "followers alive")
+        assert len(run_ids_alive(swarm.run_id)) >= 6
+        started = time.monotonic()
+        swarm.process.send_signal(signal.SIGTERM)
+        output, _ = swarm.process.communicate(timeout=15)
+        assert time.monotonic() - started < 8.0  # 5 s for the children plus writing the results
+        assert "signal SIGTERM" in output.decode()
+        time.sleep(0.5)
+        assert run_ids_alive(swarm.run_id) == []
+    finally:
+        swarm.kill()
+    assert (tmp_path / "run" / "summary.json").exists()
