@@ -46,6 +46,9 @@ from agents.scenario import AgentSpec, MpcOptions, Timing
 
 # A solution may sit on a bound up to the solver's tolerance; beyond this it is not applied.
 BOUND_TOLERANCE = 1e-7
+# SQP stopping tolerance (primal and dual): at 1e-6 most warm-started solves stop after 2 iterations; the first
+# input then agrees with a tight IPOPT solve to ~1e-4 (bench/mpc.py measures it).
+SQP_TOLERANCE = 1e-6
 
 
 @contextlib.contextmanager
@@ -170,7 +173,7 @@ class FormationMpc:
                 "qpsol": "qpoases", "print_header": False, "print_iteration": False, "print_time": False,
                 "print_status": False, "max_iter": self.options.max_iterations, "error_on_fail": False,
                 "qpsol_options": {"printLevel": "none", "error_on_fail": False},
-                "tol_pr": 1e-8, "tol_du": 1e-8, "min_step_size": 1e-12,
+                "tol_pr": SQP_TOLERANCE, "tol_du": SQP_TOLERANCE, "min_step_size": 1e-12,
             }
             with _quiet_stdout():
                 self._solver = ca.nlpsol("mpc", "sqpmethod", nlp, opts)

@@ -399,8 +399,8 @@ class GeoOrigin:
 class Autopilot:
     """The observable part of PX4's commander + navigator + position controller for one multicopter.
 
-    All methods take the physics time ``now_s`` implicitly through ``advance_to``; command methods act at the
-    current physics time ``self.t``. Messages for the user (STATUSTEXT) accumulate in ``messages``.
+    No clock and no socket: time enters only through ``advance_to(t_s)`` (physics time), and commands act at
+    the current physics time ``self.t``. Texts for the user (STATUSTEXT) accumulate in ``messages``.
     """
 
     def __init__(
@@ -544,7 +544,8 @@ class Autopilot:
 
     # ---------------------------------------------------------------- messages
 
-    def _say(self, severity: int, text: str) -> None:
+    def say(self, severity: int, text: str) -> None:
+        """Queue a STATUSTEXT for the user (and log it)."""
         self.messages.append((severity, text))
         logger.info("statustext [%d] %s", severity, text)
 
@@ -581,25 +582,25 @@ class Autopilot:
         """MAV_CMD_DO_SET_MODE; returns the MAV_RESULT PX4 would answer."""
         nav, rejected = nav_state_from_set_mode(base_mode, main_mode, sub_mode)
         if rejected:
-            self._say(SEVERITY_CRITICAL, "Unsupported auto mode")
+            self.say(SEVERITY_CRITICAL, "Unsupported auto mode")
             return TEMPORARILY_REJECTED
         if nav is None:
             return ACCEPTED  # unknown main mode: accepted without a change (observed on PX4)
         if self.change_mode(nav, signal_ok):
             return ACCEPTED
         if from_qgc:
-            self._say(SEVERITY_CRITICAL, f"Switching to {nav.label} is currently not available")
+            self.say(SEVERITY_CRITICAL, f"Switching to {nav.label} is currently not available")
         return TEMPORARILY_REJECTED
 
     def command_mode(self, nav: NavState, signal_ok: bool) -> int:
         """NAV_TAKEOFF / NAV_LAND / NAV_RETURN_TO_LAUNCH style mode commands."""
         if self.change_mode(nav, signal_ok):
             if nav == NavState.AUTO_LAND:
-                self._say(SEVERITY_INFO, "Landing at current position")
+                self.say(SEVERITY_INFO, "Landing at current position")
             elif nav == NavState.AUTO_RTL:
-                self._say(SEVERITY_INFO, "Returning to launch")
+                self.say(SEVERITY_INFO, "Returning to launch")
             return ACCEPTED
-        self._say(SEVERITY_CRITICAL, f"Switching to {nav.label} is currently not available")
+        self.say(SEVERITY_CRITICAL, f"Switching to {nav.label} is currently not available")
         return TEMPORARILY_REJECTED
 
     def takeoff(self, alt_amsl_m: float, signal_ok: bool) -> int:
@@ -613,14 +614,14 @@ class Autopilot:
             return ACCEPTED
         reason = self.arming_denied_reason(self.nav, signal_ok)
         if reason is not None:
-            self._say(SEVERITY_CRITICAL, f"Arming denied: {reason}")
+            self.say(SEVERITY_CRITICAL, f"Arming denied: {reason}")
             return TEMPORARILY_REJECTED
         self.armed = True
         self.armed_t = self.t
         self.have_taken_off = False
         self.failsafe_action = None
         self.home_ned = self.state.position_ned_m.copy()  # PX4 sets home at arming
-        self._say(SEVERITY_INFO, "Armed by external command")
+        self.say(SEVERITY_INFO, "Armed by external command")
         self._update_landed()
         self._update_modes()
         return ACCEPTED
@@ -630,13 +631,13 @@ class Autopilot:
         if not self.armed:
             return ACCEPTED
         if not forced and not self.landed:
-            self._say(SEVERITY_CRITICAL, "Disarming denied: not landed")
+            self.say(SEVERITY_CRITICAL, "Disarming denied: not landed")
             return TEMPORARILY_REJECTED
         self.armed = False
         self.have_taken_off = False
         self.failsafe_action = None
         self.user_mode = self.mode_after_disarm  # UserModeIntention::onDisarm
-        self._say(SEVERITY_INFO, f"Disarmed by {reason}")
+        self.say(SEVERITY_INFO, f"Disarmed by {reason}")
         self._update_landed()
         self._update_modes()
         return ACCEPTED
@@ -738,9 +739,9 @@ class Autopilot:
         landed = (not self.armed) or self.state.on_ground
         if self.armed and landed != self.landed:
             if landed:
-                self._say(SEVERITY_INFO, "Landing detected")
+                self.say(SEVERITY_INFO, "Landing detected")
             else:
-                self._say(SEVERITY_INFO, "Takeoff detected")
+                self.say(SEVERITY_INFO, "Takeoff detected")
                 self.have_taken_off = True
                 self.home_ned = self.state.position_ned_m.copy()  # PX4 sets home on takeoff
         if landed and not self.landed:
@@ -756,7 +757,7 @@ class Autopilot:
             want = self._fallback_action()
         if want != self.failsafe_action:
             if want is not None:
-                self._say(SEVERITY_CRITICAL, "Failsafe activated")  # PX4 framework.cpp notifyUser
+                self.say(SEVERITY_CRITICAL, "Failsafe activated")  # PX4 framework.cpp notifyUser
                 logger.warning("offboard signal lost at t=%.3f s: failsafe action %s", self.t, want)
             elif self.failsafe_action is not None:
                 logger.info("offboard signal back at t=%.3f s: failsafe cleared", self.t)
@@ -802,10 +803,10 @@ class Autopilot:
         if not math.isfinite(alt):
             default = self.params.get("MIS_TAKEOFF_ALT")
             alt = current_amsl + default
-            self._say(SEVERITY_INFO, f"Using default takeoff altitude: {default:.1f} m")
+            self.say(SEVERITY_INFO, f"Using default takeoff altitude: {default:.1f} m")
         if alt < current_amsl:
             alt = current_amsl
-            self._say(SEVERITY_CRITICAL, "Already higher than takeoff altitude")
+            self.say(SEVERITY_CRITICAL, "Already higher than takeoff altitude")
         self._takeoff_target_d = self._origin_alt_m - alt
         self._takeoff_alt_amsl = math.nan  # the command is consumed
 
@@ -1328,6 +1329,9 @@ class VehicleNode:
             text = str(exc.message if hasattr(exc, "message") else exc)
             self.counters["bad_crc" if "CRC" in text else "decode_error"] += 1
             return
+        except Exception:  # e.g. a string field that is not valid UTF-8 inside a frame with a valid CRC
+            self.counters["decode_error"] += 1
+            return
         if isinstance(msg, mavlink2.MAVLink_unknown):
             self.counters["unknown_message_id"] += 1
             return
@@ -1491,18 +1495,18 @@ class VehicleNode:
         signal_ok = self._signal_ok()
         result = UNSUPPORTED
         if command == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
-            action = round(p[0]) if math.isfinite(p[0]) else -1
-            forced = math.isfinite(p[1]) and round(p[1]) == 21196
+            action = _as_int(p[0])
+            forced = _as_int(p[1]) == 21196
             if action == 1:
                 result = ap.arm(signal_ok)
             elif action == 0:
                 result = ap.disarm(forced)
             else:
-                ap._say(SEVERITY_CRITICAL, f"Unsupported ARM_DISARM param: {p[0]:.3f}")
+                ap.say(SEVERITY_CRITICAL, f"Unsupported ARM_DISARM param: {p[0]:.3f}")
         elif command == MAV.MAV_CMD_DO_SET_MODE:
-            result = ap.set_mode(
-                int(p[0]) & 0xFF, int(p[1]) & 0xFF, int(p[2]) & 0xFF, signal_ok, msg.get_srcComponent() == 190
-            )
+            # PX4 casts the params to uint8; a non-finite one reads as 0 here
+            base, main, sub = ((_as_int(x) or 0) & 0xFF for x in p[:3])
+            result = ap.set_mode(base, main, sub, signal_ok, msg.get_srcComponent() == 190)
         elif command == MAV.MAV_CMD_NAV_TAKEOFF:
             result = ap.takeoff(float(p[6]), signal_ok)
         elif command == MAV.MAV_CMD_NAV_LAND:
@@ -1514,13 +1518,13 @@ class VehicleNode:
         elif command == MAV.MAV_CMD_RUN_PREARM_CHECKS:
             result = ACCEPTED
         elif command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_message_interval(link, round(p[0]), float(p[1]))
+            result = self._set_message_interval(link, _as_int(p[0]), float(p[1]))
         elif command == MAV.MAV_CMD_GET_MESSAGE_INTERVAL:
-            result = self._send_message_interval(link, addr, round(p[0]))
+            result = self._send_message_interval(link, addr, _as_int(p[0]))
         elif command == MAV.MAV_CMD_REQUEST_MESSAGE:
-            msg_id = round(p[0]) if math.isfinite(p[0]) else -1
+            msg_id = _as_int(p[0])
             if msg_id == MAV.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
-                result = self._send_message_interval(link, addr, round(p[1]))
+                result = self._send_message_interval(link, addr, _as_int(p[1]))
             else:
                 result = self._send_requested(link, addr, msg_id)
         elif command == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -1535,7 +1539,7 @@ class VehicleNode:
         self._send(link, ack, [addr])
         self._flush_statustexts()
 
-    def _set_message_interval(self, link: _Link, msg_id: int, interval_us: float) -> int:
+    def _set_message_interval(self, link: _Link, msg_id: int | None, interval_us: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL on the link it arrived on (PX4: per MAVLink instance)."""
         if (
             msg_id == MAV.MAVLINK_MSG_ID_HEARTBEAT
@@ -1547,23 +1551,28 @@ class VehicleNode:
         if interval_us < -0.00001:
             stream.interval_s = 0.0  # -1: stop the stream
         elif interval_us > 0.00001:
-            stream.interval_s = interval_us / 1e6
+            # at most 1 kHz (the loop's tick floor is 2 ms anyway), at least once in ~11 days
+            stream.interval_s = min(1e6, max(1e-3, interval_us / 1e6))
         else:
             stream.interval_s = self._default_interval(msg_id, link.config.name == "api")
         stream.next_due = self._now()
         return ACCEPTED
 
-    def _send_message_interval(self, link: _Link, addr: tuple[str, int], msg_id: int) -> int:
+    def _send_message_interval(self, link: _Link, addr: tuple[str, int], msg_id: int | None) -> int:
+        if msg_id is None or not 0 <= msg_id <= 0xFFFF:
+            return FAILED
         stream = link.streams.get(msg_id)
-        interval_us = -1 if stream is None or stream.interval_s <= 0.0 else int(stream.interval_s * 1e6)
+        interval_us = (
+            -1 if stream is None or stream.interval_s <= 0.0 else min(2**31 - 1, int(stream.interval_s * 1e6))
+        )
         self._send(link, link.mav.message_interval_encode(msg_id, interval_us), [addr])
         return ACCEPTED
 
-    def _send_requested(self, link: _Link, addr: tuple[str, int], msg_id: int) -> int:
+    def _send_requested(self, link: _Link, addr: tuple[str, int], msg_id: int | None) -> int:
         """MAV_CMD_REQUEST_MESSAGE: the message first, then ACCEPTED; DENIED for a message we cannot make."""
         if not self.config.lockstep:
             self.autopilot.advance_to(self._now())
-        msg = self._build(msg_id) if msg_id >= 0 else None
+        msg = self._build(msg_id) if msg_id is not None else None
         if msg is None:
             return DENIED
         self._send(link, msg, [addr])
@@ -1791,10 +1800,10 @@ class VehicleNode:
         if msg_id == MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             return mav.global_position_int_encode(
                 t_ms,
-                round(lat * 1e7),
-                round(lon * 1e7),
-                round(alt * 1000.0),
-                round((alt - sn.home_alt) * 1000.0),
+                _clamp_i32(lat * 1e7),
+                _clamp_i32(lon * 1e7),
+                _clamp_i32(alt * 1000.0),
+                _clamp_i32((alt - sn.home_alt) * 1000.0),
                 _clamp_i16(v[0] * 100.0),
                 _clamp_i16(v[1] * 100.0),
                 _clamp_i16(v[2] * 100.0),
@@ -1806,15 +1815,15 @@ class VehicleNode:
             return mav.gps_raw_int_encode(
                 int(ap.t * 1e6),
                 MAV.GPS_FIX_TYPE_3D_FIX,
-                round(lat * 1e7),
-                round(lon * 1e7),
-                round(alt * 1000.0),
+                _clamp_i32(lat * 1e7),
+                _clamp_i32(lon * 1e7),
+                _clamp_i32(alt * 1000.0),
                 70,
                 100,
                 min(65534, round(ground_speed * 100.0)),
                 cog,
                 12,
-                round(alt * 1000.0),
+                _clamp_i32(alt * 1000.0),
                 500,
                 800,
                 200,
@@ -1834,9 +1843,9 @@ class VehicleNode:
             home = ap.home_ned
             home_lat, home_lon, home_alt = self.config.origin.to_global(home)
             return mav.home_position_encode(
-                round(home_lat * 1e7),
-                round(home_lon * 1e7),
-                round(home_alt * 1000.0),
+                _clamp_i32(home_lat * 1e7),
+                _clamp_i32(home_lon * 1e7),
+                _clamp_i32(home_alt * 1000.0),
                 home[0],
                 home[1],
                 home[2],
@@ -1927,8 +1936,19 @@ class VehicleNode:
         }
 
 
+def _as_int(value: float) -> int | None:
+    """A command parameter as the nearest int, or None when not finite (NaN means "unset" in MAVLink)."""
+    return round(value) if math.isfinite(value) else None
+
+
 def _clamp_i16(value: float) -> int:
+    """Nearest int16 (MAVLink velocity fields in cm/s)."""
     return max(-32768, min(32767, round(value)))
+
+
+def _clamp_i32(value: float) -> int:
+    """Nearest int32 (a vehicle falling for ever with --no-ground must not break the packing)."""
+    return max(-(2**31), min(2**31 - 1, round(value)))
 
 
 # ==========================================================================================================
