@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
 import sys
 import time
@@ -49,6 +50,12 @@ BOUND_TOLERANCE = 1e-7
 # SQP stopping tolerance (primal and dual): at 1e-6 most warm-started solves stop after 2 iterations; the first
 # input then agrees with a tight IPOPT solve to ~1e-4 (bench/mpc.py measures it).
 SQP_TOLERANCE = 1e-6
+
+
+def _matrix_root(weight: np.ndarray) -> np.ndarray:
+    """L with L^T L = W for a symmetric positive semidefinite weight W."""
+    values, vectors = np.linalg.eigh(weight)
+    return (vectors * np.sqrt(np.maximum(values, 0.0))).T
 
 
 @contextlib.contextmanager
@@ -135,7 +142,7 @@ class FormationMpc:
 
         tau = self.move_s / self.substeps
         x = x0
-        stage = [ca.mtimes([sliding(x, leader[:, 0]).T, q_weight, sliding(x, leader[:, 0])])]
+        slidings = [sliding(x, leader[:, 0])]
         for k in range(self.moves):
             u = u_moves[:, k]
             for _ in range(self.substeps):
@@ -144,24 +151,28 @@ class FormationMpc:
                 k3 = rhs(x + 0.5 * tau * k2, u)
                 k4 = rhs(x + tau * k3, u)
                 x = x + (tau / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-                j = len(stage)
-                s = sliding(x, leader[:, j])
-                stage.append(ca.mtimes([s.T, q_weight, s]))
-        # Simpson's rule on each pair of grid intervals (substeps is even) or the trapezoid rule otherwise.
-        cost = 0
+                slidings.append(sliding(x, leader[:, len(slidings)]))
+        # The cost as a sum of squares r^T r: Simpson's rule on the grid (substeps even) or the trapezoid rule,
+        # with r_j = sqrt(w_j) L_Q s_j (L_Q^T L_Q = Q) and sqrt(delta) L_R u_k for the inputs (exact: piecewise
+        # constant). (A Gauss-Newton Hessian 2 J_r^T J_r was tried: p50 0.38 ms but a long iteration tail, p99 5 ms;
+        # the exact Hessian is kept for its robustness.)
+        points = len(slidings)
         if self.substeps % 2 == 0:
-            for j in range(0, len(stage) - 1, 2):
-                cost += (tau / 3.0) * (stage[j] + 4 * stage[j + 1] + stage[j + 2])
+            weights = [(tau / 3.0) * (1.0 if j in (0, points - 1) else (4.0 if j % 2 else 2.0)) for j in range(points)]
         else:
-            for j in range(len(stage) - 1):
-                cost += 0.5 * tau * (stage[j] + stage[j + 1])
-        for k in range(self.moves):
-            cost += self.move_s * ca.mtimes([u_moves[:, k].T, r_weight, u_moves[:, k]])
+            weights = [0.5 * tau * (1.0 if j in (0, points - 1) else 2.0) for j in range(points)]
+        root_q = ca.DM(_matrix_root(spec.state_weight))
+        root_r = ca.DM(_matrix_root(spec.input_weight))
+        residuals = [math.sqrt(w) * ca.mtimes(root_q, s_j) for w, s_j in zip(weights, slidings, strict=True)]
+        residuals += [math.sqrt(self.move_s) * ca.mtimes(root_r, u_moves[:, k]) for k in range(self.moves)]
+        residual = ca.vertcat(*residuals)
+        cost = ca.dot(residual, residual)
         # (16g) on the first move only.
         lyapunov = ca.dot(sliding0, drift0 + model.highest_derivative(x0, u_moves[:, 0], ops)) + \
             spec.control_gain * ca.dot(sliding0, sliding0)
         params = ca.vertcat(x0, ca.vec(leader), displacement, sliding0, drift0)
-        nlp = {"x": ca.vec(u_moves), "p": params, "f": cost, "g": lyapunov}
+        decision = ca.vec(u_moves)
+        nlp = {"x": decision, "p": params, "f": cost, "g": lyapunov}
         if self.options.solver == "ipopt" or tight:
             opts = {
                 "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
