@@ -188,10 +188,8 @@ class Bus:
             return
         self._closed = True
         for entity in reversed(self._declared):
-            try:
+            with contextlib.suppress(Exception):  # already gone with the session
                 entity.undeclare()
-            except Exception:  # already gone with the session
-                pass
         for publisher in self._publishers.values():
             with contextlib.suppress(Exception):
                 publisher.undeclare()

@@ -120,7 +120,8 @@ class Follower:
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
             "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},
             "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
-            "missed_deadlines": self.missed_deadlines, "superseded": self.superseded, "vehicle": _jsonable(self.link.status()),
+            "missed_deadlines": self.missed_deadlines, "superseded": self.superseded,
+            "vehicle": _jsonable(self.link.status()),
         }
         self.bus.put(self.keys.status(self.id), wire.encode_map("status", status))
 

@@ -125,8 +125,6 @@ class FormationMpc:
         displacement = ca.SX.sym("displacement", rn)
         sliding0 = ca.SX.sym("s0", n)  # s(t_k) and b of (16g), evaluated in numpy
         drift0 = ca.SX.sym("b0", n)
-        q_weight = ca.DM(spec.state_weight)
-        r_weight = ca.DM(spec.input_weight)
         lambdas = [float(v) for v in spec.sliding_lambdas]
 
         def rhs(x: ca.SX, u: ca.SX) -> ca.SX:

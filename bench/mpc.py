@@ -24,9 +24,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.mpc import FormationMpc  # noqa: E402
-from agents.scenario import load_scenario  # noqa: E402
-from sim.reference import run_reference  # noqa: E402
+from agents.mpc import FormationMpc
+from agents.scenario import load_scenario
+from sim.reference import run_reference
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 
@@ -72,7 +72,8 @@ def bench(name: str, duration: float | None) -> dict[str, float]:
         FormationMpc.decide = original  # type: ignore[method-assign]
     p = np.percentile
     return {
-        "solves": len(product_ms), "product_p50_ms": float(p(product_ms, 50)), "product_p99_ms": float(p(product_ms, 99)),
+        "solves": len(product_ms),
+        "product_p50_ms": float(p(product_ms, 50)), "product_p99_ms": float(p(product_ms, 99)),
         "baseline_p50_ms": float(p(baseline_ms, 50)), "baseline_p99_ms": float(p(baseline_ms, 99)),
         "speedup_p50": float(p(baseline_ms, 50) / p(product_ms, 50)), "bound_violations": violations,
         "first_input_max_rel_diff": float(np.max(differences)), "first_input_p99_rel_diff": float(p(differences, 99)),

@@ -125,7 +125,8 @@ def fault_main(argv: list[str] | None = None) -> int:
         net = e["network_now"]
         text = "-" if net is None else ", ".join(
             f"{k}={v}" for k, v in net.items() if v not in (0.0, False, None)) or "-"
-        print(f"{e['edge']:>6} {e['nominal_weight']:8.3f} {e['weight_now']:8.3f} {e['runtime_weight_scale']:6.3f}  {text}")
+        weights = f"{e['nominal_weight']:8.3f} {e['weight_now']:8.3f} {e['runtime_weight_scale']:6.3f}"
+        print(f"{e['edge']:>6} {weights}  {text}")
     return 0
 
 

@@ -1,6 +1,6 @@
 """`swarm bench ...`: benchmarks of the observers on the reference simulation (composition root, like sim/cli.py).
 
-    swarm bench resilience [--quick] [--out DIR] [--workers N] [--seeds N] [--no-figures]
+    swarm bench resilience [--quick] [--out DIR] [--workers N] [--seeds N] [--no-figures] [--replot DIR]
     python -m sim.bench_cli resilience --quick
 
 The work is in ``sim.resilience``; this module only parses arguments, loads the scenarios and prints progress.
@@ -45,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     res.add_argument("--workers", type=int, default=None, help="worker processes (default: min(2, CPUs))")
     res.add_argument("--seeds", type=int, default=None, help="number of seeds (default 5, quick 3; minimum 3)")
     res.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    res.add_argument("--replot", metavar="DIR", help="re-draw the report of a finished run in DIR (no new runs)")
     return parser
 
 
@@ -62,6 +63,10 @@ def _resilience(args: argparse.Namespace) -> int:
     from agents.scenario import load_scenario
     from sim import resilience
 
+    if args.replot:
+        result = resilience.load_result(Path(args.replot))
+        print(f"report: {resilience.write_report(result, Path(args.replot), figures=not args.no_figures)}")
+        return 0
     if args.seeds is not None and args.seeds < 3:
         raise SwarmError("--seeds must be at least 3 (orderings are only claimed when they hold across seeds)")
     scenarios = {name: load_scenario(SCENARIO_DIR / f"{name}.toml") for name in resilience.EXAMPLES}

@@ -12,6 +12,7 @@ is left behind.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import logging
@@ -49,10 +50,8 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 def _die_with_parent() -> None:
     # Linux: the child gets SIGKILL if the launcher dies, even by SIGKILL (no orphans).
-    try:
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
-    except OSError:
-        pass
 
 
 @dataclass
@@ -146,16 +145,16 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
     lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
                      f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
                      f"{'msgs in':>7} {'reject':>6}"]
+    def num(r: dict[str, Any], key: str, fmt: str) -> str:
+        v = r.get(key)
+        return format(v, fmt) if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)) else "-"
+
     for r in rows:
-        def num(key: str, fmt: str) -> str:
-            v = r.get(key)
-            return format(v, fmt) if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)) \
-                else "-"
         lines.append(
             f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
-            f"{num('t_s', '7.2f')} {num('formation_error', '10.3e')} {num('leader_state_error', '10.3e')} "
-            f"{num('dynamics_error', '10.3e')} {num('displacement_error', '10.3e')} {num('solve_ms', '8.3f')} "
-            f"{num('fallbacks', '6d')} {num('messages_in', '7d')} {num('rejected', '6d')}"
+            f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
+            f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
+            f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'rejected', '6d')}"
         )
     return "\n".join(lines)
 
@@ -281,9 +280,9 @@ class Launcher:
             bus.serve(self.keys.launcher, lambda _req: json.dumps(self.status_json()).encode())
             for name in order[1:]:
                 self.children[name].start()
-            print(f"swarm up: {self.scenario.name}, {self.mode}, seed {self.seed}, {len(self.scenario.agents)} followers"
-                  f" ({self.vehicles} vehicles); router {self.endpoint}; keys {self.keys.root}/**; results -> {self.out}",
-                  flush=True)
+            what = f"{self.scenario.name}, {self.mode}, seed {self.seed}, {len(self.scenario.agents)} followers"
+            print(f"swarm up: {what} ({self.vehicles} vehicles); router {self.endpoint}; keys {self.keys.root}/**;"
+                  f" results -> {self.out}", flush=True)
             code = self._supervise()
         finally:
             self._stop_all()

@@ -30,6 +30,7 @@ at 10, 20 and 30 s.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import dataclasses
 import json
@@ -127,7 +128,7 @@ class OnOffSchedule:
             self._horizon_s += float(self._rng.exponential(self._mean_s[self._off]))
             self._switches.append(self._horizon_s)
             self._off = not self._off
-        flips = int(np.searchsorted(self._switches, t_s, side="right"))
+        flips = bisect.bisect_right(self._switches, t_s)
         return self._first_off != bool(flips % 2)
 
 
@@ -788,7 +789,7 @@ def write_results(result: BenchResult, out_dir: Path) -> dict[str, Any]:
     }
     document = {"meta": meta, "findings": found, "records": result.records}
     (out_dir / "results.json").write_text(json.dumps(_json_safe(document), indent=1) + "\n")
-    rows = [_flat(r) for r in result.records]
+    rows = [_flat(_json_safe(r)) for r in result.records]  # blank cells: not settled / diverged
     columns: dict[str, None] = {}
     for row in rows:
         columns.update(dict.fromkeys(row))
@@ -871,7 +872,9 @@ def write_figures(result: BenchResult, out_dir: Path) -> list[Path]:
     records = result.records
     paths: list[Path] = []
     sweeps = {r["sweep"] for r in records}
-    examples = [e for e in EXAMPLES if any(r["example"] == e for r in records)]
+
+    def having(sweep: str) -> list[str]:
+        return [e for e in EXAMPLES if any(r["example"] == e and r["sweep"] == sweep for r in records)]
 
     def save(fig, name: str) -> None:  # type: ignore[no-untyped-def]
         path = out_dir / name
@@ -881,6 +884,7 @@ def write_figures(result: BenchResult, out_dir: Path) -> list[Path]:
 
     def grid(sweep: str, x_of: Callable[[str], float], xlabel: str, name: str, title: str,
              xscale: str = "linear", invert: bool = False, observers: Sequence[str] | None = None) -> None:
+        examples = having(sweep)
         fig, axes = plt.subplots(len(examples), 3, figsize=(13, 3.6 * len(examples) + 0.6), squeeze=False)
         for row, example in enumerate(examples):
             for col, kind in enumerate(ERROR_KINDS):
@@ -914,19 +918,19 @@ def write_figures(result: BenchResult, out_dir: Path) -> list[Path]:
              "Observer step h (paper faults): product scheme against an explicit-Euler counterfactual",
              xscale="log")
     if "tuning" in sweeps:
-        _tuning_figure(plt, result, examples, save)
+        _tuning_figure(plt, result, having("tuning"), save)
     if "network" in sweeps:
-        _network_figure(plt, result, examples, save)
-        _delay_series_figure(plt, result, examples, save)
+        _network_figure(plt, result, having("network"), save)
+        _delay_series_figure(plt, result, having("network"), save)
     if "bias" in sweeps:
-        _bias_figure(plt, result, examples, save)
+        _bias_figure(plt, result, having("bias"), save)
     if "closed_loop" in sweeps:
         _closed_loop_figure(plt, result, save)
     if "fading" in sweeps or "onoff" in sweeps:
         _fault_signal_figure(plt, save)
     if "fading" in sweeps:
         deepest = min(r["parameter"] for r in records if r["sweep"] == "fading")
-        _timeseries_figure(plt, result, examples, save, "fading", f"eps={deepest:g}")
+        _timeseries_figure(plt, result, having("fading"), save, "fading", f"eps={deepest:g}")
     return paths
 
 
@@ -950,7 +954,7 @@ def _tuning_figure(plt, result: BenchResult, examples: Sequence[str], save) -> N
         ax.set_ylabel("time to stay < 1e-4 [s]")
         ax.set_title(f"{example}, paper faults (dashed: adaptive; dotted: chosen c)")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="upper right")
+        ax.legend(loc="lower left")
     fig.tight_layout()
     save(fig, "tuning.png")
 
@@ -970,11 +974,15 @@ def _network_figure(plt, result: BenchResult, examples: Sequence[str], save) -> 
             color = DELAY_COLORS.get(delay, "tab:brown")
             losses = [groups[(example, "network", c, ADAPTIVE.name)][0]["loss"] for c in delay_cases]
             for observer, ls in ((ADAPTIVE.name, "-"), (uncompensated(ADAPTIVE).name, "--")):
+                if any((example, "network", c, observer) not in groups for c in delay_cases):
+                    continue
                 floors = [max(stat(groups[(example, "network", c, observer)], "leader_state.floor"), 1e-13)
                           for c in delay_cases]
                 label = f"delay {delay:g} ms, {'compensated' if ls == '-' else 'not compensated'}"
                 ax.plot(losses, floors, color=color, ls=ls, marker="o", label=label)
         ax.set_yscale("log")
+        ax.annotate("compensated (solid): every delay at rounding level, lines overlap", xy=(0.02, 0.12),
+                    xycoords="axes fraction", fontsize=8.5)
         ax.set_xlabel("loss probability (every link)")
         ax.set_ylabel("leader-state floor (max over 30-40 s)")
         ax.set_title(f"{example}: leader-state error floor, adaptive observer")
@@ -985,6 +993,8 @@ def _network_figure(plt, result: BenchResult, examples: Sequence[str], save) -> 
         delay_cases = by_delay[worst]
         losses = [groups[(example, "network", c, ADAPTIVE.name)][0]["loss"] for c in delay_cases]
         for observer in (*(v.name for v in MAIN_VARIANTS), uncompensated(ADAPTIVE).name):
+            if any((example, "network", c, observer) not in groups for c in delay_cases):
+                continue
             style = STYLE[observer]
             med = [min(stat(groups[(example, "network", c, observer)], "all.t_0.0001"), NOT_SETTLED_Y)
                    for c in delay_cases]
@@ -1005,7 +1015,8 @@ def _delay_series_figure(plt, result: BenchResult, examples: Sequence[str], save
     fig, axes = plt.subplots(1, len(examples), figsize=(6.5 * len(examples), 4.0), squeeze=False)
     for ax, example in zip(axes[0], examples, strict=True):
         cases = [c for c in cases_of(result.records, example, "network") if "delay=200" in c]
-        for case, color in zip(cases[:2], ("tab:blue", "tab:red"), strict=False):
+        for case, color in zip(sorted({cases[0], cases[-1]}, key=cases.index), ("tab:blue", "tab:red"),
+                               strict=False):
             for observer, ls in ((ADAPTIVE.name, "-"), (uncompensated(ADAPTIVE).name, "--")):
                 outcome = _series_of(result, example, "network", case, observer)
                 if outcome is None:
@@ -1050,20 +1061,28 @@ def _closed_loop_figure(plt, result: BenchResult, save) -> None:  # type: ignore
     examples = [e for e in EXAMPLES if any(r["example"] == e and r["sweep"] == "closed_loop" for r in records)]
     for example in examples:
         cases = cases_of(records, example, "closed_loop")
-        fig, axes = plt.subplots(1, len(cases), figsize=(3.6 * len(cases), 3.8), squeeze=False, sharey=True)
-        for ax, case in zip(axes[0], cases, strict=True):
+        columns = 3
+        rows = (len(cases) + columns) // columns  # one spare panel for the legend
+        fig, axes = plt.subplots(rows, columns, figsize=(13, 3.4 * rows + 0.5), squeeze=False)
+        flat = [ax for line in axes for ax in line]
+        handles: dict[str, Any] = {}
+        for ax, case in zip(flat, cases, strict=False):
             for observer in observers_of(records, example, "closed_loop"):
                 outcome = _series_of(result, example, "closed_loop", case, observer)
                 if outcome is None:
                     continue
                 style = STYLE.get(observer, {"color": "gray", "ls": "-"})
-                ax.semilogy(outcome["times"], outcome["series"]["formation"], color=style["color"], ls=style["ls"],
-                            label=observer)
-            ax.set_title(case, fontsize=9.5)
+                (line,) = ax.semilogy(outcome["times"], outcome["series"]["formation"], color=style["color"],
+                                      ls=style["ls"], label=observer)
+                handles.setdefault(observer, line)
+            ax.set_title(case)
+            ax.set_ylim(3e-4, 2.0)  # one scale for every panel
             ax.set_xlabel("t [s]")
+            ax.set_ylabel("max_i |x_i - xi_0 - Delta_i|")
             ax.grid(alpha=0.3, which="both")
-        axes[0][0].set_ylabel("max_i |x_i - xi_0 - Delta_i|")
-        axes[0][0].legend(fontsize=7.5)
+        for ax in flat[len(cases):]:
+            ax.axis("off")
+        flat[-1].legend(list(handles.values()), list(handles), loc="center", fontsize=10)
         fig.suptitle(f"{example} closed loop (MPC + plants): formation error, first seed", fontsize=11)
         fig.tight_layout()
         save(fig, f"closed_loop_{example}.png")
@@ -1138,6 +1157,32 @@ SWEEP_TITLES = {
     "bias": "Outside Assumption 2: a biased transmitted value",
     "closed_loop": "Closed loop (MPC + plants)",
 }
+SWEEP_NOTES = {
+    "paper": "The paper's own faults (Sec. V): a^f = a + amplitude sin(t) rand(t) on the faulty links, weights in "
+             "[0.5, 1.5]; ideal network. The no-compensation row isolates what holding the neighbours' values over "
+             "a 20 ms step costs without the beyond-paper propagation.",
+    "tuning": "Fixed gains c_S = c_Delta = c on the paper's faults. The leader-state observer's gain c_xi is the "
+              "paper's (fixed for every observer compared), so past some c only S_hat and Delta_hat get faster.",
+    "fading": "The faulty links' weights are nominal (eps + (1 - eps) g(t)), g a seeded smooth signal in [0, 1] "
+              f"(cosine-interpolated knots u^2 every {FADING_KNOT_S:g} s): deep but never zero (Assumption 2 "
+              "holds; eps = 1 is the fault-free graph). Other links nominal; ideal network.",
+    "onoff": "The faulty links are cut for random dwell times (exponential, mean cycle "
+             f"{ONOFF_CYCLE_S:g} s) with the given long-run off fraction. A cut is the proxy's outage: nothing is "
+             "delivered, the receiver keeps the last value and the weight stamped on it (what the product does; a "
+             "weight of eps while off would be the fading sweep). Other links nominal.",
+    "network": "Every link loses each message with the given probability and delivers the rest after the given "
+               "delay (no jitter), through the proxy's `fate`; the paper's weight faults stay on. Delay "
+               "compensation is compared on the adaptive observer.",
+    "step": "The observer step h with the paper's faults, ideal network. The product integrates S and Delta with "
+            "the exponential rule and the leader state with RK4; the explicit-Euler rows are a counterfactual "
+            "(not shipped) showing what a naive discretisation of the same equations does.",
+    "bias": f"Outside Assumption 2: every component of the leader-state estimate sent on link {BIAS_EDGE} carries "
+            f"+{BIAS_PER_COMPONENT:g} (a channel manipulation that is not a weight change). The estimates converge, "
+            "to the wrong value, whatever the gains: the known failure mode.",
+    "closed_loop": "Example 1 with its MPC and truth plants in the most telling cases (30 s). Follower 2's drift "
+                   "cos^2(x23) leaves a residual of ~2e-3 under sample-and-hold whatever the observer (Theorem 2's "
+                   "ultimate bound), so differences show in the transient.",
+}
 SWEEP_FIGURES = {"fading": ["sweep_fading.png", "timeseries_fading.png"], "onoff": ["sweep_onoff.png"],
                  "network": ["sweep_network.png", "delay_compensation.png"], "step": ["sweep_step.png"],
                  "bias": ["bias.png"], "tuning": ["tuning.png"], "closed_loop": ["closed_loop_ex1.png"]}
@@ -1173,20 +1218,23 @@ def _values_table(records: Sequence[dict[str, Any]], example: str, sweep: str) -
 
 
 def _compact_table(records: Sequence[dict[str, Any]], example: str) -> list[str]:
-    """Time until all three estimates stay below 1e-4, median over seeds, one row per case."""
+    """Per case: time until the leader-state estimate, and until both S_hat and Delta_hat, stay below 1e-4."""
     groups = group(records)
     observers = [v.name for v in MAIN_VARIANTS]
     rows = []
     for sweep in ("paper", "fading", "onoff", "network", "step", "bias"):
         for case in cases_of(records, example, sweep):
-            values = []
-            for observer in observers:
-                runs = groups.get((example, sweep, case, observer))
-                values.append(stat(runs, "all.t_0.0001") if runs else math.nan)
-            best = min((v for v in values if math.isfinite(v)), default=math.nan)
-            cells = ["" if math.isnan(v) else f"**{_t(v)}**" if v <= best + 1e-9 else _t(v) for v in values]
-            rows.append([SWEEP_TITLES[sweep].split(":")[0].split(" (")[0], case, *cells])
-    return _table(["sweep", "case", *observers], rows)
+            row = [SWEEP_TITLES[sweep].split(":")[0].split(" (")[0], case]
+            for paths in (("leader_state.t_0.0001",), ("dynamics.t_0.0001", "displacement.t_0.0001")):
+                values = []
+                for observer in observers:
+                    runs = groups.get((example, sweep, case, observer))
+                    values.append(max(stat(runs, p) for p in paths) if runs else math.nan)
+                best = min((v for v in values if math.isfinite(v)), default=math.nan)
+                row += ["" if math.isnan(v) else f"**{_t(v)}**" if v <= best + 1e-9 else _t(v) for v in values]
+            rows.append(row)
+    header = ["sweep", "case", *(f"xi: {o}" for o in observers), *(f"S, Delta: {o}" for o in observers)]
+    return _table(header, rows)
 
 
 def _claims(found: dict[str, Any]) -> list[str]:
@@ -1205,7 +1253,7 @@ def _claims(found: dict[str, Any]) -> list[str]:
     at = found["adaptive_vs_fixed_tuned"]
     ta = found["fixed_tuned_vs_adaptive"]
     lines.append(
-        f"- **Adaptive vs tuned fixed c = {TUNED_GAIN:g}** (same {at['checked']} comparisons): adaptive was faster "
+        f"- **Adaptive vs tuned fixed c = {TUNED_GAIN:g}** ({at['checked']} comparisons): adaptive was faster "
         f"in {at['strictly_faster']}, slower in {len(at['exceptions'])}; median speed-up of c = {TUNED_GAIN:g} "
         f"over adaptive {ta['median_speedup']:.2f}x. Adaptivity does not beat the tuned fixed gain "
         f"{'anywhere' if at['strictly_faster'] == 0 else 'except in the cases listed'} in these sweeps."
@@ -1272,12 +1320,21 @@ def write_report(result: BenchResult, out_dir: Path, figures: bool = True) -> Pa
         "",
     ]
     for example in examples:
-        lines += [f"### {example}: time until all three estimates stay below 1e-4 [s] (median over seeds; "
-                  "bold: fastest)", "", *_compact_table(records, example), ""]
+        lines += [f"### {example}: time until the estimates stay below 1e-4 [s], median over seeds (bold: "
+                  "fastest; xi: leader state; S, Delta: the slower of the dynamics-matrix and displacement "
+                  "estimates)", "", *_compact_table(records, example), ""]
     for sweep in sweeps:
-        lines += [f"## {SWEEP_TITLES[sweep]}", ""]
+        lines += [f"## {SWEEP_TITLES[sweep]}", "", SWEEP_NOTES[sweep], ""]
         lines += [f"![{name}](figures/{name})" for name in SWEEP_FIGURES.get(sweep, []) if name in have]
         lines.append("")
+        if sweep == "network" and found["delay_compensation"]:
+            lines += ["### Delay compensation: leader-state floor (max over the last 10 s; median over seeds)", ""]
+            lines += _table(
+                ["example", "delay [ms]", "loss", "compensated", "not compensated", "ratio (smallest over seeds)"],
+                ([d["example"], f"{d['delay_ms']:g}", f"{d['loss']:g}", _e(d["floor_compensated"]),
+                  _e(d["floor_uncompensated"]), f"{d['ratio_min_over_seeds']:.1e}"]
+                 for d in found["delay_compensation"]))
+            lines.append("")
         for example in examples:
             if not cases_of(records, example, sweep):
                 continue
@@ -1314,3 +1371,33 @@ def _formation_table(records: Sequence[dict[str, Any]], example: str) -> list[st
 def headline(records: Sequence[dict[str, Any]]) -> list[str]:
     """The report's measured statements as plain console lines."""
     return [line.replace("**", "") for line in _claims(findings(records)) if not line.startswith("  ")]
+
+
+def load_result(out_dir: Path) -> BenchResult:
+    """A finished benchmark read back from its results.json and series CSV (to re-draw the report)."""
+    document = json.loads((out_dir / "results.json").read_text())
+    records = document["records"]
+    meta = document["meta"]
+    cases = {(r["example"], r["sweep"], r["case"]): Case(r["example"], r["sweep"], r["case"], r["parameter"],
+                                                        step_s=r["step_s"], loss=r["loss"], delay_ms=r["delay_ms"],
+                                                        closed_loop=r["closed_loop"], duration_s=r["duration_s"])
+             for r in records}
+    series_files = sorted(out_dir.glob("series_seed*.csv"))
+    outcomes: list[dict[str, Any]] = []
+    if series_files:
+        seed = int(series_files[0].stem.removeprefix("series_seed"))
+        columns: dict[tuple[str, str, str, str], list[list[float]]] = {}
+        with series_files[0].open(newline="") as handle:
+            for row in csv.DictReader(handle):
+                key = (row["example"], row["sweep"], row["case"], row["observer"])
+                columns.setdefault(key, []).append(
+                    [float(row["t_s"]), *(float(row[k]) for k in ERROR_KINDS),
+                     float(row["formation"]) if row["formation"] else math.nan])
+        for (example, sweep, label, observer), values in columns.items():
+            array = np.array(values)
+            outcomes.append({
+                "task": Task(cases[(example, sweep, label)], ObserverVariant(observer, adaptive=False), seed),
+                "times": array[:, 0],
+                "series": {k: array[:, 1 + j] for j, k in enumerate((*ERROR_KINDS, "formation"))},
+            })
+    return BenchResult(records, outcomes, float(meta["wall_s"]), int(meta["workers"]), bool(meta["quick"]))

@@ -71,6 +71,7 @@ MAX_PEERS_PER_LINK = 16
 MAX_DATAGRAM_BYTES = 1400  # frames sent in one tick share a datagram up to this size (below the Ethernet MTU)
 MIN_TICK_S = 0.002
 MAX_TICK_S = 0.02
+MAX_LOCKSTEP_JUMP_MS = 60_000  # a lockstep setpoint may advance sim time by at most this much
 HOUSEKEEPING_PERIOD_S = 0.05  # longest sleep: failsafe and timers are checked at least this often
 PEER_EXPIRY_S = 30.0
 FLIGHT_SW_VERSION = (
@@ -186,7 +187,8 @@ def nav_state_from_set_mode(base_mode: int, main_mode: int, sub_mode: int) -> tu
         if main_mode == 3:  # POSCTL (its ORBIT / SLOW sub modes are not emulated: plain POSCTL)
             return NavState.POSCTL, False
         for nav in NavState:
-            if nav.value[0] == main_mode and main_mode != 4:
+            # Termination is only reached through MAV_CMD_DO_FLIGHTTERMINATION (not a DO_SET_MODE main mode)
+            if nav.value[0] == main_mode and nav != NavState.TERMINATION:
                 return nav, False
         return None, False
     if base_mode & MAV.MAV_MODE_FLAG_AUTO_ENABLED:
@@ -1407,6 +1409,10 @@ class VehicleNode:
             stamp = int(msg.time_boot_ms)
             if stamp < self._sim_ms:
                 self.counters["setpoint_stale"] += 1
+                return
+            if stamp - self._sim_ms > MAX_LOCKSTEP_JUMP_MS:
+                # a protocol error: integrating it could keep the vehicle busy for minutes
+                self.counters["setpoint_jump_too_large"] += 1
                 return
             if stamp > self._sim_ms:
                 # integrate under the setpoint latched so far, then latch the new one at T

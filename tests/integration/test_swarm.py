@@ -118,7 +118,7 @@ def test_runtime_faults_change_weights_and_an_outage_delays_convergence(tmp_path
         three, one = during["agents"][2], during["agents"][0]
         assert three["dynamics_error"] > 10 * one["dynamics_error"], (three, one)
         assert swarm.fault("clear", "--all").returncode == 0
-        cleared = swarm.wait_until(lambda s: 0.5 < s["agents"][1].get("weights", {}).get("1-2", 0), 10, "weights back")
+        cleared = swarm.wait_until(lambda s: s["agents"][1].get("weights", {}).get("1-2", 0) > 0.5, 10, "weights back")
         assert cleared["agents"][1]["weights"]["1-2"] >= 0.5
         swarm.wait(60)
     finally:
@@ -165,3 +165,19 @@ def test_sigterm_to_the_launcher_leaves_no_process(tmp_path: Path) -> None:
     finally:
         swarm.kill()
     assert (tmp_path / "run" / "summary.json").exists()
+
+
+def test_one_follower_flies_its_mavlink_vehicle_to_formation_in_realtime(tmp_path: Path) -> None:
+    # The bridge's realtime path (20 Hz setpoint stream, offboard handshake, telemetry) against `swarm vehicle`.
+    out = tmp_path / "run"
+    Swarm(out, str(ROOT / "deploy" / "scenarios" / "ex2_one.toml"), "--mode", "realtime", "--duration", "25").wait(90)
+    summary = json.loads((out / "summary.json").read_text())
+    (agent,) = summary["agents"]
+    # Measured ~0.1-0.3 m at 25 s in realtime (the reference reaches 1e-3 by then); 0.5 m leaves margin for a
+    # loaded machine, against a 10 m initial formation error.
+    assert agent["formation_error_final"] < 0.5
+    assert agent["input_bound_violations"] == 0
+    rows = read_log(out / "log.csv")
+    assert float(rows[0]["formation_error"]) > 5.0
+    vehicle = json.loads((out / "vehicle1.json").read_text())
+    assert vehicle, "the vehicle wrote its counters at exit"

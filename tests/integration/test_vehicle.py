@@ -486,6 +486,25 @@ def test_lockstep_takeoff_hold_land_and_auto_disarm(spawn, connect) -> None:
     assert vehicle.stop() == 0
 
 
+def test_measurement_noise_is_seeded_and_depends_only_on_the_stamp(spawn, connect) -> None:
+    args = ("--lockstep", "--no-ground", "--init-ned", "0,0,-10", "--noise-std", "0.2", "--seed", "42")
+    readings = []
+    for name in ("a", "b"):
+        vehicle = spawn(*args, name=name)
+        c = connect(vehicle.api_remote)
+        c.wait("HEARTBEAT", timeout_s=10.0)
+        zs = []
+        for t_ms in (0, 0, 100):  # stamp 0 twice: the same noise; then a new stamp, new noise
+            c.setpoint(0.0, mask=NO_THRUST, t_ms=t_ms)
+            zs.append(c.wait("LOCAL_POSITION_NED", lambda m, t=t_ms: m.time_boot_ms == t).z)
+        readings.append(zs)
+        assert vehicle.stop() == 0
+    assert readings[0] == readings[1]  # same seed, same stamps: the same numbers in another process
+    z0, z0_again, z1 = readings[0]
+    assert z0 == z0_again and z0 != -10.0 and z1 != z0
+    assert abs(z0 + 10.0) < 1.0  # 5 sigma
+
+
 def test_signing_rejects_unsigned_and_forged_traffic(spawn, connect, tmp_path: Path) -> None:
     key = bytes(range(32))
     key_file = tmp_path / "key.hex"
@@ -535,7 +554,9 @@ def test_garbage_is_counted_and_never_crashes_the_vehicle(spawn, connect) -> Non
         for i in range(300):
             raw.sendto(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))), target)
             if i % 50 == 49:
-                time.sleep(0.02)  # paced: a loopback burst could overflow the socket buffer and drop datagrams
+                time.sleep(
+                    0.02
+                )  # paced: a loopback burst could overflow the socket buffer and drop datagrams
         for cut in (1, 5, 11, len(cmd) - 1):
             raw.sendto(cmd[:cut], target)
         raw.sendto(bytes(bad_crc), target)

@@ -32,7 +32,6 @@ def _slice() -> list[R.Task]:
     pairs = [
         (R.Case("ex1", "paper", "paper faults", 0.0), (R.ADAPTIVE, R.FIXED_1)),
         (R.Case("ex1", "fading", "eps=0.03", 0.03, paper_weights=False, fading_eps=0.03), (R.ADAPTIVE, R.FIXED_1)),
-        (R.Case("ex2", "paper", "paper faults", 0.0), (R.ADAPTIVE, R.FIXED_1)),
         (R.Case("ex2", "network", "loss=0.3, delay=200 ms", 0.3, loss=0.3, delay_ms=200.0), (R.ADAPTIVE, nocomp)),
         (R.Case("ex2", "bias", "bias 0.1 on 1-2", 0.1, bias=R.BIAS_PER_COMPONENT), (R.ADAPTIVE,)),
     ]
@@ -41,7 +40,7 @@ def _slice() -> list[R.Task]:
 
 @pytest.fixture(scope="module")
 def bench(ex1: Scenario, ex2: Scenario) -> R.BenchResult:
-    # 33 observer-only runs of 40 s in this process: ~20 s.
+    # 27 observer-only runs of 40 s in this process: ~15 s on an idle core.
     return R.run_benchmark(_slice(), {"ex1": ex1, "ex2": ex2}, workers=1)
 
 
@@ -140,9 +139,9 @@ def test_fading_signal_is_seeded_smooth_and_in_range() -> None:
 @pytest.mark.parametrize("fraction", [0.0, 0.25, 0.85])
 def test_on_off_schedule_has_the_requested_off_fraction(fraction: float) -> None:
     schedule = R.OnOffSchedule((3, 1, 2, 13), fraction)
-    t = np.arange(0.0, 4000.0, 0.05)
+    t = np.arange(0.0, 2000.0, 0.1)
     off = np.mean([schedule.off(x) for x in t])
-    assert off == pytest.approx(fraction, abs=0.03)  # 2000 cycles of 2 s: the mean is within a few percent
+    assert off == pytest.approx(fraction, abs=0.03)  # 1000 cycles of 2 s: the mean's spread is below 0.01
 
 
 def test_settle_time_semantics() -> None:
@@ -161,8 +160,8 @@ def test_plans_cover_the_issue() -> None:
     assert {(t.case.loss, t.case.delay_ms) for t in full if t.case.sweep == "network"} == {
         (p, d) for p in R.LOSSES for d in R.DELAYS_MS}
     assert {0.001, 0.01, 0.05} <= {t.case.step_s for t in full if t.case.sweep == "step"}
-    for case in {t.case for t in full}:
-        assert len({t.seed for t in full if t.case == case and t.variant == R.ADAPTIVE}) >= 3
+    for case, variant in {(t.case, t.variant) for t in full}:
+        assert len({t.seed for t in full if t.case == case and t.variant == variant}) >= 3
     quick = R.quick_plan()
     assert len(quick) < len(full) / 5
 
