@@ -61,7 +61,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     progress = ProgressBar(f"reproduce {scenario.name}")
     result = run_reference(scenario, seed=seed, duration_s=duration, progress=progress)
     summary = result.log.write(out, duration, extra={"wall_s": round(time.monotonic() - started, 3)},
-                               figures=not args.no_figures)
+                               figures=not args.no_figures, parallel_figures=True)
     _print_summary(summary, out)
     return 0
 

@@ -3,6 +3,7 @@ estimation errors, control commands with their bounds (Figs. 2-6 and 8-11)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -19,46 +20,74 @@ def _series(log: RunLog, agent_id: int, column: str) -> tuple[np.ndarray, np.nda
     return np.array([r["t_s"] for r in rows]), np.array([r[column] for r in rows], dtype=float)
 
 
-def write_figures(log: RunLog, out_dir: Path) -> list[Path]:
-    """Write the figures as PNGs into out_dir; returns their paths."""
+def write_figures(log: RunLog, out_dir: Path, parallel: bool = False) -> list[Path]:
+    """Write the figures as PNGs into out_dir; returns their paths.
+
+    Rendering is matplotlib's layout work, not pixels. With ``parallel`` (only for a single-threaded caller:
+    forking a process that has other threads, a Zenoh session's for instance, can deadlock the child) the
+    figures are split between this process and one forked child on a multi-core machine.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(plt, log, out_dir)
+    forkable = parallel and hasattr(os, "fork") and (os.cpu_count() or 1) > 1 and len(jobs) > 1
+    child = os.fork() if forkable else -1
+    if child == 0:  # the child renders every other figure and leaves without running any cleanup
+        code = 0
+        try:
+            for job in jobs[::2]:
+                job()
+        except BaseException:
+            code = 1
+        os._exit(code)
+    mine = jobs[1::2] if child > 0 else jobs
+    for job in mine:
+        job()
+    if child > 0:
+        _, status = os.waitpid(child, 0)
+        if status != 0:  # the child failed: render its share here rather than lose figures
+            for job in jobs[::2]:
+                job()
+    return sorted(out_dir.glob("*.png"))
+
+
+def _jobs(plt, log: RunLog, out_dir: Path) -> list:  # type: ignore[no-untyped-def]
+    """One callable per figure."""
     scenario = log.scenario
     ids = [a.id for a in scenario.agents]
     color = {i: COLORS[(i - 1) % len(COLORS)] for i in ids}
-    paths: list[Path] = []
     title = f"{scenario.name} ({log.mode}, seed {log.seed})"
     closed_loop = any(r["source"] for r in log.rows)
 
     def save(fig: object, name: str) -> None:
-        path = out_dir / name
-        fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
+        fig.savefig(out_dir / name, dpi=100)  # type: ignore[attr-defined]
         plt.close(fig)  # type: ignore[arg-type]
-        paths.append(path)
 
-    # Link-fault weights (Figs. 2, 9).
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    for name in log.edge_names:
-        t, w = _series(log, ids[0], f"w_{name}")
-        if np.all(np.isnan(w)):
-            continue
-        label = f"b_{name.split('-')[1]} (leader -> {name.split('-')[1]})" if name.startswith("0-") else \
-            f"a_{name.split('-')[1]}{name.split('-')[0]} ({name.replace('-', ' -> ')})"
-        ax.plot(t, w, label=label, lw=1.0)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("edge weight")
-    ax.set_title(f"Communication link weights under faults - {title}")
-    ax.legend(loc="upper right", fontsize=8, ncol=2)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save(fig, "weights.png")
+    def weights() -> None:
+        # Link-fault weights (Figs. 2, 9).
+        fig, ax = plt.subplots(figsize=(9, 3.8))
+        for name in log.edge_names:
+            t, w = _series(log, ids[0], f"w_{name}")
+            if np.all(np.isnan(w)):
+                continue
+            source, target = name.split("-")
+            label = f"a_{target}{source} ({source} -> {target})"
+            if source == "0":
+                label = f"b_{target} (leader -> {target})"
+            ax.plot(t, w, label=label, lw=1.0)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("edge weight")
+        ax.set_title(f"Communication link weights under faults - {title}")
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        save(fig, "weights.png")
 
-    if closed_loop:
-        _outputs(plt, log, ids, color, title, save)
+    def formation_errors() -> None:
         # Norms of formation errors (Figs. 4, 10).
         fig, ax = plt.subplots(figsize=(9, 4))
         for i in ids:
@@ -72,28 +101,34 @@ def write_figures(log: RunLog, out_dir: Path) -> list[Path]:
         fig.tight_layout()
         save(fig, "formation_errors.png")
 
-    # Norms of estimation errors (Figs. 5, 10).
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    for ax, column, label in zip(
-        axes,
-        ("displacement_error", "dynamics_error", "leader_state_error"),
-        ("|Delta_hat_i - Delta_i|", "|S_hat_i - S_0|_F", "|xi_hat_i - xi_0|"),
-        strict=True,
-    ):
-        for i in ids:
-            t, e = _series(log, i, column)
-            ax.semilogy(t, np.maximum(e, 1e-12), color=color[i], label=f"follower {i}")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3, which="both")
-    axes[0].set_title(f"Estimation errors - {title}")
-    axes[0].legend(fontsize=8, ncol=len(ids))
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    save(fig, "estimation_errors.png")
+    def estimation_errors() -> None:
+        # Norms of estimation errors (Figs. 5, 10).
+        fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+        for ax, column, label in zip(
+            axes,
+            ("displacement_error", "dynamics_error", "leader_state_error"),
+            ("|Delta_hat_i - Delta_i|", "|S_hat_i - S_0|_F", "|xi_hat_i - xi_0|"),
+            strict=True,
+        ):
+            for i in ids:
+                t, e = _series(log, i, column)
+                ax.semilogy(t, np.maximum(e, 1e-12), color=color[i], label=f"follower {i}")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3, which="both")
+        axes[0].set_title(f"Estimation errors - {title}")
+        axes[0].legend(fontsize=8, ncol=len(ids))
+        axes[-1].set_xlabel("t [s]")
+        fig.tight_layout()
+        save(fig, "estimation_errors.png")
 
+    jobs = [weights, estimation_errors]
     if closed_loop:
-        _inputs(plt, log, ids, color, title, save)
-    return paths
+        # The 3-D outputs figure is the slowest: first, so the two processes share the work evenly.
+        jobs = [
+            lambda: _outputs(plt, log, ids, color, title, save), weights, formation_errors, estimation_errors,
+            lambda: _inputs(plt, log, ids, color, title, save),
+        ]
+    return jobs
 
 
 def _outputs(plt, log, ids, color, title, save) -> None:  # type: ignore[no-untyped-def]

@@ -152,7 +152,7 @@ class RunLog:
         return out
 
     def write(self, out_dir: Path, duration_s: float, extra: Mapping[str, Any] | None = None,
-              figures: bool = True) -> dict[str, Any]:
+              figures: bool = True, parallel_figures: bool = False) -> dict[str, Any]:
         """Write log.csv, summary.json and (optionally) figures/ into out_dir; returns the summary."""
         out_dir.mkdir(parents=True, exist_ok=True)
         with (out_dir / "log.csv").open("w", newline="") as handle:
@@ -165,7 +165,7 @@ class RunLog:
         if figures:
             from sim.figures import write_figures
 
-            write_figures(self, out_dir / "figures")
+            write_figures(self, out_dir / "figures", parallel=parallel_figures)
         return summary
 
 
