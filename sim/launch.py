@@ -115,12 +115,14 @@ class StatusBoard:
     def rows(self, children: dict[str, Child]) -> list[dict[str, Any]]:
         out = []
         with self.lock:
+            dropped = self.proxy.get("stats", {}).get("dropped_by_edge", {})
             for spec in self.scenario.agents:
                 s = self.last.get(spec.id)
                 child = children.get(f"follower{spec.id}")
                 row: dict[str, Any] = {
                     "agent": spec.id, "alive": str(spec.id) in self.alive,
                     "pid": child.pid if child else None, "restarts": child.restarts if child else 0,
+                    "dropped": sum(n for edge, n in dropped.items() if edge.endswith(f"-{spec.id}")),
                 }
                 if s is not None:
                     rn = self.scenario.leader_initial_state.shape[0]
@@ -144,7 +146,7 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
     """The live status table."""
     lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
                      f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
-                     f"{'msgs in':>7} {'reject':>6}"]
+                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6}"]
     def num(r: dict[str, Any], key: str, fmt: str) -> str:
         v = r.get(key)
         return format(v, fmt) if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)) else "-"
@@ -154,7 +156,8 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
             f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
             f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
             f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
-            f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'rejected', '6d')}"
+            f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'dropped', '7d')} "
+            f"{num(r, 'rejected', '6d')}"
         )
     return "\n".join(lines)
 

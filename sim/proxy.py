@@ -54,6 +54,7 @@ class ProxyStats:
     received: int = 0
     forwarded: int = 0
     dropped_by_fault: dict[str, int] = field(default_factory=dict)
+    dropped_by_edge: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
     corrupted: int = 0
     duplicated: int = 0
@@ -61,6 +62,7 @@ class ProxyStats:
     def as_dict(self) -> dict[str, Any]:
         return {
             "received": self.received, "forwarded": self.forwarded, "dropped_by_fault": dict(self.dropped_by_fault),
+            "dropped_by_edge": dict(self.dropped_by_edge),
             "rejected": dict(self.rejected), "corrupted": self.corrupted, "duplicated": self.duplicated,
         }
 
@@ -226,6 +228,7 @@ class Proxy:
                 outcome = fate(self.faults.edges[name].network_at(now), self.rngs[name])
             if not outcome.delays_s:
                 self.stats.dropped_by_fault[outcome.reason] = self.stats.dropped_by_fault.get(outcome.reason, 0) + 1
+                self.stats.dropped_by_edge[name] = self.stats.dropped_by_edge.get(name, 0) + 1
                 continue
             body = self._corrupt(payload) if outcome.corrupt else payload
             self.stats.duplicated += len(outcome.delays_s) - 1

@@ -181,3 +181,30 @@ def test_one_follower_flies_its_mavlink_vehicle_to_formation_in_realtime(tmp_pat
     assert float(rows[0]["formation_error"]) > 5.0
     vehicle = json.loads((out / "vehicle1.json").read_text())
     assert vehicle, "the vehicle wrote its counters at exit"
+
+
+def test_external_router(tmp_path: Path) -> None:
+    # `--router` makes every process, the proxy included, a client of an existing router (here a plain Zenoh
+    # router process standing in for zenohd); the run must still equal the reference.
+    import subprocess
+    import sys
+
+    from tests.integration.swarm_helpers import free_tcp_port
+
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    code = ("import sys, time, signal; sys.path.insert(0, %r); from agents.bus import Bus; "
+            "b = Bus(%r, router=True); signal.sigwait({signal.SIGTERM})") % (str(ROOT), endpoint)
+    router = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        time.sleep(1.0)
+        swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "lockstep", "--duration", "6", "--router", endpoint)
+        swarm.wait(90)
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    distributed = read_log(tmp_path / "run" / "log.csv")
+    reference = _reference_rows(EX1, 6.0, tmp_path / "ref")
+    assert max(_max_differences(distributed, reference).values()) < 1e-9
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["router"] == endpoint
