@@ -113,7 +113,7 @@ def observer_step(
     leader_state_gain: float,
     step_s: float,
     substeps: int = 1,
-    delay_compensation: bool = False,
+    delay_compensation: bool = True,
     adaptive_gains: bool = True,
 ) -> ObserverState:
     """Advance follower i's observers over one step h with neighbours held (eqs. 9-15).

@@ -193,8 +193,8 @@ def test_external_router(tmp_path: Path) -> None:
 
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    code = ("import sys, time, signal; sys.path.insert(0, %r); from agents.bus import Bus; "
-            "b = Bus(%r, router=True); signal.sigwait({signal.SIGTERM})") % (str(ROOT), endpoint)
+    code = (f"import sys, time, signal; sys.path.insert(0, {str(ROOT)!r}); from agents.bus import Bus; "
+            f"b = Bus({endpoint!r}, router=True); signal.sigwait({{signal.SIGTERM}})")
     router = subprocess.Popen([sys.executable, "-c", code])
     try:
         time.sleep(1.0)

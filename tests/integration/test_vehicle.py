@@ -476,7 +476,8 @@ def test_lockstep_takeoff_hold_land_and_auto_disarm(spawn, connect) -> None:
     assert c.set_mode(6).result == MAV.MAV_RESULT_TEMPORARILY_REJECTED
     assert c.command(MAV.MAV_CMD_NAV_LAND).result == MAV.MAV_RESULT_ACCEPTED
     c.wait_mode(PX4_AUTO_LAND)
-    lpn = advance_to(12000, 5100)  # 2.5 m at 0.7 m/s, then COM_DISARM_LAND = 2 s on the ground
+    # 2.5 m at 0.7 m/s, idle at touchdown, landed after LNDMC_TRIG_TIME (1 s), disarmed 2 s later
+    lpn = advance_to(14000, 5100)
     assert lpn.z == pytest.approx(0.0, abs=1e-9)
     hb = c.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and not m.base_mode & 128, timeout_s=3.0)
     assert hb.custom_mode == PX4_AUTO_LOITER  # back to the last mode that allows arming, as PX4
