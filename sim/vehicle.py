@@ -233,6 +233,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
         "offboard-loss action: 0-2,5 Hold, 3 Return, 4 Land, 6 Terminate, 7 Disarm",
     ),
     ParamSpec("COM_OF_LOSS_T", 1.0, False, "offboard signal timeout [s]"),
+    ParamSpec("LNDMC_TRIG_TIME", 1.0, False, "land detector: time the landed conditions must hold [s]"),
+    ParamSpec("LNDMC_XY_VEL_MAX", 1.5, False, "land detector: horizontal speed limit [m/s]"),
+    ParamSpec("LNDMC_Z_VEL_MAX", 0.5, False, "land detector: vertical speed limit [m/s]"),
     ParamSpec("MAV_SYS_ID", 1.0, True, "system id (read at start; a change needs a restart, as on PX4)"),
     ParamSpec("MAV_TYPE", 2.0, True, "MAV_TYPE_QUADROTOR"),
     ParamSpec("MIS_TAKEOFF_ALT", 2.5, False, "default takeoff altitude above the current one [m]"),
@@ -240,7 +243,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_LAND_ALT1", 10.0, False, "above this height, descend at MPC_Z_V_AUTO_DN [m]"),
     ParamSpec("MPC_LAND_ALT2", 5.0, False, "below this height, descend at MPC_LAND_SPEED [m]"),
     ParamSpec("MPC_LAND_SPEED", 0.7, False, "final landing descent speed [m/s]"),
+    ParamSpec("MPC_MANTHR_MIN", 0.08, False, "land detector: minimal thrust outside climb-rate modes"),
     ParamSpec("MPC_THR_HOVER", 0.5, False, "hover thrust: the physics map F = m g u / MPC_THR_HOVER"),
+    ParamSpec("MPC_THR_MIN", 0.12, False, "land detector: minimal thrust of climb-rate modes (with hover)"),
     ParamSpec("MPC_TILTMAX_AIR", 45.0, False, "tilt limit of the internal controller [deg]"),
     ParamSpec("MPC_TKO_SPEED", 1.5, False, "takeoff climb speed [m/s]"),
     ParamSpec("MPC_XY_CRUISE", 5.0, False, "horizontal speed limit in auto modes [m/s]"),
@@ -434,6 +439,7 @@ class Autopilot:
         self._takeoff_target_d = state.position_ned_m[2]
         self._land_xy = state.position_ned_m[:2].copy()
         self._rtl_landing = False
+        self._landing_candidate_since: float | None = None
         self._origin_alt_m = 0.0  # only for AMSL <-> NED conversions of takeoff altitudes
         self._enter_nav(self.nav)
 
@@ -690,6 +696,8 @@ class Autopilot:
     def _next_deadline(self) -> float | None:
         """Physics time of the next offboard-loss or auto-disarm event, to end a chunk exactly there."""
         deadlines = []
+        if self.armed and not self.landed and self._landing_candidate_since is not None:
+            deadlines.append(self._landing_candidate_since + self.params.get("LNDMC_TRIG_TIME"))
         if self.armed and self.user_mode == NavState.OFFBOARD and self.last_proof_t is not None:
             deadlines.append(self.last_proof_t + self.loss_timeout_s)
         if self.armed:
@@ -736,9 +744,48 @@ class Autopilot:
                 self._rtl_landing = True
                 self._land_xy = self.home_ned[:2].copy()
 
+    def _landing_candidate(self) -> bool:
+        """PX4 MulticopterLandDetector's conditions for "maybe landed" (without its timing).
+
+        Thrust-based, not contact-based: the thrust being flown is at most the minimal throttle (climb-rate
+        controlled modes: MPC_THR_MIN + 10 % of the range up to hover; others, e.g. offboard attitude:
+        MPC_MANTHR_MIN + 0.01), no vertical (LNDMC_Z_VEL_MAX) or horizontal (LNDMC_XY_VEL_MAX) movement, and
+        no free fall (specific force >= 2 m/s^2). A vehicle resting on the ground at hover thrust is "flying".
+        """
+        p = self.params
+        if self.nav in _AUTO_MODES:
+            thr_min = p.get("MPC_THR_MIN")
+            min_thrust = thr_min + (self.physics.hover_thrust - thr_min) * 0.1
+        else:
+            min_thrust = p.get("MPC_MANTHR_MIN") + 0.01
+        v = self.state.velocity_ned_mps
+        if self.applied.thrust > min_thrust or abs(v[2]) > p.get("LNDMC_Z_VEL_MAX"):
+            return False
+        if math.hypot(v[0], v[1]) > p.get("LNDMC_XY_VEL_MAX"):
+            return False
+        # an accelerometer on the ground reads g; in the air it reads the thrust acceleration only
+        specific_force = (
+            self.physics.gravity_mps2
+            if self.state.on_ground
+            else (self.physics.gravity_mps2 * self.applied.thrust / self.physics.hover_thrust)
+        )
+        return specific_force >= 2.0
+
     def _update_landed(self) -> None:
-        """PX4's land detector, simplified: landed when disarmed or resting on the ground."""
-        landed = (not self.armed) or self.state.on_ground
+        """PX4's land detector: landed while disarmed; armed, after the candidate held for LNDMC_TRIG_TIME
+        (landed -> flying is immediate, as PX4's hysteresis only delays the way to "landed")."""
+        if not self.armed:
+            landed = True
+            self._landing_candidate_since = None
+        elif self._landing_candidate():
+            if self._landing_candidate_since is None:
+                self._landing_candidate_since = self.t
+            landed = self.landed or self.t >= self._landing_candidate_since + self.params.get(
+                "LNDMC_TRIG_TIME"
+            )
+        else:
+            self._landing_candidate_since = None
+            landed = False
         if self.armed and landed != self.landed:
             if landed:
                 self.say(SEVERITY_INFO, "Landing detected")
@@ -837,6 +884,10 @@ class Autopilot:
                 target, self.state, cruise, p.get("MPC_TKO_SPEED"), p.get("MPC_Z_VEL_MAX_DN")
             )
         elif self.nav == NavState.AUTO_LAND or (self.nav == NavState.AUTO_RTL and self._rtl_landing):
+            if self.state.on_ground:
+                # touched down: PX4's position controller winds the thrust down to idle on ground contact,
+                # which lets the land detector see "landed"
+                return Actuation(level, 0.0)
             target = np.array([self._land_xy[0], self._land_xy[1], self.state.position_ned_m[2]])
             v_cmd = position_velocity_command(target, self.state, cruise, 0.0, 0.0)
             v_cmd[2] = self._landing_speed()

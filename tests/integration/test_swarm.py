@@ -173,12 +173,12 @@ def test_one_follower_flies_its_mavlink_vehicle_to_formation_in_realtime(tmp_pat
     Swarm(out, str(ROOT / "deploy" / "scenarios" / "ex2_one.toml"), "--mode", "realtime", "--duration", "25").wait(90)
     summary = json.loads((out / "summary.json").read_text())
     (agent,) = summary["agents"]
-    # Measured ~0.1-0.3 m at 25 s in realtime (the reference reaches 1e-3 by then); 0.5 m leaves margin for a
-    # loaded machine, against a 10 m initial formation error.
+    # Measured 0.016-0.02 m at 25 s in realtime; 0.5 m leaves margin for a loaded machine, against an initial
+    # formation error of sqrt(1.1^2 + 3^2 + 1.2^2) = 3.4 (the leader starts moving at 3 m/s).
     assert agent["formation_error_final"] < 0.5
     assert agent["input_bound_violations"] == 0
     rows = read_log(out / "log.csv")
-    assert float(rows[0]["formation_error"]) > 5.0
+    assert float(rows[0]["formation_error"]) > 3.0
     vehicle = json.loads((out / "vehicle1.json").read_text())
     assert vehicle, "the vehicle wrote its counters at exit"
 
