@@ -14,7 +14,7 @@ has them, with neighbour values held between deliveries, as on the real network.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,9 +22,11 @@ import numpy as np
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
 from agents.leader import VirtualLeader
+from agents.mpc import ControlDecision
+from agents.observer import NeighbourEstimate
 from agents.scenario import LEADER_ID, Scenario
 from sim.dynamics import Plant
-from sim.faults import LinkFaults
+from sim.faults import EdgeFaults, LinkFaults
 from sim.network import LinkChannel
 from sim.report import RunLog
 
@@ -37,6 +39,100 @@ class ReferenceResult:
     followers: list[FollowerCore] = field(default_factory=list)
 
 
+ObserverStepper = Callable[[FollowerCore, list[NeighbourEstimate]], None]
+
+
+class ClosedLoop:
+    """The whole multi-agent system in one process, advanced one tick at a time (the scheme above).
+
+    The one implementation of the reference loop: ``run_reference`` logs it; the resilience benchmark
+    (``sim/resilience.py``) drives it with its own link faults and hooks.
+
+    Args:
+        scenario: the validated scenario.
+        seed: faults' seed.
+        closed_loop: False runs the observers alone (no MPC, no plants): Theorem 1 on its own.
+        edge_faults: per-edge faults to use instead of the scenario's (benchmarks sweep them).
+        transmit: ``transmit(edge_name, message) -> message`` changes what goes onto an edge (e.g. a bias attack).
+        observer_step: replaces ``FollowerCore.step_observer`` (a counterfactual integration scheme).
+    """
+
+    def __init__(self, scenario: Scenario, *, seed: int, closed_loop: bool = True,
+                 edge_faults: Mapping[str, EdgeFaults] | None = None,
+                 transmit: Callable[[str, Estimate], Estimate] | None = None,
+                 observer_step: ObserverStepper | None = None) -> None:
+        self.scenario = scenario
+        self.step_s = scenario.timing.observer_step_s
+        self.closed_loop = closed_loop
+        self.faults = LinkFaults(scenario, seed)
+        self.leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, self.step_s)
+        self.followers = [FollowerCore(scenario, a.id, mpc=None if closed_loop else _NoMpc())  # type: ignore[arg-type]
+                          for a in scenario.agents]
+        self.plants = [Plant.for_agent(a) for a in scenario.agents] if closed_loop else []
+        self.channels = {name: LinkChannel(f, seed, self.step_s)
+                         for name, f in (edge_faults if edge_faults is not None else self.faults.edges).items()}
+        self.in_edges = {f.id: [e.name for e in scenario.in_edges(f.id)] for f in self.followers}
+        self.held: dict[str, tuple[Estimate, float]] = {}  # per edge: the last delivered message and its weight
+        self.inputs = [np.zeros(a.input_lower.shape) for a in scenario.agents]
+        self.decisions: list[ControlDecision | None] = [None] * len(self.followers)
+        self.tick = 0
+        self._transmit = transmit
+        self._observer_step = observer_step
+
+    @property
+    def t_s(self) -> float:
+        return self.tick * self.step_s
+
+    def start(self) -> None:
+        """Tick 0: publish the initial estimates; decide u_i(0)."""
+        self._publish()
+        if self.closed_loop:
+            self._control()
+
+    def step(self) -> bool:
+        """Advance one tick; returns whether it was an MPC instant (the followers decided)."""
+        self.tick += 1
+        for name, channel in self.channels.items():
+            for message, weight in channel.deliver_due(self.tick):
+                held = self.held.get(name)
+                if held is None or message.stamp_s >= held[0].stamp_s:  # stale copies (reordering) are dropped
+                    self.held[name] = (message, weight)
+        now_s = (self.tick - 1) * self.step_s
+        for f in self.followers:
+            neighbours = [f.neighbour(*self.held[name], now_s=now_s) for name in self.in_edges[f.id]
+                          if name in self.held]
+            if self._observer_step is None:
+                f.step_observer(neighbours)
+            else:
+                self._observer_step(f, neighbours)
+        for index, plant in enumerate(self.plants):
+            plant.advance(self.inputs[index], self.step_s)
+        self.leader.advance()
+        self._publish()
+        mpc_instant = self.tick % self.scenario.timing.ticks_per_mpc == 0
+        if self.closed_loop and mpc_instant:
+            self._control()
+        return mpc_instant
+
+    def _publish(self) -> None:
+        t = self.t_s
+        messages = {LEADER_ID: Estimate(LEADER_ID, t, self.leader.state, self.leader.dynamics_matrix,
+                                        np.zeros_like(self.leader.state))}
+        for f in self.followers:
+            messages[f.id] = f.own_estimate(t)
+        for name, channel in self.channels.items():
+            message = messages[channel.edge.source]
+            if self._transmit is not None:
+                message = self._transmit(name, message)
+            channel.transmit(message, t, self.tick)
+
+    def _control(self) -> None:
+        for index, f in enumerate(self.followers):
+            decision = f.decide(self.plants[index].state)
+            self.inputs[index] = decision.input
+            self.decisions[index] = decision
+
+
 def run_reference(
     scenario: Scenario,
     *,
@@ -45,7 +141,7 @@ def run_reference(
     progress: Callable[[float], None] | None = None,
     closed_loop: bool = True,
 ) -> ReferenceResult:
-    """Run the whole multi-agent system in one process.
+    """Run the whole multi-agent system in one process and log it.
 
     Args:
         scenario: the validated scenario.
@@ -55,61 +151,30 @@ def run_reference(
         closed_loop: False runs the observers alone (no MPC, no plants): Theorem 1 on its own.
     """
     seed = scenario.seed if seed is None else seed
-    timing = scenario.timing
-    h = timing.observer_step_s
-    ticks = round((duration_s if duration_s is not None else timing.duration_s) / h)
-    faults = LinkFaults(scenario, seed)
-    leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, h)
-    followers = [FollowerCore(scenario, a.id, mpc=None if closed_loop else _NoMpc()) for a in scenario.agents]
-    plants = [Plant.for_agent(a) for a in scenario.agents] if closed_loop else []
-    channels = {name: LinkChannel(edge_faults, seed, h) for name, edge_faults in faults.edges.items()}
-    held: dict[str, tuple[Estimate, float]] = {}  # per edge: the last delivered message and its weight
+    h = scenario.timing.observer_step_s
+    ticks = round((duration_s if duration_s is not None else scenario.timing.duration_s) / h)
+    loop = ClosedLoop(scenario, seed=seed, closed_loop=closed_loop)
     log = RunLog(scenario, seed, mode="reference")
-    inputs = [np.zeros(a.input_lower.shape) for a in scenario.agents]
 
-    def publish(k: int) -> None:
-        t = k * h
-        messages = {LEADER_ID: Estimate(LEADER_ID, t, leader.state, leader.dynamics_matrix,
-                                        np.zeros_like(leader.state))}
-        for f in followers:
-            messages[f.id] = f.own_estimate(t)
-        for channel in channels.values():
-            channel.transmit(messages[channel.edge.source], t, k)
+    def record() -> None:
+        if not closed_loop:
+            log.record_observers(loop.t_s, loop.followers, loop.leader.state, loop.faults)
+            return
+        for index, f in enumerate(loop.followers):
+            decision = loop.decisions[index]
+            assert decision is not None
+            log.record(loop.t_s, f, loop.plants[index].state, loop.leader.state, decision, loop.faults, loop.held)
 
-    def control(k: int) -> None:
-        t = k * h
-        for index, f in enumerate(followers):
-            decision = f.decide(plants[index].state)
-            inputs[index] = decision.input
-            log.record(t, f, plants[index].state, leader.state, decision, faults, held)
-
-    publish(0)
-    if closed_loop:
-        control(0)
-    else:
-        log.record_observers(0.0, followers, leader.state, faults)
+    loop.start()
+    record()
     for k in range(1, ticks + 1):
-        for name, channel in channels.items():
-            for message, weight in channel.deliver_due(k):
-                held[name] = (message, weight)
-        for f in followers:
-            neighbours = [
-                f.neighbour(*held[e.name], now_s=(k - 1) * h) for e in scenario.in_edges(f.id) if e.name in held
-            ]
-            f.step_observer(neighbours)
-        for index, plant in enumerate(plants):
-            plant.advance(inputs[index], h)
-        leader.advance()
-        publish(k)
-        if closed_loop and k % timing.ticks_per_mpc == 0:
-            control(k)
-        elif not closed_loop and k % timing.ticks_per_mpc == 0:
-            log.record_observers(k * h, followers, leader.state, faults)
+        if loop.step():
+            record()
         if progress is not None and k % 50 == 0:
             progress(k / ticks)
     if progress is not None:
         progress(1.0)
-    return ReferenceResult(log, followers)
+    return ReferenceResult(log, loop.followers)
 
 
 class _NoMpc:

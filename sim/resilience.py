@@ -1,8 +1,9 @@
 """Resilience benchmark (issue 5): where do the adaptive observers of eqs. (9)-(15) beat fixed gains, and against
 which link faults? The engine runs the observers exactly as the product runs them, and writes the report.
 
-What runs (``run_task``): the reference simulation's loop (``sim/reference.py``), re-written here with hooks for
-the swept faults. Tick k of the observer step h: each follower advances its observers from (k-1)h to kh with
+What runs (``run_task``): the reference simulation's loop itself (``sim.reference.ClosedLoop``), given the swept
+link faults and, where a case needs them, its hooks (a bias on a transmitted value, a counterfactual scheme).
+Tick k of the observer step h: each follower advances its observers from (k-1)h to kh with
 ``agents.follower_core.FollowerCore.step_observer`` (the product's exponential/RK4 scheme, neighbour values held,
 delay compensation as configured), holding the newest message delivered on each in-edge and the edge weight
 stamped on it at delivery; then every node publishes, and each link (``sim.network.LinkChannel``, the proxy's
@@ -46,13 +47,12 @@ from typing import Any
 
 import numpy as np
 
-from agents.follower_core import Estimate, FollowerCore
-from agents.leader import VirtualLeader
+from agents.estimate import Estimate
+from agents.follower_core import FollowerCore
 from agents.observer import NeighbourEstimate, ObserverState, expm, observer_step
-from agents.scenario import LEADER_ID, NetworkFault, Scenario
-from sim.dynamics import Plant
+from agents.scenario import NetworkFault, Scenario
 from sim.faults import EdgeFaults, LinkFaults
-from sim.network import LinkChannel
+from sim.reference import ClosedLoop
 
 log = logging.getLogger(__name__)
 
@@ -286,41 +286,28 @@ def run_task(task: Task, scenario: Scenario) -> dict[str, Any]:
     h = case.step_s
     ticks = round(case.duration_s / h)
     record_every = max(1, round(RECORD_PERIOD_S / h))
-    leader = VirtualLeader(sc.leader_dynamics_matrix, sc.leader_initial_state, h)
-    followers = [FollowerCore(sc, a.id, mpc=None if case.closed_loop else _NoMpc()) for a in sc.agents]  # type: ignore[arg-type]
-    plants = [Plant.for_agent(a) for a in sc.agents] if case.closed_loop else []
-    inputs = [np.zeros(a.input_lower.shape) for a in sc.agents]
-    channels = {name: LinkChannel(f, seed, h) for name, f in edge_faults(sc, scenario, case, seed).items()}
-    in_edges = {f.id: [e.name for e in sc.in_edges(f.id)] for f in followers}
     bias = np.full(sc.leader_initial_state.shape, case.bias) if case.bias else None
-    held: dict[str, tuple[Estimate, float]] = {}
+
+    def transmit(name: str, message: Estimate) -> Estimate:
+        if bias is not None and name == BIAS_EDGE:
+            return dataclasses.replace(message, leader_state_estimate=message.leader_state_estimate + bias)
+        return message
+
+    def euler_step(f: FollowerCore, neighbours: list[NeighbourEstimate]) -> None:
+        f.observer = euler_observer_step(f.observer, neighbours, f.spec.leader_state_gain, h,
+                                         adaptive=variant.adaptive, delay_compensation=variant.delay_compensation)
+
+    loop = ClosedLoop(sc, seed=seed, closed_loop=case.closed_loop, edge_faults=edge_faults(sc, scenario, case, seed),
+                      transmit=transmit, observer_step=euler_step if variant.scheme == "euler" else None)
+    followers, plants = loop.followers, loop.plants
     times: list[float] = []
     series: dict[str, list[float]] = {k: [] for k in (*ERROR_KINDS, "formation")}
     fallbacks = 0
     diverged = False
 
-    def publish(k: int) -> None:
-        t = k * h
-        messages = {LEADER_ID: Estimate(LEADER_ID, t, leader.state, leader.dynamics_matrix,
-                                        np.zeros_like(leader.state))}
-        for f in followers:
-            messages[f.id] = f.own_estimate(t)
-        for name, channel in channels.items():
-            message = messages[channel.edge.source]
-            if bias is not None and name == BIAS_EDGE:
-                message = dataclasses.replace(message, leader_state_estimate=message.leader_state_estimate + bias)
-            channel.transmit(message, t, k)
-
-    def control() -> None:
-        nonlocal fallbacks
-        for index, f in enumerate(followers):
-            decision = f.decide(plants[index].state)
-            inputs[index] = decision.input
-            fallbacks += int(decision.fallback)
-
     def record(k: int) -> bool:
         times.append(round(k * h, 9))
-        xi0 = leader.state
+        xi0 = loop.leader.state
         errors = {
             "leader_state": max(float(np.linalg.norm(f.observer.leader_state_estimate - xi0)) for f in followers),
             "dynamics": max(float(np.linalg.norm(f.observer.dynamics_matrix_estimate - sc.leader_dynamics_matrix))
@@ -334,33 +321,21 @@ def run_task(task: Task, scenario: Scenario) -> dict[str, Any]:
             series[key].append(value)
         return all(math.isfinite(errors[k]) and errors[k] < DIVERGED_ERROR for k in ERROR_KINDS)
 
-    publish(0)
+    def count_fallbacks() -> None:
+        nonlocal fallbacks
+        fallbacks += sum(int(d.fallback) for d in loop.decisions if d is not None)
+
+    loop.start()
     if case.closed_loop:
-        control()
+        count_fallbacks()
     record(0)
     for k in range(1, ticks + 1):
-        for name, channel in channels.items():
-            for message, weight in channel.deliver_due(k):
-                if name not in held or message.stamp_s >= held[name][0].stamp_s:  # stale copies are dropped
-                    held[name] = (message, weight)
-        now_s = (k - 1) * h
-        for f in followers:
-            neighbours = [f.neighbour(*held[name], now_s=now_s) for name in in_edges[f.id] if name in held]
-            if variant.scheme == "euler":
-                f.observer = euler_observer_step(f.observer, neighbours, f.spec.leader_state_gain, h,
-                                                 adaptive=variant.adaptive,
-                                                 delay_compensation=variant.delay_compensation)
-            else:
-                f.step_observer(neighbours)
-        for index, plant in enumerate(plants):
-            plant.advance(inputs[index], h)
-        leader.advance()
-        publish(k)
-        if case.closed_loop and k % sc.timing.ticks_per_mpc == 0:
-            control()
+        if loop.step() and case.closed_loop:
+            count_fallbacks()
         if k % record_every == 0 and not record(k):
             diverged = True
             break
+    channels = loop.channels.values()
     return {
         "task": task,
         "times": np.array(times),
@@ -369,8 +344,7 @@ def run_task(task: Task, scenario: Scenario) -> dict[str, Any]:
         "max_c_S": max(f.observer.dynamics_gain for f in followers),
         "max_c_Delta": max(f.observer.displacement_gain for f in followers),
         "mpc_fallbacks": fallbacks,
-        "lost_fraction": (sum(c.dropped for c in channels.values())
-                          / max(1, sum(c.sent for c in channels.values()))),
+        "lost_fraction": sum(c.dropped for c in channels) / max(1, sum(c.sent for c in channels)),
         "wall_s": time.perf_counter() - started,
     }
 

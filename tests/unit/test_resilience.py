@@ -53,8 +53,8 @@ def _reference_max(rows: list[dict], column: str) -> dict[float, float]:
 
 @pytest.mark.parametrize("network", [False, True])
 def test_engine_is_the_reference_loop(ex1: Scenario, network: bool) -> None:
-    # The benchmark re-writes run_reference's loop with hooks; with the same faults it must compute the same
-    # numbers (same operations in the same order: equal to rounding), ideal network and lossy, delayed network.
+    # The benchmark drives the reference loop (ClosedLoop) with its own edge faults; with the same faults it must
+    # compute the same numbers as run_reference (equal to rounding), ideal network and lossy, delayed network.
     duration = 8.0
     case = R.Case("ex1", "paper", "paper faults", 0.0, duration_s=duration,
                   loss=0.3 if network else 0.0, delay_ms=60.0 if network else 0.0)
