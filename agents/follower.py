@@ -105,6 +105,9 @@ class Follower:
         state = self.link.state()
         if state is None or not np.all(np.isfinite(state)):
             log.warning("t=%.2f: no fresh vehicle state: holding the last command", t_s)
+            # Still say so: the status table must show a lost vehicle, not the last good row.
+            health = {"agent": self.id, "t": t_s, "pid": os.getpid(), "vehicle": _jsonable(self.link.status())}
+            self.bus.put(self.keys.status(self.id), wire.encode_map("health", health))
             return
         decision = self.core.decide(state)
         self.link.command(decision.input)

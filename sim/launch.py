@@ -94,6 +94,7 @@ class StatusBoard:
         self.truth = LeaderTruth(scenario)
         self.lock = threading.Lock()
         self.last: dict[int, dict[str, Any]] = {}
+        self.vehicle: dict[int, dict[str, Any]] = {}
         self.alive: set[str] = set()
         self.proxy: dict[str, Any] = {}
 
@@ -105,6 +106,9 @@ class StatusBoard:
         with self.lock:
             if kind == "status" and isinstance(obj.get("agent"), int):
                 self.last[obj["agent"]] = obj
+                self.vehicle[obj["agent"]] = obj.get("vehicle", {})
+            elif kind == "health" and isinstance(obj.get("agent"), int):
+                self.vehicle[obj["agent"]] = obj.get("vehicle", {})
             elif kind == "proxy":
                 self.proxy = obj
 
@@ -123,6 +127,7 @@ class StatusBoard:
                     "agent": spec.id, "alive": str(spec.id) in self.alive,
                     "pid": child.pid if child else None, "restarts": child.restarts if child else 0,
                     "dropped": sum(n for edge, n in dropped.items() if edge.endswith(f"-{spec.id}")),
+                    "vehicle": _vehicle_text(self.vehicle.get(spec.id, {})),
                 }
                 if s is not None:
                     rn = self.scenario.leader_initial_state.shape[0]
@@ -136,20 +141,34 @@ class StatusBoard:
                         "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
                         "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
                         "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
-                        "weights": s.get("weights", {}), "vehicle": s.get("vehicle", {}),
+                        "weights": s.get("weights", {}),
                     })
                 out.append(row)
         return out
+
+
+def _vehicle_text(status: dict[str, Any]) -> str:
+    """A vehicle link's status in a few characters: LOST, or mode and armed state."""
+    if not status:
+        return "-"
+    if status.get("kind") == "plant":
+        return "plant"
+    if status.get("lost"):
+        return "LOST"
+    mode = str(status.get("mode") or "?")
+    return f"{mode}{'/armed' if status.get('armed') else ''}"
 
 
 def format_table(rows: list[dict[str, Any]], header: str) -> str:
     """The live status table."""
     lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
                      f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
-                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6}"]
+                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6}  vehicle"]
     def num(r: dict[str, Any], key: str, fmt: str) -> str:
         v = r.get(key)
-        return format(v, fmt) if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)) else "-"
+        if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
+            return format(v, fmt)
+        return format("-", f">{fmt.split('.')[0].rstrip('de')}")
 
     for r in rows:
         lines.append(
@@ -157,7 +176,7 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
             f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
             f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
             f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'dropped', '7d')} "
-            f"{num(r, 'rejected', '6d')}"
+            f"{num(r, 'rejected', '6d')}  {r.get('vehicle', '-')}"
         )
     return "\n".join(lines)
 

@@ -45,6 +45,9 @@ from sim.network import fate
 log = logging.getLogger("swarm.proxy")
 
 NETWORK_FIELDS = ("drop", "delay_ms", "jitter_ms", "duplicate", "reorder", "corrupt")
+# What ``fate`` decides on an edge with no network fault in force: computed by ``fate`` itself (it draws nothing
+# for an ideal link), so the forwarding fast path below cannot drift from it.
+IDEAL_FATE = fate(None, np.random.default_rng(0))
 
 
 @dataclass
@@ -127,12 +130,16 @@ class Proxy:
         self.out_edges: dict[int, list[str]] = {}
         for e in scenario.edges:
             self.out_edges.setdefault(e.source, []).append(e.name)
+        # rx/<i>/<j> of every edge, built once: forwarding is the per-message hot path (bench/swarm.py).
+        self.rx_keys = {e.name: keys.rx(e.target, e.source) for e in scenario.edges}
         self.rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 7])
                      for name, f in self.faults.edges.items()}
         self.corrupt_rng = np.random.default_rng([seed, 99])
         self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
         self.participants = set(range(0, scenario.num_followers + 1))
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        # SimpleQueue (C, unbounded FIFO, same get/put/Empty) rather than Queue: its put runs on Zenoh's callback
+        # thread and its get on the loop, both holding the GIL, once per message.
+        self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self.stop_event = threading.Event()
         self.stop_reason = "end of run"
         self.tick = -1
@@ -225,7 +232,8 @@ class Proxy:
         """Decide the fate of a validated estimate on each out-edge of its source."""
         for name in self.out_edges.get(source, []):
             with self.fault_lock:
-                outcome = fate(self.faults.edges[name].network_at(now), self.rngs[name])
+                network = self.faults.edges[name].network_at(now)
+                outcome = IDEAL_FATE if network is None else fate(network, self.rngs[name])
             if not outcome.delays_s:
                 self.stats.dropped_by_fault[outcome.reason] = self.stats.dropped_by_fault.get(outcome.reason, 0) + 1
                 self.stats.dropped_by_edge[name] = self.stats.dropped_by_edge.get(name, 0) + 1
@@ -256,8 +264,7 @@ class Proxy:
         return wire.encode_delivery(edge_name, weight, forward_s, payload)
 
     def _forward(self, edge_name: str, payload: bytes, forward_s: float) -> None:
-        source, target = (int(v) for v in edge_name.split("-"))
-        self.bus.put(self.keys.rx(target, source), self._delivery(edge_name, payload, forward_s))
+        self.bus.put(self.rx_keys[edge_name], self._delivery(edge_name, payload, forward_s))
 
     def _accept(self, key: str, payload: bytes) -> tuple[str, int, Any] | None:
         """Validate a tx sample; returns (kind, source, decoded) or None (counted)."""
@@ -303,7 +310,8 @@ class Proxy:
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""
-        self.bus.subscribe_queue(f"{self.keys.root}/tx/*", self.inbox)
+        inbox = self.inbox
+        self.bus.subscribe(f"{self.keys.root}/tx/*", lambda key, payload: inbox.put((key, payload)))
         self.bus.watch_alive(f"{self.keys.root}/alive/*", self.on_alive)
         self.bus.serve(self.keys.faults, self.handle_admin)
         self.bus.token(self.keys.alive("proxy"))

@@ -75,6 +75,8 @@ class Recorder:
             self.events.append(obj)
         elif key.endswith("/status/proxy") and kind == "proxy":
             self.proxy = obj
+        elif kind == "health":
+            pass  # a follower without a fresh vehicle state: nothing to log (the launcher shows it)
         elif kind == "status" and self._valid_status(key, obj):
             self.statuses.append(obj)
             self.last_by_agent[int(obj["agent"])] = obj
