@@ -28,6 +28,7 @@ from agents.errors import SwarmError, WireError
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
 from agents.mpc import ControlDecision
+from agents.observer import NeighbourEstimate
 from agents.runtime import RunSettings, StopFlag, incarnation
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
@@ -92,9 +93,10 @@ class Follower:
         return int(tail)
 
     # --------------------------------------------------------------------------------------------- step
-    def _neighbours(self, now_s: float) -> list[Any]:
-        return [self.core.neighbour(message, weight, now_s) for source in self.core.in_sources
-                if (held := self.held.get(source)) is not None for message, weight in [held]]
+    def _neighbours(self, now_s: float) -> list[NeighbourEstimate]:
+        """The held value of every in-edge that has delivered at least once, in the scenario's edge order."""
+        return [self.core.neighbour(*self.held[source], now_s) for source in self.core.in_sources
+                if source in self.held]
 
     def _publish(self, tick: int, t_s: float) -> None:
         self.sequence += 1

@@ -31,9 +31,6 @@ from agents.estimate import Estimate
 VERSION = 1
 MAX_MESSAGE_BYTES = 65536
 
-REASONS = (
-    "oversized", "malformed", "version", "kind", "type", "shape", "non_finite", "source", "stale", "weight", "edge",
-)
 
 
 def _pack_array(a: np.ndarray) -> list[Any]:

@@ -70,7 +70,7 @@ class ProxyStats:
         }
 
 
-def parse_fault_request(request: dict[str, Any], faults: LinkFaults, now_s: float) -> tuple[list[str], dict[str, Any]]:
+def parse_fault_request(request: dict[str, Any], faults: LinkFaults) -> tuple[list[str], dict[str, Any]]:
     """Validate a `swarm fault set` request; returns the edges and the changes. Raises FaultRequestError."""
     edge = request.get("edge")
     if edge == "all":
@@ -181,7 +181,7 @@ class Proxy:
 
     def _set(self, request: dict[str, Any]) -> None:
         now = self.now_s()
-        edges, changes = parse_fault_request(request, self.faults, now)
+        edges, changes = parse_fault_request(request, self.faults)
         network = None
         net_changes = {k: v for k, v in changes.items() if k in NETWORK_FIELDS or k == "cut_s"}
         if net_changes:
