@@ -32,7 +32,6 @@ VERSION = 1
 MAX_MESSAGE_BYTES = 65536
 
 
-
 def _pack_array(a: np.ndarray) -> list[Any]:
     return [list(a.shape), np.ascontiguousarray(a, dtype="<f8").tobytes()]
 
