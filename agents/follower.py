@@ -58,6 +58,7 @@ class Follower:
         self.rejected: dict[str, int] = {}
         self.missed_deadlines = 0
         self.superseded = 0
+        self.late_ticks = 0
         self.fallbacks = 0
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
@@ -125,7 +126,7 @@ class Follower:
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
             "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},
             "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
-            "missed_deadlines": self.missed_deadlines, "superseded": self.superseded,
+            "missed_deadlines": self.missed_deadlines, "late_ticks": self.late_ticks, "superseded": self.superseded,
             "vehicle": _jsonable(self.link.status()),
         }
         self.bus.put(self.keys.status(self.id), wire.encode_map("status", status))
@@ -160,6 +161,9 @@ class Follower:
             try:
                 clock = wire.decode_map(payload, "clock")
                 tick, end = int(clock["tick"]), bool(clock.get("end", False))
+                if clock.get("inc") != self.incarnation:
+                    self._reject("source")  # not the proxy's answer to this process's join
+                    continue
                 bundle = clock.get("rx", {})
                 if not isinstance(bundle, dict):
                     raise TypeError("rx")
@@ -209,7 +213,7 @@ class Follower:
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe(pattern, on_delivery)
         tick = max(0, math.floor((time.monotonic() - self.settings.epoch) / self.step_s))
-        first = True
+        last_stepped: int | None = None
         mpc_period = self.ticks_per_mpc * self.step_s
         next_mpc = math.ceil(tick * self.step_s / mpc_period - 1e-9) * mpc_period
         end_s = self.settings.duration_s
@@ -228,9 +232,12 @@ class Follower:
                     self._take(source, payload)
                 elif source != self.id:
                     self._reject("source")
-            if not first:
-                self.core.step_observer(self._neighbours(t_s - self.step_s))
-            first = False
+            if last_stepped is not None:
+                # Every step h from the last one to now, so the observers' time stays the wall clock's even
+                # when this loop was late (the neighbours' values are held over the missed steps).
+                for past in range(last_stepped, tick):
+                    self.core.step_observer(self._neighbours(past * self.step_s))
+            last_stepped = tick
             self.link.tick(t_s)
             if t_s >= next_mpc - 1e-9:
                 started = time.monotonic()
@@ -242,8 +249,9 @@ class Follower:
             tick += 1
             behind = math.floor((time.monotonic() - self.settings.epoch) / self.step_s) - tick
             if behind > 0:
-                # Late: skip to now rather than replay the past (the observer steps h at a time regardless).
+                # Late: go on from now (the observers catch up above); counted, it is a real-time miss.
                 tick += behind
+                self.late_ticks += behind
         return self.stop.reason
 
 

@@ -73,6 +73,8 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
                 tick = int(clock["tick"])
             except Exception:
                 continue
+            if clock.get("inc") != inc:
+                continue  # not the proxy's answer to this process's join
             if clock.get("end"):
                 stop.set("end of run")
                 break

@@ -436,7 +436,10 @@ class Proxy:
         body = {"tick": self.tick, "t": self.tick * self.step_s, "end": end}
         for node in sorted(nodes):
             rx = (bundles or {}).get(node, {})
-            self.bus.put(self.keys.rx_clock(node), wire.encode_map("clock", {**body, "rx": rx}))
+            # Each clock echoes the incarnation its participant joined with: a participant takes no clock that
+            # was not meant for this run of it (a blind forgery, or one left over from before a restart).
+            inc = self.join_incarnation.get(node)
+            self.bus.put(self.keys.rx_clock(node), wire.encode_map("clock", {**body, "rx": rx, "inc": inc}))
 
 
 def build_parser() -> argparse.ArgumentParser:

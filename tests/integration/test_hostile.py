@@ -84,7 +84,7 @@ def test_hostile_traffic_is_rejected_counted_and_harmless(tmp_path: Path) -> Non
         assert rejected.get(reason, 0) > 0, (reason, rejected)
     by_followers = summary["messages"]["rejected_by_followers"]
     assert by_followers.get("unexpected", 0) > 0 and by_followers.get("malformed", 0) > 0
-    assert by_followers.get("sequence", 0) > 0  # the forged clock jump
+    assert by_followers.get("source", 0) > 0  # the forged clock jump: not an answer to the follower's join
     # Results unaffected: the run still equals the reference to 1e-9.
     scenario = load_scenario(EX1)
     reference = run_reference(scenario)
