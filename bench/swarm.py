@@ -627,7 +627,7 @@ def _profile_lockstep(work: Path, out_dir: Path, duration: float, report: Report
         for name, spy, raw in spies:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 spy.wait(timeout=seconds + 30)
-            result[name] = summarize_profile(raw, top=12) if raw.exists() else {"error": "no profile"}
+            result[name] = summarize_profile(raw) if raw.exists() else {"error": "no profile"}
             result[name]["raw"] = str(raw)
             if "self_pct" in result[name]:
                 # --gil samples only while a thread of the process holds the GIL: the sample count is its busy time.
@@ -635,7 +635,7 @@ def _profile_lockstep(work: Path, out_dir: Path, duration: float, report: Report
                 report.line(f"  py-spy --gil of the lockstep {name} while ticking ({result[name]['samples']} "
                             f"samples over {seconds} s at 200 Hz: GIL held ~{result[name]['gil_held_pct']}% of "
                             f"the time): inclusive")
-                for fn, share in result[name]["inclusive_pct"][:12]:
+                for fn, share in _informative(result[name]["inclusive_pct"])[:10]:
                     report.line(f"      {share:5.1f}%  {fn}")
         process.wait(timeout=duration * 2 + 120)
     finally:
@@ -682,7 +682,8 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
       off_grid  a status whose time is not on the delta grid: the loop was behind when the instant came, so the
                 decision was taken at a later tick (its own count measures that one from the later tick);
       skipped   gaps in its tx/<i> stamps larger than h with consecutive sequence numbers: the loop skipped
-                observer ticks to catch up (agents/follower.py does not count those at all).
+                ticks to catch up. Since commit 7d1313c the follower counts these itself (status "late_ticks",
+                printed in parentheses): the two counts should agree.
     Verdicts: ``deadline`` (no own or late miss: every MPC decision finished by its instant + delta) and
     ``strict`` (also no off-grid decision and no skipped tick: the loop never fell behind its tick schedule),
     each over the whole run and over the steady window that starts 1 s after the last follower's first MPC
@@ -711,7 +712,7 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
             per[agent] = {"ran": False}
             continue
         late = off_grid = late_steady = off_grid_steady = timeouts = timeouts_steady = decisions_steady = 0
-        own_at_steady = 0
+        own_at_steady = own_late_at_steady = 0
         lateness = []
         for arrival, s in rows:
             t = float(s["t"])
@@ -729,12 +730,16 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
             decisions_steady += steady
             if t < steady_from:
                 own_at_steady = int(s.get("missed_deadlines", 0))
+                own_late_at_steady = int(s.get("late_ticks", 0))
         last = rows[-1][1]
         lateness_all += lateness
         per[agent] = {
             "ran": True, "first_t": first_t[agent], "last_t": float(last["t"]), "statuses": len(rows),
             "own_missed": int(last.get("missed_deadlines", 0)),
             "own_missed_steady": int(last.get("missed_deadlines", 0)) - own_at_steady,
+            # The follower's own count of skipped ticks (status "late_ticks", agents/follower.py since 7d1313c).
+            "own_late_ticks": int(last.get("late_ticks", 0)),
+            "own_late_ticks_steady": int(last.get("late_ticks", 0)) - own_late_at_steady,
             "late": late, "late_steady": late_steady, "off_grid": off_grid, "off_grid_steady": off_grid_steady,
             "timeouts": timeouts, "timeouts_steady": timeouts_steady, "decisions_steady": decisions_steady,
             "pid": last.get("pid"),
@@ -751,9 +756,9 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
     def total(key: str) -> int:
         return int(sum(p.get(key, 0) for p in ran))
 
-    whole = {k: total(k) for k in ("own_missed", "late", "off_grid", "skipped_ticks", "timeouts")}
-    steady = {k: total(f"{k}_steady") for k in ("own_missed", "late", "off_grid", "skipped_ticks", "timeouts",
-                                                  "decisions")}
+    whole = {k: total(k) for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks", "timeouts")}
+    steady = {k: total(f"{k}_steady") for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks",
+                                                  "timeouts", "decisions")}
     # Shares of MPC decisions that missed (by either count) and of observer ticks skipped, in the steady window.
     steady["missed_share"] = max(steady["own_missed"], steady["late"]) / max(1, steady["decisions"])
     steady["skipped_share"] = steady["skipped_ticks"] / max(1, steady["decisions"] * round(period_s / step_s))
@@ -771,9 +776,9 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
         "pass_deadline_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0 and all(
             steady[k] == 0 for k in ("own_missed", "late")),
         "pass_strict_whole_run": finished and max(p["first_t"] for p in ran) <= 1e-9 and all(
-            whole[k] == 0 for k in ("own_missed", "late", "off_grid", "skipped_ticks")),
+            whole[k] == 0 for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks")),
         "pass_strict_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0 and all(
-            steady[k] == 0 for k in ("own_missed", "late", "off_grid", "skipped_ticks")),
+            steady[k] == 0 for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks")),
         "status_lateness_ms": {"p50": 1e3 * pct(lateness_all, 50), "p99": 1e3 * pct(lateness_all, 99),
                                "max": 1e3 * max(lateness_all) if lateness_all else math.nan},
         "tick_lateness_ms_steady": {"p50": 1e3 * pct(tick_lag, 50), "p99": 1e3 * pct(tick_lag, 99),
@@ -1008,8 +1013,9 @@ def _scale_line(e: dict[str, Any]) -> str:
     w, s = e["whole_run"], e["steady"]
     return (f"N={e['n']:>3} #{e.get('attempt', 1)} ({e['duration_s']:.0f} s): ran {e['followers_ran']}/{e['n']}, "
             f"to the end {e['followers_to_the_end']}; last start t={e['last_first_mpc_instant_s']:.1f} s; "
-            f"missed whole run own/late/offgrid/skipped={w['own_missed']}/{w['late']}/{w['off_grid']}/"
-            f"{w['skipped_ticks']}, steady={s['own_missed']}/{s['late']}/{s['off_grid']}/{s['skipped_ticks']} "
+            f"missed whole run own/late/offgrid/skipped(own)={w['own_missed']}/{w['late']}/{w['off_grid']}/"
+            f"{w['skipped_ticks']}({w['own_late_ticks']}), steady={s['own_missed']}/{s['late']}/{s['off_grid']}/"
+            f"{s['skipped_ticks']}({s['own_late_ticks']}) "
             f"({100 * s['missed_share']:.2f}% of {s['decisions']} decisions missed, "
             f"{100 * s['skipped_share']:.2f}% of ticks skipped); "
             f"timeouts {w['timeouts']}; status lateness p50/p99/max "
@@ -1308,7 +1314,14 @@ def _profile(proxy: ProxyUnderTest, seconds: float, out_dir: Path, gil: bool) ->
     return {"argv": argv, "raw": str(raw), "blast_while_profiled": blast, **summary}
 
 
-def summarize_profile(raw: Path, top: int = 14) -> dict[str, Any]:
+def _informative(inclusive: list[tuple[str, float]]) -> list[tuple[str, float]]:
+    """Inclusive entries without the frames every sample of a thread has (runpy, main, run, thread names)."""
+    boring = ("<frozen runpy>", "<module>", "thread (", "Thread._bootstrap", "Thread.run", " main (", ".run (")
+    return [(name, share) for name, share in inclusive if not any(b in name or name.startswith(b.strip())
+                                                                 for b in boring)]
+
+
+def summarize_profile(raw: Path, top: int = 30) -> dict[str, Any]:
     """Self and inclusive sample shares per function from py-spy's raw (collapsed) output."""
     self_counts: dict[str, int] = {}
     incl_counts: dict[str, int] = {}
@@ -1393,7 +1406,7 @@ def bench_proxy(cfg: argparse.Namespace, work: Path, report: Report) -> dict[str
                     for name, share in prof["self_pct"][:10]:
                         report.line(f"      {share:5.1f}%  {name}")
                     report.line("    inclusive:")
-                    for name, share in prof["inclusive_pct"][:16]:
+                    for name, share in _informative(prof["inclusive_pct"])[:10]:
                         report.line(f"      {share:5.1f}%  {name}")
             except Exception as exc:
                 report.failure(f"proxy profile (gil={gil})", exc)
