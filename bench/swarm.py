@@ -674,23 +674,27 @@ def _fmt_entry(entry: dict[str, Any], keys: Sequence[str]) -> str:
 def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float) -> dict[str, Any]:
     """Per-follower real-time figures of one run, and the verdict.
 
-    A follower missed a deadline if any of these holds (the first is the follower's own count, the others are
-    this script's independent checks from what it saw on the bus):
-      own       the ``missed_deadlines`` of its last status (agents/follower.py: an MPC step that took longer
-                than delta, or finished later than its tick's time + delta);
-      late      a status (sent right after the decision) arrived later than its MPC instant + delta;
-      off_grid  a status whose time is not on the delta grid: the loop was behind when the instant came, so the
-                decision was taken at a later tick (its own count measures that one from the later tick);
+    Per MPC decision, from the follower's statuses (one per decision, published right after it) and its tx/<i>:
+      own       the follower's own count (agents/follower.py: the step took longer than delta, or finished
+                later than its *tick's* time + delta); it is added after status k is sent, so decision k's miss
+                is read from status k + 1 (the last decision's cannot be seen);
+      late      the status arrived at this script's session later than its MPC instant + delta: an upper bound
+                on the decision's finish (it adds the hop to the router and this process's wake-up);
+      off_grid  the status time is not on the delta grid: the loop was behind when the instant came and decided
+                at a later tick, so the follower's own check measured from the later tick, not the instant;
       skipped   gaps in its tx/<i> stamps larger than h with consecutive sequence numbers: the loop skipped
                 ticks to catch up. Since commit 7d1313c the follower counts these itself (status "late_ticks",
-                printed in parentheses): the two counts should agree.
-    Verdicts: ``deadline`` (no own or late miss: every MPC decision finished by its instant + delta) and
-    ``strict`` (also no off-grid decision and no skipped tick: the loop never fell behind its tick schedule),
-    each over the whole run and over the steady window that starts 1 s after the last follower's first MPC
-    instant (the launcher gives every process the same fixed 2.5 s start-up, so with many followers the start-up
-    storm overlaps the run; nothing there is a property of a running swarm). This machine stalls every process
-    for tens of ms twice a second (see ``stall_probe``), longer than h = 50 ms at times: a tick is then skipped
-    whatever N is, so ``strict`` is printed beside the probe's floor of skipped ticks for an idle loop.
+                printed in parentheses): the two counts agree.
+    A decision *missed* its deadline (finished later than its instant + delta) when the follower counted it, or
+    when it was off the grid and late (the follower's reference was wrong there); a late on-grid decision that the
+    follower did not count finished in time by its own clock and only reached this script late: not a miss.
+    Verdicts: ``deadline`` (no missed decision) and ``strict`` (also no off-grid decision and no skipped tick:
+    the loop never fell behind its tick schedule), each over the whole run and over the steady window that
+    starts 1 s after the last follower's first MPC instant (the launcher gives every process the same fixed
+    2.5 s start-up, so with many followers the start-up storm overlaps the run; nothing there is a property of a
+    running swarm). This machine stalls every process for tens of ms twice a second (see ``stall_probe``),
+    longer than h = 50 ms at times: a tick is then skipped whatever N is, so ``strict`` is printed beside the
+    probe's floor of skipped ticks for an idle loop.
     Budget overruns (a solve slower than mpc.time_budget_s, replaced by the Lemma-1 fallback, source "timeout")
     are reported apart: the deadline was met, the MPC's answer was not used.
     """
@@ -711,23 +715,25 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
         if not rows:
             per[agent] = {"ran": False}
             continue
-        late = off_grid = late_steady = off_grid_steady = timeouts = timeouts_steady = decisions_steady = 0
+        keys = ("missed", "late", "late_off_grid", "off_grid", "timeouts", "decisions")
+        whole_counts = dict.fromkeys(keys, 0)
+        steady_counts = dict.fromkeys(keys, 0)
         own_at_steady = own_late_at_steady = 0
         lateness = []
-        for arrival, s in rows:
+        for k, (arrival, s) in enumerate(rows):
             t = float(s["t"])
             instant = math.floor(t / period_s + 1e-6) * period_s
             delay = arrival - (epoch + instant)
             lateness.append(delay)
             is_late, is_off = delay > period_s, abs(t - round(t / period_s) * period_s) > 1e-6
-            steady = t >= steady_from
-            late += is_late
-            off_grid += is_off
-            late_steady += is_late and steady
-            off_grid_steady += is_off and steady
-            timeouts += s.get("source") == "timeout"
-            timeouts_steady += s.get("source") == "timeout" and steady
-            decisions_steady += steady
+            # The follower adds decision k's miss to its counter after publishing status k: it shows in k + 1.
+            following = rows[k + 1][1] if k + 1 < len(rows) else s
+            own_k = int(following.get("missed_deadlines", 0)) > int(s.get("missed_deadlines", 0))
+            flags = {"missed": own_k or (is_off and is_late), "late": is_late, "late_off_grid": is_off and is_late,
+                     "off_grid": is_off, "timeouts": s.get("source") == "timeout", "decisions": True}
+            for key, flag in flags.items():
+                whole_counts[key] += bool(flag)
+                steady_counts[key] += bool(flag) and t >= steady_from
             if t < steady_from:
                 own_at_steady = int(s.get("missed_deadlines", 0))
                 own_late_at_steady = int(s.get("late_ticks", 0))
@@ -740,9 +746,7 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
             # The follower's own count of skipped ticks (status "late_ticks", agents/follower.py since 7d1313c).
             "own_late_ticks": int(last.get("late_ticks", 0)),
             "own_late_ticks_steady": int(last.get("late_ticks", 0)) - own_late_at_steady,
-            "late": late, "late_steady": late_steady, "off_grid": off_grid, "off_grid_steady": off_grid_steady,
-            "timeouts": timeouts, "timeouts_steady": timeouts_steady, "decisions_steady": decisions_steady,
-            "pid": last.get("pid"),
+            **whole_counts, **{f"{key}_steady": v for key, v in steady_counts.items()}, "pid": last.get("pid"),
             "lateness_ms_p50": 1e3 * pct(lateness, 50), "lateness_ms_max": 1e3 * max(lateness),
             "solve_ms_last": float(last.get("solve_ms", math.nan)),
         }
@@ -756,11 +760,12 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
     def total(key: str) -> int:
         return int(sum(p.get(key, 0) for p in ran))
 
-    whole = {k: total(k) for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks", "timeouts")}
-    steady = {k: total(f"{k}_steady") for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks",
-                                                  "timeouts", "decisions")}
-    # Shares of MPC decisions that missed (by either count) and of observer ticks skipped, in the steady window.
-    steady["missed_share"] = max(steady["own_missed"], steady["late"]) / max(1, steady["decisions"])
+    counted = ("missed", "own_missed", "late", "late_off_grid", "off_grid", "skipped_ticks", "own_late_ticks",
+               "timeouts", "decisions")
+    whole = {k: total(k) for k in counted}
+    steady = {k: total(f"{k}_steady") for k in counted}
+    # Shares of MPC decisions that missed and of observer ticks skipped, in the steady window.
+    steady["missed_share"] = steady["missed"] / max(1, steady["decisions"])
     steady["skipped_share"] = steady["skipped_ticks"] / max(1, steady["decisions"] * round(period_s / step_s))
     finished = run.code == 0 and not run.error and len(ran) == n and len(complete) == n
     tick_lag = [v for p in ran for v in p.get("tick_lateness", [])]
@@ -771,14 +776,14 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
         "whole_run": whole, "steady": steady,
         # deadline: no MPC decision finished later than its instant + delta (own count and seen on the bus);
         # strict: that, and the loop never fell behind its tick schedule (no off-grid decision, no skipped tick).
-        "pass_deadline_whole_run": finished and max(p["first_t"] for p in ran) <= 1e-9 and all(
-            whole[k] == 0 for k in ("own_missed", "late")),
-        "pass_deadline_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0 and all(
-            steady[k] == 0 for k in ("own_missed", "late")),
+        "pass_deadline_whole_run": finished and max(p["first_t"] for p in ran) <= 1e-9 and whole["missed"] == 0
+        and whole["own_missed"] == 0,
+        "pass_deadline_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0
+        and steady["missed"] == 0,
         "pass_strict_whole_run": finished and max(p["first_t"] for p in ran) <= 1e-9 and all(
-            whole[k] == 0 for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks")),
+            whole[k] == 0 for k in ("missed", "own_missed", "off_grid", "skipped_ticks", "own_late_ticks")),
         "pass_strict_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0 and all(
-            steady[k] == 0 for k in ("own_missed", "late", "off_grid", "skipped_ticks", "own_late_ticks")),
+            steady[k] == 0 for k in ("missed", "off_grid", "skipped_ticks", "own_late_ticks")),
         "status_lateness_ms": {"p50": 1e3 * pct(lateness_all, 50), "p99": 1e3 * pct(lateness_all, 99),
                                "max": 1e3 * max(lateness_all) if lateness_all else math.nan},
         "tick_lateness_ms_steady": {"p50": 1e3 * pct(tick_lag, 50), "p99": 1e3 * pct(tick_lag, 99),
@@ -1013,8 +1018,9 @@ def _scale_line(e: dict[str, Any]) -> str:
     w, s = e["whole_run"], e["steady"]
     return (f"N={e['n']:>3} #{e.get('attempt', 1)} ({e['duration_s']:.0f} s): ran {e['followers_ran']}/{e['n']}, "
             f"to the end {e['followers_to_the_end']}; last start t={e['last_first_mpc_instant_s']:.1f} s; "
-            f"missed whole run own/late/offgrid/skipped(own)={w['own_missed']}/{w['late']}/{w['off_grid']}/"
-            f"{w['skipped_ticks']}({w['own_late_ticks']}), steady={s['own_missed']}/{s['late']}/{s['off_grid']}/"
+            f"whole run missed/own/late(off-grid)/off-grid/skipped(own)={w['missed']}/{w['own_missed']}/{w['late']}"
+            f"({w['late_off_grid']})/{w['off_grid']}/{w['skipped_ticks']}({w['own_late_ticks']}), steady="
+            f"{s['missed']}/{s['own_missed']}/{s['late']}({s['late_off_grid']})/{s['off_grid']}/"
             f"{s['skipped_ticks']}({s['own_late_ticks']}) "
             f"({100 * s['missed_share']:.2f}% of {s['decisions']} decisions missed, "
             f"{100 * s['skipped_share']:.2f}% of ticks skipped); "
@@ -1587,7 +1593,8 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as exc:
                 report.failure(name, exc)
     except KeyboardInterrupt:
-        report.line("interrupted: stopping every process started")
+        results["interrupted"] = True
+        report.line("interrupted: stopping every process started (the figures below are partial)")
     finally:
         PROCS.stop_all()
         if not cfg.keep_runs:
