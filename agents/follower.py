@@ -5,9 +5,13 @@ t_{k-1} to t_k with what its in-neighbours sent in tick k - 1 (delivered before 
 vehicle to t_k, decides a new input at MPC instants, and publishes its tick-k estimate on ``tx/<i>``, which
 is also its acknowledgement of the tick. Realtime: the same steps on the monotonic clock every h, reading the
 newest delivery of each in-neighbour; a missing or late message means the observer keeps what it last had.
+A late realtime loop does bounded work to catch up (``agents/realtime.py``): one decision for the latest due MPC
+instant (the skipped ones count as missed deadlines), at most ``CATCH_UP_STEPS`` + 1 observer steps.
 
 Every received message is validated (``agents.wire``); failures are counted per reason and never reach the
-math. A status message (``status/<i>``) at every MPC instant carries what the recorder logs.
+math. A status message (``status/<i>``) at every MPC instant carries what the recorder logs, with the counters
+as they stand after that decision (its own deadline miss included); in realtime a final ``counters`` message
+on the same key carries the counters at the end of the run.
 """
 
 from __future__ import annotations
@@ -15,9 +19,9 @@ from __future__ import annotations
 import logging
 import math
 import os
-import queue
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -29,7 +33,16 @@ from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
-from agents.runtime import RunSettings, StopFlag, incarnation
+from agents.realtime import (
+    catch_up_steps,
+    deadline_missed,
+    first_mpc_instant,
+    instant_time,
+    mpc_due,
+    ticks_behind,
+    undecided_until,
+)
+from agents.runtime import RunSettings, StopFlag, StopRequested, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
 
@@ -104,7 +117,9 @@ class Follower:
         payload = wire.encode_estimate(self.core.own_estimate(t_s), self.incarnation, self.sequence, tick)
         self.bus.put(self.keys.tx(self.id), payload)
 
-    def _control(self, tick: int, t_s: float) -> None:
+    def _control(self, tick: int, t_s: float, instant_s: float | None = None) -> None:
+        """Measure, decide, command, report. ``instant_s`` (realtime): the MPC instant this decision is due at;
+        a decision issued later than it + delta counts as a missed deadline, in this decision's own status."""
         state = self.link.state()
         if state is None or not np.all(np.isfinite(state)):
             log.warning("t=%.2f: no fresh vehicle state: holding the last command", t_s)
@@ -114,6 +129,9 @@ class Follower:
             return
         decision = self.core.decide(state)
         self.link.command(decision.input)
+        if instant_s is not None and deadline_missed(time.monotonic() - self.settings.epoch, instant_s,
+                                                     self.ticks_per_mpc * self.step_s):
+            self.missed_deadlines += 1
         self.last_decision = decision
         self.fallbacks += int(decision.fallback)
         o = self.core.observer
@@ -141,18 +159,27 @@ class Follower:
         return self._run_realtime()
 
     def _run_lockstep(self) -> str:
-        inbox: queue.Queue[tuple[str, bytes]] = self.bus.subscribe_queue(f"{self.keys.rx(self.id, '*')}")
+        inbox = self.bus.subscribe_fifo(self.keys.rx(self.id, "*"))
         joined = False
         last_join = 0.0
         while not self.stop.stopped:
-            if not joined and time.monotonic() - last_join > 0.2:
-                # Announce until the proxy's clock arrives (the first samples after declaring can be lost).
-                self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation))
-                last_join = time.monotonic()
-            try:
-                key, payload = inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
+            if not joined:
+                if time.monotonic() - last_join > 0.2:
+                    # Announce until the proxy's clock arrives (the first samples after declaring can be lost).
+                    self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation))
+                    last_join = time.monotonic()
+                sample = inbox.poll()
+                if sample is None:
+                    self.stop.event.wait(0.005)
+                    continue
+            else:
+                # Joined: the proxy's clock paces the run, so wait for it (a stop signal ends the wait).
+                try:
+                    with self.stop.interruptible():
+                        sample = inbox.get()
+                except StopRequested:
+                    break
+            key, payload = sample
             if not key.endswith("/clock"):
                 # In lockstep the proxy delivers inside the clock message: anything else is not from it.
                 self.received += 1
@@ -212,17 +239,24 @@ class Follower:
 
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe(pattern, on_delivery)
-        tick = max(0, math.floor((time.monotonic() - self.settings.epoch) / self.step_s))
+        epoch = realtime_epoch(self.settings, self.bus, self.stop)  # alive (ready): the launcher may now fix it
+        if epoch is None:
+            return self.stop.reason
+        self.settings = replace(self.settings, epoch=epoch)
+        h, per_mpc = self.step_s, self.ticks_per_mpc
+        tick = max(0, math.floor((time.monotonic() - epoch) / h))
         last_stepped: int | None = None
-        mpc_period = self.ticks_per_mpc * self.step_s
-        next_mpc = math.ceil(tick * self.step_s / mpc_period - 1e-9) * mpc_period
+        next_instant = first_mpc_instant(tick, per_mpc)  # MPC instants before this one are decided (or skipped)
         end_s = self.settings.duration_s
+        t_s = tick * h
         while not self.stop.stopped:
-            t_s = tick * self.step_s
+            t_s = tick * h
             if t_s > end_s + 1e-9:
+                # Instants up to the end that the late loop jumped over are missed too.
+                self.missed_deadlines += undecided_until(math.floor(end_s / h + 1e-9), next_instant, per_mpc)
                 self.stop.set("end of run")
                 break
-            wait = self.settings.epoch + t_s - time.monotonic()
+            wait = epoch + t_s - time.monotonic()
             if wait > 0 and self.stop.event.wait(wait):
                 break
             with self._latest_lock:
@@ -233,26 +267,37 @@ class Follower:
                 elif source != self.id:
                     self._reject("source")
             if last_stepped is not None:
-                # Every step h from the last one to now, so the observers' time stays the wall clock's even
-                # when this loop was late (the neighbours' values are held over the missed steps).
-                for past in range(last_stepped, tick):
-                    self.core.step_observer(self._neighbours(past * self.step_s))
+                # Cover the time since the last step so the observers' time stays the wall clock's (neighbours
+                # held over it), with bounded work when late: more work when already late is positive feedback.
+                past = last_stepped
+                for steps in catch_up_steps(tick - last_stepped):
+                    self.core.step_observer(self._neighbours(past * h), steps * h if steps > 1 else None)
+                    past += steps
             last_stepped = tick
             self.link.tick(t_s)
-            if t_s >= next_mpc - 1e-9:
-                started = time.monotonic()
-                self._control(tick, t_s)
-                if time.monotonic() - started > mpc_period or time.monotonic() - self.settings.epoch > t_s + mpc_period:
-                    self.missed_deadlines += 1
-                next_mpc += mpc_period
+            due = mpc_due(tick, next_instant, per_mpc)
+            if due.instant is not None:
+                self.missed_deadlines += due.skipped  # before the status, which then carries them
+                self._control(tick, t_s, instant_time(due.instant, per_mpc, h))
+                next_instant = due.instant + 1
             self._publish(-1, t_s)
             tick += 1
-            behind = math.floor((time.monotonic() - self.settings.epoch) / self.step_s) - tick
+            behind = ticks_behind(tick, time.monotonic() - epoch, h)
             if behind > 0:
                 # Late: go on from now (the observers catch up above); counted, it is a real-time miss.
                 tick += behind
                 self.late_ticks += behind
+        self._report_counters(min(t_s, end_s))
         return self.stop.reason
+
+    def _report_counters(self, t_s: float) -> None:
+        """The final counters (``counters`` on status/<i>): what changed after the last status reaches the recorder."""
+        counters = {
+            "agent": self.id, "t": t_s, "pid": os.getpid(), "final": True, "received": self.received,
+            "rejected": dict(self.rejected), "fallbacks": self.fallbacks, "missed_deadlines": self.missed_deadlines,
+            "late_ticks": self.late_ticks, "superseded": self.superseded,
+        }
+        self.bus.put(self.keys.status(self.id), wire.encode_map("counters", counters))
 
 
 def _jsonable(value: Any) -> Any:

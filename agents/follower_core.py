@@ -8,12 +8,17 @@ own displacement Delta_i; otherwise the relative displacements Delta_ij to its i
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from agents.estimate import Estimate
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, observer_step
 from agents.scenario import LEADER_ID, Scenario
+
+LONG_STEP_SUBSTEPS = 4
+"""Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
 
 
 class FollowerCore:
@@ -50,13 +55,26 @@ class FollowerCore:
         return NeighbourEstimate(weight, message.leader_state_estimate, message.dynamics_matrix_estimate, target,
                                  age_s=max(0.0, now_s - message.stamp_s))
 
-    def step_observer(self, neighbours: list[NeighbourEstimate]) -> None:
-        """Advance the observers by h with the given held neighbour values."""
+    def step_observer(self, neighbours: list[NeighbourEstimate], step_s: float | None = None) -> None:
+        """Advance the observers by h (or by ``step_s``) with the given held neighbour values.
+
+        The default step h is the nominal scheme, bit for bit what the reference computes. A longer step (a late
+        realtime loop covering missed time at once) takes at most ``LONG_STEP_SUBSTEPS`` substeps (bounded work)
+        of at most h where it can, and integrates the leader-state estimate exactly with S_hat held
+        (``observer_step(exact_leader_state=True)``): RK4 is not stable for long substeps, this is for any.
+        Beyond ``LONG_STEP_SUBSTEPS`` h the substeps are longer than h: stable, but less accurate (the adaptive
+        gains' midpoint rule overestimates their growth over long substeps).
+        """
+        length, substeps, long = self.step_s, self.scenario.observer.substeps, False
+        if step_s is not None and step_s != self.step_s:
+            length, long = step_s, True
+            substeps *= max(1, min(LONG_STEP_SUBSTEPS, math.ceil(step_s / self.step_s - 1e-9)))
         self.observer = observer_step(
-            self.observer, neighbours, self.spec.leader_state_gain, self.step_s,
-            substeps=self.scenario.observer.substeps,
+            self.observer, neighbours, self.spec.leader_state_gain, length,
+            substeps=substeps,
             delay_compensation=self.scenario.observer.delay_compensation,
             adaptive_gains=self.scenario.observer.adaptive_gains,
+            exact_leader_state=long,
         )
 
     def decide(self, state: np.ndarray) -> ControlDecision:

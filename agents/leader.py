@@ -29,13 +29,20 @@ class VirtualLeader:
 
 
 def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
-    """The leader process: publish xi_0 and S_0 on tx/0 every tick (the proxy forwards them to pinned followers)."""
+    """The leader process: publish xi_0 and S_0 on tx/0 every tick (the proxy forwards them to pinned followers).
+
+    Realtime: it also reports its counters (``counters`` on status/0: late ticks, messages published) at every
+    MPC instant and once at the end.
+    """
+    import math
+    import os
     import queue
     import time
 
     from agents import wire
     from agents.estimate import Estimate
-    from agents.runtime import incarnation
+    from agents.realtime import ticks_behind
+    from agents.runtime import incarnation, realtime_epoch
     from agents.scenario import LEADER_ID, load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -82,18 +89,38 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
             seek(tick)
             publish(tick)
         return stop.reason
-    tick = 0
+    epoch = realtime_epoch(settings, bus, stop)  # alive (ready): the launcher may now fix it
+    if epoch is None:
+        return stop.reason
+    late_ticks = 0
+
+    def report(t_s: float, final: bool = False) -> None:
+        # The leader's status: its real-time counters (it has no decision to log).
+        body = {"agent": LEADER_ID, "t": t_s, "pid": os.getpid(), "final": final, "published": seq,
+                "late_ticks": late_ticks}
+        bus.put(keys.status(LEADER_ID), wire.encode_map("counters", body))
+
+    tick = max(0, math.floor((time.monotonic() - epoch) / h))  # a restarted leader joins at the current tick
+    t_s = tick * h
     while not stop.stopped:
         t_s = tick * h
         if t_s > settings.duration_s + 1e-9:
             stop.set("end of run")
             break
-        wait = settings.epoch + t_s - time.monotonic()
+        wait = epoch + t_s - time.monotonic()
         if wait > 0 and stop.event.wait(wait):
             break
         seek(tick)
         publish(-1)
-        tick = max(tick + 1, int((time.monotonic() - settings.epoch) / h))
+        if tick % scenario.timing.ticks_per_mpc == 0:
+            report(t_s)
+        tick += 1
+        behind = ticks_behind(tick, time.monotonic() - epoch, h)
+        if behind > 0:
+            # Late: skip to now (xi_0 is exact at any tick), counted like a follower's late ticks.
+            tick += behind
+            late_ticks += behind
+    report(min(t_s, settings.duration_s), final=True)
     return stop.reason
 
 
@@ -101,10 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     """`swarm leader`: the virtual leader process."""
     import argparse
     import logging
-    import time
 
     from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
-    from agents.runtime import RunSettings, StopFlag
+    from agents.errors import SwarmError
+    from agents.runtime import RunSettings, StopFlag, epoch_argument, initial_epoch
 
     p = argparse.ArgumentParser(prog="swarm leader", description="The virtual leader (node 0) of a swarm.")
     p.add_argument("--scenario", required=True)
@@ -113,16 +140,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--router", default=DEFAULT_ENDPOINT)
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--duration", type=float, required=True)
-    p.add_argument("--epoch", type=float)
+    p.add_argument("--epoch", type=epoch_argument,
+                   help="realtime: the run's time origin on the monotonic clock, or 'launcher' (ask `swarm up` once "
+                        "ready); default: now")
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s leader %(levelname)s %(message)s")
     log = logging.getLogger("swarm.leader")
     stop = StopFlag().install()
-    settings = RunSettings(KeySpace(args.prefix, args.run), args.mode, args.duration,
-                           args.epoch if args.epoch is not None else time.monotonic())
-    with Bus(args.router) as bus:
-        reason = run_leader(args.scenario, bus, settings, stop)
+    settings = RunSettings(KeySpace(args.prefix, args.run), args.mode, args.duration, initial_epoch(args.epoch))
+    try:
+        with Bus(args.router) as bus:
+            reason = run_leader(args.scenario, bus, settings, stop)
+    except SwarmError as exc:  # e.g. --epoch launcher with no launcher: say so, no traceback
+        log.error("leader: %s", exc)
+        return 1
     log.info("leader stopping: %s", reason)
     return 0
 

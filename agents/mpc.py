@@ -16,7 +16,9 @@ Simpson's rule on the RK4 grid (exact for u, which is piecewise constant).
 Every call returns a ``ControlDecision`` saying where the input came from. The solver is not asked to solve an
 infeasible problem: if no input in the box meets (16g) (checked with ``model.steepest_input``), Lemma 1's
 control is applied and counted. A solver failure, a solution outside the box or breaking (16g), or (if a
-wall-clock budget is set) a slow solve all fall back to Lemma 1 too.
+time budget is set, realtime only) a slow solve all fall back to Lemma 1 too. The budget is on the calling
+thread's CPU time, checked when the solve returns: time the process spends preempted under CPU load is not
+the solver's doing, and counting it made loaded solves spuriously fall back as 'timeout'.
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ class ControlDecision:
     source: str
     """'mpc', or the fallback's reason: 'infeasible', 'solver_failed', 'timeout', 'invalid_solution'."""
     solve_s: float
-    """Wall time spent in the NLP solver (0 when it was not called)."""
+    """Wall time spent in the NLP solver (0 when it was not called); the budget is checked on CPU time."""
     iterations: int
     lyapunov_feasible: bool
     meets_lyapunov: bool
@@ -107,6 +109,8 @@ class FormationMpc:
         self.move_s = timing.mpc_period_s
         self.substeps = options.substeps_per_move
         self.grid_points = self.moves * self.substeps + 1
+        # Realtime only: a solve using more of this thread's CPU time (time.thread_time) falls back ('timeout').
+        # The name is historical: it bounds CPU time, not wall time. None (no budget) in lockstep.
         self.wall_budget_s: float | None = None
         self._warm_u: np.ndarray | None = None
         self._warm_lam_x: np.ndarray | None = None
@@ -217,6 +221,7 @@ class FormationMpc:
             args["lam_x0"] = self._warm_lam_x
             args["lam_g0"] = self._warm_lam_g
         started = time.perf_counter()
+        started_cpu = time.thread_time()  # the solver runs on this thread (qpOASES and CasADi's VM: no threads)
         try:
             solution = self._solver(**args)
             stats = self._solver.stats()
@@ -225,12 +230,13 @@ class FormationMpc:
             self._remember(fallback.input)
             return self._from_fallback(fallback, "solver_failed", elapsed, 0, sliding_norm)
         elapsed = time.perf_counter() - started
+        elapsed_cpu = time.thread_time() - started_cpu
         iterations = int(stats.get("iter_count", 0))
         u_all = np.asarray(solution["x"]).reshape(-1)
         if not stats.get("success", False) or not np.all(np.isfinite(u_all)):
             self._remember(fallback.input)
             return self._from_fallback(fallback, "solver_failed", elapsed, iterations, sliding_norm)
-        if self.wall_budget_s is not None and elapsed > self.wall_budget_s:
+        if self.wall_budget_s is not None and elapsed_cpu > self.wall_budget_s:
             self._remember(fallback.input)
             return self._from_fallback(fallback, "timeout", elapsed, iterations, sliding_norm)
         u_first = u_all[: model.input_dim]

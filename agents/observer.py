@@ -115,6 +115,7 @@ def observer_step(
     substeps: int = 1,
     delay_compensation: bool = True,
     adaptive_gains: bool = True,
+    exact_leader_state: bool = False,
 ) -> ObserverState:
     """Advance follower i's observers over one step h with neighbours held (eqs. 9-15).
 
@@ -126,6 +127,9 @@ def observer_step(
         substeps: integration substeps within h.
         delay_compensation: propagate neighbours' leader-state estimates with S_hat_i (see module docstring).
         adaptive_gains: False freezes c_S, c_Delta at their current values (the fixed-gain comparison observer).
+        exact_leader_state: advance eq. (9) exactly with S_hat held at its mean over each substep instead of by
+            RK4. RK4 is only stable for tau (|S_hat| + c_xi d) below ~2.8 (a 1 s step diverges in Example 1);
+            this is stable for any step, for the long catch-up step of a late realtime loop.
 
     Returns:
         The state at the end of the step. Pure: the input state is not modified.
@@ -164,15 +168,21 @@ def observer_step(
     for _ in range(substeps):
         # S_hat over the substep: S_hat = (w_S + phi eps_S(0)) / d, phi from the adaptive decay.
         phi_next, c_dynamics = _adaptive_decay(e_dynamics * phi_dynamics**2, degree, c_dynamics, tau, adaptive_gains)
-        phi_dynamics *= phi_next
+        phi_before, phi_dynamics = phi_dynamics, phi_dynamics * phi_next
         s_end = (w_dynamics + phi_dynamics * eps_dynamics0) / degree
+        if exact_leader_state:
+            # S_hat's time average over the substep (phi decays exponentially within it): the matrix that,
+            # held, has the same integral as S_hat(t) (first Magnus term), far better than the endpoints' mean.
+            s_held = (w_dynamics + phi_before * _mean_decay(phi_next) * eps_dynamics0) / degree
         phi_next, c_displacement = _adaptive_decay(
             e_displacement * phi_displacement**2, degree, c_displacement, tau, adaptive_gains
         )
         phi_displacement *= phi_next
         s_mid = 0.5 * (s_start + s_end)
         # eq. (9) by RK4: xi' = S_hat xi - c_xi (d xi - w_xi); with compensation w_xi' = S_hat w_xi.
-        if delay_compensation:
+        if exact_leader_state:
+            xi, w_leader = _exact_leader_state(xi, w_leader, s_held, c_xi, degree, tau, delay_compensation)
+        elif delay_compensation:
             xi, w_leader = _rk4_compensated(xi, w_leader, s_start, s_mid, s_end, c_xi, degree, tau)
         else:
             xi = _rk4_held(xi, w_leader, s_start, s_mid, s_end, c_xi, degree, tau)
@@ -184,6 +194,34 @@ def observer_step(
 def _propagated(s_hat: np.ndarray, value: np.ndarray, age_s: float) -> np.ndarray:
     """A neighbour's leader-state estimate carried over its age with the local dynamics estimate."""
     return expm(s_hat * age_s) @ value if age_s > 0.0 else value
+
+
+def _mean_decay(phi: float) -> float:
+    """The mean of exp(-k t) over [0, tau] when exp(-k tau) = phi: (1 - phi) / (-ln phi), 1 for phi = 1."""
+    if phi >= 1.0 - 1e-12:
+        return 1.0
+    if phi <= 0.0:
+        return 0.0
+    return (1.0 - phi) / -math.log(phi)
+
+
+def _exact_leader_state(xi: np.ndarray, w: np.ndarray, s_hat: np.ndarray, c_xi: float, degree: float, tau: float,
+                        compensated: bool) -> tuple[np.ndarray, np.ndarray]:
+    """eq. (9) over tau with S_hat held: xi' = (S_hat - c_xi d I) xi + c_xi w, and w' = S_hat w if compensated.
+
+    Linear with constant coefficients, so solved exactly with one exponential of the stacked system.
+    """
+    rn = xi.shape[0]
+    block = np.zeros((2 * rn, 2 * rn)) if compensated else np.zeros((rn + 1, rn + 1))
+    block[:rn, :rn] = s_hat - c_xi * degree * np.eye(rn)
+    if compensated:
+        block[:rn, rn:] = c_xi * np.eye(rn)
+        block[rn:, rn:] = s_hat
+        z = expm(block * tau) @ np.concatenate([xi, w])
+        return z[:rn], z[rn:]
+    block[:rn, rn] = c_xi * w  # w held: the constant input, as an extra state fixed at 1
+    z = expm(block * tau) @ np.concatenate([xi, [1.0]])
+    return z[:rn], w
 
 
 def _rk4_held(xi, w, s0, s_mid, s1, c_xi, degree, tau):  # type: ignore[no-untyped-def]

@@ -1,17 +1,35 @@
-"""What the follower and leader processes share: run settings, stop handling, the join handshake."""
+"""What the follower and leader processes share: run settings, stop handling, the join handshake, the epoch.
+
+The realtime epoch (the run's t = 0 on the host's monotonic clock) comes from one of three places:
+``--epoch SECONDS`` (a restarted process, or a field process given it out of band); ``--epoch launcher``
+(``swarm up`` starts every realtime process this way: each asks the launcher once it is ready, see
+``await_epoch``); or nothing, which means "now" (a field follower or leader running without a launcher).
+"""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
+import math
 import os
 import signal
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from agents.bus import KeySpace
+from agents.errors import SwarmError
+
+if TYPE_CHECKING:
+    from agents.bus import Bus
 
 log = logging.getLogger(__name__)
+
+EPOCH_FROM_LAUNCHER = "launcher"
+"""The ``--epoch`` value that means: ask the launcher (``await_epoch``) once this process is ready."""
 
 
 @dataclass(frozen=True)
@@ -22,10 +40,14 @@ class RunSettings:
     mode: str
     """'lockstep' or 'realtime'."""
     duration_s: float
-    epoch: float
-    """The run's time origin on this host's monotonic clock (realtime)."""
+    epoch: float | None
+    """The run's time origin on this host's monotonic clock (realtime); None: ask the launcher when ready."""
     links: str = "proxy"
     """'proxy': read rx/<i>/<j> from the proxy; 'direct': read tx/<j> with nominal weights."""
+
+
+class StopRequested(Exception):
+    """Raised by the stop signal's handler inside ``StopFlag.interruptible``."""
 
 
 class StopFlag:
@@ -36,6 +58,7 @@ class StopFlag:
         self.reason = "end of run"
         self.in_setup = True
         """Until a process's loop starts (connecting, a vehicle handshake) a signal exits at once."""
+        self._interruptible = False
 
     def install(self) -> StopFlag:
         def handler(signum: int, _frame: object) -> None:
@@ -44,6 +67,8 @@ class StopFlag:
             if self.in_setup:
                 log.warning("stopping during set-up: %s", self.reason)
                 raise SystemExit(0)
+            if self._interruptible:
+                raise StopRequested(self.reason)
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
@@ -53,6 +78,17 @@ class StopFlag:
         self.reason = reason
         self.event.set()
 
+    @contextlib.contextmanager
+    def interruptible(self) -> Iterator[None]:
+        """Within the block a stop signal raises ``StopRequested`` (to end a blocking Zenoh receive)."""
+        self._interruptible = True
+        try:
+            if self.event.is_set():  # a signal that came just before the block would otherwise be missed
+                raise StopRequested(self.reason)
+            yield
+        finally:
+            self._interruptible = False
+
     @property
     def stopped(self) -> bool:
         return self.event.is_set()
@@ -61,3 +97,101 @@ class StopFlag:
 def incarnation() -> int:
     """A number that grows across restarts of a process (wall-clock ns at start, pid to break ties)."""
     return (time.time_ns() // 1000) * 100 + os.getpid() % 100  # < 2**63 until the year 2262
+
+
+def epoch_argument(text: str) -> float | str:
+    """argparse type of ``--epoch``: seconds on the monotonic clock (finite), or the word ``launcher``."""
+    if text == EPOCH_FROM_LAUNCHER:
+        return text
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"--epoch must be finite, got {text!r}")
+    return value
+
+
+def initial_epoch(argument: float | str | None) -> float | None:
+    """``RunSettings.epoch`` from ``--epoch``: absent means now, ``launcher`` None (ask once ready), else it."""
+    if argument is None:
+        return time.monotonic()
+    if argument == EPOCH_FROM_LAUNCHER:
+        return None
+    return float(argument)
+
+
+def epoch_key(keys: KeySpace) -> str:
+    """The launcher's epoch key: its queryable answers there, and it publishes the epoch there once fixed."""
+    return keys.epoch
+
+
+def epoch_reply(epoch: float | None) -> bytes:
+    """What the launcher answers (or publishes) on ``epoch_key``: ``{"epoch": seconds or null}``."""
+    return json.dumps({"epoch": epoch}).encode()
+
+
+def _epoch_of(payload: bytes) -> tuple[bool, float | None]:
+    """(well-formed launcher answer, its epoch or None if not fixed yet)."""
+    try:
+        value = json.loads(payload).get("epoch")
+    except (ValueError, AttributeError):
+        return False, None
+    if value is None:
+        return True, None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return False, None
+    return True, float(value)
+
+
+def await_epoch(bus: Bus, keys: KeySpace, stop: threading.Event, *, silence_s: float = 15.0,
+                poll_s: float = 0.5) -> float | None:
+    """Wait for the launcher to fix the realtime epoch; returns it, or None if ``stop`` was set first.
+
+    The launcher fixes it when every participant is ready and publishes it on ``epoch_key``; this subscribes
+    there (it hears the epoch at once) and also queries the launcher's queryable every ``poll_s`` (it may
+    have been published before the subscription existed). While the launcher answers "not yet" this waits;
+    if no launcher has answered for ``silence_s``, raises ``SwarmError`` (started with ``--epoch launcher``
+    and no ``swarm up`` behind it).
+    """
+    key = epoch_key(keys)
+    heard: list[float] = []
+    arrived = threading.Event()
+
+    def on_sample(_key: str, payload: bytes) -> None:
+        ok, value = _epoch_of(payload)
+        if ok and value is not None:
+            heard.append(value)
+            arrived.set()
+
+    bus.subscribe(key, on_sample)
+    last_answer = time.monotonic()
+    while not stop.is_set():
+        if heard:
+            return heard[0]
+        for _, payload in bus.query(key, timeout_s=poll_s):
+            ok, value = _epoch_of(payload)
+            if ok:
+                last_answer = time.monotonic()
+                if value is not None:
+                    return value
+        if heard:
+            return heard[0]
+        if time.monotonic() - last_answer > silence_s:
+            raise SwarmError(f"no launcher answered on {key} for {silence_s:.0f} s: a process started with "
+                             f"--epoch {EPOCH_FROM_LAUNCHER} needs `swarm up`; to run alone give --epoch SECONDS "
+                             f"(the monotonic clock) or no --epoch (the run starts now)")
+        arrived.wait(poll_s)
+    return None
+
+
+def realtime_epoch(settings: RunSettings, bus: Bus, stop: StopFlag) -> float | None:
+    """The realtime epoch: as given, or from the launcher once this process is ready (None if stopped first).
+
+    Call it after declaring the process's liveliness token: the launcher fixes the epoch when it has seen every
+    participant's token.
+    """
+    if settings.epoch is not None:
+        return settings.epoch
+    log.info("ready: waiting for the launcher's epoch on %s", epoch_key(settings.keys))
+    epoch = await_epoch(bus, settings.keys, stop.event)
+    if epoch is not None and time.monotonic() > epoch:
+        log.warning("the epoch arrived %.3f s after it: starting late", time.monotonic() - epoch)
+    return epoch

@@ -14,6 +14,7 @@ Message kinds:
          and est (the estimate's bytes, as sent)
   clock  a lockstep tick from the proxy: tick, t
   status a follower's or the leader's report at MPC instants (free-form map, validated by the recorder)
+  counters  a process's final (or, for the leader, periodic) realtime counters on status/<i> (free-form map)
 """
 
 from __future__ import annotations
@@ -43,8 +44,9 @@ def _unpack_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
         raise WireError("shape", f"{name} has shape {value[0]!r}, expected {list(shape)}")
     if len(value[1]) != 8 * math.prod(shape):
         raise WireError("shape", f"{name} carries {len(value[1])} bytes for shape {list(shape)}")
-    array = np.frombuffer(value[1], dtype="<f8").reshape(shape).astype(float)
-    if not np.all(np.isfinite(array)):
+    array = np.frombuffer(value[1], dtype="<f8").astype(float).reshape(shape)
+    # The ndarray method, not np.all(): the function's dispatch costs ~4 us per call on the per-message path.
+    if not np.isfinite(array).all():
         raise WireError("non_finite", f"{name} has non-finite values")
     return array
 

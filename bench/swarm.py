@@ -301,14 +301,15 @@ def read_cpu_s(pid: int) -> float | None:
 
 
 def read_epoch(pid: int) -> float | None:
-    """The run's epoch (monotonic s) a launched process was given (its --epoch argument)."""
+    """The run's epoch (monotonic s) a launched process was given (its --epoch argument; not `launcher`)."""
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
         return None
     for k, token in enumerate(argv[:-1]):
         if token == b"--epoch":
-            return float(argv[k + 1])
+            with contextlib.suppress(ValueError):
+                return float(argv[k + 1])
     return None
 
 
@@ -459,6 +460,8 @@ def _sample(monitor: Monitor, launcher_pid: int) -> dict[str, Any]:
     sample: dict[str, Any] = {"t": at, "procs": {}}
     if status is None:
         return sample
+    if isinstance(status.get("epoch"), (int, float)):
+        sample["epoch"] = float(status["epoch"])  # realtime: fixed by the launcher once every process is ready
     pids = {name: info.get("pid") for name, info in status.get("processes", {}).items()}
     pids.update({"launcher": launcher_pid, "bench": os.getpid()})
     for name, pid in pids.items():
@@ -675,13 +678,13 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
     """Per-follower real-time figures of one run, and the verdict.
 
     Per MPC decision, from the follower's statuses (one per decision, published right after it) and its tx/<i>:
-      own       the follower's own count (agents/follower.py: the step took longer than delta, or finished
-                later than its *tick's* time + delta); it is added after status k is sent, so decision k's miss
-                is read from status k + 1 (the last decision's cannot be seen);
+      own       the follower's own count (agents/follower.py: the decision was issued later than its MPC
+                instant + delta, or the instant was skipped by a late loop); status k already includes decision
+                k's miss and the instants skipped before it, so it is read as the increase from status k - 1;
       late      the status arrived at this script's session later than its MPC instant + delta: an upper bound
                 on the decision's finish (it adds the hop to the router and this process's wake-up);
       off_grid  the status time is not on the delta grid: the loop was behind when the instant came and decided
-                at a later tick, so the follower's own check measured from the later tick, not the instant;
+                at a later tick (the follower's own check measures from the instant);
       skipped   gaps in its tx/<i> stamps larger than h with consecutive sequence numbers: the loop skipped
                 ticks to catch up. Since commit 7d1313c the follower counts these itself (status "late_ticks",
                 printed in parentheses): the two counts agree.
@@ -726,9 +729,9 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
             delay = arrival - (epoch + instant)
             lateness.append(delay)
             is_late, is_off = delay > period_s, abs(t - round(t / period_s) * period_s) > 1e-6
-            # The follower adds decision k's miss to its counter after publishing status k: it shows in k + 1.
-            following = rows[k + 1][1] if k + 1 < len(rows) else s
-            own_k = int(following.get("missed_deadlines", 0)) > int(s.get("missed_deadlines", 0))
+            # Status k carries decision k's own miss (and the instants skipped before it).
+            before = int(rows[k - 1][1].get("missed_deadlines", 0)) if k > 0 else 0
+            own_k = int(s.get("missed_deadlines", 0)) > before
             flags = {"missed": own_k or (is_off and is_late), "late": is_late, "late_off_grid": is_off and is_late,
                      "off_grid": is_off, "timeouts": s.get("source") == "timeout", "decisions": True}
             for key, flag in flags.items():
@@ -1195,6 +1198,7 @@ def _blast(proxy: ProxyUnderTest, seconds: float, count: int, receive: bool) -> 
         time.sleep(0.3)
     batch = proxy.estimates(count)
     before = proxy.admin_stats()
+    cpu_before = read_cpu_s(proxy.process.pid)
     series: list[tuple[float, int, int]] = []
     stop = threading.Event()
     poller = threading.Thread(target=_counters, args=(proxy, stop, series), daemon=True)
@@ -1218,7 +1222,12 @@ def _blast(proxy: ProxyUnderTest, seconds: float, count: int, receive: bool) -> 
     stop.set()
     poller.join()
     after = proxy.admin_stats()
+    cpu_after = read_cpu_s(proxy.process.pid)
     forwarded = after.get("forwarded", 0) - before.get("forwarded", 0)
+    # The sender shares the 2 cores with the proxy, so wall-clock rates measure the pair; the proxy's own CPU
+    # time per forwarded message is what it would sustain on a core of its own (the two admin queries and the
+    # status publication are included, so this slightly undercounts the rate).
+    proxy_cpu_s = (cpu_after - cpu_before) if cpu_before is not None and cpu_after is not None else math.nan
     moving = [t for (t, _, f), (_, _, f_prev) in zip(series[1:], series[:-1], strict=True) if f != f_prev]
     drained_s = (max(moving) - min(moving) + 0.25) if moving else math.nan
     out: dict[str, Any] = {
@@ -1228,6 +1237,9 @@ def _blast(proxy: ProxyUnderTest, seconds: float, count: int, receive: bool) -> 
         "proxy_forward_rate_best_1s": _best_window_rate(series),
         "proxy_forward_rate_mean": forwarded / drained_s if drained_s and drained_s > 0 else math.nan,
         "forwarding_span_s": drained_s,
+        "proxy_cpu_s": proxy_cpu_s,
+        "proxy_cpu_us_per_forward": proxy_cpu_s / forwarded * 1e6 if forwarded else math.nan,
+        "proxy_forwards_per_cpu_s": forwarded / proxy_cpu_s if proxy_cpu_s and proxy_cpu_s > 0 else math.nan,
     }
     if receive:
         _fresh_receiver(proxy)
@@ -1393,7 +1405,10 @@ def bench_proxy(cfg: argparse.Namespace, work: Path, report: Report) -> dict[str
                     f"{blast['proxy_forward_rate_best_1s']:.0f}/s, mean {blast['proxy_forward_rate_mean']:.0f}/s over "
                     f"{blast['forwarding_span_s']:.1f} s)"
                     + (f"; receiver best 1 s {blast.get('receiver_rate_best_1s', math.nan):.0f}/s" if receive else "")
-                    + f"; rejected {blast['proxy_rejected'] or 0}; busy {blast['load']['cpu_busy_pct']}%")
+                    + f"; rejected {blast['proxy_rejected'] or 0}; "
+                    f"proxy CPU {blast['proxy_cpu_us_per_forward']:.1f} us per forward = "
+                    f"{blast['proxy_forwards_per_cpu_s']:.0f} per CPU-second; "
+                    f"busy {blast['load']['cpu_busy_pct']}%")
         except Exception as exc:
             report.failure(f"proxy repeat {k}", exc)
         finally:
@@ -1434,6 +1449,7 @@ def bench_proxy(cfg: argparse.Namespace, work: Path, report: Report) -> dict[str
         "forward_best_1s_proxy_only_per_s": median(b["proxy_forward_rate_best_1s"]
                                                    for b in result["blast_proxy_only"]),
         "send_rate_per_s": median(b["send_rate_per_s"] for b in result["blast_proxy_only"]),
+        "forwards_per_cpu_s": median(b["proxy_forwards_per_cpu_s"] for b in result["blast_proxy_only"]),
     }
     return result
 
@@ -1506,6 +1522,8 @@ def _verdicts(results: dict[str, Any]) -> list[tuple[str, str, str, str]]:
                      f"{proxy['max_sustained_per_s']:.0f} / {proxy['receiver_best_1s_per_s']:.0f} / "
                      f"{proxy['forward_best_1s_proxy_only_per_s']:.0f}",
                      ">= 50000", "yes" if best_rate >= TARGETS["proxy_msgs_s"] else "no"))
+        rows.append(("  proxy forwards per CPU-second of its own (blast, no receiver; the sender shares the cores)",
+                     f"{proxy['forwards_per_cpu_s']:.0f}", "-", "-"))
     return rows
 
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from pathlib import Path
 
 from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
+from agents.errors import SwarmError
 from agents.follower import run_follower
 from agents.follower_core import FollowerCore
-from agents.runtime import RunSettings, StopFlag
+from agents.runtime import RunSettings, StopFlag, epoch_argument, initial_epoch
 from agents.scenario import load_scenario
 
 
@@ -28,7 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime")
     p.add_argument("--links", choices=("proxy", "direct"), help="default: the scenario's runtime.links")
     p.add_argument("--duration", type=float, help="default: the scenario's")
-    p.add_argument("--epoch", type=float, help="the run's time origin on the monotonic clock (default: now)")
+    p.add_argument("--epoch", type=epoch_argument,
+                   help="realtime: the run's time origin on the monotonic clock, or 'launcher' (ask `swarm up` once "
+                        "ready, as the launcher starts it); default: now (a field follower with no launcher)")
     p.add_argument("--checkpoint", type=Path, help="plant checkpoint file (in-process plants survive restarts)")
     p.add_argument("--tlog", type=Path, help="write the MAVLink link's .tlog here")
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file")
@@ -67,14 +69,19 @@ def main(argv: list[str] | None = None) -> int:
     else:
         from sim.plant_link import PlantLink
 
-        link = PlantLink(spec, args.checkpoint)
+        # Realtime: checkpoint at most once a second (it is on the control path); lockstep: at every command.
+        link = PlantLink(spec, args.checkpoint, min_interval_s=1.0 if args.mode == "realtime" else 0.0)
     settings = RunSettings(
         KeySpace(args.prefix, args.run), args.mode, args.duration or scenario.timing.duration_s,
-        args.epoch if args.epoch is not None else time.monotonic(), args.links or scenario.runtime.links,
+        initial_epoch(args.epoch), args.links or scenario.runtime.links,
     )
     core = FollowerCore(scenario, args.id)
-    with Bus(args.router) as bus:
-        reason = run_follower(core, bus, link, settings, stop)
+    try:
+        with Bus(args.router) as bus:
+            reason = run_follower(core, bus, link, settings, stop)
+    except SwarmError as exc:  # no vehicle, or --epoch launcher with no launcher: say so, no traceback
+        log.error("follower %d: %s", args.id, exc)
+        return 1
     log.info("follower %d stopping: %s", args.id, reason)
     return 0
 

@@ -7,6 +7,13 @@ that dies is restarted with exponential backoff and counted; the proxy is the ro
 death ends the run. On Ctrl-C, SIGTERM or the end of the run every child is stopped within 5 s (SIGTERM, then
 SIGKILL); children also get SIGKILL from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so none
 is left behind.
+
+Realtime start: the run's epoch (t = 0 on the monotonic clock) is fixed only when every follower, the leader
+and the recorder are ready (their liveliness tokens ``alive/<node>``; a follower declares its token once its
+vehicle link is up and its MPC built), ``EPOCH_MARGIN_S`` in the future. Until then the proxy, the leader and
+the followers run with ``--epoch launcher``: ready, they wait for it (``agents.runtime.await_epoch``), which the
+launcher publishes on ``<run>/launcher/epoch`` and answers there as a queryable. A process restarted after that
+gets ``--epoch SECONDS``. (Lockstep needs no epoch: the proxy's tick is the clock.)
 """
 
 from __future__ import annotations
@@ -33,12 +40,28 @@ import numpy as np
 from agents import wire
 from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
 from agents.errors import SwarmError, WireError
+from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_key, epoch_reply
 from agents.scenario import Scenario, load_scenario
 from sim.cli import resolve_scenario
 
 log = logging.getLogger("swarm.up")
 
 MAX_RESTARTS = 8  # a child that keeps dying is broken, not unlucky: give up on the run
+EPOCH_MARGIN_S = 0.3  # realtime: the epoch is this far after the last participant is ready (time to hear it)
+
+
+def ready_timeout_s(followers: int) -> float:
+    """How long a realtime swarm may take to become ready (imports, MPC builds, vehicle handshakes; 2 cores)."""
+    return 60.0 + 2.0 * followers
+
+
+def with_epoch(argv: list[str], epoch: float) -> list[str]:
+    """argv with ``--epoch launcher`` replaced by the fixed epoch (what a restarted child is given)."""
+    out = list(argv)
+    for k in range(len(out) - 1):
+        if out[k] == "--epoch" and out[k + 1] == EPOCH_FROM_LAUNCHER:
+            out[k + 1] = repr(epoch)
+    return out
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -203,7 +226,8 @@ class Launcher:
         self.stop_event = threading.Event()
         self.board = StatusBoard(self.scenario)
         self.started = time.monotonic()
-        self.epoch = 0.0
+        self.epoch: float | None = None  # realtime: None until every participant is ready (_fix_epoch)
+        self.ready_by = math.inf
 
     # ------------------------------------------------------------------------------------------ build
     def _py(self, module: str, *rest: str) -> list[str]:
@@ -212,9 +236,13 @@ class Launcher:
     def build(self) -> None:
         common = ["--scenario", str(self.scenario_path), "--run", self.run_id, "--prefix", self.args.prefix]
         logs = self.out / "logs"
-        startup_s = 4.0 if self.vehicles == "sim" else 2.5
-        self.epoch = time.monotonic() + startup_s
-        timing = ["--mode", self.mode, "--duration", str(self.duration), "--epoch", repr(self.epoch)]
+        if self.mode == "realtime":
+            epoch_arg = EPOCH_FROM_LAUNCHER  # fixed when everyone is ready (_fix_epoch)
+        else:
+            startup_s = 4.0 if self.vehicles == "sim" else 2.5
+            self.epoch = time.monotonic() + startup_s  # lockstep ignores it (the proxy's tick is the clock)
+            epoch_arg = repr(self.epoch)
+        timing = ["--mode", self.mode, "--duration", str(self.duration), "--epoch", epoch_arg]
         proxy = ["--seed", str(self.seed), *timing, "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
         self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
@@ -280,7 +308,7 @@ class Launcher:
         return {
             "run": self.run_id, "key_prefix": self.keys.root, "router": self.endpoint, "mode": self.mode,
             "scenario": self.scenario.name, "seed": self.seed, "out": str(self.out),
-            "elapsed_s": round(time.monotonic() - self.started, 3),
+            "elapsed_s": round(time.monotonic() - self.started, 3), "epoch": self.epoch,
             "processes": {name: {"pid": c.pid, "restarts": c.restarts, "running": c.running()}
                           for name, c in self.children.items()},
             "agents": self.board.rows(self.children), "proxy": self.board.proxy.get("stats", {}),
@@ -290,6 +318,8 @@ class Launcher:
         self.out.mkdir(parents=True, exist_ok=True)
         for name in ("log.csv", "summary.json"):
             (self.out / name).unlink(missing_ok=True)
+        for stale in self.out.glob("plant*.json"):
+            stale.unlink()  # a previous run's plants: a new run starts from the scenario's initial states
         self.build()
         order = ["proxy", "recorder"] + [n for n in self.children if n.startswith("vehicle")] + ["leader"] + \
             [n for n in self.children if n.startswith("follower")]
@@ -300,25 +330,54 @@ class Launcher:
             bus.subscribe(f"{self.keys.root}/status/*", self.board.take)
             bus.watch_alive(f"{self.keys.root}/alive/*", self.board.on_alive)
             bus.serve(self.keys.launcher, lambda _req: json.dumps(self.status_json()).encode())
+            bus.serve(epoch_key(self.keys), lambda _req: epoch_reply(self.epoch))  # before anyone asks
+            self.ready_by = time.monotonic() + ready_timeout_s(len(self.scenario.agents))
             for name in order[1:]:
                 self.children[name].start()
             what = f"{self.scenario.name}, {self.mode}, seed {self.seed}, {len(self.scenario.agents)} followers"
             print(f"swarm up: {what} ({self.vehicles} vehicles); router {self.endpoint}; keys {self.keys.root}/**;"
                   f" results -> {self.out}", flush=True)
-            code = self._supervise()
+            code = self._supervise(bus)
         finally:
             self._stop_all()
             bus.close()
         self._finish()
         return code
 
-    def _supervise(self) -> int:
+    def _not_ready(self) -> list[str]:
+        """Realtime participants (child names) whose liveliness token the launcher has not seen, or has seen go."""
+        needed = {"0": "leader", "recorder": "recorder", **{str(a.id): f"follower{a.id}" for a in self.scenario.agents}}
+        with self.board.lock:
+            return [name for token, name in needed.items() if token not in self.board.alive]
+
+    def _fix_epoch(self, bus: Bus) -> None:
+        """Everyone is ready: fix the epoch a margin from now, tell them, and give it to every later restart."""
+        self.epoch = time.monotonic() + EPOCH_MARGIN_S
+        for child in self.children.values():
+            child.argv = with_epoch(child.argv, self.epoch)
+        bus.put(epoch_key(self.keys), epoch_reply(self.epoch))  # the waiting processes subscribe to it
+        log.info("every participant ready after %.1f s: epoch fixed", time.monotonic() - self.started)
+
+    def _start_when_ready(self, bus: Bus, now: float) -> str | None:
+        """Realtime, before the epoch: fix it once everyone is ready; the reason to give up if that takes too long."""
+        missing = self._not_ready()
+        if not missing:
+            self._fix_epoch(bus)
+        elif now > self.ready_by:
+            return f"not ready after {now - self.started:.0f} s: {', '.join(missing)} (see {self.out / 'logs'})"
+        return None
+
+    def _supervise(self, bus: Bus) -> int:
         last_table = 0.0
         tty = sys.stdout.isatty() and not self.args.quiet
         participants = [n for n in self.children if n.startswith(("follower", "leader"))]
-        hard_deadline = self.epoch + self.duration + (60.0 if self.mode == "realtime" else 600.0)
         while not self.stop_event.is_set():
             now = time.monotonic()
+            if self.epoch is None:
+                failure = self._start_when_ready(bus, now)
+                if failure:
+                    self.stop_reason = failure
+                    return 1
             for name, child in self.children.items():
                 if child.finished or child.process is None or child.running():
                     if child.process is None and now >= child.next_start and child.restarts:
@@ -346,7 +405,8 @@ class Launcher:
             if all(self.children[n].finished for n in participants):
                 self.stop_reason = "end of run"
                 return 0
-            if now > hard_deadline:
+            if self.epoch is not None and now > self.epoch + self.duration + (
+                    60.0 if self.mode == "realtime" else 600.0):
                 self.stop_reason = "the run did not finish in time"
                 return 1
             if not self.args.quiet and now - last_table > (1.0 if tty else 10.0):

@@ -1,14 +1,23 @@
 """An in-process truth plant behind the vehicle-link port: Example 1's followers have no vehicle.
 
-The plant is the world, not the follower: its state survives a follower crash through a small checkpoint file
-(written at every command), so a restarted follower finds its system where it left it, as a real vehicle would
-be. Lockstep and realtime both advance the plant to the time given to ``tick`` under the held input.
+The plant is the world, not the follower: its state survives a follower crash through a small checkpoint file,
+so a restarted follower finds its system where it left it, as a real vehicle would be. Lockstep and realtime
+both advance the plant to the time given to ``tick`` under the held input.
+
+The checkpoint is written at a command (the state at the command's time and the input held from then on) at
+most every ``min_interval_s`` of wall time (realtime: 1 s; it is on the control path), and always at close.
+After a kill -9 the restarted plant resumes from the last checkpoint, up to ~1 s before the crash, and is
+integrated from the checkpoint's time to the restarted follower's run time under the checkpoint's input: a
+continuous trajectory of the same system, which forgets the commands of that last second (as if the vehicle
+had held the older command through them).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +30,16 @@ from sim.dynamics import Plant
 class PlantLink:
     """``agents.vehicle_link.VehicleLink`` over ``sim.dynamics.Plant``."""
 
-    def __init__(self, spec: AgentSpec, checkpoint: Path | None = None) -> None:
+    def __init__(self, spec: AgentSpec, checkpoint: Path | None = None, *, min_interval_s: float = 0.0) -> None:
+        """``min_interval_s``: the least wall time between two checkpoint writes at commands (0: every one)."""
         self.plant = Plant.for_agent(spec)
         self.time_s = 0.0
         self.held = np.zeros(spec.input_lower.shape)
         self.checkpoint = checkpoint
+        self.min_interval_s = min_interval_s
         self.resumed = False
+        self._written_at = -math.inf  # monotonic time of the last checkpoint write
+        self._started = False
 
     def start(self, timeout_s: float) -> None:
         if self.checkpoint is not None and self.checkpoint.exists():
@@ -35,6 +48,7 @@ class PlantLink:
             self.time_s = float(data["t"])
             self.held = np.array(data["u"], dtype=float)
             self.resumed = True
+        self._started = True
 
     def tick(self, t_s: float) -> None:
         if t_s > self.time_s:
@@ -46,13 +60,19 @@ class PlantLink:
 
     def command(self, u: np.ndarray) -> None:
         self.held = np.asarray(u, dtype=float).copy()
-        if self.checkpoint is not None:
-            tmp = self.checkpoint.with_suffix(".tmp")
-            tmp.write_text(json.dumps({"t": self.time_s, "state": self.plant.state.tolist(), "u": self.held.tolist()}))
-            os.replace(tmp, self.checkpoint)
+        if self.checkpoint is not None and time.monotonic() - self._written_at >= self.min_interval_s:
+            self._write_checkpoint(self.checkpoint)
+
+    def _write_checkpoint(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"t": self.time_s, "state": self.plant.state.tolist(), "u": self.held.tolist()}))
+        os.replace(tmp, path)  # atomic: a crash mid-write leaves the previous checkpoint
+        self._written_at = time.monotonic()
 
     def status(self) -> dict[str, Any]:
         return {"kind": "plant", "connected": True, "resumed": self.resumed, "t": self.time_s}
 
     def close(self) -> None:
-        pass
+        # The newest state for whoever runs this plant next (only if it ran: never overwrite with a fresh plant).
+        if self.checkpoint is not None and self._started:
+            self._write_checkpoint(self.checkpoint)

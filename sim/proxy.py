@@ -37,7 +37,8 @@ import numpy as np
 
 from agents import wire
 from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
-from agents.errors import WireError
+from agents.errors import SwarmError, WireError
+from agents.runtime import EPOCH_FROM_LAUNCHER, await_epoch, epoch_argument
 from agents.scenario import NetworkFault, Scenario, load_scenario
 from sim.faults import FaultRequestError, LinkFaults
 from sim.network import fate
@@ -48,6 +49,8 @@ NETWORK_FIELDS = ("drop", "delay_ms", "jitter_ms", "duplicate", "reorder", "corr
 # What ``fate`` decides on an edge with no network fault in force: computed by ``fate`` itself (it draws nothing
 # for an ideal link), so the forwarding fast path below cannot drift from it.
 IDEAL_FATE = fate(None, np.random.default_rng(0))
+INBOX_LIMIT = 10_000
+"""Lockstep inbox bound (samples waiting for the tick loop); legitimate traffic stays far below it."""
 
 
 @dataclass
@@ -137,9 +140,16 @@ class Proxy:
         self.corrupt_rng = np.random.default_rng([seed, 99])
         self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
         self.participants = set(range(0, scenario.num_followers + 1))
-        # SimpleQueue (C, unbounded FIFO, same get/put/Empty) rather than Queue: its put runs on Zenoh's callback
-        # thread and its get on the loop, both holding the GIL, once per message.
+        # Lockstep: tx samples and liveliness changes go through this inbox to the tick loop. SimpleQueue (C FIFO,
+        # same get/put/Empty) rather than Queue: its put runs on Zenoh's callback thread, once per message.
+        # Bounded by INBOX_LIMIT (a flood on tx/* must not grow the proxy without bound): what exceeds it is
+        # dropped and counted as rejected "overflow". A tick brings at most one estimate per participant.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        # Realtime: samples are validated and forwarded on Zenoh's thread as they arrive (no hand-off to the
+        # loop: the hand-off was a third of the per-message cost); this lock serialises that with the loop,
+        # which only forwards delayed messages (the heap) and publishes the proxy's status.
+        self.lock = threading.Lock()
+        self.wake = threading.Event()
         self.stop_event = threading.Event()
         self.stop_reason = "end of run"
         self.tick = -1
@@ -306,12 +316,32 @@ class Proxy:
             self.alive.add(node)
         else:
             self.alive.discard(node)
-            self.inbox.put(("__gone__", str(node).encode()))
+            if self.mode == "lockstep":
+                self.inbox.put(("__gone__", str(node).encode()))  # the tick loop stops waiting for it
+
+    def _enqueue(self, key: str, payload: bytes) -> None:
+        """Lockstep: hand a tx sample to the tick loop, within the inbox bound."""
+        if self.inbox.qsize() >= INBOX_LIMIT:
+            with self.lock:
+                self._reject("overflow")
+            return
+        self.inbox.put((key, payload))
+
+    def on_tx_realtime(self, key: str, payload: bytes) -> None:
+        """Realtime: validate and route one tx sample at once (on Zenoh's thread)."""
+        with self.lock:
+            now = self.now_s()
+            accepted = self._accept(key, payload)
+            if accepted is not None and accepted[0] == "est":
+                due_before = self._pending[0][0] if self._pending else math.inf
+                self._route(accepted[1], payload, now)
+                if self._pending and self._pending[0][0] < due_before:
+                    self.wake.set()  # an earlier delayed delivery: the loop must wake sooner
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""
-        inbox = self.inbox
-        self.bus.subscribe(f"{self.keys.root}/tx/*", lambda key, payload: inbox.put((key, payload)))
+        on_tx = self._enqueue if self.mode == "lockstep" else self.on_tx_realtime
+        self.bus.subscribe(f"{self.keys.root}/tx/*", on_tx)
         self.bus.watch_alive(f"{self.keys.root}/alive/*", self.on_alive)
         self.bus.serve(self.keys.faults, self.handle_admin)
         self.bus.token(self.keys.alive("proxy"))
@@ -323,27 +353,23 @@ class Proxy:
             self._run_realtime()
 
     def _run_realtime(self) -> None:
-        last_stats = 0.0
+        """Forward delayed deliveries when due and publish the status every second (the rest is on_tx_realtime)."""
+        last_stats = -math.inf
         while not self.stop_event.is_set():
-            now = self.now_s()
-            timeout = 0.05
-            if self._pending:
-                timeout = max(0.0, min(timeout, self._pending[0][0] - now))
-            try:
-                key, payload = self.inbox.get(timeout=timeout)
-            except queue.Empty:
-                key = ""
-            now = self.now_s()
-            if key and key != "__gone__":
-                accepted = self._accept(key, payload)
-                if accepted is not None and accepted[0] == "est":
-                    self._route(accepted[1], payload, now)
-            while self._pending and self._pending[0][0] <= now:
-                _, _, name, body = heapq.heappop(self._pending)
-                self._forward(name, body, now)
-            if now - last_stats > 1.0:
-                last_stats = now
-                self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
+            with self.lock:
+                now = self.now_s()
+                while self._pending and self._pending[0][0] <= now:
+                    _, _, name, body = heapq.heappop(self._pending)
+                    self._forward(name, body, now)
+                timeout = min(0.05, self._pending[0][0] - now) if self._pending else 0.05
+                self.wake.clear()
+                status = None
+                if now - last_stats >= 1.0:
+                    last_stats = now
+                    status = wire.encode_map("proxy", self.describe())
+            if status is not None:
+                self.bus.put(self.keys.status("proxy"), status)
+            self.wake.wait(max(0.0, timeout))
 
     def _run_lockstep(self) -> None:
         # Phase 1: every participant says it is there.
@@ -452,22 +478,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", help="use an external router at this endpoint instead of embedding one")
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float)
-    p.add_argument("--epoch", type=float, help="the run's time origin on the monotonic clock (realtime)")
+    p.add_argument("--epoch", type=epoch_argument,
+                   help="the run's time origin on the monotonic clock (realtime), or 'launcher': ask `swarm up`")
     p.add_argument("--log-level", default="INFO")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`swarm proxy`. Realtime ``--epoch launcher`` (how `swarm up` starts it): route as the router at once, but
+    start the proxy's own clock (forwarding, fault schedules) only when the launcher has fixed the epoch."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s proxy %(levelname)s %(message)s")
     scenario = load_scenario(args.scenario)
     keys = KeySpace(args.prefix, args.run)
     endpoint = args.router or args.listen
     with Bus(endpoint, router=args.router is None) as bus:
+        from_launcher = args.epoch == EPOCH_FROM_LAUNCHER
+        epoch = args.epoch if isinstance(args.epoch, float) else time.monotonic()
+        if from_launcher and args.mode == "realtime":
+            early_stop = threading.Event()
+            signal.signal(signal.SIGTERM, lambda _signum, _frame: early_stop.set())
+            signal.signal(signal.SIGINT, lambda _signum, _frame: early_stop.set())
+            try:
+                awaited = await_epoch(bus, keys, early_stop)
+            except SwarmError as exc:
+                log.error("proxy: %s", exc)
+                return 1
+            if awaited is None:
+                log.info("proxy stopping before the run started (signal)")
+                return 0
+            epoch = awaited
         proxy = Proxy(scenario, bus, keys, mode=args.mode,
                       seed=scenario.seed if args.seed is None else args.seed,
                       duration_s=args.duration or scenario.timing.duration_s,
-                      epoch=args.epoch if args.epoch is not None else time.monotonic())
+                      epoch=epoch)
 
         def stop(signum: int, _frame: object) -> None:
             proxy.stop_reason = f"signal {signal.Signals(signum).name}"

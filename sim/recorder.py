@@ -3,6 +3,9 @@
 It subscribes to every follower's ``status/<i>`` (one per MPC instant), the proxy's ``status/proxy`` and
 ``proxy/events``, and on stop writes the same results as ``swarm reproduce`` (log.csv, summary.json, figures)
 plus ``messages`` (sent, delivered, dropped by fault, rejected by reason) and ``events.jsonl`` (fault changes).
+In realtime, ``realtime`` holds each node's real-time counters (missed MPC deadlines, late ticks) as last
+reported by each of its incarnations (a restarted process counts from zero), summed: a follower's final
+``counters`` message (or its last status), the leader's ``counters`` on status/0.
 The leader's state in the log is the truth xi_0(t), computed here exactly as the reference does.
 """
 
@@ -29,6 +32,9 @@ from agents.scenario import Scenario, load_scenario
 from sim.report import RunLog
 
 log = logging.getLogger("swarm.recorder")
+
+COUNTERS = ("missed_deadlines", "late_ticks", "superseded")
+"""The real-time counters a follower reports (the leader reports late_ticks)."""
 
 
 class LeaderTruth:
@@ -64,6 +70,9 @@ class Recorder:
         self.events: list[dict[str, Any]] = []
         self.rejected: dict[str, int] = {}
         self.last_by_agent: dict[int, dict[str, Any]] = {}
+        # The latest counters per node (0 = the leader) and incarnation (pid): a final `counters` message wins
+        # over statuses; a restarted process starts counting from zero, so incarnations are summed.
+        self.counters: dict[int, dict[Any, dict[str, Any]]] = {}
 
     def take(self, key: str, payload: bytes) -> None:
         try:
@@ -80,6 +89,12 @@ class Recorder:
         elif kind == "status" and self._valid_status(key, obj):
             self.statuses.append(obj)
             self.last_by_agent[int(obj["agent"])] = obj
+            latest = self.counters.setdefault(int(obj["agent"]), {})
+            if not latest.get(obj.get("pid"), {}).get("final"):
+                latest[obj.get("pid")] = obj
+        elif kind == "counters":
+            if self._valid_counters(key, obj):  # (an invalid one is counted there, once)
+                self.counters.setdefault(int(obj["agent"]), {})[obj.get("pid")] = obj
         else:
             self.rejected["kind"] = self.rejected.get("kind", 0) + 1
 
@@ -99,6 +114,37 @@ class Recorder:
         if not ok:
             self.rejected["shape"] = self.rejected.get("shape", 0) + 1
         return ok
+
+    def _valid_counters(self, key: str, obj: dict[str, Any]) -> bool:
+        agent = obj.get("agent")
+        ok = (isinstance(agent, int) and not isinstance(agent, bool) and 0 <= agent <= self.scenario.num_followers
+              and str(agent) == key.rsplit("/", 1)[1]
+              and all(isinstance(obj.get(k, 0), int) and not isinstance(obj.get(k, 0), bool) and obj.get(k, 0) >= 0
+                      for k in COUNTERS))
+        if not ok:
+            self.rejected["shape"] = self.rejected.get("shape", 0) + 1
+        return ok
+
+    def realtime_counters(self) -> dict[str, Any]:
+        """Per node, the real-time counters summed over its incarnations, and the totals.
+
+        ``final``: every incarnation's count is from its final report (else some are from its last status).
+        """
+        def node(agent: int, keys: tuple[str, ...]) -> dict[str, Any] | None:
+            reports = list(self.counters.get(agent, {}).values())
+            if not reports:
+                return None
+            out: dict[str, Any] = {k: sum(int(r.get(k, 0)) for r in reports) for k in keys}
+            out.update(final=all(bool(r.get("final")) for r in reports), incarnations=len(reports))
+            return out
+
+        followers = {str(spec.id): f for spec in self.scenario.agents if (f := node(spec.id, COUNTERS)) is not None}
+        return {
+            "missed_deadlines": sum(f["missed_deadlines"] for f in followers.values()),
+            "late_ticks": sum(f["late_ticks"] for f in followers.values()),
+            "leader": node(0, ("late_ticks",)),
+            "followers": followers,
+        }
 
     def run_log(self) -> RunLog:
         run = RunLog(self.scenario, self.seed, self.mode)
@@ -139,10 +185,17 @@ class Recorder:
         with (out / "events.jsonl").open("w") as handle:
             for event in self.events:
                 handle.write(json.dumps({k: v for k, v in event.items() if k != "v"}) + "\n")
-        info = {"messages": self.messages(), "fault_events": [
-            {k: v for k, v in e.items() if k not in ("v", "k")} for e in self.events]}
+        info = self.summary_extra()
         info.update(extra or {})
         return self.run_log().write(out, duration_s, extra=info)
+
+    def summary_extra(self) -> dict[str, Any]:
+        """What summary.json has beyond the reference's: messages, fault events, realtime counters (realtime)."""
+        info: dict[str, Any] = {"messages": self.messages(), "fault_events": [
+            {k: v for k, v in e.items() if k not in ("v", "k")} for e in self.events]}
+        if self.mode == "realtime":
+            info["realtime"] = self.realtime_counters()
+        return info
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -137,14 +137,26 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
         status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 2.0 for a in s["agents"]), 30, "the run")
         pid = status["processes"]["follower4"]["pid"]
         os.kill(pid, signal.SIGKILL)
-        swarm.wait_until(lambda s: s["processes"]["follower4"]["restarts"] == 1
-                         and s["processes"]["follower4"]["pid"] not in (None, pid), 20, "the restart")
+        restarted = swarm.wait_until(lambda s: s["processes"]["follower4"]["restarts"] == 1
+                                     and s["processes"]["follower4"]["pid"] not in (None, pid), 20, "the restart")
+        # The first start waited for the launcher's epoch; the restart is given it on its command line.
+        argv = Path(f"/proc/{restarted['processes']['follower4']['pid']}/cmdline").read_bytes().split(b"\0")
+        assert float(argv[argv.index(b"--epoch") + 1]) == status["epoch"]
         swarm.wait(60)
     finally:
         swarm.kill()
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     four = summary["agents"][3]
     assert four["restarts"] == 1
+    # The epoch was fixed once every follower was ready: all of them decided at t = 0 (none started late).
+    rows = read_log(tmp_path / "run" / "log.csv")
+    assert {r["agent"] for r in rows if float(r["t_s"]) == 0.0} == {"1", "2", "3", "4", "5"}
+    # Every node's final real-time counters reached the summary; follower 4's are summed over its two
+    # incarnations, the killed one's from its last status (kill -9 sends no final report).
+    realtime = summary["realtime"]
+    assert realtime["leader"]["final"] and set(realtime["followers"]) == {"1", "2", "3", "4", "5"}
+    assert all(f["final"] and f["incarnations"] == 1 for a, f in realtime["followers"].items() if a != "4")
+    assert realtime["followers"]["4"]["incarnations"] == 2 and not realtime["followers"]["4"]["final"]
     # Restarted with fresh (zero) estimates at ~3 s; ~20 s later they have reconverged (realtime floor ~1e-2).
     assert four["dynamics_error_final"] < 1e-3 and four["leader_state_error_final"] < 0.1
     assert four["formation_error_final"] < 0.2
