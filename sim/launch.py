@@ -290,6 +290,23 @@ class Launcher:
             logs / "leader.log", restartable=True)
 
     # -------------------------------------------------------------------------------------------- run
+    def _check_listen_free(self) -> None:
+        """Refuse to start when something already listens on the embedded router's endpoint.
+
+        Otherwise the proxy fails to bind while every other process connects to whoever holds the port
+        (typically another `swarm up`) and the run ends with nothing recorded.
+        """
+        host_port = self.endpoint.split("/", 1)[1]
+        host, port = host_port.rsplit(":", 1)
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+                pass
+        except OSError:
+            return
+        raise SwarmError(f"{self.endpoint} is already in use (another swarm? `swarm status --router "
+                         f"{self.endpoint}` shows it): stop it, or give this run its own --listen "
+                         f"tcp/127.0.0.1:PORT")
+
     def _wait_for_router(self, timeout_s: float = 15.0) -> None:
         host_port = self.endpoint.split("/", 1)[1]
         host, port = host_port.rsplit(":", 1)
@@ -320,6 +337,8 @@ class Launcher:
             (self.out / name).unlink(missing_ok=True)
         for stale in self.out.glob("plant*.json"):
             stale.unlink()  # a previous run's plants: a new run starts from the scenario's initial states
+        if not self.external_router:
+            self._check_listen_free()
         self.build()
         order = ["proxy", "recorder"] + [n for n in self.children if n.startswith("vehicle")] + ["leader"] + \
             [n for n in self.children if n.startswith("follower")]

@@ -220,3 +220,26 @@ def test_external_router(tmp_path: Path) -> None:
     assert max(_max_differences(distributed, reference).values()) < 1e-9
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["router"] == endpoint
+
+
+def test_a_busy_listen_endpoint_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    # Another swarm (here a plain socket) already holds the port: `swarm up` must say so and start nothing,
+    # instead of running its followers against whoever holds the port.
+    import socket
+    import subprocess
+
+    from tests.integration.swarm_helpers import free_tcp_port, swarm_cmd
+
+    port = free_tcp_port()
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", port))
+        holder.listen()
+        started = time.monotonic()
+        out = subprocess.run(swarm_cmd("up", str(EX1), "--listen", f"tcp/127.0.0.1:{port}", "--out",
+                                       str(tmp_path / "run"), "--quiet", "--no-gcs"),
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"tcp/127.0.0.1:{port} is already in use" in out.stderr
+    assert "--listen" in out.stderr
+    assert time.monotonic() - started < 15.0  # no child was started, so nothing to wait for
+    assert not (tmp_path / "run" / "logs").exists()
