@@ -964,6 +964,7 @@ STALL_PROBE = """
 import json, sys, time
 h, seconds = float(sys.argv[1]), float(sys.argv[2])
 start = time.monotonic()
+cpu_start = time.process_time()
 k, skipped, lags, stalls = 0, 0, [], []
 while True:
     k += 1
@@ -981,6 +982,7 @@ while True:
     if lag > h:  # as the follower's loop does: skip to now
         skipped += int(lag // h)
         k += int(lag // h)
+cpu_per_wake_us = 1e6 * (time.process_time() - cpu_start) / max(1, len(lags))
 lags.sort()
 bins = [0] * 10
 for t in stalls:
@@ -988,12 +990,15 @@ for t in stalls:
 print(json.dumps({"seconds": seconds, "ticks": len(lags), "skipped_ticks": skipped,
                   "lag_ms_p50": 1e3 * lags[len(lags) // 2], "lag_ms_p99": 1e3 * lags[int(0.99 * len(lags))],
                   "lag_ms_max": 1e3 * lags[-1], "stalls_over_8ms": len(stalls),
-                  "stall_phase_mod_0.5s_bins_50ms": bins}))
+                  "stall_phase_mod_0.5s_bins_50ms": bins, "cpu_us_per_wake_up": cpu_per_wake_us}))
 """
 
 
 def stall_probe(step_s: float, seconds: float) -> dict[str, Any]:
     """How late an idle process wakes on this machine: a loop at ``step_s`` doing nothing, for ``seconds``.
+
+    It also reports the loop's CPU time per wake-up: on this VM 0.2-0.4 ms (against microseconds on bare
+    metal), the floor under every process that wakes at 1/h Hz, and so under the scale figure.
 
     It skips ticks as the follower does when it wakes more than a step late; the stalls' phase modulo 0.5 s
     shows whether they are periodic (on this VM they are: twice a second, machine-wide).
@@ -1011,7 +1016,8 @@ def _probe_line(p: dict[str, Any]) -> str:
         return f"FAILED ({p['error']})"
     return (f"wake-up lag p50/p99/max {p['lag_ms_p50']:.1f}/{p['lag_ms_p99']:.1f}/{p['lag_ms_max']:.1f} ms, "
             f"{p['skipped_ticks']} skipped ticks of {p['ticks']}, {p['stalls_over_8ms']} stalls > 8 ms, by phase "
-            f"mod 0.5 s {p['stall_phase_mod_0.5s_bins_50ms']}")
+            f"mod 0.5 s {p['stall_phase_mod_0.5s_bins_50ms']}; CPU per wake-up of this idle loop "
+            f"{p.get('cpu_us_per_wake_up', math.nan):.0f} us")
 
 
 def _scale_line(e: dict[str, Any]) -> str:
