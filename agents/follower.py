@@ -137,6 +137,7 @@ class Follower:
         o = self.core.observer
         status = {
             "agent": self.id, "t": t_s, "tick": tick, "pid": os.getpid(),
+            "instant": t_s if instant_s is None else instant_s,  # the MPC instant t_m this decision is for
             "x": state.tolist(), "xi": o.leader_state_estimate.tolist(),
             "S": o.dynamics_matrix_estimate.reshape(-1).tolist(), "D": o.displacement_estimate.tolist(),
             "u": decision.input.tolist(), "source": decision.source, "solve_ms": decision.solve_s * 1000.0,
@@ -244,16 +245,17 @@ class Follower:
             return self.stop.reason
         self.settings = replace(self.settings, epoch=epoch)
         h, per_mpc = self.step_s, self.ticks_per_mpc
+        phase = self.settings.mpc_phase_ticks  # MPC instants at ticks m P + phase (RunSettings)
         tick = max(0, math.floor((time.monotonic() - epoch) / h))
         last_stepped: int | None = None
-        next_instant = first_mpc_instant(tick, per_mpc)  # MPC instants before this one are decided (or skipped)
+        next_instant = first_mpc_instant(tick - phase, per_mpc)  # instants before this one: decided (or skipped)
         end_s = self.settings.duration_s
         t_s = tick * h
         while not self.stop.stopped:
             t_s = tick * h
             if t_s > end_s + 1e-9:
                 # Instants up to the end that the late loop jumped over are missed too.
-                self.missed_deadlines += undecided_until(math.floor(end_s / h + 1e-9), next_instant, per_mpc)
+                self.missed_deadlines += undecided_until(math.floor(end_s / h + 1e-9) - phase, next_instant, per_mpc)
                 self.stop.set("end of run")
                 break
             wait = epoch + t_s - time.monotonic()
@@ -275,10 +277,10 @@ class Follower:
                     past += steps
             last_stepped = tick
             self.link.tick(t_s)
-            due = mpc_due(tick, next_instant, per_mpc)
+            due = mpc_due(tick - phase, next_instant, per_mpc)
             if due.instant is not None:
                 self.missed_deadlines += due.skipped  # before the status, which then carries them
-                self._control(tick, t_s, instant_time(due.instant, per_mpc, h))
+                self._control(tick, t_s, instant_time(due.instant, per_mpc, h, phase))
                 next_instant = due.instant + 1
             self._publish(-1, t_s)
             tick += 1

@@ -1,8 +1,9 @@
 """The realtime loops' schedule accounting, pure: which MPC instant is due, what counts as a miss, how to catch up.
 
-Time is counted in ticks (t_k = k h) and MPC instants (t_m = m delta, delta = P h with P ticks per MPC period),
-both integers, so the accounting has no rounding. The follower's loop (``agents/follower.py``) and the leader's
-use these; nothing here reads a clock.
+Time is counted in ticks (t_k = k h) and MPC instants (t_m = m delta + phase h, delta = P h with P ticks per MPC
+period, 0 <= phase < P), all integers, so the accounting has no rounding. The helpers below take ticks counted
+from the follower's phase (``tick - phase``); ``instant_time`` adds it back. The follower's loop
+(``agents/follower.py``) and the leader's use these; nothing here reads a clock.
 """
 
 from __future__ import annotations
@@ -46,9 +47,9 @@ def undecided_until(end_tick: int, next_instant: int, ticks_per_mpc: int) -> int
     return max(0, end_tick // ticks_per_mpc - next_instant + 1)
 
 
-def instant_time(instant: int, ticks_per_mpc: int, step_s: float) -> float:
+def instant_time(instant: int, ticks_per_mpc: int, step_s: float, phase: int = 0) -> float:
     """t_m of MPC instant m, computed as the loop computes tick times (tick * h), so the two compare exactly."""
-    return (instant * ticks_per_mpc) * step_s
+    return (instant * ticks_per_mpc + phase) * step_s
 
 
 def deadline_missed(issued_s: float, instant_s: float, period_s: float) -> bool:

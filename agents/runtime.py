@@ -44,6 +44,10 @@ class RunSettings:
     """The run's time origin on this host's monotonic clock (realtime); None: ask the launcher when ready."""
     links: str = "proxy"
     """'proxy': read rx/<i>/<j> from the proxy; 'direct': read tx/<j> with nominal weights."""
+    mpc_phase_ticks: int = 0
+    """Realtime: this follower's MPC instants are t_m = m delta + phase h (0 <= phase < delta / h). Spreading the
+    followers' phases spreads their solves over delta instead of all landing on one tick; lockstep ignores it
+    (the common grid is what equals the reference)."""
 
 
 class StopRequested(Exception):

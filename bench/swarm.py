@@ -683,8 +683,8 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
                 k's miss and the instants skipped before it, so it is read as the increase from status k - 1;
       late      the status arrived at this script's session later than its MPC instant + delta: an upper bound
                 on the decision's finish (it adds the hop to the router and this process's wake-up);
-      off_grid  the status time is not on the delta grid: the loop was behind when the instant came and decided
-                at a later tick (the follower's own check measures from the instant);
+      off_grid  the status time is not its MPC instant (status "instant"): the loop was behind when the instant
+                came and decided at a later tick (the follower's own check measures from the instant);
       skipped   gaps in its tx/<i> stamps larger than h with consecutive sequence numbers: the loop skipped
                 ticks to catch up. Since commit 7d1313c the follower counts these itself (status "late_ticks",
                 printed in parentheses): the two counts agree.
@@ -725,10 +725,12 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
         lateness = []
         for k, (arrival, s) in enumerate(rows):
             t = float(s["t"])
-            instant = math.floor(t / period_s + 1e-6) * period_s
+            # The status names the MPC instant it decided for (followers' instants are phased over delta in
+            # realtime, agents/runtime.py: mpc_phase_ticks); older followers' instants are on the delta grid.
+            instant = float(s["instant"]) if "instant" in s else math.floor(t / period_s + 1e-6) * period_s
             delay = arrival - (epoch + instant)
             lateness.append(delay)
-            is_late, is_off = delay > period_s, abs(t - round(t / period_s) * period_s) > 1e-6
+            is_late, is_off = delay > period_s, abs(t - instant) > 1e-6
             # Status k carries decision k's own miss (and the instants skipped before it).
             before = int(rows[k - 1][1].get("missed_deadlines", 0)) if k > 0 else 0
             own_k = int(s.get("missed_deadlines", 0)) > before

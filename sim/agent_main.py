@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file")
     p.add_argument("--auto-reengage", action="store_true",
                    help="re-enter offboard and re-arm by itself after a failsafe (simulation only)")
+    p.add_argument("--mpc-phase", type=int, default=0, metavar="TICKS",
+                   help="realtime: MPC instants at m*delta + TICKS*h, 0 <= TICKS < delta/h (default 0; `swarm up` "
+                        "spreads the followers' phases over delta)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -51,6 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.id <= scenario.num_followers:
         print(f"swarm agent: error: --id {args.id}: the scenario has followers 1..{scenario.num_followers}",
               file=sys.stderr)
+        return 2
+    ticks_per_mpc = scenario.timing.ticks_per_mpc
+    if not 0 <= args.mpc_phase < ticks_per_mpc:
+        print(f"swarm agent: error: --mpc-phase {args.mpc_phase}: must lie in 0..{ticks_per_mpc - 1} "
+              f"(delta / h = {ticks_per_mpc} ticks per MPC period)", file=sys.stderr)
         return 2
     spec = scenario.agent(args.id)
     stop = StopFlag().install()
@@ -73,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         link = PlantLink(spec, args.checkpoint, min_interval_s=1.0 if args.mode == "realtime" else 0.0)
     settings = RunSettings(
         KeySpace(args.prefix, args.run), args.mode, args.duration or scenario.timing.duration_s,
-        initial_epoch(args.epoch), args.links or scenario.runtime.links,
+        initial_epoch(args.epoch), args.links or scenario.runtime.links, mpc_phase_ticks=args.mpc_phase,
     )
     core = FollowerCore(scenario, args.id)
     try:

@@ -71,10 +71,12 @@ def _jobs(plt, log: RunLog, out_dir: Path) -> list:  # type: ignore[no-untyped-d
         # Link-fault weights (Figs. 2, 9).
         fig, ax = plt.subplots(figsize=(9, 3.8))
         for name in log.edge_names:
-            t, w = _series(log, ids[0], f"w_{name}")
-            if np.all(np.isnan(w)):
-                continue
             source, target = name.split("-")
+            # From the rows of the edge's receiver: it is the one that reports the weight it was delivered with
+            # (in realtime the followers decide on different ticks, so another agent's row may not carry it).
+            t, w = _series(log, int(target), f"w_{name}")
+            if w.size == 0 or np.all(np.isnan(w)):
+                continue
             label = f"a_{target}{source} ({source} -> {target})"
             if source == "0":
                 label = f"b_{target} (leader -> {target})"

@@ -64,6 +64,11 @@ def with_epoch(argv: list[str], epoch: float) -> list[str]:
     return out
 
 
+def mpc_phase(agent_id: int, ticks_per_mpc: int) -> int:
+    """The realtime MPC phase (in ticks within delta) `swarm up` gives follower ``agent_id``: round robin."""
+    return (agent_id - 1) % ticks_per_mpc
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """A port nothing listens on right now (loopback)."""
     with socket.socket(socket.AF_INET, kind) as s:
@@ -282,6 +287,10 @@ class Launcher:
                                "--tlog", str(self.out / f"follower{spec.id}.tlog")]
             else:
                 agent_args += ["--checkpoint", str(self.out / f"plant{spec.id}.json")]
+            if self.mode == "realtime":
+                # Spread the followers' MPC instants over delta (tick phases 0..P-1 in turn): otherwise every
+                # solve of the swarm lands on the same tick, and the last to run waits for all the others.
+                agent_args += ["--mpc-phase", str(mpc_phase(spec.id, self.scenario.timing.ticks_per_mpc))]
             self.children[f"follower{spec.id}"] = Child(
                 f"follower{spec.id}", self._py("sim.agent_main", *agent_args), logs / f"follower{spec.id}.log",
                 restartable=True)

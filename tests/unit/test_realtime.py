@@ -222,12 +222,12 @@ class FakeCore:
 
 
 def _run_follower(ex1: Scenario, costs: dict[int, float], duration_s: float,
-                  monkeypatch: pytest.MonkeyPatch) -> tuple[FakeCore, FakeBus]:
+                  monkeypatch: pytest.MonkeyPatch, phase: int = 0) -> tuple[FakeCore, FakeBus]:
     clock = FakeClock()
     monkeypatch.setattr(time, "monotonic", clock.monotonic)
     core = FakeCore(ex1)
     bus = FakeBus(clock)
-    settings = RunSettings(KeySpace("t", "r"), "realtime", duration_s, clock.now)
+    settings = RunSettings(KeySpace("t", "r"), "realtime", duration_s, clock.now, mpc_phase_ticks=phase)
     follower = Follower(core, bus, FakeLink(clock, costs, core.state_dim), settings, FakeStop(clock))  # type: ignore[arg-type]
     assert follower.run() == "end of run"
     return core, bus
@@ -292,3 +292,28 @@ def test_the_leader_counts_and_reports_its_late_ticks(monkeypatch: pytest.Monkey
     assert [r["late_ticks"] for r in reports] == [0, 4, 4, 4]
     assert reports[-1]["final"] and not reports[0]["final"] and reports[0]["agent"] == 0
     assert len(published) == 21 - 4  # ticks 0..20 less the 4 skipped
+
+
+def test_a_phased_follower_decides_on_its_own_instants_and_is_judged_against_them(
+        ex1: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Example 1: h = 0.02 s, delta = 0.2 s (10 ticks). Phase 3: instants at 0.06, 0.26, 0.46; the run ends at
+    # 0.5 s. The decision for 0.26 takes 0.25 s (issued at 0.51 > 0.26 + 0.2: missed, in its own status).
+    h = ex1.timing.observer_step_s
+    assert ex1.timing.ticks_per_mpc == 10
+    _, bus = _run_follower(ex1, {1: 0.25}, 0.5, monkeypatch, phase=3)
+    statuses = bus.messages("status")
+    assert [round(s["instant"], 9) for s in statuses] == [round(k * h, 9) for k in (3, 13, 23)]
+    # The loop resumes at 0.52 s (11 ticks late): the instant 0.46 is decided there, at t = 0.5, inside
+    # 0.46 + 0.2, so it is off its instant but not missed. Only the decision for 0.26 missed.
+    assert [round(s["t"], 9) for s in statuses] == [round(k * h, 9) for k in (3, 13, 25)]
+    assert [s["missed_deadlines"] for s in statuses] == [0, 1, 1]
+    (final,) = bus.messages("counters")
+    assert final["missed_deadlines"] == 1 and final["late_ticks"] == 11
+
+
+def test_mpc_phase_round_robin_spreads_the_followers_over_delta() -> None:
+    from sim.launch import mpc_phase
+
+    phases = [mpc_phase(i, 4) for i in range(1, 10)]
+    assert phases == [0, 1, 2, 3, 0, 1, 2, 3, 0]
+    assert {mpc_phase(i, 10) for i in range(1, 101)} == set(range(10))
