@@ -142,7 +142,7 @@ class Bus:
                     raise ConnectionError(f"cannot reach the Zenoh router at {endpoint}: {exc}") from None
                 time.sleep(0.1)
                 conf = make_config("router" if router else "client", endpoint, listen=router)
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[tuple[str, bool], Any] = {}
         self._declared: list[Any] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -153,19 +153,22 @@ class Bus:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def put(self, key: str, payload: bytes) -> None:
-        """Publish bytes on key (publishers are declared once per key)."""
-        publisher = self._publishers.get(key)
+    def put(self, key: str, payload: bytes, *, express: bool = True) -> None:
+        """Publish bytes on key (publishers are declared once per key).
+
+        ``express`` (the default) sends at once, one write per message; without it Zenoh may batch messages
+        that are queued while the link is busy into one write (throughput under load).
+        """
+        publisher = self._publishers.get((key, express))
         if publisher is None:
             with self._lock:
-                publisher = self._publishers.get(key)
+                publisher = self._publishers.get((key, express))
                 if publisher is None:
-                    # express: send at once instead of waiting to batch (latency is the lockstep tick's cost);
                     # block: never drop under load, or lockstep would lose determinism.
                     publisher = self.session.declare_publisher(
-                        key, express=True, congestion_control=zenoh.CongestionControl.BLOCK
+                        key, express=express, congestion_control=zenoh.CongestionControl.BLOCK
                     )
-                    self._publishers[key] = publisher
+                    self._publishers[(key, express)] = publisher
         publisher.put(payload)
 
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:

@@ -274,7 +274,10 @@ class Proxy:
         return wire.encode_delivery(edge_name, weight, forward_s, payload)
 
     def _forward(self, edge_name: str, payload: bytes, forward_s: float) -> None:
-        self.bus.put(self.rx_keys[edge_name], self._delivery(edge_name, payload, forward_s))
+        # Not express: under load Zenoh then writes the deliveries queued behind a busy link in one go. Measured
+        # (bench/swarm.py --only proxy): 70 against 79-96 us of proxy CPU per delivery to a subscriber, receiver
+        # rate 18-19k against 13k msg/s, the same added latency p50 (0.2-0.35 ms) on an idle link.
+        self.bus.put(self.rx_keys[edge_name], self._delivery(edge_name, payload, forward_s), express=False)
 
     def _accept(self, key: str, payload: bytes) -> tuple[str, int, Any] | None:
         """Validate a tx sample; returns (kind, source, decoded) or None (counted)."""
