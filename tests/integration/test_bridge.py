@@ -470,7 +470,9 @@ def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
     link.start(timeout_s=10.0)
     assert {m.time_boot_ms for _, m in fake.messages("SET_ATTITUDE_TARGET")} == {0}  # handshake at sim time 0
 
-    # No background stream in lockstep.
+    # No background stream in lockstep (a 20 Hz stream would put ~6 setpoints in the window). The window opens
+    # 0.2 s after start() so a last handshake setpoint still in flight on a loaded machine is not counted.
+    time.sleep(0.2)
     t_idle = time.monotonic()
     time.sleep(0.3)
     assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_idle) == []

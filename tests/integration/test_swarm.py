@@ -148,9 +148,16 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     four = summary["agents"][3]
     assert four["restarts"] == 1
-    # The epoch was fixed once every follower was ready: all of them decided at t = 0 (none started late).
+    # The epoch was fixed once every follower was ready: each made its first decision at its first MPC instant,
+    # its phase (realtime MPC instants are phased over delta, sim/launch.py: mpc_phase), so none started late.
+    from sim.launch import mpc_phase
+
+    timing = load_scenario(EX2).timing
     rows = read_log(tmp_path / "run" / "log.csv")
-    assert {r["agent"] for r in rows if float(r["t_s"]) == 0.0} == {"1", "2", "3", "4", "5"}
+    first = {a: min(float(r["t_s"]) for r in rows if r["agent"] == str(a)) for a in range(1, 6)}
+    assert first == {a: pytest.approx(mpc_phase(a, timing.ticks_per_mpc) * timing.observer_step_s, abs=1e-9)
+                     for a in range(1, 6)}
+    assert len(set(first.values())) == 5  # the five followers decide on five different ticks
     # Every node's final real-time counters reached the summary; follower 4's are summed over its two
     # incarnations, the killed one's from its last status (kill -9 sends no final report).
     realtime = summary["realtime"]
