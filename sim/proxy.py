@@ -145,8 +145,8 @@ class Proxy:
         # Bounded by INBOX_LIMIT (a flood on tx/* must not grow the proxy without bound): what exceeds it is
         # dropped and counted as rejected "overflow". A tick brings at most one estimate per participant.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        # Realtime: samples are validated and forwarded on Zenoh's thread as they arrive (no hand-off to the
-        # loop: the hand-off was a third of the per-message cost); this lock serialises that with the loop,
+        # Realtime: samples are validated and forwarded on Zenoh's thread as they arrive (no queue and no GIL
+        # hand-off to the loop per message); this lock serialises that with the loop,
         # which only forwards delayed messages (the heap) and publishes the proxy's status.
         self.lock = threading.Lock()
         self.wake = threading.Event()
