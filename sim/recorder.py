@@ -86,7 +86,9 @@ class Recorder:
             self.proxy = obj
         elif kind == "health":
             pass  # a follower without a fresh vehicle state: nothing to log (the launcher shows it)
-        elif kind == "status" and self._valid_status(key, obj):
+        elif kind == "status":
+            if not self._valid_status(key, obj):  # (counted there, once)
+                return
             self.statuses.append(obj)
             self.last_by_agent[int(obj["agent"])] = obj
             latest = self.counters.setdefault(int(obj["agent"]), {})

@@ -286,6 +286,16 @@ def test_the_recorder_reports_the_final_counters(ex1: Scenario) -> None:
     assert len(recorder.statuses) == 4  # counters are not log rows
 
 
+def test_an_invalid_status_is_counted_once_under_its_reason(ex1: Scenario) -> None:
+    recorder = Recorder(ex1, 1, "realtime")
+    bad = wire.decode_map(_status(1, 0.2, 0, 0), "status")
+    bad["xi"] = [0.0, float("nan"), 0.0]
+    recorder.take(KEYS.status(1), wire.encode_map("status", {k: v for k, v in bad.items() if k not in ("v", "k")}))
+    recorder.take(KEYS.status(1), wire.encode_map("bogus", {"agent": 1}))
+    assert recorder.rejected == {"shape": 1, "kind": 1}
+    assert recorder.statuses == []
+
+
 def test_a_restarted_followers_incarnations_are_summed(ex1: Scenario) -> None:
     recorder = Recorder(ex1, 1, "realtime")
     recorder.take(KEYS.status(2), _status(2, 3.0, 2, 4, pid=100))  # killed (-9) after this: no final report
