@@ -22,9 +22,10 @@ scale     the largest number of follower processes that run in real time with no
           leader pinned to follower 1, so it reaches everyone: Assumption 3). The per-follower load is set by the
           generated timing (default h = 0.05 s, delta = 0.2 s, T = 0.8 s; ``--observer-step``, ``--mpc-period``):
           the figure holds for that configuration only, and is printed with it. Each N runs ``swarm up GEN.toml
-          --mode realtime --vehicles plant --duration D --quiet``, D = the steady window (15 s) + 2 s + 0.7 s per
-          follower, since the launcher's start-up allowance is a fixed 2.5 s and N processes start in ~0.6 N s
-          here. What counts as a missed deadline, and how it is read, is in ``_judge``; an idle-loop probe
+          --mode realtime --vehicles plant --duration D --quiet``, D = the steady window (15 s) + 2 s (+
+          ``--startup-per-follower`` s per follower, default 0: the launcher fixes the epoch once every process
+          is ready, so the run does not include the start-up). What counts as a missed deadline, and how it is
+          read, is in ``_judge``; an idle-loop probe
           (``stall_probe``) gives the machine's own wake-up floor. RSS, PSS and USS (Private_Clean +
           Private_Dirty of /proc/<pid>/smaps_rollup) and CPU of every follower are sampled every 3 s while it
           runs (pids from the launcher's status queryable, which is what ``swarm status --json`` prints).
@@ -693,9 +694,9 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
     follower did not count finished in time by its own clock and only reached this script late: not a miss.
     Verdicts: ``deadline`` (no missed decision) and ``strict`` (also no off-grid decision and no skipped tick:
     the loop never fell behind its tick schedule), each over the whole run and over the steady window that
-    starts 1 s after the last follower's first MPC instant (the launcher gives every process the same fixed
-    2.5 s start-up, so with many followers the start-up storm overlaps the run; nothing there is a property of a
-    running swarm). This machine stalls every process for tens of ms twice a second (see ``stall_probe``),
+    starts 1 s after the last follower's first MPC instant (the followers' first instants are their MPC phases,
+    up to delta - h; nothing before is a property of a running swarm). This machine stalls every process for
+    tens of ms twice a second (see ``stall_probe``),
     longer than h = 50 ms at times: a tick is then skipped whatever N is, so ``strict`` is printed beside the
     probe's floor of skipped ticks for an idle loop.
     Budget overruns (a solve slower than mpc.time_budget_s, replaced by the Lemma-1 fallback, source "timeout")
@@ -1580,8 +1581,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--observer-step", type=float, default=0.05, help="h of the generated scenario (s)")
     p.add_argument("--mpc-period", type=float, default=0.2, help="delta of the generated scenario (s)")
     p.add_argument("--scale-duration", type=float, default=15.0, help="steady window of each scale run (s)")
-    p.add_argument("--startup-per-follower", type=float, default=0.7,
-                   help="run lengthened by this per follower (s), for the fixed 2.5 s start-up of the launcher")
+    p.add_argument("--startup-per-follower", type=float, default=0.0,
+                   help="run lengthened by this per follower (s); 0: the launcher's epoch excludes the start-up")
     p.add_argument("--no-profile", dest="profile", action="store_false", help="skip the py-spy profile of the proxy")
     p.add_argument("--gcs", action="store_true", help="simulated vehicles open their GCS link (default --no-gcs)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where swarm.json goes (default bench/results)")
