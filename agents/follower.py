@@ -171,7 +171,7 @@ class Follower:
                     last_join = time.monotonic()
                 sample = inbox.poll()
                 if sample is None:
-                    self.stop.event.wait(0.005)
+                    self.stop.event.wait(0.02)  # only until the first clock (at most 20 ms late, once)
                     continue
             else:
                 # Joined: the proxy's clock paces the run, so wait for it (a stop signal ends the wait).
