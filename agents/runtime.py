@@ -122,13 +122,8 @@ def initial_epoch(argument: float | str | None) -> float | None:
     return float(argument)
 
 
-def epoch_key(keys: KeySpace) -> str:
-    """The launcher's epoch key: its queryable answers there, and it publishes the epoch there once fixed."""
-    return keys.epoch
-
-
 def epoch_reply(epoch: float | None) -> bytes:
-    """What the launcher answers (or publishes) on ``epoch_key``: ``{"epoch": seconds or null}``."""
+    """What the launcher answers (or publishes) on ``KeySpace.epoch``: ``{"epoch": seconds or null}``."""
     return json.dumps({"epoch": epoch}).encode()
 
 
@@ -149,13 +144,13 @@ def await_epoch(bus: Bus, keys: KeySpace, stop: threading.Event, *, silence_s: f
                 poll_s: float = 0.5) -> float | None:
     """Wait for the launcher to fix the realtime epoch; returns it, or None if ``stop`` was set first.
 
-    The launcher fixes it when every participant is ready and publishes it on ``epoch_key``; this subscribes
+    The launcher fixes it when every participant is ready and publishes it on ``KeySpace.epoch``; this subscribes
     there (it hears the epoch at once) and also queries the launcher's queryable every ``poll_s`` (it may
     have been published before the subscription existed). While the launcher answers "not yet" this waits;
     if no launcher has answered for ``silence_s``, raises ``SwarmError`` (started with ``--epoch launcher``
     and no ``swarm up`` behind it).
     """
-    key = epoch_key(keys)
+    key = keys.epoch
     heard: list[float] = []
     arrived = threading.Event()
 
@@ -194,7 +189,7 @@ def realtime_epoch(settings: RunSettings, bus: Bus, stop: StopFlag) -> float | N
     """
     if settings.epoch is not None:
         return settings.epoch
-    log.info("ready: waiting for the launcher's epoch on %s", epoch_key(settings.keys))
+    log.info("ready: waiting for the launcher's epoch on %s", settings.keys.epoch)
     epoch = await_epoch(bus, settings.keys, stop.event)
     if epoch is not None and time.monotonic() > epoch:
         log.warning("the epoch arrived %.3f s after it: starting late", time.monotonic() - epoch)

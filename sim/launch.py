@@ -40,7 +40,7 @@ import numpy as np
 from agents import wire
 from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
 from agents.errors import SwarmError, WireError
-from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_key, epoch_reply
+from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import Scenario, load_scenario
 from sim.cli import resolve_scenario
 
@@ -305,29 +305,29 @@ class Launcher:
         Otherwise the proxy fails to bind while every other process connects to whoever holds the port
         (typically another `swarm up`) and the run ends with nothing recorded.
         """
-        host_port = self.endpoint.split("/", 1)[1]
-        host, port = host_port.rsplit(":", 1)
-        try:
-            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
-                pass
-        except OSError:
+        if not self._router_accepts(timeout_s=0.5):
             return
         raise SwarmError(f"{self.endpoint} is already in use (another swarm? `swarm status --router "
                          f"{self.endpoint}` shows it): stop it, or give this run its own --listen "
                          f"tcp/127.0.0.1:PORT")
 
+    def _router_accepts(self, timeout_s: float) -> bool:
+        """Whether something accepts TCP connections on the router's endpoint now (tcp/HOST:PORT)."""
+        host, port = self.endpoint.split("/", 1)[1].rsplit(":", 1)
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+                return True
+        except OSError:
+            return False
+
     def _wait_for_router(self, timeout_s: float = 15.0) -> None:
-        host_port = self.endpoint.split("/", 1)[1]
-        host, port = host_port.rsplit(":", 1)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if not self.children["proxy"].running():
                 raise SwarmError(f"the proxy exited at start; see {self.children['proxy'].log_path}")
-            try:
-                with socket.create_connection((host, int(port)), timeout=0.2):
-                    return
-            except OSError:
-                time.sleep(0.05)
+            if self._router_accepts(timeout_s=0.2):
+                return
+            time.sleep(0.05)
         raise SwarmError(f"the router at {self.endpoint} did not come up within {timeout_s} s")
 
     def status_json(self) -> dict[str, Any]:
@@ -358,7 +358,7 @@ class Launcher:
             bus.subscribe(f"{self.keys.root}/status/*", self.board.take)
             bus.watch_alive(f"{self.keys.root}/alive/*", self.board.on_alive)
             bus.serve(self.keys.launcher, lambda _req: json.dumps(self.status_json()).encode())
-            bus.serve(epoch_key(self.keys), lambda _req: epoch_reply(self.epoch))  # before anyone asks
+            bus.serve(self.keys.epoch, lambda _req: epoch_reply(self.epoch))  # before anyone asks
             self.ready_by = time.monotonic() + ready_timeout_s(len(self.scenario.agents))
             for name in order[1:]:
                 self.children[name].start()
@@ -383,7 +383,7 @@ class Launcher:
         self.epoch = time.monotonic() + EPOCH_MARGIN_S
         for child in self.children.values():
             child.argv = with_epoch(child.argv, self.epoch)
-        bus.put(epoch_key(self.keys), epoch_reply(self.epoch))  # the waiting processes subscribe to it
+        bus.put(self.keys.epoch, epoch_reply(self.epoch))  # the waiting processes subscribe to it
         log.info("every participant ready after %.1f s: epoch fixed", time.monotonic() - self.started)
 
     def _start_when_ready(self, bus: Bus, now: float) -> str | None:

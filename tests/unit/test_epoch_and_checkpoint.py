@@ -21,7 +21,6 @@ from agents.runtime import (
     StopFlag,
     await_epoch,
     epoch_argument,
-    epoch_key,
     epoch_reply,
     initial_epoch,
     realtime_epoch,
@@ -59,7 +58,7 @@ class _LauncherBus:
         self.subscriptions.append((key, callback))
 
     def query(self, key: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
-        assert key == epoch_key(KEYS)
+        assert key == KEYS.epoch
         self.queries += 1
         if self.publish_after is not None and self.queries == self.publish_after:
             for _, callback in self.subscriptions:
@@ -73,7 +72,7 @@ class _LauncherBus:
 def test_await_epoch_waits_while_the_launcher_says_not_yet() -> None:
     bus = _LauncherBus([None, None, 1234.5])
     assert await_epoch(bus, KEYS, threading.Event(), poll_s=0.01) == 1234.5  # type: ignore[arg-type]
-    assert bus.queries == 3 and bus.subscriptions[0][0] == epoch_key(KEYS)
+    assert bus.queries == 3 and bus.subscriptions[0][0] == KEYS.epoch
 
 
 def test_await_epoch_hears_the_published_epoch() -> None:
@@ -138,7 +137,7 @@ def test_realtime_processes_wait_for_the_epoch_until_everyone_is_ready(tmp_path:
     assert launcher._start_when_ready(bus, time.monotonic()) is None  # type: ignore[arg-type]
     epoch = launcher.epoch
     assert epoch is not None and before + launch.EPOCH_MARGIN_S <= epoch <= time.monotonic() + launch.EPOCH_MARGIN_S
-    assert bus.puts == [(epoch_key(launcher.keys), epoch_reply(epoch))]
+    assert bus.puts == [(launcher.keys.epoch, epoch_reply(epoch))]
     # A process restarted from now on is told the epoch on its command line.
     assert set(_epoch_args(launcher).values()) == {repr(epoch)}
     assert json.loads(epoch_reply(epoch))["epoch"] == epoch
