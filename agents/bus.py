@@ -5,16 +5,21 @@ nothing to install); every other process opens a client session connected to tha
 one (stock zenohd, another proxy). Multicast scouting is off and endpoints are explicit, so a swarm never
 discovers another by accident. Keys live under ``<prefix>/<run>/`` (``KeySpace``).
 
-Callbacks run on Zenoh's threads holding the GIL, so they only copy bytes into a queue or a latest-value slot;
-validation and math happen in the owning process's loop.
+Callbacks run directly on Zenoh's network thread (``direct``), not on the extra Python thread zenoh-python
+gives callbacks by default: one thread wake-up less per message, and a wake-up costs 0.1-0.4 ms of CPU on this
+VM. Measured over a lockstep Example 2 run: a follower's context switches per tick 3.5 -> 1.25. A callback holds
+that thread while it runs: it must be short (realtime: copy into a latest-value slot) or be the whole of what
+the process does at that moment (a lockstep tick, ``agents.runtime.ClockDriven``).
 
 Zenoh's async runtime: a client session here runs all of Zenoh's tasks on one worker thread (``CLIENT_RUNTIME``)
 unless ``ZENOH_RUNTIME`` is already set. Measured on this 2-core machine (ping-pong through a router, FIFO
 handlers): 63-78 us of CPU and 0.2-0.3 ms per round trip against 130-160 us and 0.45-0.55 ms with Zenoh's default
 pools, because a Python process's messages are serialised by the GIL anyway and every extra thread is a wake-up.
-The router (the proxy) keeps the default pools: one stalled client must not stall the routing of everyone else.
-A callback must therefore never block on Zenoh (no blocking put from inside a callback): with one worker the
-callback holds the only thread that could unblock it.
+The proxy keeps the default pools, as the router and as a client of an external one: one stalled client must
+not stall the routing of everyone else, and it sends many messages from its callbacks. In a one-thread session
+a callback must never wait on Zenoh (no query, no put that waits for room in a full queue): it holds the only
+thread that could unblock it. Its puts are only queued until it returns, so such sessions get a deeper send
+queue (``make_config``): a lockstep tick puts two or three messages.
 """
 
 from __future__ import annotations
@@ -39,11 +44,11 @@ CLIENT_RUNTIME = "(app: (worker_threads: 1), rx: (handover: app), acc: (handover
 """ZENOH_RUNTIME for client sessions (zenoh-runtime's RON syntax): one worker thread for every Zenoh task."""
 
 
-def _configure_runtime(router: bool) -> None:
+def _configure_runtime(single_thread: bool) -> None:
     """Choose Zenoh's thread pools before the process's first session (the runtime is built once, from the env)."""
-    if not router and not os.environ.get("ZENOH_RUNTIME"):
+    if single_thread and not os.environ.get("ZENOH_RUNTIME"):
         os.environ["ZENOH_RUNTIME"] = CLIENT_RUNTIME
-    elif router and os.environ.get("ZENOH_RUNTIME") == CLIENT_RUNTIME:
+    elif not single_thread and os.environ.get("ZENOH_RUNTIME") == CLIENT_RUNTIME:
         del os.environ["ZENOH_RUNTIME"]  # our client default, inherited from a parent client (the launcher)
 
 
@@ -91,10 +96,34 @@ class KeySpace:
         return f"{self.root}/launcher/epoch"
 
 
-def make_config(mode: str, endpoint: str, listen: bool) -> zenoh.Config:
-    """A Zenoh config: ``mode`` 'router' listens on endpoint, 'client' connects to it; no multicast scouting."""
+def direct(callback: Callable[[Any], None]) -> Any:
+    """A zenoh-python callback handler that runs on Zenoh's own thread (module docstring).
+
+    zenoh-python marks ``indirect=False`` unstable; should a release drop it, this falls back to its default
+    (the callback on a Python thread of zenoh-python's), which is slower but the same behaviour.
+    """
+    try:
+        return zenoh.handlers.Callback(callback, indirect=False)
+    except TypeError:
+        return callback
+
+
+SINGLE_THREAD_TX_QUEUE = 16
+"""Batches in a one-thread session's data queue (Zenoh's default is 2; its maximum 16)."""
+
+
+def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False) -> zenoh.Config:
+    """A Zenoh config: ``mode`` 'router' listens on endpoint, 'client' connects to it; no multicast scouting.
+
+    ``single_thread``: the session's callbacks run on the only thread that also writes its sockets, so a put
+    made inside a callback can only be queued until the callback returns. Every express put takes a batch of
+    the queue, and with Zenoh's 2 batches the third put of one callback would wait for room that cannot come
+    until Zenoh gives up on it (5 s, ``congestion_control/block/wait_before_close``).
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
+    if single_thread:
+        conf.insert_json5("transport/link/tx/queue/size/data", str(SINGLE_THREAD_TX_QUEUE))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
@@ -104,34 +133,18 @@ def make_config(mode: str, endpoint: str, listen: bool) -> zenoh.Config:
     return conf
 
 
-class Inbox:
-    """The samples of one FIFO subscription (``Bus.subscribe_fifo``)."""
-
-    def __init__(self, subscriber: Any) -> None:
-        self._subscriber = subscriber
-
-    def get(self) -> tuple[str, bytes]:
-        """The next (key, payload), blocking until one arrives.
-
-        A Python signal handler still runs while this blocks, and an exception it raises ends the wait (that
-        is how a loop blocked here is stopped: ``agents.runtime.StopFlag.interruptible``).
-        """
-        sample = self._subscriber.recv()
-        return str(sample.key_expr), sample.payload.to_bytes()
-
-    def poll(self) -> tuple[str, bytes] | None:
-        """The next (key, payload) if one is waiting, else None."""
-        sample = self._subscriber.try_recv()
-        return None if sample is None else (str(sample.key_expr), sample.payload.to_bytes())
-
-
 class Bus:
     """A Zenoh session with the few operations the processes use; a context manager."""
 
-    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, *, router: bool = False, connect_timeout_s: float = 10.0):
+    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, *, router: bool = False, connect_timeout_s: float = 10.0,
+                 single_thread: bool | None = None):
+        """``router``: open the session in router mode, listening on ``endpoint``; else a client connecting there.
+        ``single_thread`` (default: clients) runs Zenoh on one thread (``CLIENT_RUNTIME``, module docstring); the
+        proxy asks for Zenoh's pools even as a client, because it sends many messages from its callbacks."""
         self.endpoint = endpoint
-        _configure_runtime(router)
-        conf = make_config("router" if router else "client", endpoint, listen=router)
+        single_thread = not router if single_thread is None else single_thread
+        _configure_runtime(single_thread)
+        conf = make_config("router" if router else "client", endpoint, listen=router, single_thread=single_thread)
         deadline = time.monotonic() + connect_timeout_s
         while True:
             try:
@@ -141,7 +154,8 @@ class Bus:
                 if time.monotonic() > deadline:
                     raise ConnectionError(f"cannot reach the Zenoh router at {endpoint}: {exc}") from None
                 time.sleep(0.1)
-                conf = make_config("router" if router else "client", endpoint, listen=router)
+                conf = make_config("router" if router else "client", endpoint, listen=router,
+                                   single_thread=single_thread)
         self._publishers: dict[tuple[str, bool], Any] = {}
         self._declared: list[Any] = []
         self._lock = threading.Lock()
@@ -172,7 +186,7 @@ class Bus:
         publisher.put(payload)
 
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:
-        """Call ``callback(key, payload)`` for every sample on key_expr (on a Zenoh thread: keep it short)."""
+        """Call ``callback(key, payload)`` for every sample on key_expr, in arrival order, on Zenoh's thread."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -180,24 +194,13 @@ class Bus:
             except Exception:  # a callback must never take Zenoh's thread down
                 log.exception("subscriber callback failed on %s", sample.key_expr)
 
-        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        self._declared.append(self.session.declare_subscriber(key_expr, direct(on_sample)))
 
     def subscribe_queue(self, key_expr: str, sink: queue.Queue | None = None) -> queue.Queue:  # type: ignore[type-arg]
         """Every sample on key_expr, in arrival order, as (key, payload) items of a queue."""
         target: queue.Queue = sink if sink is not None else queue.Queue()  # type: ignore[type-arg]
         self.subscribe(key_expr, lambda key, payload: target.put((key, payload)))
         return target
-
-    def subscribe_fifo(self, key_expr: str, capacity: int = 256) -> Inbox:
-        """Every sample on key_expr, in arrival order, read with ``Inbox.get`` by the owning loop.
-
-        Zenoh's own FIFO channel: no Python callback runs on Zenoh's thread and no GIL hand-off per sample,
-        which halves the per-message CPU against a callback feeding a queue (module docstring). When
-        ``capacity`` samples are waiting, Zenoh holds further ones back (it does not drop them).
-        """
-        subscriber = self.session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
-        self._declared.append(subscriber)
-        return Inbox(subscriber)
 
     def token(self, key: str) -> None:
         """Declare a liveliness token (it disappears when this session closes or the process dies)."""
@@ -212,7 +215,7 @@ class Bus:
             except Exception:
                 log.exception("liveliness callback failed")
 
-        self._declared.append(self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
+        self._declared.append(self.session.liveliness().declare_subscriber(key_expr, direct(on_sample), history=True))
 
     def alive(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
         """Keys of the liveliness tokens currently alive under key_expr."""
@@ -231,7 +234,7 @@ class Bus:
                 reply = json.dumps({"ok": False, "error": f"internal error: {exc}"}).encode()
             query.reply(key, reply)
 
-        self._declared.append(self.session.declare_queryable(key, on_query))
+        self._declared.append(self.session.declare_queryable(key, direct(on_query)))
 
     def query(self, selector: str, payload: bytes = b"", timeout_s: float = 3.0) -> list[tuple[str, bytes]]:
         """Send a query; returns (key, payload) of every reply received within the timeout."""

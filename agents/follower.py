@@ -3,8 +3,9 @@
 Lockstep (DESIGN section 3): on ``rx/<i>/clock`` tick k the follower (k > 0) advances its observers from
 t_{k-1} to t_k with what its in-neighbours sent in tick k - 1 (delivered before the clock), advances its
 vehicle to t_k, decides a new input at MPC instants, and publishes its tick-k estimate on ``tx/<i>``, which
-is also its acknowledgement of the tick. Realtime: the same steps on the monotonic clock every h, reading the
-newest delivery of each in-neighbour; a missing or late message means the observer keeps what it last had.
+is also its acknowledgement of the tick; the tick runs in the clock's Zenoh callback (``ClockDriven``).
+Realtime: the same steps on the monotonic clock every h, reading the newest delivery of each in-neighbour; a
+missing or late message means the observer keeps what it last had.
 A late realtime loop does bounded work to catch up (``agents/realtime.py``): one decision for the latest due MPC
 instant (the skipped ones count as missed deadlines), at most ``CATCH_UP_STEPS`` + 1 observer steps.
 
@@ -42,7 +43,7 @@ from agents.realtime import (
     ticks_behind,
     undecided_until,
 )
-from agents.runtime import RunSettings, StopFlag, StopRequested, incarnation, realtime_epoch
+from agents.runtime import ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
 
@@ -77,6 +78,7 @@ class Follower:
         self.last_tick = -1
         if settings.mode == "realtime" and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
+        self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
         self._latest: dict[int, bytes] = {}
         self._latest_lock = threading.Lock()
 
@@ -160,74 +162,60 @@ class Follower:
         return self._run_realtime()
 
     def _run_lockstep(self) -> str:
-        inbox = self.bus.subscribe_fifo(self.keys.rx(self.id, "*"))
-        joined = False
-        last_join = 0.0
-        while not self.stop.stopped:
-            if not joined:
-                if time.monotonic() - last_join > 0.2:
-                    # Announce until the proxy's clock arrives (the first samples after declaring can be lost).
-                    self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation))
-                    last_join = time.monotonic()
-                sample = inbox.poll()
-                if sample is None:
-                    self.stop.event.wait(0.02)  # only until the first clock (at most 20 ms late, once)
-                    continue
-            else:
-                # Joined: the proxy's clock paces the run, so wait for it (a stop signal ends the wait).
-                try:
-                    with self.stop.interruptible():
-                        sample = inbox.get()
-                except StopRequested:
-                    break
-            key, payload = sample
-            if not key.endswith("/clock"):
-                # In lockstep the proxy delivers inside the clock message: anything else is not from it.
-                self.received += 1
-                self._reject("unexpected")
+        driver = self._lockstep
+        self.bus.subscribe(self.keys.rx(self.id, "*"), driver.callback(self._on_lockstep_sample))
+        return driver.serve(lambda: self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation)))
+
+    def _on_lockstep_sample(self, key: str, payload: bytes) -> None:
+        """One lockstep tick, on Zenoh's thread (``agents.runtime.ClockDriven``): the proxy's clock k with the
+        deliveries of tick k - 1 inside it."""
+        if not key.endswith("/clock"):
+            # In lockstep the proxy delivers inside the clock message: anything else is not from it.
+            self.received += 1
+            self._reject("unexpected")
+            return
+        try:
+            clock = wire.decode_map(payload, "clock")
+            tick, end = int(clock["tick"]), bool(clock.get("end", False))
+            if clock.get("inc") != self.incarnation:
+                self._reject("source")  # not the proxy's answer to this process's join
+                return
+            bundle = clock.get("rx", {})
+            if not isinstance(bundle, dict):
+                raise TypeError("rx")
+        except (WireError, KeyError, TypeError, ValueError):
+            self._reject("malformed")
+            return
+        for source_text, deliveries in bundle.items():
+            source = self._source_of(f"/{source_text}")
+            if source is None or not isinstance(deliveries, list):
                 continue
-            try:
-                clock = wire.decode_map(payload, "clock")
-                tick, end = int(clock["tick"]), bool(clock.get("end", False))
-                if clock.get("inc") != self.incarnation:
-                    self._reject("source")  # not the proxy's answer to this process's join
-                    continue
-                bundle = clock.get("rx", {})
-                if not isinstance(bundle, dict):
-                    raise TypeError("rx")
-            except (WireError, KeyError, TypeError, ValueError):
-                self._reject("malformed")
-                continue
-            for source_text, deliveries in bundle.items():
-                source = self._source_of(f"/{source_text}")
-                if source is None or not isinstance(deliveries, list):
-                    continue
-                for delivery in deliveries:
-                    if isinstance(delivery, bytes):
-                        self._take(source, delivery)
-                    else:
-                        self._reject("type")
-            if end:
-                self.stop.set("end of run")
-                break
-            if tick <= self.last_tick:
-                continue  # a resynchronisation clock for someone else's join
-            if joined and tick != self.last_tick + 1:
-                self._reject("sequence")  # the proxy's clock only ever moves by one tick
-                continue
-            t_s = tick * self.step_s
-            if joined and tick > 0:
-                self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
-            elif tick > 0:
-                log.warning("joined the run at tick %d (t = %.2f s) with fresh estimates", tick, t_s)
-            joined = True
-            if tick % self.ticks_per_mpc == 0 or self.last_decision is None:
-                # The input is held over delta (eq. 18): the vehicle only needs to reach t_k when it is measured.
-                self.link.tick(t_s)
-                self._control(tick, t_s)
-            self.last_tick = tick
-            self._publish(tick, t_s)
-        return self.stop.reason
+            for delivery in deliveries:
+                if isinstance(delivery, bytes):
+                    self._take(source, delivery)
+                else:
+                    self._reject("type")
+        if end:
+            self.stop.set("end of run")
+            return
+        if tick <= self.last_tick:
+            return  # a resynchronisation clock for someone else's join
+        joined = self._lockstep.joined.is_set()
+        if joined and tick != self.last_tick + 1:
+            self._reject("sequence")  # the proxy's clock only ever moves by one tick
+            return
+        t_s = tick * self.step_s
+        if joined and tick > 0:
+            self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
+        elif tick > 0:
+            log.warning("joined the run at tick %d (t = %.2f s) with fresh estimates", tick, t_s)
+        self._lockstep.joined.set()
+        if tick % self.ticks_per_mpc == 0 or self.last_decision is None:
+            # The input is held over delta (eq. 18): the vehicle only needs to reach t_k when it is measured.
+            self.link.tick(t_s)
+            self._control(tick, t_s)
+        self.last_tick = tick
+        self._publish(tick, t_s)
 
     def _run_realtime(self) -> str:
         def on_delivery(key: str, payload: bytes) -> None:

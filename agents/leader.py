@@ -36,13 +36,13 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
     """
     import math
     import os
-    import queue
     import time
 
     from agents import wire
+    from agents.errors import WireError
     from agents.estimate import Estimate
     from agents.realtime import ticks_behind
-    from agents.runtime import incarnation, realtime_epoch
+    from agents.runtime import ClockDriven, incarnation, realtime_epoch
     from agents.scenario import LEADER_ID, load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -65,30 +65,25 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
             leader.advance()
 
     if settings.mode == "lockstep":
-        inbox = bus.subscribe_queue(keys.rx_clock(LEADER_ID))
-        last_join, joined = 0.0, False
-        while not stop.stopped:
-            if not joined and time.monotonic() - last_join > 0.2:
-                bus.put(keys.tx(LEADER_ID), wire.encode_join(LEADER_ID, inc))
-                last_join = time.monotonic()
-            try:
-                _, payload = inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
+        driver = ClockDriven(stop)
+
+        def on_clock(_key: str, payload: bytes) -> None:
             try:
                 clock = wire.decode_map(payload, "clock")
                 tick = int(clock["tick"])
-            except Exception:
-                continue
+            except (WireError, KeyError, TypeError, ValueError):
+                return
             if clock.get("inc") != inc:
-                continue  # not the proxy's answer to this process's join
+                return  # not the proxy's answer to this process's join
             if clock.get("end"):
                 stop.set("end of run")
-                break
-            joined = True
+                return
+            driver.joined.set()
             seek(tick)
             publish(tick)
-        return stop.reason
+
+        bus.subscribe(keys.rx_clock(LEADER_ID), driver.callback(on_clock))
+        return driver.serve(lambda: bus.put(keys.tx(LEADER_ID), wire.encode_join(LEADER_ID, inc)))
     epoch = realtime_epoch(settings, bus, stop)  # alive (ready): the launcher may now fix it
     if epoch is None:
         return stop.reason

@@ -8,7 +8,6 @@ The realtime epoch (the run's t = 0 on the host's monotonic clock) comes from on
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
@@ -16,7 +15,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -50,10 +49,6 @@ class RunSettings:
     (the common grid is what equals the reference)."""
 
 
-class StopRequested(Exception):
-    """Raised by the stop signal's handler inside ``StopFlag.interruptible``."""
-
-
 class StopFlag:
     """SIGINT/SIGTERM set the flag and remember why; loops poll it."""
 
@@ -62,7 +57,6 @@ class StopFlag:
         self.reason = "end of run"
         self.in_setup = True
         """Until a process's loop starts (connecting, a vehicle handshake) a signal exits at once."""
-        self._interruptible = False
 
     def install(self) -> StopFlag:
         def handler(signum: int, _frame: object) -> None:
@@ -71,8 +65,6 @@ class StopFlag:
             if self.in_setup:
                 log.warning("stopping during set-up: %s", self.reason)
                 raise SystemExit(0)
-            if self._interruptible:
-                raise StopRequested(self.reason)
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
@@ -82,20 +74,66 @@ class StopFlag:
         self.reason = reason
         self.event.set()
 
-    @contextlib.contextmanager
-    def interruptible(self) -> Iterator[None]:
-        """Within the block a stop signal raises ``StopRequested`` (to end a blocking Zenoh receive)."""
-        self._interruptible = True
-        try:
-            if self.event.is_set():  # a signal that came just before the block would otherwise be missed
-                raise StopRequested(self.reason)
-            yield
-        finally:
-            self._interruptible = False
-
     @property
     def stopped(self) -> bool:
         return self.event.is_set()
+
+
+class ClockDriven:
+    """A lockstep participant whose ticks run on Zenoh's delivery thread, in the clock's own callback.
+
+    The proxy's clock paces a lockstep run, and a participant has nothing to do between two clocks. Stepping in
+    the subscriber callback, rather than handing each clock to a loop on the main thread, saves a thread
+    wake-up per tick, which on this VM costs 0.1-0.4 ms of CPU (docs/performance.md); the step's own ``put``
+    is then written by the same Zenoh thread once the callback returns. The main thread announces the join
+    until the first clock, then only waits for the end or a stop signal (``serve``).
+
+    A step never overlaps the shutdown: ``serve`` takes the step lock before returning, so the caller may close
+    the vehicle link at once; an exception raised by a step stops the process and is raised again by ``serve``.
+    """
+
+    SHUTDOWN_WAIT_S = 5.0
+    """How long ``serve`` waits for a step in flight before giving up on it (a vehicle link stuck in a tick)."""
+
+    def __init__(self, stop: StopFlag) -> None:
+        self.stop = stop
+        self.joined = threading.Event()
+        self._step_lock = threading.Lock()
+        self._closed = False
+        self._failure: Exception | None = None
+
+    def callback(self, step: Callable[[str, bytes], None]) -> Callable[[str, bytes], None]:
+        """``step`` wrapped for ``Bus.subscribe``: serialised with the shutdown, its failures stop the process."""
+
+        def on_sample(key: str, payload: bytes) -> None:
+            with self._step_lock:
+                if self._closed or self.stop.stopped:
+                    return
+                try:
+                    step(key, payload)
+                except Exception as exc:  # raised again on the main thread by serve
+                    self._failure = exc
+                    self.stop.set(f"error: {type(exc).__name__}: {exc}")
+
+        return on_sample
+
+    def serve(self, announce: Callable[[], None], announce_every_s: float = 0.2) -> str:
+        """Call ``announce`` every ``announce_every_s`` until ``joined`` is set, then wait for the stop; returns
+        the stop reason once no step can run any more."""
+        while not self.stop.stopped:
+            if self.joined.is_set():
+                self.stop.event.wait(1.0)
+            else:
+                announce()  # the first samples after declaring a subscription can be lost: repeat until answered
+                self.stop.event.wait(announce_every_s)
+        self._closed = True
+        if self._step_lock.acquire(timeout=self.SHUTDOWN_WAIT_S):
+            self._step_lock.release()
+        else:
+            log.warning("a lockstep step still runs %.0f s after the stop: not waiting for it", self.SHUTDOWN_WAIT_S)
+        if self._failure is not None:
+            raise self._failure
+        return self.stop.reason
 
 
 def incarnation() -> int:

@@ -6,6 +6,9 @@ both advance the plant to the time given to ``tick`` under the held input.
 
 The checkpoint is written at a command (the state at the command's time and the input held from then on) at
 most every ``min_interval_s`` of wall time (realtime: 1 s; it is on the control path), and always at close.
+It is one padded JSON record rewritten in place with a single ``pwrite`` (about 1 us): a process killed with
+SIGKILL dies between system calls, so the record is whole. Writing a temporary file and renaming it over the
+old one cost ~190 us here, a quarter of a lockstep follower's CPU at every command.
 After a kill -9 the restarted plant resumes from the last checkpoint, up to ~1 s before the crash, and is
 integrated from the checkpoint's time to the restarted follower's run time under the checkpoint's input: a
 continuous trajectory of the same system, which forgets the commands of that last second (as if the vehicle
@@ -26,6 +29,9 @@ import numpy as np
 from agents.scenario import AgentSpec
 from sim.dynamics import Plant
 
+CHECKPOINT_RECORD_BYTES = 1024
+"""The checkpoint record's least size (within one page, so that one ``pwrite`` writes it whole)."""
+
 
 class PlantLink:
     """``agents.vehicle_link.VehicleLink`` over ``sim.dynamics.Plant``."""
@@ -40,6 +46,8 @@ class PlantLink:
         self.resumed = False
         self._written_at = -math.inf  # monotonic time of the last checkpoint write
         self._started = False
+        self._fd: int | None = None
+        self._record_size = CHECKPOINT_RECORD_BYTES
 
     def start(self, timeout_s: float) -> None:
         if self.checkpoint is not None and self.checkpoint.exists():
@@ -64,9 +72,14 @@ class PlantLink:
             self._write_checkpoint(self.checkpoint)
 
     def _write_checkpoint(self, path: Path) -> None:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"t": self.time_s, "state": self.plant.state.tolist(), "u": self.held.tolist()}))
-        os.replace(tmp, path)  # atomic: a crash mid-write leaves the previous checkpoint
+        record = json.dumps({"t": self.time_s, "state": self.plant.state.tolist(), "u": self.held.tolist()}).encode()
+        if self._fd is None:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+            self._record_size = max(self._record_size, os.fstat(self._fd).st_size)
+        # Padded with spaces (JSON allows trailing whitespace) to at least the longest record yet, so a shorter
+        # record leaves no tail of an older one.
+        self._record_size = max(self._record_size, len(record))
+        os.pwrite(self._fd, record.ljust(self._record_size), 0)
         self._written_at = time.monotonic()
 
     def status(self) -> dict[str, Any]:
@@ -76,3 +89,6 @@ class PlantLink:
         # The newest state for whoever runs this plant next (only if it ran: never overwrite with a fresh plant).
         if self.checkpoint is not None and self._started:
             self._write_checkpoint(self.checkpoint)
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None

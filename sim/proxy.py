@@ -25,7 +25,6 @@ import itertools
 import json
 import logging
 import math
-import queue
 import signal
 import sys
 import threading
@@ -49,8 +48,6 @@ NETWORK_FIELDS = ("drop", "delay_ms", "jitter_ms", "duplicate", "reorder", "corr
 # What ``fate`` decides on an edge with no network fault in force: computed by ``fate`` itself (it draws nothing
 # for an ideal link), so the forwarding fast path below cannot drift from it.
 IDEAL_FATE = fate(None, np.random.default_rng(0))
-INBOX_LIMIT = 10_000
-"""Lockstep inbox bound (samples waiting for the tick loop); legitimate traffic stays far below it."""
 
 
 @dataclass
@@ -140,15 +137,12 @@ class Proxy:
         self.corrupt_rng = np.random.default_rng([seed, 99])
         self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
         self.participants = set(range(0, scenario.num_followers + 1))
-        # Lockstep: tx samples and liveliness changes go through this inbox to the tick loop. SimpleQueue (C FIFO,
-        # same get/put/Empty) rather than Queue: its put runs on Zenoh's callback thread, once per message.
-        # Bounded by INBOX_LIMIT (a flood on tx/* must not grow the proxy without bound): what exceeds it is
-        # dropped and counted as rejected "overflow". A tick brings at most one estimate per participant.
-        self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        # Realtime: samples are validated and forwarded on Zenoh's thread as they arrive (no queue and no GIL
-        # hand-off to the loop per message); this lock serialises that with the loop,
-        # which only forwards delayed messages (the heap) and publishes the proxy's status.
+        # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to
+        # another thread per message). This lock serialises them (the router has several threads) with the
+        # main thread, which in realtime forwards delayed messages (the heap) and publishes the proxy's status,
+        # and in lockstep is only the watchdog of joins and silent participants.
         self.lock = threading.Lock()
+        self.finished = threading.Event()  # lockstep: the end clocks are sent (or the participants never joined)
         self.wake = threading.Event()
         self.stop_event = threading.Event()
         self.stop_reason = "end of run"
@@ -157,6 +151,8 @@ class Proxy:
         self._pending: list[tuple[float, int, str, bytes]] = []  # realtime: (due time, order, edge, estimate bytes)
         self._lockstep_queue: list[tuple[int, int, str, bytes]] = []  # lockstep: (due tick, order, edge, bytes)
         self.expected: set[int] = set()
+        self.received: set[int] = set()  # lockstep: who has sent its estimate of the current tick
+        self.tick_started = self.ticking_since = 0.0
         self.joined: set[int] = set()
         self.join_incarnation: dict[int, int] = {}
         self.alive: set[int] = set()
@@ -315,20 +311,15 @@ class Proxy:
         if not name.isdigit():
             return
         node = int(name)
-        if alive:
-            self.alive.add(node)
-        else:
+        with self.lock:
+            if alive:
+                self.alive.add(node)
+                return
             self.alive.discard(node)
-            if self.mode == "lockstep":
-                self.inbox.put(("__gone__", str(node).encode()))  # the tick loop stops waiting for it
-
-    def _enqueue(self, key: str, payload: bytes) -> None:
-        """Lockstep: hand a tx sample to the tick loop, within the inbox bound."""
-        if self.inbox.qsize() >= INBOX_LIMIT:
-            with self.lock:
-                self._reject("overflow")
-            return
-        self.inbox.put((key, payload))
+            if self.mode == "lockstep" and self.tick >= 0 and node in self.expected:
+                log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.tick, node)
+                self.expected.discard(node)
+                self._close_ticks()
 
     def on_tx_realtime(self, key: str, payload: bytes) -> None:
         """Realtime: validate and route one tx sample at once (on Zenoh's thread)."""
@@ -341,9 +332,62 @@ class Proxy:
                 if self._pending and self._pending[0][0] < due_before:
                     self.wake.set()  # an earlier delayed delivery: the loop must wake sooner
 
+    def on_tx_lockstep(self, key: str, payload: bytes) -> None:
+        """Lockstep: take one tx sample on Zenoh's thread; the last estimate of a tick closes it at once.
+
+        The tick loop is this callback: no hand-off to another thread per message. On this VM every thread
+        wake-up costs 0.1-0.4 ms of CPU, and a tick brings one message per participant (docs/performance.md).
+        """
+        with self.lock:
+            if self.finished.is_set() or self.stop_event.is_set():
+                return
+            accepted = self._accept(key, payload)
+            if accepted is None:
+                return
+            kind, node, decoded = accepted
+            if self.tick < 0:  # phase 1: every participant says it is there
+                if kind == "join":
+                    self.joined.add(node)
+                    if self.joined == self.participants:
+                        self.expected = set(self.joined)
+                        self.tick = 0
+                        self.tick_started = self.ticking_since = time.monotonic()
+                        log.info("lockstep: all %d participants joined: tick 0", len(self.joined))
+                        self._send_clock(self.expected)
+                return
+            if kind == "join":
+                # A (re)started participant: tell it the current tick; it joins the tick set with its estimate.
+                log.warning("tick %d: participant %d (re)joined", self.tick, node)
+                self._send_clock({node})
+                return
+            if decoded.tick != self.tick:
+                self._reject("stale")
+                return
+            self.expected.add(node)
+            if node in self.received:
+                return
+            self.received.add(node)
+            self._route(node, payload, self.now_s())
+            self._close_ticks()
+
+    def _close_ticks(self) -> None:
+        """Advance while every expected participant has answered the tick (under ``self.lock``)."""
+        while self.received >= self.expected and not self.finished.is_set():
+            if self.tick >= self.total_ticks:
+                self.stop_reason = "end of run"
+                self._send_clock(self.participants, end=True)
+                self.finished.set()
+                wall = time.monotonic() - self.ticking_since
+                log.info("lockstep: %d ticks (%.1f s simulated) in %.2f s: %.1fx real time", self.tick,
+                         self.tick * self.step_s, wall, self.tick * self.step_s / wall if wall > 0 else math.inf)
+                return
+            self._advance()
+            self.received = set()
+            self.tick_started = time.monotonic()
+
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""
-        on_tx = self._enqueue if self.mode == "lockstep" else self.on_tx_realtime
+        on_tx = self.on_tx_lockstep if self.mode == "lockstep" else self.on_tx_realtime
         self.bus.subscribe(f"{self.keys.root}/tx/*", on_tx)
         self.bus.watch_alive(f"{self.keys.root}/alive/*", self.on_alive)
         self.bus.serve(self.keys.faults, self.handle_admin)
@@ -351,7 +395,7 @@ class Proxy:
         log.info("proxy up: mode %s, %d edges, endpoint %s, keys %s/**", self.mode, len(self.faults.edges),
                  self.bus.endpoint, self.keys.root)
         if self.mode == "lockstep":
-            self._run_lockstep()
+            self._watch_lockstep()
         else:
             self._run_realtime()
 
@@ -374,72 +418,24 @@ class Proxy:
                 self.bus.put(self.keys.status("proxy"), status)
             self.wake.wait(max(0.0, timeout))
 
-    def _run_lockstep(self) -> None:
-        # Phase 1: every participant says it is there.
+    def _watch_lockstep(self) -> None:
+        """The lockstep watchdog (the ticks themselves run in ``on_tx_lockstep``): give up on participants that
+        never join, and leave out of the tick set those that stop answering."""
         deadline = time.monotonic() + self.join_timeout_s
-        while self.joined != self.participants and not self.stop_event.is_set():
-            if time.monotonic() > deadline:
-                missing = sorted(self.participants - self.joined)
-                self.stop_reason = f"participants {missing} never joined"
-                log.error("lockstep: %s", self.stop_reason)
-                return
-            try:
-                key, payload = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            if key == "__gone__":
-                continue
-            accepted = self._accept(key, payload)
-            if accepted is not None and accepted[0] == "join":
-                self.joined.add(accepted[1])
-        self.expected = set(self.joined)
-        self.tick = 0
-        self._send_clock(self.expected)
-        received: set[int] = set()
-        tick_started = time.monotonic()
-        while not self.stop_event.is_set():
-            if received >= self.expected:
-                if self.tick >= self.total_ticks:
-                    self.stop_reason = "end of run"
-                    self._send_clock(self.participants, end=True)
-                    return
-                self._advance()
-                received = set()
-                tick_started = time.monotonic()
-                continue
-            try:
-                key, payload = self.inbox.get(timeout=0.2)
-            except queue.Empty:
-                if time.monotonic() - tick_started > self.tick_timeout_s:
-                    missing = sorted(self.expected - received)
+        while not self.stop_event.is_set() and not self.finished.wait(0.2):
+            with self.lock:
+                if self.tick < 0:
+                    if time.monotonic() > deadline:
+                        missing = sorted(self.participants - self.joined)
+                        self.stop_reason = f"participants {missing} never joined"
+                        log.error("lockstep: %s", self.stop_reason)
+                        self.finished.set()
+                elif time.monotonic() - self.tick_started > self.tick_timeout_s:
+                    missing = sorted(self.expected - self.received)
                     log.warning("tick %d: no estimate from %s in %.0f s: leaving them out", self.tick, missing,
                                 self.tick_timeout_s)
                     self.expected -= set(missing)
-                continue
-            if key == "__gone__":
-                node = int(payload)
-                if node in self.expected:
-                    log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.tick, node)
-                    self.expected.discard(node)
-                continue
-            accepted = self._accept(key, payload)
-            if accepted is None:
-                continue
-            kind, node, decoded = accepted
-            if kind == "join":
-                # A (re)started participant: tell it the current tick; it joins the tick set with its estimate.
-                log.warning("tick %d: participant %d (re)joined", self.tick, node)
-                self._send_clock({node})
-                continue
-            if decoded.tick != self.tick:
-                self._reject("stale")
-                continue
-            if node not in self.expected:
-                self.expected.add(node)
-            if node in received:
-                continue
-            received.add(node)
-            self._route(node, payload, self.now_s())
+                    self._close_ticks()
 
     def _advance(self) -> None:
         """Close tick k: deliver what is due by k + 1 (stamped at forwarding time t_k) with clock k + 1.
@@ -495,7 +491,9 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario(args.scenario)
     keys = KeySpace(args.prefix, args.run)
     endpoint = args.router or args.listen
-    with Bus(endpoint, router=args.router is None) as bus:
+    # Zenoh's thread pools even as a client of an external router: the proxy forwards and sends the clocks from
+    # its callbacks, many messages per callback (agents/bus.py: make_config).
+    with Bus(endpoint, router=args.router is None, single_thread=False) as bus:
         from_launcher = args.epoch == EPOCH_FROM_LAUNCHER
         epoch = args.epoch if isinstance(args.epoch, float) else time.monotonic()
         if from_launcher and args.mode == "realtime":

@@ -225,6 +225,20 @@ def test_lockstep_still_checkpoints_at_every_command(ex1: Scenario, tmp_path: Pa
         assert _written(path)["t"] == pytest.approx(0.2 * k) and _written(path)["u"] == [pytest.approx(0.1 * k)]
 
 
+def test_a_checkpoint_rewritten_in_place_leaves_no_tail_of_a_longer_older_one(ex1: Scenario, tmp_path: Path) -> None:
+    # The record is rewritten in place (one pwrite): a previous incarnation's longer file must not leave bytes
+    # behind that break the JSON or survive into the new record.
+    path = tmp_path / "plant1.json"
+    path.write_text(json.dumps({"t": 0.0, "state": [0.0, 0.0, 0.0], "u": [0.0], "note": "x" * 5000}))
+    link = PlantLink(ex1.agent(1), path)
+    link.start(1.0)
+    link.tick(0.2)
+    link.command(np.array([0.5]))
+    assert _written(path) == {"t": 0.2, "state": link.plant.state.tolist(), "u": [0.5]}
+    link.close()
+    assert _written(path)["u"] == [0.5]
+
+
 def test_a_restart_resumes_the_plant_from_the_checkpoint_and_integrates_to_now(ex1: Scenario, tmp_path: Path) -> None:
     # The checkpoint is up to ~1 s old: the restarted plant continues the same system from its stamp under its
     # held input, to the restarted follower's first tick. Compared with a plant that ran through uninterrupted
