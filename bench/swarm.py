@@ -775,6 +775,9 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
     steady["skipped_share"] = steady["skipped_ticks"] / max(1, steady["decisions"] * round(period_s / step_s))
     finished = run.code == 0 and not run.error and len(ran) == n and len(complete) == n
     tick_lag = [v for p in ran for v in p.get("tick_lateness", [])]
+    # Every follower decided first at its first MPC instant: its phase, within the first delta (before the MPC
+    # phases this was t = 0 for all; requiring t = 0 failed every phased run).
+    started_on_time = bool(ran) and max(p["first_t"] for p in ran) < period_s - 1e-9
     verdict = {
         "n": n, "finished": finished, "followers_ran": len(ran), "followers_to_the_end": len(complete),
         "exit_code": run.code, "error": run.error,
@@ -782,11 +785,11 @@ def _judge(run: UpRun, n: int, duration_s: float, step_s: float, period_s: float
         "whole_run": whole, "steady": steady,
         # deadline: no MPC decision finished later than its instant + delta (own count and seen on the bus);
         # strict: that, and the loop never fell behind its tick schedule (no off-grid decision, no skipped tick).
-        "pass_deadline_whole_run": finished and max(p["first_t"] for p in ran) <= 1e-9 and whole["missed"] == 0
+        "pass_deadline_whole_run": finished and started_on_time and whole["missed"] == 0
         and whole["own_missed"] == 0,
         "pass_deadline_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0
         and steady["missed"] == 0,
-        "pass_strict_whole_run": finished and max(p["first_t"] for p in ran) <= 1e-9 and all(
+        "pass_strict_whole_run": finished and started_on_time and all(
             whole[k] == 0 for k in ("missed", "own_missed", "off_grid", "skipped_ticks", "own_late_ticks")),
         "pass_strict_steady": finished and math.isfinite(steady_from) and steady_from < duration_s - 5.0 and all(
             steady[k] == 0 for k in ("missed", "off_grid", "skipped_ticks", "own_late_ticks")),
