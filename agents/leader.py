@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
     from agents.errors import SwarmError
-    from agents.runtime import RunSettings, StopFlag, epoch_argument, initial_epoch
+    from agents.runtime import EPOCH_HELP, RunSettings, StopFlag, epoch_argument, initial_epoch
 
     p = argparse.ArgumentParser(prog="swarm leader", description="The virtual leader (node 0) of a swarm.")
     p.add_argument("--scenario", required=True)
@@ -135,9 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--router", default=DEFAULT_ENDPOINT)
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--duration", type=float, required=True)
-    p.add_argument("--epoch", type=epoch_argument,
-                   help="realtime: the run's time origin on the monotonic clock, or 'launcher' (ask `swarm up` once "
-                        "ready); default: now")
+    p.add_argument("--epoch", type=epoch_argument, help=EPOCH_HELP)
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s leader %(levelname)s %(message)s")

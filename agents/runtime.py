@@ -1,13 +1,17 @@
 """What the follower and leader processes share: run settings, stop handling, the join handshake, the epoch.
 
-The realtime epoch (the run's t = 0 on the host's monotonic clock) comes from one of three places:
-``--epoch SECONDS`` (a restarted process, or a field process given it out of band); ``--epoch launcher``
-(``swarm up`` starts every realtime process this way: each asks the launcher once it is ready, see
-``await_epoch``); or nothing, which means "now" (a field follower or leader running without a launcher).
+The realtime epoch (the run's t = 0 on the host's monotonic clock) comes from one of four places:
+``--epoch 2026-12-13T17:30:00Z`` (a wall-clock time with its zone: how the hosts of a field run agree, their
+wall clocks synchronised by chrony or PTP; ``epoch_argument``); ``--epoch SECONDS`` on the monotonic clock (a
+process restarted by ``swarm up``, on the launcher's host); ``--epoch launcher`` (``swarm up`` starts every
+realtime process this way: each asks the launcher once it is ready, see ``await_epoch``); or nothing, which
+means "now" (a process running alone).
 """
 
 from __future__ import annotations
 
+import argparse
+import datetime
 import json
 import logging
 import math
@@ -141,14 +145,44 @@ def incarnation() -> int:
     return (time.time_ns() // 1000) * 100 + os.getpid() % 100  # < 2**63 until the year 2262
 
 
-def epoch_argument(text: str) -> float | str:
-    """argparse type of ``--epoch``: seconds on the monotonic clock (finite), or the word ``launcher``."""
+EPOCH_HELP = ("realtime: the run's time origin: a wall-clock time with its zone, e.g. 2026-12-13T17:30:00Z (every "
+              "host of a field run, clocks synchronised by chrony/PTP), seconds on this host's monotonic clock "
+              "(processes of one host), or 'launcher' (ask `swarm up` once ready; how it starts its children); "
+              "default: now")
+"""The ``--epoch`` help of every process that takes one."""
+
+
+def epoch_argument(text: str, *, wall_now: float | None = None, monotonic_now: float | None = None) -> float | str:
+    """argparse type of ``--epoch``: the run's t = 0 as seconds on this host's monotonic clock, or ``launcher``.
+
+    Accepts ``launcher``; a finite number (seconds on the monotonic clock: only meaningful on this host, whose
+    clock the launcher and a restarted child share); or an ISO 8601 wall-clock time with a zone, converted to this
+    host's monotonic clock once, at parse time. The last is how hosts agree on t = 0: their monotonic clocks have
+    different origins, their wall clocks are synchronised (chrony, PTP), so a message's age in the delay
+    compensation is as good as that synchronisation. ``wall_now``/``monotonic_now`` pin the clocks (tests).
+    """
     if text == EPOCH_FROM_LAUNCHER:
         return text
-    value = float(text)
-    if not math.isfinite(value):
-        raise ValueError(f"--epoch must be finite, got {text!r}")
-    return value
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is not None:
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"--epoch must be finite, got {text!r}")
+        return value
+    try:
+        when = datetime.datetime.fromisoformat(text.replace("Z", "+00:00") if text.endswith("Z") else text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--epoch {text!r} is none of: 'launcher', seconds on the monotonic clock, an ISO 8601 time with a "
+            f"zone (e.g. 2026-12-13T17:30:00Z)") from None
+    if when.tzinfo is None:
+        raise argparse.ArgumentTypeError(
+            f"--epoch {text!r} has no time zone: hosts would read it in their own zones; add one (Z for UTC)")
+    wall = time.time() if wall_now is None else wall_now
+    mono = time.monotonic() if monotonic_now is None else monotonic_now
+    return mono + (when.timestamp() - wall)
 
 
 def initial_epoch(argument: float | str | None) -> float | None:

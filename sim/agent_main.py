@@ -11,7 +11,7 @@ from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
 from agents.errors import SwarmError
 from agents.follower import run_follower
 from agents.follower_core import FollowerCore
-from agents.runtime import RunSettings, StopFlag, epoch_argument, initial_epoch
+from agents.runtime import EPOCH_HELP, RunSettings, StopFlag, epoch_argument, initial_epoch
 from agents.scenario import load_scenario
 
 
@@ -28,9 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime")
     p.add_argument("--links", choices=("proxy", "direct"), help="default: the scenario's runtime.links")
     p.add_argument("--duration", type=float, help="default: the scenario's")
-    p.add_argument("--epoch", type=epoch_argument,
-                   help="realtime: the run's time origin on the monotonic clock, or 'launcher' (ask `swarm up` once "
-                        "ready, as the launcher starts it); default: now (a field follower with no launcher)")
+    p.add_argument("--epoch", type=epoch_argument, help=EPOCH_HELP)
     p.add_argument("--checkpoint", type=Path, help="plant checkpoint file (in-process plants survive restarts)")
     p.add_argument("--tlog", type=Path, help="write the MAVLink link's .tlog here")
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file")

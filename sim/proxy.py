@@ -37,7 +37,7 @@ import numpy as np
 from agents import wire
 from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
 from agents.errors import SwarmError, WireError
-from agents.runtime import EPOCH_FROM_LAUNCHER, await_epoch, epoch_argument
+from agents.runtime import EPOCH_FROM_LAUNCHER, EPOCH_HELP, await_epoch, epoch_argument
 from agents.scenario import NetworkFault, Scenario, load_scenario
 from sim.faults import FaultRequestError, LinkFaults
 from sim.network import fate
@@ -477,8 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", help="use an external router at this endpoint instead of embedding one")
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float)
-    p.add_argument("--epoch", type=epoch_argument,
-                   help="the run's time origin on the monotonic clock (realtime), or 'launcher': ask `swarm up`")
+    p.add_argument("--epoch", type=epoch_argument, help=EPOCH_HELP)
     p.add_argument("--log-level", default="INFO")
     return p
 

@@ -3,6 +3,8 @@ checkpoint's rate and what a restart resumes from, and the recorder's real-time 
 
 from __future__ import annotations
 
+import argparse
+import datetime
 import json
 import threading
 import time
@@ -38,7 +40,7 @@ KEYS = KeySpace("t", "run1")
 def test_epoch_argument_absent_means_now_launcher_means_ask() -> None:
     assert epoch_argument("12.5") == 12.5 and epoch_argument(EPOCH_FROM_LAUNCHER) == EPOCH_FROM_LAUNCHER
     for bad in ("nan", "inf", "soon"):
-        with pytest.raises(ValueError):
+        with pytest.raises(argparse.ArgumentTypeError):
             epoch_argument(bad)
     before = time.monotonic()
     assert before <= initial_epoch(None) <= time.monotonic()  # type: ignore[operator]  # field use: now
@@ -67,6 +69,30 @@ class _LauncherBus:
         if reply == "none":
             return []
         return [(key, epoch_reply(reply))]  # type: ignore[arg-type]
+
+
+def test_a_wall_clock_epoch_is_the_same_instant_on_hosts_whose_monotonic_clocks_differ() -> None:
+    # Two hosts with synchronised wall clocks (chrony) and monotonic clocks of different origins (boot times):
+    # each converts the same ISO time to its own monotonic clock; the epochs are the same wall instant.
+    wall = 1_765_646_400.0  # 2025-12-13T17:20:00Z
+    start = "2025-12-13T17:30:00Z"  # 600 s later
+    host_a = epoch_argument(start, wall_now=wall, monotonic_now=1_000.0)
+    host_b = epoch_argument(start, wall_now=wall + 0.002, monotonic_now=98_765.0)  # read 2 ms later there
+    assert host_a == pytest.approx(1_600.0, abs=1e-6) and host_b == pytest.approx(99_364.998, abs=1e-6)
+    assert epoch_argument("2025-12-13T18:30:00+01:00", wall_now=wall, monotonic_now=1_000.0) == pytest.approx(1_600.0)
+    now = epoch_argument(datetime.datetime.now(datetime.UTC).isoformat())  # type: ignore[arg-type]
+    assert abs(now - time.monotonic()) < 0.5  # type: ignore[operator]  # the clock reads, even under a VM stall
+
+
+def test_an_epoch_without_a_zone_or_of_no_known_form_is_refused_with_the_reason(capsys: Any) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--epoch", type=epoch_argument)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--epoch", "2025-12-13T17:30:00"])  # each host would read it in its own zone
+    assert "no time zone" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--epoch", "tomorrow"])
+    assert "ISO 8601" in capsys.readouterr().err
 
 
 def test_await_epoch_waits_while_the_launcher_says_not_yet() -> None:
