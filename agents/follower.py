@@ -247,7 +247,7 @@ class Follower:
                 self.stop.set("end of run")
                 break
             wait = epoch + t_s - time.monotonic()
-            if wait > 0 and self.stop.event.wait(wait):
+            if self.stop.sleep(wait):
                 break
             with self._latest_lock:
                 fresh, self._latest = self._latest, {}

@@ -103,7 +103,7 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
             stop.set("end of run")
             break
         wait = epoch + t_s - time.monotonic()
-        if wait > 0 and stop.event.wait(wait):
+        if stop.sleep(wait):
             break
         seek(tick)
         publish(-1)

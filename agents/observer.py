@@ -87,6 +87,32 @@ def expm(matrix: np.ndarray) -> np.ndarray:
     return result
 
 
+ACTION_NORM_LIMIT = 0.5
+"""``expm_action`` sums the series on the vector up to this norm of the matrix (beyond, it uses ``expm``)."""
+
+
+def expm_action(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """exp(matrix) @ vector without forming exp(matrix): the Taylor series applied to the vector.
+
+    For the small arguments of the delay compensation (S_hat times a message's age, a few h): each term is one
+    matrix-vector product, and the sum stops once a term no longer changes it (relative 2^-53), typically after
+    8-10 terms, against 12 matrix products and a matrix-vector product for ``expm(matrix) @ vector``. The
+    error is below the last term's, i.e. rounding. Larger arguments go to ``expm`` (scaling and squaring).
+    """
+    norm = float(np.max(np.sum(np.abs(matrix), axis=1))) if matrix.size else 0.0
+    if norm > ACTION_NORM_LIMIT:
+        return expm(matrix) @ vector
+    result = vector.copy()
+    term = vector
+    scale = float(np.max(np.abs(vector))) if vector.size else 0.0
+    for k in range(1, 30):
+        term = matrix @ term / k
+        result = result + term
+        if float(np.max(np.abs(term))) <= 1.1e-16 * scale:
+            break
+    return result
+
+
 def _adaptive_decay(phi_sq_scale: float, degree: float, gain: float, tau: float,
                     adaptive: bool = True) -> tuple[float, float]:
     """Advance (phi, c) of phi' = -d (c + e phi^2) phi, c' = e phi^2 from phi = 1 over tau; returns (phi, c).
@@ -193,7 +219,7 @@ def observer_step(
 
 def _propagated(s_hat: np.ndarray, value: np.ndarray, age_s: float) -> np.ndarray:
     """A neighbour's leader-state estimate carried over its age with the local dynamics estimate."""
-    return expm(s_hat * age_s) @ value if age_s > 0.0 else value
+    return expm_action(s_hat * age_s, value) if age_s > 0.0 else value
 
 
 def _mean_decay(phi: float) -> float:

@@ -82,6 +82,17 @@ class StopFlag:
     def stopped(self) -> bool:
         return self.event.is_set()
 
+    def sleep(self, seconds: float) -> bool:
+        """Sleep (a realtime loop's wait for its next tick); returns whether the process is stopping.
+
+        ``time.sleep``, not ``self.event.wait``: on this VM a wake-up from it costs 150-270 us of CPU against
+        280-970 us from ``Event.wait`` (a 20 Hz loop, measured alternately). A stop signal's handler runs during
+        the sleep, which then ends at its time: a stop is seen at most one tick late.
+        """
+        if seconds > 0.0:
+            time.sleep(seconds)
+        return self.stopped
+
 
 class ClockDriven:
     """A lockstep participant whose ticks run on Zenoh's delivery thread, in the clock's own callback.

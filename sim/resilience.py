@@ -49,7 +49,7 @@ import numpy as np
 
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
-from agents.observer import NeighbourEstimate, ObserverState, expm, observer_step
+from agents.observer import NeighbourEstimate, ObserverState, expm_action, observer_step
 from agents.scenario import NetworkFault, Scenario
 from sim.faults import EdgeFaults, LinkFaults
 from sim.reference import ClosedLoop
@@ -361,7 +361,7 @@ def euler_observer_step(state: ObserverState, neighbours: Sequence[NeighbourEsti
         return observer_step(state, [], leader_state_gain, step_s)
     degree = sum(nb.weight for nb in neighbours)
     s_hat, xi, delta_hat = state.dynamics_matrix_estimate, state.leader_state_estimate, state.displacement_estimate
-    w_leader = sum(nb.weight * (expm(s_hat * nb.age_s) @ nb.leader_state_estimate
+    w_leader = sum(nb.weight * (expm_action(s_hat * nb.age_s, nb.leader_state_estimate)
                                 if delay_compensation and nb.age_s > 0.0 else nb.leader_state_estimate)
                    for nb in neighbours)
     eps_xi = degree * xi - w_leader

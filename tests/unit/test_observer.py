@@ -104,3 +104,20 @@ def test_expm_matches_a_closed_form() -> None:
         generator = np.array([[0.0, -angle], [angle, 0.0]])
         expected = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
         np.testing.assert_allclose(expm(generator), expected, atol=1e-11)
+
+
+def test_expm_action_equals_the_matrix_exponential_times_the_vector() -> None:
+    # The delay compensation's exp(S_hat age) xi: the series on the vector must agree with expm(.) @ v to
+    # rounding (1e-14 relative to |v|, a few ulps over ~10 terms) below the norm limit, and above it (expm).
+    from agents.observer import ACTION_NORM_LIMIT, expm_action
+
+    rng = np.random.default_rng(3)
+    for size in (2, 6, 12):
+        for norm in (1e-6, 0.02, 0.3, ACTION_NORM_LIMIT, 2.0, 8.0):
+            matrix = rng.standard_normal((size, size))
+            matrix *= norm / np.max(np.sum(np.abs(matrix), axis=1))
+            vector = rng.standard_normal(size) * 10.0
+            expected = expm(matrix) @ vector
+            np.testing.assert_allclose(expm_action(matrix, vector), expected, rtol=0,
+                                       atol=1e-14 * np.max(np.abs(vector)) * max(1.0, np.exp(norm)))
+    assert np.array_equal(expm_action(np.zeros((3, 3)), np.zeros(3)), np.zeros(3))

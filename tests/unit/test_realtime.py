@@ -141,6 +141,12 @@ class FakeStop:
     def stopped(self) -> bool:
         return self.event.is_set()
 
+    def sleep(self, seconds: float) -> bool:
+        """StopFlag.sleep on the fake clock."""
+        if seconds > 0.0:
+            self.event.wait(seconds)
+        return self.stopped
+
 
 @dataclass
 class FakeBus:
