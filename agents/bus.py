@@ -108,6 +108,21 @@ def direct(callback: Callable[[Any], None]) -> Any:
         return callback
 
 
+CONFIG_ENV = "SWARM_ZENOH_CONFIG"
+"""A Zenoh JSON5 config file every session of the process starts from (credentials for a router that
+authenticates, TLS): the swarm's own settings (mode, endpoints, scouting) are applied over it."""
+
+
+def role_environment(role: str, environ: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a process of ``role`` (proxy, agent, ground): ``SWARM_ZENOH_CONFIG_<ROLE>``, when set,
+    becomes its ``SWARM_ZENOH_CONFIG`` (how `swarm up` gives each role its own credentials)."""
+    env = dict(os.environ if environ is None else environ)
+    specific = env.get(f"{CONFIG_ENV}_{role.upper()}")
+    if specific:
+        env[CONFIG_ENV] = specific
+    return env
+
+
 SINGLE_THREAD_TX_QUEUE = 16
 """Batches in a one-thread session's data queue (Zenoh's default is 2; its maximum 16)."""
 
@@ -115,12 +130,22 @@ SINGLE_THREAD_TX_QUEUE = 16
 def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False) -> zenoh.Config:
     """A Zenoh config: ``mode`` 'router' listens on endpoint, 'client' connects to it; no multicast scouting.
 
+    It starts from the file named by ``SWARM_ZENOH_CONFIG`` if set (e.g. ``transport/auth/usrpwd`` credentials,
+    or a router's access control: ``deploy/zenoh/router-acl.json5``).
+
     ``single_thread``: the session's callbacks run on the only thread that also writes its sockets, so a put
     made inside a callback can only be queued until the callback returns. Every express put takes a batch of
     the queue, and with Zenoh's 2 batches the third put of one callback would wait for room that cannot come
     until Zenoh gives up on it (5 s, ``congestion_control/block/wait_before_close``).
     """
-    conf = zenoh.Config()
+    path = os.environ.get(CONFIG_ENV)
+    if path:
+        try:
+            conf = zenoh.Config.from_file(path)
+        except Exception as exc:
+            raise ConnectionError(f"{CONFIG_ENV}={path}: not a usable Zenoh config: {exc}") from None
+    else:
+        conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if single_thread:
         conf.insert_json5("transport/link/tx/queue/size/data", str(SINGLE_THREAD_TX_QUEUE))

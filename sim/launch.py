@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from agents import wire
-from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
+from agents.bus import CONFIG_ENV, DEFAULT_ENDPOINT, Bus, KeySpace, role_environment
 from agents.errors import SwarmError, WireError
 from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import Scenario, load_scenario
@@ -91,6 +91,8 @@ class Child:
     log_path: Path
     restartable: bool
     essential: bool = False
+    role: str | None = None
+    """Its Zenoh role (proxy, agent, ground), which picks ``SWARM_ZENOH_CONFIG_<ROLE>``; None: no Zenoh."""
     process: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
@@ -100,8 +102,9 @@ class Child:
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         handle = self.log_path.open("ab")
+        env = role_environment(self.role) if self.role else None
         self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                        preexec_fn=_die_with_parent)
+                                        preexec_fn=_die_with_parent, env=env)
         handle.close()
 
     @property
@@ -251,10 +254,11 @@ class Launcher:
         proxy = ["--seed", str(self.seed), *timing, "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
         self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
-                                       restartable=False, essential=True)
+                                       restartable=False, essential=True, role="proxy")
         self.children["recorder"] = Child("recorder", self._py(
             "sim.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),
-            "--duration", str(self.duration), "--out", str(self.out)), logs / "recorder.log", restartable=True)
+            "--duration", str(self.duration), "--out", str(self.out)), logs / "recorder.log", restartable=True,
+            role="ground")
         for spec in self.scenario.agents:
             agent_args = [*common[:2], "--run", self.run_id, "--prefix", self.args.prefix, "--id", str(spec.id),
                           "--router", self.endpoint, *timing, "--log-level", self.args.log_level]
@@ -293,10 +297,10 @@ class Launcher:
                 agent_args += ["--mpc-phase", str(mpc_phase(spec.id, self.scenario.timing.ticks_per_mpc))]
             self.children[f"follower{spec.id}"] = Child(
                 f"follower{spec.id}", self._py("sim.agent_main", *agent_args), logs / f"follower{spec.id}.log",
-                restartable=True)
+                restartable=True, role="agent")
         self.children["leader"] = Child("leader", self._py(
             "agents.leader", *common, "--router", self.endpoint, *timing, "--log-level", self.args.log_level),
-            logs / "leader.log", restartable=True)
+            logs / "leader.log", restartable=True, role="agent")
 
     # -------------------------------------------------------------------------------------------- run
     def _check_listen_free(self) -> None:
@@ -353,6 +357,8 @@ class Launcher:
             [n for n in self.children if n.startswith("follower")]
         self.children["proxy"].start()
         self._wait_for_router()
+        # The launcher is a ground-station process, like the recorder: its own credentials if the user gave them.
+        os.environ.update({k: v for k, v in role_environment("ground").items() if k == CONFIG_ENV})
         bus = Bus(self.endpoint)
         try:
             bus.subscribe(f"{self.keys.root}/status/*", self.board.take)

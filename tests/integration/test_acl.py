@@ -1,0 +1,122 @@
+"""deploy/zenoh/router-acl.json5 enforced by a real Zenoh router: logins, and what each role may publish."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from agents.bus import CONFIG_ENV, Bus
+from tests.integration.swarm_helpers import ROOT, Swarm, free_tcp_port, read_log
+from tests.integration.test_swarm import EX1, _max_differences, _reference_rows
+
+pytestmark = pytest.mark.slow
+
+PASSWORDS = {"proxy": "proxy-secret", "agent": "agent-secret", "ground": "ground-secret"}
+
+
+def _credentials(tmp: Path, user: str, password: str) -> Path:
+    path = tmp / f"{user}-{password}.json5"
+    path.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}))
+    return path
+
+
+@pytest.fixture
+def acl_router(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """The shipped ACL config, its dictionary file moved to tmp, served by a router process on a free port."""
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{user}:{password}\n" for user, password in PASSWORDS.items()))
+    shipped = (ROOT / "deploy" / "zenoh" / "router-acl.json5").read_text()
+    assert "/etc/ado-swarm/zenoh-users.txt" in shipped
+    config = tmp_path / "router-acl.json5"
+    config.write_text(shipped.replace("/etc/ado-swarm/zenoh-users.txt", str(users)))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    code = (f"import sys, signal; sys.path.insert(0, {str(ROOT)!r}); from agents.bus import Bus; "
+            f"b = Bus({endpoint!r}, router=True); print('up', flush=True); signal.sigwait({{signal.SIGTERM}})")
+    router = subprocess.Popen([sys.executable, "-c", code], env={**_env(), CONFIG_ENV: str(config)},
+                              stdout=subprocess.PIPE, text=True)
+    assert router.stdout is not None and router.stdout.readline().strip() == "up"
+    try:
+        yield endpoint
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def _env() -> dict[str, str]:
+    import os
+
+    return {k: v for k, v in os.environ.items() if not k.startswith(CONFIG_ENV)}
+
+
+def _bus(endpoint: str, tmp: Path, user: str, password: str, monkeypatch: pytest.MonkeyPatch) -> Bus:
+    monkeypatch.setenv(CONFIG_ENV, str(_credentials(tmp, user, password)))
+    return Bus(endpoint, connect_timeout_s=2.0)
+
+
+def test_a_session_without_the_right_password_cannot_connect(acl_router: str, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ConnectionError):
+        _bus(acl_router, tmp_path, "agent", "wrong", monkeypatch)
+    monkeypatch.delenv(CONFIG_ENV)
+    with pytest.raises(ConnectionError):
+        Bus(acl_router, connect_timeout_s=2.0)  # no credentials at all
+    _bus(acl_router, tmp_path, "agent", PASSWORDS["agent"], monkeypatch).close()
+
+
+def test_each_role_may_publish_only_its_own_keys(acl_router: str, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    # A follower's credentials cannot forge a delivery or the launcher's epoch; the proxy's cannot forge an
+    # estimate. What is allowed arrives (so a denial is the ACL, not a dead link).
+    received: dict[str, list[bytes]] = {}
+    arrived = threading.Event()
+
+    def on_sample(key: str, payload: bytes) -> None:
+        received.setdefault(key.split("/", 2)[2], []).append(payload)
+        arrived.set()
+
+    listener = _bus(acl_router, tmp_path, "ground", PASSWORDS["ground"], monkeypatch)
+    agent = _bus(acl_router, tmp_path, "agent", PASSWORDS["agent"], monkeypatch)
+    proxy = _bus(acl_router, tmp_path, "proxy", PASSWORDS["proxy"], monkeypatch)
+    try:
+        listener.subscribe("swarm/acl/**", on_sample)
+        time.sleep(1.0)  # the first samples after declaring can be lost (DESIGN section 10)
+        for _ in range(3):
+            agent.put("swarm/acl/tx/1", b"estimate from the agent")
+            agent.put("swarm/acl/rx/2/1", b"delivery forged by the agent")
+            agent.put("swarm/acl/launcher/epoch", b"epoch forged by the agent")
+            proxy.put("swarm/acl/rx/2/1", b"delivery from the proxy")
+            proxy.put("swarm/acl/tx/3", b"estimate forged by the proxy")
+            listener.put("swarm/acl/launcher/epoch", b"epoch from the ground")
+            time.sleep(0.3)
+        assert arrived.wait(5.0)
+        time.sleep(0.5)
+    finally:
+        for bus in (listener, agent, proxy):
+            bus.close()
+    payloads = {key: {p.decode() for p in values} for key, values in received.items()}
+    assert payloads == {
+        "tx/1": {"estimate from the agent"},
+        "rx/2/1": {"delivery from the proxy"},
+        "launcher/epoch": {"epoch from the ground"},
+    }
+
+
+def test_a_swarm_runs_through_the_acl_router_with_one_login_per_role(acl_router: str, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    # `swarm up --router` gives each child the credentials of its role (SWARM_ZENOH_CONFIG_<ROLE>): everything
+    # the swarm legitimately sends passes the ACL, so the run equals the reference as without it.
+    for role, password in PASSWORDS.items():
+        monkeypatch.setenv(f"{CONFIG_ENV}_{role.upper()}", str(_credentials(tmp_path, role, password)))
+    swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "lockstep", "--duration", "4", "--router", acl_router)
+    swarm.wait(120)
+    distributed = read_log(tmp_path / "run" / "log.csv")
+    reference = _reference_rows(EX1, 4.0, tmp_path / "ref")
+    assert max(_max_differences(distributed, reference).values()) < 1e-9
+    messages = json.loads((tmp_path / "run" / "summary.json").read_text())["messages"]
+    assert messages["delivered"] > 0 and messages["rejected_by_proxy"] == {}
