@@ -177,7 +177,11 @@ class Bus:
                 break
             except zenoh.ZError as exc:
                 if time.monotonic() > deadline:
-                    raise ConnectionError(f"cannot reach the Zenoh router at {endpoint}: {exc}") from None
+                    login = os.environ.get(CONFIG_ENV)
+                    hint = (f" (a router that requires a login also refuses wrong credentials: see {CONFIG_ENV}="
+                            f"{login})" if login else " (a router that requires a login needs credentials in "
+                            f"{CONFIG_ENV})")
+                    raise ConnectionError(f"cannot reach the Zenoh router at {endpoint}: {exc}{hint}") from None
                 time.sleep(0.1)
                 conf = make_config("router" if router else "client", endpoint, listen=router,
                                    single_thread=single_thread)

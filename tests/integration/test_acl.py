@@ -61,10 +61,10 @@ def _bus(endpoint: str, tmp: Path, user: str, password: str, monkeypatch: pytest
 
 def test_a_session_without_the_right_password_cannot_connect(acl_router: str, tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
-    with pytest.raises(ConnectionError):
+    with pytest.raises(ConnectionError, match=CONFIG_ENV):  # the error points at where the credentials come from
         _bus(acl_router, tmp_path, "agent", "wrong", monkeypatch)
     monkeypatch.delenv(CONFIG_ENV)
-    with pytest.raises(ConnectionError):
+    with pytest.raises(ConnectionError, match=CONFIG_ENV):
         Bus(acl_router, connect_timeout_s=2.0)  # no credentials at all
     _bus(acl_router, tmp_path, "agent", PASSWORDS["agent"], monkeypatch).close()
 
