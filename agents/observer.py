@@ -72,9 +72,14 @@ class NeighbourEstimate:
     """How old the leader-state estimate is at the start of the step (used by delay compensation)."""
 
 
+def _infinity_norm(matrix: np.ndarray) -> float:
+    """The largest absolute row sum (0 for an empty matrix): what decides how the exponential is computed."""
+    return float(np.max(np.sum(np.abs(matrix), axis=1))) if matrix.size else 0.0
+
+
 def expm(matrix: np.ndarray) -> np.ndarray:
     """Matrix exponential by scaling and squaring with a degree-12 Taylor series (small, well-scaled inputs)."""
-    norm = float(np.max(np.sum(np.abs(matrix), axis=1))) if matrix.size else 0.0
+    norm = _infinity_norm(matrix)
     squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
     scaled = matrix / (2.0**squarings)
     result = np.eye(matrix.shape[0])
@@ -99,8 +104,7 @@ def expm_action(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
     8-10 terms, against 12 matrix products and a matrix-vector product for ``expm(matrix) @ vector``. The
     error is below the last term's, i.e. rounding. Larger arguments go to ``expm`` (scaling and squaring).
     """
-    norm = float(np.max(np.sum(np.abs(matrix), axis=1))) if matrix.size else 0.0
-    if norm > ACTION_NORM_LIMIT:
+    if _infinity_norm(matrix) > ACTION_NORM_LIMIT:
         return expm(matrix) @ vector
     result = vector.copy()
     term = vector

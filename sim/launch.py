@@ -358,7 +358,9 @@ class Launcher:
         self.children["proxy"].start()
         self._wait_for_router()
         # The launcher is a ground-station process, like the recorder: its own credentials if the user gave them.
-        os.environ.update({k: v for k, v in role_environment("ground").items() if k == CONFIG_ENV})
+        ground = role_environment("ground")
+        if CONFIG_ENV in ground:
+            os.environ[CONFIG_ENV] = ground[CONFIG_ENV]
         bus = Bus(self.endpoint)
         try:
             bus.subscribe(f"{self.keys.root}/status/*", self.board.take)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -49,8 +50,6 @@ def acl_router(tmp_path: Path):  # type: ignore[no-untyped-def]
 
 
 def _env() -> dict[str, str]:
-    import os
-
     return {k: v for k, v in os.environ.items() if not k.startswith(CONFIG_ENV)}
 
 
