@@ -37,18 +37,35 @@ def _pack_array(a: np.ndarray) -> list[Any]:
     return [list(a.shape), np.ascontiguousarray(a, dtype="<f8").tobytes()]
 
 
-def _unpack_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+def _array_bytes(value: Any, shape: tuple[int, ...], name: str) -> bytes:
+    """The raw bytes of a packed array, after its type and shape are checked."""
     if not (isinstance(value, list) and len(value) == 2 and isinstance(value[1], bytes)):
         raise WireError("type", f"{name} is not [shape, bytes]")
     if not isinstance(value[0], list) or tuple(value[0]) != shape:
         raise WireError("shape", f"{name} has shape {value[0]!r}, expected {list(shape)}")
     if len(value[1]) != 8 * math.prod(shape):
         raise WireError("shape", f"{name} carries {len(value[1])} bytes for shape {list(shape)}")
-    array = np.frombuffer(value[1], dtype="<f8").astype(float).reshape(shape)
+    return value[1]
+
+
+def _unpack_arrays(obj: dict[str, Any], fields: tuple[tuple[str, tuple[int, ...]], ...]) -> list[np.ndarray]:
+    """The named arrays of a message, checked for shape and finiteness.
+
+    One copy and one finiteness check for all of them: per array, numpy's call overhead was most of an
+    estimate's validation (12 against 4 us for an estimate of Example 2, bench in docs/performance.md).
+    """
+    raw = [_array_bytes(obj.get(name), shape, name) for name, shape in fields]
+    flat = np.frombuffer(b"".join(raw), dtype="<f8").astype(float)
     # The ndarray method, not np.all(): the function's dispatch costs ~4 us per call on the per-message path.
-    if not np.isfinite(array).all():
-        raise WireError("non_finite", f"{name} has non-finite values")
-    return array
+    finite = bool(np.isfinite(flat).all())
+    arrays, start = [], 0
+    for (name, shape), data in zip(fields, raw, strict=True):
+        array = flat[start:start + len(data) // 8].reshape(shape)
+        if not finite and not np.isfinite(array).all():
+            raise WireError("non_finite", f"{name} has non-finite values")
+        arrays.append(array)
+        start += len(data) // 8
+    return arrays
 
 
 def _loads(data: bytes) -> dict[str, Any]:
@@ -154,9 +171,7 @@ class EstimateDecoder:
         incarnation, sequence, tick = _integer(obj, "inc"), _integer(obj, "seq"), _integer(obj, "tick")
         stamp = _number(obj, "t")
         rn = self.state_dim
-        xi = _unpack_array(obj.get("xi"), (rn,), "xi")
-        s_hat = _unpack_array(obj.get("S"), (rn, rn), "S")
-        delta = _unpack_array(obj.get("D"), (rn,), "D")
+        xi, s_hat, delta = _unpack_arrays(obj, (("xi", (rn,)), ("S", (rn, rn)), ("D", (rn,))))
         order = (incarnation, sequence)
         last = self._last.get(source)
         if last is not None and order <= last:
