@@ -31,7 +31,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -113,13 +113,16 @@ CONFIG_ENV = "SWARM_ZENOH_CONFIG"
 authenticates, TLS): the swarm's own settings (mode, endpoints, scouting) are applied over it."""
 
 
-def role_environment(role: str, environ: dict[str, str] | None = None) -> dict[str, str]:
-    """The environment of a process of ``role`` (proxy, agent, ground): ``SWARM_ZENOH_CONFIG_<ROLE>``, when set,
-    becomes its ``SWARM_ZENOH_CONFIG`` (how `swarm up` gives each role its own credentials)."""
+def role_environment(roles: str | Sequence[str], environ: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a process of ``roles`` (most specific first, e.g. ``("node3", "agent")``): the first
+    ``SWARM_ZENOH_CONFIG_<ROLE>`` set becomes its ``SWARM_ZENOH_CONFIG`` (how `swarm up` gives each child its
+    own credentials: per node, else per role; `swarm acl` writes both kinds)."""
     env = dict(os.environ if environ is None else environ)
-    specific = env.get(f"{CONFIG_ENV}_{role.upper()}")
-    if specific:
-        env[CONFIG_ENV] = specific
+    for role in (roles,) if isinstance(roles, str) else roles:
+        specific = env.get(f"{CONFIG_ENV}_{role.upper()}")
+        if specific:
+            env[CONFIG_ENV] = specific
+            break
     return env
 
 

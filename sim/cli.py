@@ -93,6 +93,7 @@ def _passthrough(module: str) -> Callable[[list[str]], int]:
 
 # Subcommands whose own module parses the rest of the command line.
 PASSTHROUGH = {
+    "acl": "sim.acl",
     "vehicle": "sim.vehicle",
     "agent": "sim.agent_main",
     "leader": "agents.leader",

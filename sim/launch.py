@@ -41,7 +41,8 @@ from agents import wire
 from agents.bus import CONFIG_ENV, DEFAULT_ENDPOINT, Bus, KeySpace, role_environment
 from agents.errors import SwarmError, WireError
 from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
-from agents.scenario import Scenario, load_scenario
+from agents.scenario import LEADER_ID, Scenario, load_scenario
+from sim.acl import node_user
 from sim.cli import resolve_scenario
 
 log = logging.getLogger("swarm.up")
@@ -91,8 +92,9 @@ class Child:
     log_path: Path
     restartable: bool
     essential: bool = False
-    role: str | None = None
-    """Its Zenoh role (proxy, agent, ground), which picks ``SWARM_ZENOH_CONFIG_<ROLE>``; None: no Zenoh."""
+    roles: tuple[str, ...] = ()
+    """Its Zenoh identities, most specific first (``("node3", "agent")``, ``("proxy",)``), which pick the first
+    ``SWARM_ZENOH_CONFIG_<ROLE>`` set; empty: no Zenoh."""
     process: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
@@ -102,7 +104,7 @@ class Child:
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         handle = self.log_path.open("ab")
-        env = role_environment(self.role) if self.role else None
+        env = role_environment(self.roles) if self.roles else None
         self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                         preexec_fn=_die_with_parent, env=env)
         handle.close()
@@ -254,11 +256,11 @@ class Launcher:
         proxy = ["--seed", str(self.seed), *timing, "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
         self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
-                                       restartable=False, essential=True, role="proxy")
+                                       restartable=False, essential=True, roles=("proxy",))
         self.children["recorder"] = Child("recorder", self._py(
             "sim.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),
             "--duration", str(self.duration), "--out", str(self.out)), logs / "recorder.log", restartable=True,
-            role="ground")
+            roles=("ground",))
         for spec in self.scenario.agents:
             agent_args = [*common[:2], "--run", self.run_id, "--prefix", self.args.prefix, "--id", str(spec.id),
                           "--router", self.endpoint, *timing, "--log-level", self.args.log_level]
@@ -297,10 +299,10 @@ class Launcher:
                 agent_args += ["--mpc-phase", str(mpc_phase(spec.id, self.scenario.timing.ticks_per_mpc))]
             self.children[f"follower{spec.id}"] = Child(
                 f"follower{spec.id}", self._py("sim.agent_main", *agent_args), logs / f"follower{spec.id}.log",
-                restartable=True, role="agent")
+                restartable=True, roles=(node_user(spec.id), "agent"))
         self.children["leader"] = Child("leader", self._py(
             "agents.leader", *common, "--router", self.endpoint, *timing, "--log-level", self.args.log_level),
-            logs / "leader.log", restartable=True, role="agent")
+            logs / "leader.log", restartable=True, roles=(node_user(LEADER_ID), "agent"))
 
     # -------------------------------------------------------------------------------------------- run
     def _check_listen_free(self) -> None:
@@ -514,7 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--seed", type=int)
     p.add_argument("--out", help="results directory (default runs/<scenario>-<mode>-seed<N>)")
-    p.add_argument("--router", help="use an external Zenoh router at this endpoint (e.g. tcp/127.0.0.1:7447)")
+    p.add_argument("--router", help="use an external Zenoh router at this endpoint (e.g. tcp/127.0.0.1:7447); "
+                   "a router with logins takes each child's credentials from SWARM_ZENOH_CONFIG_<ID>: PROXY, "
+                   "GROUND, NODE<i> (0 = the leader), else AGENT (see `swarm acl`)")
     p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"endpoint of the embedded router ({DEFAULT_ENDPOINT})")
     p.add_argument("--prefix", default="swarm", help="Zenoh key prefix (swarms sharing a router need different runs)")
     p.add_argument("--run", help="run id (default: generated)")
