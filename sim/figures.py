@@ -55,6 +55,19 @@ def write_figures(log: RunLog, out_dir: Path, parallel: bool = False) -> list[Pa
     return sorted(out_dir.glob("*.png"))
 
 
+def _layout(fig, *, top_in: float = 0.4, hspace_in: float = 0.25, wspace_in: float = 0.0) -> None:  # type: ignore[no-untyped-def]
+    """Fixed margins in inches (room for tick labels, axis labels and titles) instead of ``tight_layout``,
+    which measured every text's extent and was a third of the figures' rendering time (0.5 of 1.5 s for
+    Example 2's five figures)."""
+    width, height = fig.get_size_inches()
+    rows, cols = fig.axes[0].get_subplotspec().get_geometry()[:2] if fig.axes else (1, 1)
+    left_in, right_in, bottom_in = 0.85, 0.2, 0.55
+    axes_height = (height - top_in - bottom_in - (rows - 1) * hspace_in) / rows
+    axes_width = (width - left_in - right_in - (cols - 1) * wspace_in) / cols
+    fig.subplots_adjust(left=left_in / width, right=1 - right_in / width, bottom=bottom_in / height,
+                        top=1 - top_in / height, hspace=hspace_in / axes_height, wspace=wspace_in / axes_width)
+
+
 def _jobs(plt, log: RunLog, out_dir: Path) -> list:  # type: ignore[no-untyped-def]
     """One callable per figure."""
     scenario = log.scenario
@@ -86,7 +99,7 @@ def _jobs(plt, log: RunLog, out_dir: Path) -> list:  # type: ignore[no-untyped-d
         ax.set_title(f"Communication link weights under faults - {title}")
         ax.legend(loc="upper right", fontsize=8, ncol=2)
         ax.grid(alpha=0.3)
-        fig.tight_layout()
+        _layout(fig)
         save(fig, "weights.png")
 
     def formation_errors() -> None:
@@ -100,7 +113,7 @@ def _jobs(plt, log: RunLog, out_dir: Path) -> list:  # type: ignore[no-untyped-d
         ax.set_title(f"Formation tracking errors - {title}")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-        fig.tight_layout()
+        _layout(fig)
         save(fig, "formation_errors.png")
 
     def estimation_errors() -> None:
@@ -120,7 +133,7 @@ def _jobs(plt, log: RunLog, out_dir: Path) -> list:  # type: ignore[no-untyped-d
         axes[0].set_title(f"Estimation errors - {title}")
         axes[0].legend(fontsize=8, ncol=len(ids))
         axes[-1].set_xlabel("t [s]")
-        fig.tight_layout()
+        _layout(fig, hspace_in=0.15)
         save(fig, "estimation_errors.png")
 
     jobs = [weights, estimation_errors]
@@ -152,7 +165,7 @@ def _outputs(plt, log, ids, color, title, save) -> None:  # type: ignore[no-unty
         ax.set_title(f"Formation tracking (dotted: xi_01 + Delta_i) - {title}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        fig.tight_layout()
+        _layout(fig)
         save(fig, "outputs.png")
         return
     # Example 2: 3-D and the three plane views (Fig. 9).
@@ -182,7 +195,7 @@ def _outputs(plt, log, ids, color, title, save) -> None:  # type: ignore[no-unty
         ax.grid(alpha=0.3)
         ax.set_title(f"{la[0]}-{lb[0]} plane")
     fig.suptitle(f"Formation tracking of the UAVs - {title}")
-    fig.tight_layout()
+    _layout(fig, top_in=0.75, hspace_in=0.85, wspace_in=0.95)
     save(fig, "outputs.png")
 
 
@@ -204,7 +217,7 @@ def _inputs(plt, log, ids, color, title, save) -> None:  # type: ignore[no-untyp
     axes[0][0].set_title(f"Control commands (dashed: bounds) - {title}")
     axes[0][0].legend(fontsize=8, ncol=len(ids))
     axes[-1][0].set_xlabel("t [s]")
-    fig.tight_layout()
+    _layout(fig, hspace_in=0.15)
     save(fig, "inputs.png")
 
 
