@@ -8,11 +8,15 @@ schedule and from ``swarm fault`` requests on the ``proxy/faults`` queryable; ev
 its time and published on ``proxy/events``.
 
 Time (DESIGN section 3):
-  lockstep  the proxy is the clock. Tick k is complete when every participant (leader and followers) has sent
-            its tick-k estimate; the proxy then delivers what is due by tick k + 1 and sends ``rx/<i>/clock``
-            (k + 1) to each participant on the same key space, after its deliveries, so a follower that sees the
-            clock has everything of that tick. Delays count in ticks. Participants that die (their liveliness
-            token goes) leave the tick set; a (re)starting participant sends ``join`` and is resynchronised.
+  lockstep  the proxy is the clock, one per participant (conservative synchronisation, no global barrier):
+            participant i may do tick k + 1 once it and each of its in-neighbours has sent its tick-k estimate,
+            since everything due to i by tick k + 1 was sent at tick k or before. The proxy then sends
+            ``rx/<i>/clock`` (k + 1) with those deliveries inside it. Participants therefore run up to
+            ``LOCKSTEP_WINDOW_MPC_PERIODS`` MPC periods apart (the window bounds the leader, which has no
+            in-neighbour, and the proxy's queues), and a participant's inputs, hence the run's log, are the
+            same whatever the interleaving. Delays count in ticks. Participants that die (their liveliness token
+            goes) leave the tick set; a (re)starting participant sends ``join`` and is resynchronised at the
+            slowest participant's tick.
   realtime  forward on receipt, or at receipt + delay from a timer heap; the run's monotonic clock is shared
             through ``--epoch`` (one host; see docs/architecture.md for several).
 """
@@ -41,6 +45,10 @@ from agents.runtime import EPOCH_FROM_LAUNCHER, EPOCH_HELP, await_epoch, epoch_a
 from agents.scenario import NetworkFault, Scenario, load_scenario
 from sim.faults import FaultRequestError, LinkFaults
 from sim.network import fate
+
+LOCKSTEP_WINDOW_MPC_PERIODS = 2
+"""Lockstep: how far (in MPC periods) a participant may run ahead of the slowest one. Wider lets the ticks that
+solve the MPC overlap with others' cheap ticks; it also bounds the proxy's queues."""
 
 log = logging.getLogger("swarm.proxy")
 
@@ -128,13 +136,21 @@ class Proxy:
         self.stats = ProxyStats()
         self.events: list[dict[str, Any]] = []
         self.out_edges: dict[int, list[str]] = {}
+        self.out_nodes: dict[int, list[int]] = {}
         for e in scenario.edges:
             self.out_edges.setdefault(e.source, []).append(e.name)
+            self.out_nodes.setdefault(e.source, []).append(e.target)
         # rx/<i>/<j> of every edge, built once: forwarding is the per-message hot path (bench/swarm.py).
         self.rx_keys = {e.name: keys.rx(e.target, e.source) for e in scenario.edges}
         self.rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 7])
                      for name, f in self.faults.edges.items()}
-        self.corrupt_rng = np.random.default_rng([seed, 99])
+        # Per edge, like the fates: in lockstep an edge's messages come in tick order, whatever the interleaving
+        # of the participants, so the corrupted bytes are reproducible.
+        self.corrupt_rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 99])
+                             for name, f in self.faults.edges.items()}
+        self.in_nodes: dict[int, list[int]] = {}
+        for e in scenario.edges:
+            self.in_nodes.setdefault(e.target, []).append(e.source)
         self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
         self.participants = set(range(0, scenario.num_followers + 1))
         # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to
@@ -146,13 +162,19 @@ class Proxy:
         self.wake = threading.Event()
         self.stop_event = threading.Event()
         self.stop_reason = "end of run"
-        self.tick = -1
+        self.tick = -1  # lockstep: the slowest participant's tick (-1 until all have joined)
         self._order = itertools.count()
         self._pending: list[tuple[float, int, str, bytes]] = []  # realtime: (due time, order, edge, estimate bytes)
-        self._lockstep_queue: list[tuple[int, int, str, bytes]] = []  # lockstep: (due tick, order, edge, bytes)
-        self.expected: set[int] = set()
-        self.received: set[int] = set()  # lockstep: who has sent its estimate of the current tick
-        self.tick_started = self.ticking_since = 0.0
+        # Lockstep, per participant: deliveries waiting for it (due tick, order, edge, bytes), the tick of its
+        # last clock, the tick of its last estimate, and when that clock was sent (the watchdog's).
+        self._queues: dict[int, list[tuple[int, int, str, bytes]]] = {}
+        self.node_tick: dict[int, int] = {}
+        self.done_tick: dict[int, int] = {}
+        self.clock_sent_at: dict[int, float] = {}
+        self.active: set[int] = set()  # in the tick set
+        self.ended: set[int] = set()  # sent the end of the run
+        self.window_ticks = max(1, LOCKSTEP_WINDOW_MPC_PERIODS * scenario.timing.ticks_per_mpc)
+        self.ticking_since = 0.0
         self.joined: set[int] = set()
         self.join_incarnation: dict[int, int] = {}
         self.alive: set[int] = set()
@@ -234,8 +256,8 @@ class Proxy:
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + 1
 
-    def _route(self, source: int, payload: bytes, now: float) -> None:
-        """Decide the fate of a validated estimate on each out-edge of its source."""
+    def _route(self, source: int, payload: bytes, now: float, tick: int = -1) -> None:
+        """Decide the fate of a validated estimate on each out-edge of its source (lockstep: of its ``tick``)."""
         for name in self.out_edges.get(source, []):
             with self.fault_lock:
                 network = self.faults.edges[name].network_at(now)
@@ -244,21 +266,23 @@ class Proxy:
                 self.stats.dropped_by_fault[outcome.reason] = self.stats.dropped_by_fault.get(outcome.reason, 0) + 1
                 self.stats.dropped_by_edge[name] = self.stats.dropped_by_edge.get(name, 0) + 1
                 continue
-            body = self._corrupt(payload) if outcome.corrupt else payload
+            body = self._corrupt(payload, name) if outcome.corrupt else payload
             self.stats.duplicated += len(outcome.delays_s) - 1
             for delay_s in outcome.delays_s:
                 if self.mode == "lockstep":
-                    due = self.tick + 1 + max(0, math.ceil(delay_s / self.step_s - 1e-9))
-                    heapq.heappush(self._lockstep_queue, (due, next(self._order), name, body))
+                    due = tick + 1 + max(0, math.ceil(delay_s / self.step_s - 1e-9))
+                    target = int(name.split("-")[1])
+                    heapq.heappush(self._queues.setdefault(target, []), (due, next(self._order), name, body))
                 elif delay_s <= 0.0:
                     self._forward(name, body, now)
                 else:
                     heapq.heappush(self._pending, (now + delay_s, next(self._order), name, body))
 
-    def _corrupt(self, payload: bytes) -> bytes:
+    def _corrupt(self, payload: bytes, edge_name: str) -> bytes:
         self.stats.corrupted += 1
         data = bytearray(payload)
-        for index in self.corrupt_rng.integers(0, len(data), size=max(1, len(data) // 50)):
+        rng = self.corrupt_rngs[edge_name]
+        for index in rng.integers(0, len(data), size=max(1, len(data) // 50)):
             data[int(index)] ^= 0xFF
         return bytes(data)
 
@@ -316,10 +340,10 @@ class Proxy:
                 self.alive.add(node)
                 return
             self.alive.discard(node)
-            if self.mode == "lockstep" and self.tick >= 0 and node in self.expected:
-                log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.tick, node)
-                self.expected.discard(node)
-                self._close_ticks()
+            if self.mode == "lockstep" and self.tick >= 0 and node in self.active - self.ended:
+                log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.node_tick[node],
+                            node)
+                self._leave_out({node})
 
     def on_tx_realtime(self, key: str, payload: bytes) -> None:
         """Realtime: validate and route one tx sample at once (on Zenoh's thread)."""
@@ -333,7 +357,7 @@ class Proxy:
                     self.wake.set()  # an earlier delayed delivery: the loop must wake sooner
 
     def on_tx_lockstep(self, key: str, payload: bytes) -> None:
-        """Lockstep: take one tx sample on Zenoh's thread; the last estimate of a tick closes it at once.
+        """Lockstep: take one tx sample on Zenoh's thread, and send the clocks it makes due at once.
 
         The tick loop is this callback: no hand-off to another thread per message. On this VM every thread
         wake-up costs 0.1-0.4 ms of CPU, and a tick brings one message per participant (docs/performance.md).
@@ -349,41 +373,105 @@ class Proxy:
                 if kind == "join":
                     self.joined.add(node)
                     if self.joined == self.participants:
-                        self.expected = set(self.joined)
-                        self.tick = 0
-                        self.tick_started = self.ticking_since = time.monotonic()
                         log.info("lockstep: all %d participants joined: tick 0", len(self.joined))
-                        self._send_clock(self.expected)
+                        self.ticking_since = time.monotonic()
+                        self.tick = 0
+                        for each in sorted(self.participants):
+                            self.active.add(each)
+                            self.done_tick[each] = -1
+                            self._send_clock(each, 0)
                 return
             if kind == "join":
-                # A (re)started participant: tell it the current tick; it joins the tick set with its estimate.
-                log.warning("tick %d: participant %d (re)joined", self.tick, node)
-                self._send_clock({node})
+                self._rejoin(node)
                 return
-            if decoded.tick != self.tick:
+            if node not in self.active or decoded.tick != self.node_tick[node]:
                 self._reject("stale")
                 return
-            self.expected.add(node)
-            if node in self.received:
-                return
-            self.received.add(node)
-            self._route(node, payload, self.now_s())
-            self._close_ticks()
+            if self.done_tick[node] == decoded.tick:
+                return  # a duplicate of this tick's estimate
+            self.done_tick[node] = decoded.tick
+            self._route(node, payload, decoded.tick * self.step_s, decoded.tick)
+            self._advance({node, *self.out_nodes.get(node, ())})
 
-    def _close_ticks(self) -> None:
-        """Advance while every expected participant has answered the tick (under ``self.lock``)."""
-        while self.received >= self.expected and not self.finished.is_set():
-            if self.tick >= self.total_ticks:
-                self.stop_reason = "end of run"
-                self._send_clock(self.participants, end=True)
-                self.finished.set()
-                wall = time.monotonic() - self.ticking_since
-                log.info("lockstep: %d ticks (%.1f s simulated) in %.2f s: %.1fx real time", self.tick,
-                         self.tick * self.step_s, wall, self.tick * self.step_s / wall if wall > 0 else math.inf)
-                return
-            self._advance()
-            self.received = set()
-            self.tick_started = time.monotonic()
+    def _rejoin(self, node: int) -> None:
+        """A (re)started participant: its next clock, at its own tick if it is still in the tick set (its
+        previous process died before its liveliness did), else at the slowest participant's."""
+        if node in self.ended:
+            self._send_clock(node, self.total_ticks, end=True)
+            return
+        if node not in self.active:
+            self.active.add(node)
+            self.node_tick[node] = self.tick
+            self.done_tick[node] = self.tick - 1
+        log.warning("tick %d: participant %d (re)joined", self.node_tick[node], node)
+        self._send_clock(node, self.node_tick[node])
+
+    def _leave_out(self, nodes: set[int]) -> None:
+        """Take ``nodes`` out of the tick set: nobody waits for them any more (under ``self.lock``)."""
+        self.active -= nodes
+        waiting = set()
+        for node in nodes:
+            waiting.update(self.out_nodes.get(node, ()))
+        self._advance(waiting)
+
+    def _ready(self, node: int) -> bool:
+        """Whether ``node`` may do its next tick: it and its active in-neighbours are done with its current one,
+        and the next is inside the window over the slowest participant."""
+        tick = self.node_tick[node]
+        if self.done_tick[node] < tick or tick + 1 > self.tick + self.window_ticks:
+            return False
+        return all(self.done_tick[j] >= tick for j in self.in_nodes.get(node, ()) if j in self.active)
+
+    def _advance(self, candidates: set[int]) -> None:
+        """Send every clock that has become due among ``candidates`` and, when the slowest participant moves,
+        among those the window held back (under ``self.lock``)."""
+        while candidates:
+            for node in sorted(candidates):
+                if node not in self.active or node in self.ended or not self._ready(node):
+                    continue
+                if self.node_tick[node] >= self.total_ticks:
+                    self.ended.add(node)
+                    self._send_clock(node, self.total_ticks, end=True)
+                    continue
+                self._deliver_and_tick(node)
+            candidates = set()
+            running = [self.node_tick[n] for n in self.active if n not in self.ended]
+            slowest = min(running) if running else self.total_ticks
+            if slowest > self.tick:
+                if slowest // self.scenario.timing.ticks_per_mpc > self.tick // self.scenario.timing.ticks_per_mpc:
+                    self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
+                self.tick = slowest
+                candidates = {n for n in self.active if n not in self.ended and self.done_tick[n] == self.node_tick[n]}
+        if self.active <= self.ended and not self.finished.is_set():
+            self._finish()
+
+    def _deliver_and_tick(self, node: int) -> None:
+        """Clock k + 1 of ``node`` with what is due to it by then, stamped at forwarding time t_k.
+
+        Each participant's deliveries of the tick travel inside its clock message (one message per participant
+        per tick instead of one per edge: the tick's cost is per-message overhead); each delivery is the same
+        rx message, validated the same way, as on rx/<i>/<j> in realtime.
+        """
+        tick = self.node_tick[node]
+        forward_s = tick * self.step_s
+        bundle: dict[str, list[bytes]] = {}
+        queue = self._queues.get(node, [])
+        while queue and queue[0][0] <= tick + 1:
+            _, _, name, body = heapq.heappop(queue)
+            bundle.setdefault(name.split("-")[0], []).append(self._delivery(name, body, forward_s))
+        self._send_clock(node, tick + 1, bundle)
+
+    def _finish(self) -> None:
+        """Every participant has done the last tick (or left): the end clocks, and the run's figure."""
+        for node in sorted(self.participants - self.ended):
+            self._send_clock(node, self.total_ticks, end=True)
+        self.stop_reason = "end of run"
+        self.tick = self.total_ticks
+        self.finished.set()
+        wall = time.monotonic() - self.ticking_since
+        simulated = self.total_ticks * self.step_s
+        log.info("lockstep: %d ticks (%.1f s simulated) in %.2f s: %.1fx real time", self.total_ticks, simulated,
+                 wall, simulated / wall if wall > 0 else math.inf)
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""
@@ -420,51 +508,34 @@ class Proxy:
 
     def _watch_lockstep(self) -> None:
         """The lockstep watchdog (the ticks themselves run in ``on_tx_lockstep``): give up on participants that
-        never join, and leave out of the tick set those that stop answering."""
+        never join, and leave out of the tick set those that stop answering their clock."""
         deadline = time.monotonic() + self.join_timeout_s
         while not self.stop_event.is_set() and not self.finished.wait(0.2):
             with self.lock:
+                now = time.monotonic()
                 if self.tick < 0:
-                    if time.monotonic() > deadline:
+                    if now > deadline:
                         missing = sorted(self.participants - self.joined)
                         self.stop_reason = f"participants {missing} never joined"
                         log.error("lockstep: %s", self.stop_reason)
                         self.finished.set()
-                elif time.monotonic() - self.tick_started > self.tick_timeout_s:
-                    missing = sorted(self.expected - self.received)
-                    log.warning("tick %d: no estimate from %s in %.0f s: leaving them out", self.tick, missing,
-                                self.tick_timeout_s)
-                    self.expected -= set(missing)
-                    self._close_ticks()
+                    continue
+                silent = {n for n in self.active - self.ended if self.done_tick[n] < self.node_tick[n]
+                          and now - self.clock_sent_at[n] > self.tick_timeout_s}
+                if silent:
+                    log.warning("tick %d: no estimate from %s in %.0f s: leaving them out", self.tick,
+                                sorted(silent), self.tick_timeout_s)
+                    self._leave_out(silent)
 
-    def _advance(self) -> None:
-        """Close tick k: deliver what is due by k + 1 (stamped at forwarding time t_k) with clock k + 1.
-
-        In lockstep each participant's deliveries of the tick travel inside its clock message (one message per
-        participant per tick instead of one per edge: the tick's cost is per-message overhead); each delivery
-        is the same rx message, validated the same way, as on rx/<i>/<j> in realtime.
-        """
-        forward_s = self.tick * self.step_s
-        next_tick = self.tick + 1
-        bundles: dict[int, dict[str, list[bytes]]] = {}
-        while self._lockstep_queue and self._lockstep_queue[0][0] <= next_tick:
-            _, _, name, body = heapq.heappop(self._lockstep_queue)
-            source, target = name.split("-")
-            bundles.setdefault(int(target), {}).setdefault(source, []).append(self._delivery(name, body, forward_s))
-        self.tick = next_tick
-        if self.tick % self.scenario.timing.ticks_per_mpc == 0:
-            self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
-        self._send_clock(self.participants, bundles=bundles)
-
-    def _send_clock(self, nodes: set[int], end: bool = False,
-                    bundles: dict[int, dict[str, list[bytes]]] | None = None) -> None:
-        body = {"tick": self.tick, "t": self.tick * self.step_s, "end": end}
-        for node in sorted(nodes):
-            rx = (bundles or {}).get(node, {})
-            # Each clock echoes the incarnation its participant joined with: a participant takes no clock that
-            # was not meant for this run of it (a blind forgery, or one left over from before a restart).
-            inc = self.join_incarnation.get(node)
-            self.bus.put(self.keys.rx_clock(node), wire.encode_map("clock", {**body, "rx": rx, "inc": inc}))
+    def _send_clock(self, node: int, tick: int, bundle: dict[str, list[bytes]] | None = None,
+                    end: bool = False) -> None:
+        # Each clock echoes the incarnation its participant joined with: a participant takes no clock that was
+        # not meant for this run of it (a blind forgery, or one left over from before a restart).
+        self.node_tick[node] = tick
+        self.clock_sent_at[node] = time.monotonic()
+        body = {"tick": tick, "t": tick * self.step_s, "end": end, "rx": bundle or {},
+                "inc": self.join_incarnation.get(node)}
+        self.bus.put(self.keys.rx_clock(node), wire.encode_map("clock", body))
 
 
 def build_parser() -> argparse.ArgumentParser:
