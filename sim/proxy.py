@@ -69,12 +69,16 @@ class ProxyStats:
     rejected: dict[str, int] = field(default_factory=dict)
     corrupted: int = 0
     duplicated: int = 0
+    undeliverable: int = 0
+    """Lockstep: deliveries discarded because their participant was out of the tick set (gone, silent), or
+    older ones of a source that would not fit in one clock message (the follower keeps only the newest)."""
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "received": self.received, "forwarded": self.forwarded, "dropped_by_fault": dict(self.dropped_by_fault),
             "dropped_by_edge": dict(self.dropped_by_edge),
             "rejected": dict(self.rejected), "corrupted": self.corrupted, "duplicated": self.duplicated,
+            "undeliverable": self.undeliverable,
         }
 
 
@@ -272,6 +276,9 @@ class Proxy:
                 if self.mode == "lockstep":
                     due = tick + 1 + max(0, math.ceil(delay_s / self.step_s - 1e-9))
                     target = int(name.split("-")[1])
+                    if target not in self.active:
+                        self.stats.undeliverable += 1  # it gets no clock to carry it; restarted, it starts fresh
+                        continue
                     heapq.heappush(self._queues.setdefault(target, []), (due, next(self._order), name, body))
                 elif delay_s <= 0.0:
                     self._forward(name, body, now)
@@ -412,6 +419,7 @@ class Proxy:
         waiting = set()
         for node in nodes:
             waiting.update(self.out_nodes.get(node, ()))
+            self.stats.undeliverable += len(self._queues.pop(node, []))
         self._advance(waiting)
 
     def _ready(self, node: int) -> bool:
@@ -454,10 +462,19 @@ class Proxy:
         """
         tick = self.node_tick[node]
         forward_s = tick * self.step_s
-        bundle: dict[str, list[bytes]] = {}
+        due: list[tuple[str, bytes]] = []
         queue = self._queues.get(node, [])
         while queue and queue[0][0] <= tick + 1:
             _, _, name, body = heapq.heappop(queue)
+            due.append((name, body))
+        if sum(len(body) for _, body in due) > wire.MAX_MESSAGE_BYTES // 2:
+            # Too many for one message (long delays, duplicates): the newest of each source, which is all the
+            # follower keeps (the observer holds the last value of each in-edge).
+            newest = {name: (name, body) for name, body in due}
+            self.stats.undeliverable += len(due) - len(newest)
+            due = list(newest.values())
+        bundle: dict[str, list[bytes]] = {}
+        for name, body in due:
             bundle.setdefault(name.split("-")[0], []).append(self._delivery(name, body, forward_s))
         self._send_clock(node, tick + 1, bundle)
 

@@ -177,7 +177,7 @@ class Recorder:
         return {
             "sent": stats.get("received", 0), "delivered": stats.get("forwarded", 0),
             "dropped_by_fault": stats.get("dropped_by_fault", {}), "corrupted": stats.get("corrupted", 0),
-            "duplicated": stats.get("duplicated", 0),
+            "duplicated": stats.get("duplicated", 0), "undeliverable": stats.get("undeliverable", 0),
             "rejected_by_proxy": stats.get("rejected", {}), "rejected_by_followers": rejected_by_followers,
             "rejected_by_recorder": dict(self.rejected), "per_follower": followers,
         }

@@ -101,7 +101,7 @@ def test_the_window_bounds_how_far_the_leader_runs_ahead() -> None:
 
 
 def test_a_participant_left_out_is_not_waited_for_and_rejoins_at_the_slowest_tick() -> None:
-    proxy, bus = _proxy()
+    proxy, bus = _proxy(duration_s=4.0)
     _join_all(proxy)
     for node in (0, 1, 2, 4, 5):
         _answer(proxy, node, 0)
@@ -113,11 +113,24 @@ def test_a_participant_left_out_is_not_waited_for_and_rejoins_at_the_slowest_tic
     assert proxy.stats.rejected == {"stale": 1}
     # Its restart: a join with a newer incarnation puts it back at the slowest participant's tick, and its
     # out-neighbours wait for it again from there.
+    # Meanwhile the others run on for longer than the window; what 1 sent 3 is not kept for it (a clock
+    # carrying every delivery of a long absence would be refused as oversized).
+    for tick in range(1, 3 * proxy.window_ticks):
+        for node in (0, 1, 2, 4, 5):
+            if _ticks(bus, node)[-1] == tick:
+                _answer(proxy, node, tick)
+    assert proxy.stats.undeliverable >= 2 * proxy.window_ticks
     proxy.on_tx_lockstep(KEYS.tx(3), wire.encode_join(3, 2))
-    assert _ticks(bus, 3) == [0, proxy.tick] and 3 in proxy.active
+    rejoined = proxy.tick
+    assert rejoined > proxy.window_ticks and _ticks(bus, 3) == [0, rejoined] and 3 in proxy.active
+    assert bus.clocks(3)[-1]["rx"] == {}  # a fresh start
+    ahead = {n: _ticks(bus, n)[-1] for n in (4, 5)}
     for node in (0, 1, 2, 4, 5):
-        _answer(proxy, node, 1)
-    assert _ticks(bus, 4)[-1] == 1  # waits for 3's tick 1
+        if _ticks(bus, node)[-1] == rejoined:
+            _answer(proxy, node, rejoined)
+    assert {n: _ticks(bus, n)[-1] for n in (4, 5)} == ahead  # they wait for 3 again
+    _answer(proxy, 3, rejoined)
+    assert _ticks(bus, 3)[-1] == rejoined + 1 and set(bus.clocks(3)[-1]["rx"]) == {"1"}
 
 
 def _drive(seed: int, duration_s: float, network: dict[str, Any] | None) -> dict[int, list[dict[str, Any]]]:
