@@ -156,10 +156,11 @@ def _outputs(plt, log, ids, color, title, save) -> None:  # type: ignore[no-unty
         _, leader = _series(log, ids[0], "xi0_0")
         ax.plot(t0, leader, "--", color="gray", label="leader xi_01")
         for i in ids:
+            # Each agent's own rows (its leader column too): a restarted or late follower has fewer rows.
             t, y = _series(log, i, "x_0")
             ax.plot(t, y, color=color[i], label=f"y_{i}")
             offset = scenario.agent(i).displacement[0]
-            ax.plot(t, leader + offset, ":", color=color[i], lw=0.8)
+            ax.plot(t, _series(log, i, "xi0_0")[1] + offset, ":", color=color[i], lw=0.8)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("output")
         ax.set_title(f"Formation tracking (dotted: xi_01 + Delta_i) - {title}")

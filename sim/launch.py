@@ -253,7 +253,8 @@ class Launcher:
             self.epoch = time.monotonic() + startup_s  # lockstep ignores it (the proxy's tick is the clock)
             epoch_arg = repr(self.epoch)
         timing = ["--mode", self.mode, "--duration", str(self.duration), "--epoch", epoch_arg]
-        proxy = ["--seed", str(self.seed), *timing, "--log-level", self.args.log_level]
+        # Lockstep: no tick before the recorder listens (it would miss the first statuses of a fast run).
+        proxy = ["--seed", str(self.seed), *timing, "--await", "recorder", "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
         self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
                                        restartable=False, essential=True, roles=("proxy",))

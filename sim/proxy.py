@@ -124,7 +124,8 @@ class Proxy:
     """The proxy's state and loop; ``run`` until stopped."""
 
     def __init__(self, scenario: Scenario, bus: Bus, keys: KeySpace, *, mode: str, seed: int,
-                 duration_s: float, epoch: float, join_timeout_s: float = 120.0, tick_timeout_s: float = 10.0):
+                 duration_s: float, epoch: float, join_timeout_s: float = 120.0, tick_timeout_s: float = 10.0,
+                 awaited: frozenset[str] = frozenset()):
         self.scenario = scenario
         self.bus = bus
         self.keys = keys
@@ -134,6 +135,9 @@ class Proxy:
         self.total_ticks = round(duration_s / self.step_s)
         self.epoch = epoch
         self.join_timeout_s = join_timeout_s
+        # Lockstep: liveliness tokens (besides the participants' joins) that must be up before tick 0, e.g. the
+        # recorder's: its subscriptions are declared before its token, so from then on it misses no status.
+        self.awaited = set(awaited)
         self.tick_timeout_s = tick_timeout_s
         self.faults = LinkFaults(scenario, seed)
         self.fault_lock = threading.Lock()
@@ -340,6 +344,10 @@ class Proxy:
     def on_alive(self, key: str, alive: bool) -> None:
         name = key.rsplit("/", 1)[1]
         if not name.isdigit():
+            if name in self.awaited and alive and self.mode == "lockstep":
+                with self.lock:
+                    self.awaited.discard(name)
+                    self._maybe_start()
             return
         node = int(name)
         with self.lock:
@@ -379,14 +387,7 @@ class Proxy:
             if self.tick < 0:  # phase 1: every participant says it is there
                 if kind == "join":
                     self.joined.add(node)
-                    if self.joined == self.participants:
-                        log.info("lockstep: all %d participants joined: tick 0", len(self.joined))
-                        self.ticking_since = time.monotonic()
-                        self.tick = 0
-                        for each in sorted(self.participants):
-                            self.active.add(each)
-                            self.done_tick[each] = -1
-                            self._send_clock(each, 0)
+                    self._maybe_start()
                 return
             if kind == "join":
                 self._rejoin(node)
@@ -399,6 +400,18 @@ class Proxy:
             self.done_tick[node] = decoded.tick
             self._route(node, payload, decoded.tick * self.step_s, decoded.tick)
             self._advance({node, *self.out_nodes.get(node, ())})
+
+    def _maybe_start(self) -> None:
+        """Tick 0 once every participant has joined and every awaited token is up (under ``self.lock``)."""
+        if self.tick >= 0 or self.joined != self.participants or self.awaited:
+            return
+        log.info("lockstep: all %d participants joined: tick 0", len(self.joined))
+        self.ticking_since = time.monotonic()
+        self.tick = 0
+        for each in sorted(self.participants):
+            self.active.add(each)
+            self.done_tick[each] = -1
+            self._send_clock(each, 0)
 
     def _rejoin(self, node: int) -> None:
         """A (re)started participant: its next clock, at its own tick if it is still in the tick set (its
@@ -533,7 +546,8 @@ class Proxy:
                 if self.tick < 0:
                     if now > deadline:
                         missing = sorted(self.participants - self.joined)
-                        self.stop_reason = f"participants {missing} never joined"
+                        self.stop_reason = (f"participants {missing} never joined" if missing else
+                                            f"{', '.join(sorted(self.awaited))} never came up")
                         log.error("lockstep: %s", self.stop_reason)
                         self.finished.set()
                     continue
@@ -566,6 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float)
     p.add_argument("--epoch", type=epoch_argument, help=EPOCH_HELP)
+    p.add_argument("--await", dest="awaited", action="append", default=[], metavar="NAME",
+                   help="lockstep: also wait for the liveliness token alive/NAME before tick 0 (e.g. recorder)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -599,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
         proxy = Proxy(scenario, bus, keys, mode=args.mode,
                       seed=scenario.seed if args.seed is None else args.seed,
                       duration_s=args.duration or scenario.timing.duration_s,
-                      epoch=epoch)
+                      epoch=epoch, awaited=frozenset(args.awaited))
 
         def stop(signum: int, _frame: object) -> None:
             proxy.stop_reason = f"signal {signal.Signals(signum).name}"

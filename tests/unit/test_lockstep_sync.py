@@ -163,3 +163,16 @@ def test_what_each_participant_receives_does_not_depend_on_the_order_of_answers(
             # Same clocks with the same deliveries (per source, in order); the map's order may differ.
             assert [(c["tick"], c["end"], c["rx"]) for c in other[node]] == \
                    [(c["tick"], c["end"], c["rx"]) for c in runs[0][node]]
+
+
+def test_tick_0_waits_for_the_awaited_tokens_too() -> None:
+    # `swarm up` makes the proxy await the recorder: a fast run's first statuses would otherwise go unheard.
+    bus = ClockBus()
+    proxy = Proxy(EX2, bus, KEYS, mode="lockstep", seed=3, duration_s=1.0, epoch=0.0,  # type: ignore[arg-type]
+                  awaited=frozenset({"recorder"}))
+    _join_all(proxy)
+    assert all(_ticks(bus, n) == [] for n in range(6))
+    proxy.on_alive(KEYS.alive("launcher"), True)  # not awaited
+    assert all(_ticks(bus, n) == [] for n in range(6))
+    proxy.on_alive(KEYS.alive("recorder"), True)
+    assert all(_ticks(bus, n) == [0] for n in range(6))
