@@ -20,6 +20,14 @@ def _series(log: RunLog, agent_id: int, column: str) -> tuple[np.ndarray, np.nda
     return np.array([r["t_s"] for r in rows]), np.array([r[column] for r in rows], dtype=float)
 
 
+def preload() -> None:
+    """Import matplotlib (with the Agg backend) ahead of the first figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+
+
 def write_figures(log: RunLog, out_dir: Path, parallel: bool = False) -> list[Path]:
     """Write the figures as PNGs into out_dir; returns their paths.
 

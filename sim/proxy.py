@@ -446,7 +446,7 @@ class Proxy:
     def _advance(self, candidates: set[int]) -> None:
         """Send every clock that has become due among ``candidates`` and, when the slowest participant moves,
         among those the window held back (under ``self.lock``)."""
-        while candidates:
+        while True:
             for node in sorted(candidates):
                 if node not in self.active or node in self.ended or not self._ready(node):
                     continue
@@ -455,14 +455,15 @@ class Proxy:
                     self._send_clock(node, self.total_ticks, end=True)
                     continue
                 self._deliver_and_tick(node)
-            candidates = set()
+            # Always: the slowest may have moved without any candidate (it left the tick set, or it ended).
             running = [self.node_tick[n] for n in self.active if n not in self.ended]
             slowest = min(running) if running else self.total_ticks
-            if slowest > self.tick:
-                if slowest // self.scenario.timing.ticks_per_mpc > self.tick // self.scenario.timing.ticks_per_mpc:
-                    self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
-                self.tick = slowest
-                candidates = {n for n in self.active if n not in self.ended and self.done_tick[n] == self.node_tick[n]}
+            if slowest <= self.tick:
+                break
+            if slowest // self.scenario.timing.ticks_per_mpc > self.tick // self.scenario.timing.ticks_per_mpc:
+                self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
+            self.tick = slowest
+            candidates = {n for n in self.active if n not in self.ended and self.done_tick[n] == self.node_tick[n]}
         if self.active <= self.ended and not self.finished.is_set():
             self._finish()
 

@@ -29,6 +29,7 @@ from agents.leader import VirtualLeader
 from agents.observer import expm
 from agents.runtime import StopFlag
 from agents.scenario import Scenario, load_scenario
+from sim.figures import preload as preload_figures
 from sim.report import RunLog
 
 log = logging.getLogger("swarm.recorder")
@@ -224,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
         bus.subscribe_queue(keys.events, inbox)
         bus.token(keys.alive("recorder"))
         stop.in_setup = False
+        # matplotlib's import (~0.35 s) now, while the swarm starts, rather than after the run (statuses queue
+        # in the inbox meanwhile).
+        preload_figures()
         while not stop.stopped:
             try:
                 key, payload = inbox.get(timeout=0.2)

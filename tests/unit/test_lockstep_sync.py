@@ -133,6 +133,20 @@ def test_a_participant_left_out_is_not_waited_for_and_rejoins_at_the_slowest_tic
     assert _ticks(bus, 3)[-1] == rejoined + 1 and set(bus.clocks(3)[-1]["rx"]) == {"1"}
 
 
+def test_when_the_slowest_leaves_the_window_moves_even_if_nobody_waited_for_it() -> None:
+    # 5 has no out-neighbour: leaving, it unblocks nobody directly, but it was the slowest.
+    proxy, bus = _proxy(duration_s=4.0)
+    _join_all(proxy)
+    for tick in range(2 * proxy.window_ticks):
+        for node in range(5):
+            if _ticks(bus, node)[-1] == tick:
+                _answer(proxy, node, tick)
+    assert proxy.tick == 0 and max(_ticks(bus, n)[-1] for n in range(5)) == proxy.window_ticks
+    proxy.on_alive(KEYS.alive(5), False)
+    # All of 0..4 had answered tick W: they move on, and so does the slowest.
+    assert proxy.tick == proxy.window_ticks + 1 and all(_ticks(bus, n)[-1] == proxy.window_ticks + 1 for n in range(5))
+
+
 def _drive(seed: int, duration_s: float, network: dict[str, Any] | None) -> dict[int, list[dict[str, Any]]]:
     """Every participant answers each clock, in an order drawn from ``seed``; returns each one's clocks."""
     proxy, bus = _proxy(duration_s)
