@@ -28,7 +28,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,6 +85,14 @@ _INTEGER_PARAM_TYPES = frozenset(
 _EXPECTED_AUTOPILOT = {"px4": _MAV.MAV_AUTOPILOT_PX4, "ardupilot": _MAV.MAV_AUTOPILOT_ARDUPILOTMEGA}
 # What the follower needs from ArduPilot, which sends nothing on a link until asked.
 _ARDUPILOT_STREAMS = (_MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+# Lockstep: the stamped replies carry the state, so the PX4 onboard streams above 1 Hz, paced by the wall
+# clock, are only parsing work (~150 messages per wall second, more than the run's own traffic): stopped on
+# this link (SET_MESSAGE_INTERVAL -1, per link as in PX4; a GCS link keeps its own). HEARTBEAT stays.
+_LOCKSTEP_QUIET_STREAMS = (
+    _MAV.MAVLINK_MSG_ID_ATTITUDE, _MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, _MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    _MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, _MAV.MAVLINK_MSG_ID_GPS_RAW_INT, _MAV.MAVLINK_MSG_ID_SYS_STATUS,
+    _MAV.MAVLINK_MSG_ID_ALTITUDE, _MAV.MAVLINK_MSG_ID_VFR_HUD, _MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+)
 _HOVER_PARAM = {"px4": "MPC_THR_HOVER", "ardupilot": "MOT_THST_HOVER"}
 _CONTROL_MODE_NAME = {"px4": "OFFBOARD", "ardupilot": "GUIDED_NOGPS"}
 
@@ -359,6 +367,8 @@ class MavlinkVehicleLink:
                 self._request_ardupilot_streams(deadline)
                 self._ensure_guid_options(deadline)
             self._read_hover_thrust(deadline)
+            if s.lockstep:
+                self._set_message_intervals(_LOCKSTEP_QUIET_STREAMS, -1.0, deadline)
             if s.autopilot == "ardupilot" and s.angle_boost_compensation is None:
                 self._read_angle_boost(deadline)
             self._begin_handshake_stream()
@@ -740,8 +750,11 @@ class MavlinkVehicleLink:
 
     def _request_ardupilot_streams(self, deadline: float) -> None:
         # ArduPilot sends nothing on a link until asked; these are the messages the follower needs.
-        interval_us = 1e6 / self.settings.telemetry_rate_hz
-        for msg_id in _ARDUPILOT_STREAMS:
+        self._set_message_intervals(_ARDUPILOT_STREAMS, 1e6 / self.settings.telemetry_rate_hz, deadline)
+
+    def _set_message_intervals(self, msg_ids: Sequence[int], interval_us: float, deadline: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for each message (-1: stop it); a refusal is logged, not fatal."""
+        for msg_id in msg_ids:
             result = self._command_long(
                 _MAV.MAV_CMD_SET_MESSAGE_INTERVAL,
                 [float(msg_id), interval_us],

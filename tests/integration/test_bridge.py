@@ -299,6 +299,7 @@ def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.Exit
     assert setpoints and setpoints[0][0] < t_mode < t_arm
     assert (set_mode.param1, set_mode.param2, set_mode.param3) == (1.0, 6.0, 0.0)
     assert arm.param1 == 1.0
+    assert fake.commands(MAV.MAV_CMD_SET_MESSAGE_INTERVAL) == []  # PX4 streams by itself: nothing to ask
     before_mode = [t for t, _ in setpoints if t < t_mode]
     assert before_mode[-1] - before_mode[0] >= 0.9 and len(before_mode) >= 18
     status = link.status()
@@ -469,6 +470,10 @@ def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
     link, fake = make_pair(closer, lockstep=True, lockstep_timeout_s=0.6, peer={"lockstep": True})
     link.start(timeout_s=10.0)
     assert {m.time_boot_ms for _, m in fake.messages("SET_ATTITUDE_TARGET")} == {0}  # handshake at sim time 0
+    # The stamped replies carry the state: the wall-clock telemetry streams are stopped on this link.
+    intervals = {int(m.param1): m.param2 for _, m in fake.commands(MAV.MAV_CMD_SET_MESSAGE_INTERVAL)}
+    assert intervals[MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == -1.0
+    assert intervals[MAV.MAVLINK_MSG_ID_ATTITUDE] == -1.0 and MAV.MAVLINK_MSG_ID_HEARTBEAT not in intervals
 
     # No background stream in lockstep (a 20 Hz stream would put ~6 setpoints in the window). The window opens
     # 0.2 s after start() so a last handshake setpoint still in flight on a loaded machine is not counted.
