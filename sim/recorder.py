@@ -223,11 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     with Bus(args.router) as bus:
         bus.subscribe_queue(f"{keys.root}/status/*", inbox)
         bus.subscribe_queue(keys.events, inbox)
+        # matplotlib's import (~0.35 s of CPU) while the swarm starts rather than after the run, and before the
+        # token: the realtime epoch and the lockstep tick 0 wait for it, so the burst never competes with the
+        # run (statuses already queue in the inbox).
+        preload_figures()
         bus.token(keys.alive("recorder"))
         stop.in_setup = False
-        # matplotlib's import (~0.35 s) now, while the swarm starts, rather than after the run (statuses queue
-        # in the inbox meanwhile).
-        preload_figures()
         while not stop.stopped:
             try:
                 key, payload = inbox.get(timeout=0.2)

@@ -41,17 +41,19 @@ def _problem(ex1: Scenario) -> tuple[FormationMpc, tuple[np.ndarray, ...]]:
 def test_a_solve_preempted_past_the_budget_is_still_applied(ex1: Scenario) -> None:
     mpc, args = _problem(ex1)
     assert mpc.decide(*args).source == "mpc"  # the baseline: a quick solve is used
-    mpc.wall_budget_s = 0.02
-    mpc._solver = _Slowed(mpc._solver, sleep_s=0.06)  # 60 ms of wall time, a few ms of CPU
+    # Budget 100 ms against a solve of a few ms of CPU: this VM's thread CPU clock sometimes jumps by 10-13 ms
+    # across a sleep (p99 9 ms over 150 sleeps of 60 ms, measured), which a 20 ms budget did not absorb.
+    mpc.wall_budget_s = 0.1
+    mpc._solver = _Slowed(mpc._solver, sleep_s=0.3)  # 300 ms of wall time, a few ms of CPU
     decision = mpc.decide(*args)
-    assert decision.solve_s > 0.05  # the wall time is what is reported
+    assert decision.solve_s > 0.25  # the wall time is what is reported
     assert decision.source == "mpc"  # but not held against the budget
 
 
 def test_a_solve_using_more_cpu_than_the_budget_falls_back_to_lemma_1(ex1: Scenario) -> None:
     mpc, args = _problem(ex1)
-    mpc.wall_budget_s = 0.02
-    mpc._solver = _Slowed(mpc._solver, spin_s=0.04)
+    mpc.wall_budget_s = 0.1
+    mpc._solver = _Slowed(mpc._solver, spin_s=0.2)  # twice the budget in CPU time
     decision = mpc.decide(*args)
     assert decision.source == "timeout" and decision.fallback
     assert np.all(decision.input >= ex1.agent(1).input_lower) and np.all(decision.input <= ex1.agent(1).input_upper)
