@@ -317,12 +317,16 @@ def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.Exit
     window = fake.messages("SET_ATTITUDE_TARGET", since_s=t0 + 0.05)
     window = [(t, m) for t, m in window if t <= t0 + 2.05]  # a 2 s window of receive times
     msgs = [m for _, m in window]
-    # The bridge's schedule is exactly 20 Hz (its stamps); what arrives may jitter by a few tens of ms on a
-    # busy machine, so the window may lose one frame at each edge: >= 38 in 2 s, never a gap near 0.5 s.
+    # The bridge's schedule is 20 Hz on a fixed grid (stamps = send times): a late frame is followed by an early
+    # one, and after a stall longer than a period the missed slots are skipped, never sent in a burst. This VM
+    # stalls a process for 10-100 ms now and then (DESIGN section 10), so: the typical interval is 50 ms, the
+    # rate over the window is 19-20.5 Hz (one skipped slot allowed), and never a gap near PX4's 0.5 s timeout.
     stamps = [m.time_boot_ms for m in msgs]
     assert stamps == sorted(stamps)
-    assert (len(stamps) - 1) / (stamps[-1] - stamps[0]) * 1000.0 >= 19.9
-    assert len(window) >= 38
+    intervals = np.diff(stamps)
+    assert np.median(intervals) == pytest.approx(50.0, abs=1.0), intervals
+    assert 19.0 <= (len(stamps) - 1) / (stamps[-1] - stamps[0]) * 1000.0 <= 20.5, intervals
+    assert len(window) >= 37
     assert max(np.diff([t for t, _ in window])) < 0.2
     assert all(m.type_mask == 7 for m in msgs)
     assert all(m.thrust == pytest.approx(0.42, abs=1e-6) for m in msgs)  # float32 on the wire
