@@ -955,14 +955,19 @@ def bench_scale(cfg: argparse.Namespace, work: Path, report: Report) -> dict[str
         if high is None or high - low <= 10:
             break
         attempt(int(round((low + high) / 2 / 5) * 5))
+    tried = sorted(soft)
     for v in verdicts:
-        result[f"largest_{v.removeprefix('pass_')}"] = max(passed[v], default=0)
+        # Monotone: N counts only if every smaller N tried passed too (a lucky attempt above a failure does not).
+        result[f"largest_{v.removeprefix('pass_')}"] = max(
+            (n for n in passed[v] if all(m in passed[v] for m in tried if m < n)), default=0)
+        result[f"largest_any_{v.removeprefix('pass_')}"] = max(passed[v], default=0)
     result["smallest_failing_deadline_steady"] = min(
         (f for f in failed if f > result["largest_deadline_steady"]), default=None)
     result["missed_share_by_n"] = soft
     result["largest_under_1pct_missed"] = max((n for n, share in soft.items() if share < 0.01), default=0)
     result["rule"] = ("N passes when one of at most two attempts has no missed deadline in the steady window "
-                      "(a second attempt only after a failure, since other users load this machine)")
+                      "(a second attempt only after a failure, since other users load this machine), and the "
+                      "figure is the largest N below which every N tried passed")
     return result
 
 

@@ -461,28 +461,31 @@ class Launcher:
         return 130
 
     def _stop_all(self) -> None:
-        """SIGTERM in dependency order (participants, recorder, vehicles, proxy), then SIGKILL.
+        """SIGTERM in dependency order (participants; the recorder and the vehicles, which need nothing from
+        each other; the proxy, the router of all of them), then SIGKILL.
 
-        Interrupted (Ctrl-C, SIGTERM, a failure): everything is down within 5 s, each group with its share of
+        Interrupted (Ctrl-C, SIGTERM, a failure): everything is down within 5 s, each child with its share of
         the time. At the normal end of a run the recorder may take longer: it is writing the results.
         """
-        groups = [
-            ([n for n in self.children if n.startswith(("follower", "leader"))], 1.5),
-            (["recorder"], 1.8 if self.stop_reason != "end of run" else 60.0),
-            ([n for n in self.children if n.startswith("vehicle")], 0.6), (["proxy"], 0.6),
+        vehicles = [n for n in self.children if n.startswith("vehicle")]
+        groups: list[dict[str, float]] = [
+            {n: 1.5 for n in self.children if n.startswith(("follower", "leader"))},
+            # Vehicles first: waited for (briefly) while the recorder writes the results.
+            {**{n: 0.6 for n in vehicles}, "recorder": 1.8 if self.stop_reason != "end of run" else 60.0},
+            {"proxy": 0.6},
         ]
-        for group, share_s in groups:
-            deadline = time.monotonic() + share_s
+        for group in groups:
+            started = time.monotonic()
             for name in group:
                 child = self.children[name]
                 if child.running():
                     child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
-            for name in group:
+            for name, share_s in group.items():
                 child = self.children[name]
                 if child.process is None:
                     continue
                 try:
-                    child.process.wait(timeout=max(0.05, deadline - time.monotonic()))
+                    child.process.wait(timeout=max(0.05, started + share_s - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     log.warning("%s did not stop on SIGTERM: SIGKILL", name)
                     child.process.kill()
