@@ -131,8 +131,13 @@ def test_a_swarm_runs_through_the_acl_router_with_one_login_per_role(acl_router:
     # the swarm legitimately sends passes the ACL, so the run equals the reference as without it.
     for role, password in PASSWORDS.items():
         monkeypatch.setenv(f"{CONFIG_ENV}_{role.upper()}", str(_credentials(tmp_path, role, password)))
-    swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "lockstep", "--duration", "4", "--router", acl_router)
-    swarm.wait(120)
+    _assert_ex1_swarm_equals_the_reference(acl_router, tmp_path)
+
+
+def _assert_ex1_swarm_equals_the_reference(endpoint: str, tmp_path: Path) -> None:
+    """A 4 s Example 1 lockstep swarm through the router at ``endpoint`` equals the reference (within 1e-9, as
+    without a router in between), and the proxy refused nothing it was sent."""
+    Swarm(tmp_path / "run", str(EX1), "--mode", "lockstep", "--duration", "4", "--router", endpoint).wait(120)
     distributed = read_log(tmp_path / "run" / "log.csv")
     reference = _reference_rows(EX1, 4.0, tmp_path / "ref")
     assert max(_max_differences(distributed, reference).values()) < 1e-9
@@ -186,9 +191,4 @@ def test_a_swarm_runs_through_the_per_node_acl_with_one_login_per_node(node_acl:
     endpoint, clients = node_acl
     for client in clients.glob("*.json5"):
         monkeypatch.setenv(f"{CONFIG_ENV}_{client.stem.upper()}", str(client))
-    swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "lockstep", "--duration", "4", "--router", endpoint)
-    swarm.wait(120)
-    distributed = read_log(tmp_path / "run" / "log.csv")
-    reference = _reference_rows(EX1, 4.0, tmp_path / "ref")
-    assert max(_max_differences(distributed, reference).values()) < 1e-9
-    assert json.loads((tmp_path / "run" / "summary.json").read_text())["messages"]["rejected_by_proxy"] == {}
+    _assert_ex1_swarm_equals_the_reference(endpoint, tmp_path)
