@@ -52,7 +52,7 @@ def _unpack_arrays(obj: dict[str, Any], fields: tuple[tuple[str, tuple[int, ...]
     """The named arrays of a message, checked for shape and finiteness.
 
     One copy and one finiteness check for all of them: per array, numpy's call overhead was most of an
-    estimate's validation (12 against 4 us for an estimate of Example 2, bench in docs/performance.md).
+    estimate's validation (the arrays of an Example 2 estimate: 12 us checked one by one, 4 us together).
     """
     raw = [_array_bytes(obj.get(name), shape, name) for name, shape in fields]
     flat = np.frombuffer(b"".join(raw), dtype="<f8").astype(float)
