@@ -169,6 +169,30 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
     assert four["formation_error_final"] < 0.2
 
 
+def test_lockstep_a_killed_follower_rejoins_at_the_slowest_tick_and_reconverges(tmp_path: Path) -> None:
+    # Lockstep has no global barrier (sim/proxy.py): the others go on without the dead follower, its restart
+    # rejoins at the slowest participant's tick with fresh estimates, and the run ends normally.
+    swarm = Swarm(tmp_path / "run", str(EX2), "--mode", "lockstep", "--duration", "60", "--vehicles", "plant")
+    try:
+        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 4.0 for a in s["agents"]), 60, "the run")
+        os.kill(status["processes"]["follower4"]["pid"], signal.SIGKILL)
+        assert "stopped (end of run)" in swarm.wait(120)
+    finally:
+        swarm.kill()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["restarts"]["follower4"] == 1 and summary["stop_reason"] == "end of run"
+    assert summary["messages"]["undeliverable"] > 0  # what 2 and 3 sent it while it was out
+    rows = [r for r in read_log(tmp_path / "run" / "log.csv") if r["agent"] == "4"]
+    times = [float(r["t_s"]) for r in rows]
+    gap = max(range(1, len(times)), key=lambda k: times[k] - times[k - 1])
+    assert times[gap] - times[gap - 1] > 1.0  # the MPC instants it missed while dead
+    assert float(rows[gap]["leader_state_error"]) > 1.0  # it came back with fresh (zero) estimates ...
+    four = summary["agents"][3]
+    assert times[-1] == pytest.approx(60.0)  # ... ran to the end ...
+    # ... and reconverged from its in-neighbours (the reference reaches ~1e-12 in 30 s from the start).
+    assert four["leader_state_error_final"] < 1e-3 and four["dynamics_error_final"] < 1e-3
+
+
 def test_sigterm_to_the_launcher_leaves_no_process(tmp_path: Path) -> None:
     swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "realtime", "--duration", "300")
     try:
