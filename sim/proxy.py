@@ -145,9 +145,13 @@ class Proxy:
         self.events: list[dict[str, Any]] = []
         self.out_edges: dict[int, list[str]] = {}
         self.out_nodes: dict[int, list[int]] = {}
+        self.in_nodes: dict[int, list[int]] = {}
+        self.edge_ends: dict[str, tuple[int, int]] = {}  # edge name -> (source, target), not parsed per message
         for e in scenario.edges:
             self.out_edges.setdefault(e.source, []).append(e.name)
             self.out_nodes.setdefault(e.source, []).append(e.target)
+            self.in_nodes.setdefault(e.target, []).append(e.source)
+            self.edge_ends[e.name] = (e.source, e.target)
         # rx/<i>/<j> of every edge, built once: forwarding is the per-message hot path (bench/swarm.py).
         self.rx_keys = {e.name: keys.rx(e.target, e.source) for e in scenario.edges}
         self.rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 7])
@@ -156,9 +160,6 @@ class Proxy:
         # of the participants, so the corrupted bytes are reproducible.
         self.corrupt_rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 99])
                              for name, f in self.faults.edges.items()}
-        self.in_nodes: dict[int, list[int]] = {}
-        for e in scenario.edges:
-            self.in_nodes.setdefault(e.target, []).append(e.source)
         self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
         self.participants = set(range(0, scenario.num_followers + 1))
         # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to
@@ -185,7 +186,6 @@ class Proxy:
         self.ticking_since = 0.0
         self.joined: set[int] = set()
         self.join_incarnation: dict[int, int] = {}
-        self.alive: set[int] = set()
 
     # ---------------------------------------------------------------------------------------------- time
     def now_s(self) -> float:
@@ -279,7 +279,7 @@ class Proxy:
             for delay_s in outcome.delays_s:
                 if self.mode == "lockstep":
                     due = tick + 1 + max(0, math.ceil(delay_s / self.step_s - 1e-9))
-                    target = int(name.split("-")[1])
+                    target = self.edge_ends[name][1]
                     if target not in self.active:
                         self.stats.undeliverable += 1  # it gets no clock to carry it; restarted, it starts fresh
                         continue
@@ -350,11 +350,9 @@ class Proxy:
                     self._maybe_start()
             return
         node = int(name)
+        if alive:
+            return
         with self.lock:
-            if alive:
-                self.alive.add(node)
-                return
-            self.alive.discard(node)
             if self.mode == "lockstep" and self.tick >= 0 and node in self.active - self.ended:
                 log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.node_tick[node],
                             node)
@@ -489,7 +487,7 @@ class Proxy:
             due = list(newest.values())
         bundle: dict[str, list[bytes]] = {}
         for name, body in due:
-            bundle.setdefault(name.split("-")[0], []).append(self._delivery(name, body, forward_s))
+            bundle.setdefault(str(self.edge_ends[name][0]), []).append(self._delivery(name, body, forward_s))
         self._send_clock(node, tick + 1, bundle)
 
     def _finish(self) -> None:
