@@ -143,6 +143,7 @@ class Follower:
             "x": state.tolist(), "xi": o.leader_state_estimate.tolist(),
             "S": o.dynamics_matrix_estimate.reshape(-1).tolist(), "D": o.displacement_estimate.tolist(),
             "u": decision.input.tolist(), "source": decision.source, "solve_ms": decision.solve_s * 1000.0,
+            "solve_cpu_ms": decision.solve_cpu_s * 1000.0,
             "sliding": decision.sliding_norm, "feasible": decision.lyapunov_feasible,
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
             "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},

@@ -91,6 +91,9 @@ class ControlDecision:
     lyapunov_feasible: bool
     meets_lyapunov: bool
     sliding_norm: float
+    solve_cpu_s: float = 0.0
+    """This thread's CPU time in the solver (``time.thread_time``): the wall time minus preemption, what the
+    realtime budget bounds; on a loaded machine the two differ several-fold."""
 
     @property
     def fallback(self) -> bool:
@@ -226,19 +229,19 @@ class FormationMpc:
             solution = self._solver(**args)
             stats = self._solver.stats()
         except RuntimeError:
-            elapsed = time.perf_counter() - started
+            elapsed, elapsed_cpu = time.perf_counter() - started, time.thread_time() - started_cpu
             self._remember(fallback.input)
-            return self._from_fallback(fallback, "solver_failed", elapsed, 0, sliding_norm)
+            return self._from_fallback(fallback, "solver_failed", elapsed, 0, sliding_norm, elapsed_cpu)
         elapsed = time.perf_counter() - started
         elapsed_cpu = time.thread_time() - started_cpu
         iterations = int(stats.get("iter_count", 0))
         u_all = np.asarray(solution["x"]).reshape(-1)
         if not stats.get("success", False) or not np.all(np.isfinite(u_all)):
             self._remember(fallback.input)
-            return self._from_fallback(fallback, "solver_failed", elapsed, iterations, sliding_norm)
+            return self._from_fallback(fallback, "solver_failed", elapsed, iterations, sliding_norm, elapsed_cpu)
         if self.wall_budget_s is not None and elapsed_cpu > self.wall_budget_s:
             self._remember(fallback.input)
-            return self._from_fallback(fallback, "timeout", elapsed, iterations, sliding_norm)
+            return self._from_fallback(fallback, "timeout", elapsed, iterations, sliding_norm, elapsed_cpu)
         u_first = u_all[: model.input_dim]
         inside = np.all(u_all >= self._lbx - BOUND_TOLERANCE) and np.all(u_all <= self._ubx + BOUND_TOLERANCE)
         applied = model.saturate(u_first)  # removes sub-tolerance excursions only
@@ -247,11 +250,11 @@ class FormationMpc:
         )
         if not inside or not meets:
             self._remember(fallback.input)
-            return self._from_fallback(fallback, "invalid_solution", elapsed, iterations, sliding_norm)
+            return self._from_fallback(fallback, "invalid_solution", elapsed, iterations, sliding_norm, elapsed_cpu)
         self._warm_u = np.clip(u_all, self._lbx, self._ubx)
         self._warm_lam_x = np.asarray(solution["lam_x"]).reshape(-1)
         self._warm_lam_g = np.asarray(solution["lam_g"]).reshape(-1)
-        return ControlDecision(applied, "mpc", elapsed, iterations, True, True, sliding_norm)
+        return ControlDecision(applied, "mpc", elapsed, iterations, True, True, sliding_norm, elapsed_cpu)
 
     def _warm_start(self, fallback_input: np.ndarray) -> np.ndarray:
         """The last solution shifted by one move (its last move repeated), or the fallback held."""
@@ -267,9 +270,9 @@ class FormationMpc:
 
     @staticmethod
     def _from_fallback(fallback: FallbackResult, source: str, elapsed: float, iterations: int,
-                       sliding_norm: float) -> ControlDecision:
+                       sliding_norm: float, elapsed_cpu: float = 0.0) -> ControlDecision:
         return ControlDecision(fallback.input, source, elapsed, iterations, fallback.lyapunov_feasible,
-                               fallback.meets_lyapunov, sliding_norm)
+                               fallback.meets_lyapunov, sliding_norm, elapsed_cpu)
 
 
 __all__ = ["ControlDecision", "FormationMpc", "TrackingTerms"]

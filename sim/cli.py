@@ -70,7 +70,7 @@ def _print_summary(summary: dict, out: Path) -> None:  # type: ignore[type-arg]
     run = f"{summary['scenario']} ({summary['mode']}, seed {summary['seed']}, {summary['duration_s']} s)"
     print(f"{run}: results in {out}")
     print(f"{'agent':>5} {'formation':>10} {'leader':>10} {'dynamics':>10} {'displace':>10} {'viol':>5} "
-          f"{'solves':>6} {'fallbk':>6} {'p50 ms':>7} {'p99 ms':>7}")
+          f"{'solves':>6} {'fallbk':>6} {'p50 ms':>7} {'p99 ms':>7} {'cpu p50':>7}")
     for a in summary["agents"]:
         if "formation_error_final" not in a:
             print(f"{a['id']:>5}  (no data)")
@@ -78,7 +78,8 @@ def _print_summary(summary: dict, out: Path) -> None:  # type: ignore[type-arg]
         print(f"{a['id']:>5} {a['formation_error_final']:10.3e} {a['leader_state_error_final']:10.3e} "
               f"{a['dynamics_error_final']:10.3e} {a['displacement_error_final']:10.3e} "
               f"{a['input_bound_violations']:>5} {a['mpc_solves']:>6} {a['mpc_fallbacks']:>6} "
-              f"{(a['mpc_solve_ms_p50'] or float('nan')):7.3f} {(a['mpc_solve_ms_p99'] or float('nan')):7.3f}")
+              f"{(a['mpc_solve_ms_p50'] or float('nan')):7.3f} {(a['mpc_solve_ms_p99'] or float('nan')):7.3f} "
+              f"{(a.get('mpc_solve_cpu_ms_p50') or float('nan')):7.3f}")
 
 
 def _passthrough(module: str) -> Callable[[list[str]], int]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import queue
 import sys
 import time
@@ -164,6 +165,7 @@ class Recorder:
                 np.asarray(s["S"], dtype=float).reshape(rn, rn), np.asarray(s["D"], dtype=float),
                 np.asarray(s["u"], dtype=float), str(s["source"]), float(s["solve_ms"]) / 1000.0,
                 float(s["sliding"]), bool(s["feasible"]), float(s["cS"]), float(s["cD"]), weights_at[round(t, 9)],
+                solve_cpu_s=float(s.get("solve_cpu_ms", math.nan)) / 1000.0,  # absent from older followers
             )
         return run
 

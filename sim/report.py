@@ -53,7 +53,7 @@ class RunLog:
         self.columns = (
             ["t_s", "agent", "formation_error", "leader_state_error", "dynamics_error", "displacement_error"]
             + [f"u_{j}" for j in range(m)]
-            + ["fallback", "source", "solve_ms", "sliding_norm", "lyapunov_feasible", "c_S", "c_Delta"]
+            + ["fallback", "source", "solve_ms", "solve_cpu_ms", "sliding_norm", "lyapunov_feasible", "c_S", "c_Delta"]
             + [f"x_{j}" for j in range(rn)] + [f"xi0_{j}" for j in range(rn)] + [f"xi_hat_{j}" for j in range(rn)]
             + [f"w_{name}" for name in self.edge_names]
         )
@@ -67,7 +67,8 @@ class RunLog:
         )
         self.add_row(t_s, follower.id, state, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
                      o.displacement_estimate, decision.input, decision.source, decision.solve_s,
-                     decision.sliding_norm, decision.lyapunov_feasible, o.dynamics_gain, o.displacement_gain, weights)
+                     decision.sliding_norm, decision.lyapunov_feasible, o.dynamics_gain, o.displacement_gain, weights,
+                     solve_cpu_s=decision.solve_cpu_s)
 
     def record_observers(self, t_s: float, followers: Iterable[FollowerCore], leader_state: np.ndarray,
                          faults: LinkFaults) -> None:
@@ -82,7 +83,7 @@ class RunLog:
     def add_row(self, t_s: float, agent_id: int, state: np.ndarray | None, leader_state: np.ndarray,
                 xi_hat: np.ndarray, s_hat: np.ndarray, delta_hat: np.ndarray, u: np.ndarray | None, source: str,
                 solve_s: float, sliding_norm: float, feasible: bool, c_s: float, c_delta: float,
-                weights: Mapping[str, float]) -> None:
+                weights: Mapping[str, float], *, solve_cpu_s: float = 0.0) -> None:
         """Append one row from raw values (the recorder of `swarm up` builds rows from messages)."""
         m = self.scenario.agents[0].input_lower.shape[0]
         rn = leader_state.shape[0]
@@ -93,6 +94,7 @@ class RunLog:
         row["fallback"] = int(source not in ("mpc", ""))
         row["source"] = source
         row["solve_ms"] = solve_s * 1000.0
+        row["solve_cpu_ms"] = solve_cpu_s * 1000.0
         row["sliding_norm"] = sliding_norm
         row["lyapunov_feasible"] = int(bool(feasible))
         row["c_S"] = c_s
@@ -123,6 +125,7 @@ class RunLog:
                 )
             )
             solve_ms = [r["solve_ms"] for r in rows if r["source"] == "mpc"]
+            solve_cpu_ms = [r["solve_cpu_ms"] for r in rows if r["source"] == "mpc"]
             sources: dict[str, int] = {}
             for r in rows:
                 if r["source"]:
@@ -140,6 +143,9 @@ class RunLog:
                 "lyapunov_infeasible_instants": sources.get("infeasible", 0),
                 "mpc_solve_ms_p50": float(np.percentile(solve_ms, 50)) if solve_ms else math.nan,
                 "mpc_solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms else math.nan,
+                # CPU time: what a solve costs, without the preemption its wall time includes under load.
+                "mpc_solve_cpu_ms_p50": float(np.percentile(solve_cpu_ms, 50)) if solve_cpu_ms else math.nan,
+                "mpc_solve_cpu_ms_p99": float(np.percentile(solve_cpu_ms, 99)) if solve_cpu_ms else math.nan,
                 "nan_values": sum(1 for r in rows for k in ("formation_error", "leader_state_error") if
                                   isinstance(r[k], float) and math.isnan(r[k])),
             })

@@ -19,7 +19,8 @@ pytestmark = pytest.mark.slow
 
 EX1 = ROOT / "deploy" / "scenarios" / "ex1.toml"
 EX2 = ROOT / "deploy" / "scenarios" / "ex2.toml"
-SKIP = {"solve_ms", "source"}  # wall-clock measurements; 'source' is compared separately
+TIMINGS = {"solve_ms", "solve_cpu_ms"}  # measured, not computed: they differ between any two runs
+SKIP = TIMINGS | {"source"}  # 'source' is compared separately
 
 
 def _reference_rows(path: Path, duration: float, tmp: Path) -> list[dict[str, str]]:
@@ -71,7 +72,7 @@ def test_same_seed_gives_identical_logs(ex1_lockstep: Path, tmp_path: Path) -> N
     a, b = read_log(ex1_lockstep / "log.csv"), read_log(tmp_path / "log.csv")
     assert len(a) == len(b)
     for ra, rb in zip(a, b, strict=True):
-        assert {k: v for k, v in ra.items() if k != "solve_ms"} == {k: v for k, v in rb.items() if k != "solve_ms"}
+        assert {k: v for k, v in ra.items() if k not in TIMINGS} == {k: v for k, v in rb.items() if k not in TIMINGS}
 
 
 def test_ex2_lockstep_through_mavlink_vehicles_matches_the_reference(tmp_path: Path) -> None:

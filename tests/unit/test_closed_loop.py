@@ -102,5 +102,17 @@ def test_reference_is_deterministic(ex1: Scenario) -> None:
     assert len(a) == len(b)
     for ra, rb in zip(a, b, strict=True):
         for key, value in ra.items():
-            if key != "solve_ms":
+            if key not in ("solve_ms", "solve_cpu_ms"):  # measured, not computed
                 assert value == rb[key] or (isinstance(value, float) and np.isnan(value) and np.isnan(rb[key]))
+
+
+def test_solve_times_are_recorded_as_wall_and_cpu(ex1: Scenario) -> None:
+    # Every solved instant carries both clocks; an instant decided without the solver (16g infeasible: the
+    # Lemma-1 control) carries 0 for both. No bound between the two: on a VM the thread CPU clock can jump.
+    result = run_reference(ex1, duration_s=3.0)
+    rows = result.log.rows
+    solved = [r for r in rows if r["source"] == "mpc"]
+    assert solved and all(r["solve_ms"] > 0.0 and 0.0 < r["solve_cpu_ms"] < 1e4 for r in solved)
+    assert all(r["solve_ms"] == 0.0 == r["solve_cpu_ms"] for r in rows if r["source"] == "infeasible")
+    for agent in result.log.summary(3.0)["agents"]:
+        assert agent["mpc_solve_cpu_ms_p50"] > 0.0 and math.isfinite(agent["mpc_solve_cpu_ms_p99"])
