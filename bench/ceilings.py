@@ -23,6 +23,9 @@ lockstep   Example 2's participants (the leader and 5 followers) as null process
            time: null start-up (each process importing the product's modules and opening a session, all in
            parallel) + (messaging CPU + the reference's compute CPU) / cores, perfectly overlapped. No results
            or figures written, no vehicles: a MAVLink run adds five processes and the vehicles' handshake.
+           The same with the product's math (lean participants, estimates routed along Example 2's graph
+           inside the clock), and the product itself (``swarm up ex2 --mode lockstep --vehicles plant``) in
+           the same run, so their ticking compares directly.
 relay      a hub that re-publishes every tx sample unchanged on an rx key (the proxy's put: not express), a
            sender putting as fast as it can, a receiver counting: the best 1-s rate at the receiver and the
            hub's CPU per forward, against a plain hop through a router (no hub) in the same run.
@@ -534,6 +537,22 @@ def example2_compute_cpu_s() -> float:
     return time.process_time() - started
 
 
+def measure_product_lockstep(ticks: int) -> dict[str, Any]:
+    """The product in the same run: ``swarm up ex2 --mode lockstep --vehicles plant`` (bench/swarm.py's phases)."""
+    from swarm import PROCS, _phases, run_swarm_up
+
+    duration_s = ticks * EX2_STEP_S
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            run = run_swarm_up("ex2", Path(tmp) / "up", ["--mode", "lockstep", "--duration", repr(duration_s),
+                                                         "--vehicles", "plant"], timeout_s=600)
+        finally:
+            PROCS.stop_all()
+        if run.code != 0 or run.error:
+            raise RuntimeError(f"swarm up exited {run.code} {run.error}")
+        return _phases(run, duration_s)
+
+
 def measure_relay(seconds: float, through_hub: bool) -> dict[str, Any]:
     """A blasting sender and a counting receiver, through a re-publishing hub or through a plain router."""
     group = Group()
@@ -606,10 +625,17 @@ def run(only: str | None, followers: int, seconds: float, ticks: int) -> dict[st
               f"{lean['startup_s']:.2f} s, ticking {lean['ticking_wall_s']:.2f} s "
               f"({simulated_s / lean['ticking_wall_s']:.1f}x real time on ticking alone), CPU "
               f"{lean['messaging_cpu_ms_per_tick']:.2f} ms per tick", flush=True)
+        product = measure_product_lockstep(ticks)
+        print(f"lockstep: the product, swarm up ex2 --mode lockstep --vehicles plant: total "
+              f"{product['total_wall_s']:.2f} s ({product.get('total_ratio', float('nan')):.1f}x), ticking "
+              f"{product.get('ticking_s', float('nan')):.2f} s ({product.get('ticking_ratio', float('nan')):.1f}x): "
+              f"ticking {product.get('ticking_s', float('nan')) / lean['ticking_wall_s']:.2f}x the lean run's",
+              flush=True)
         out["lockstep"] = {"null": null, "reference_compute_cpu_s": compute, "null_lower_bound_total_s": bound,
                            "null_ceiling_x_real_time": simulated_s / bound, "lean": lean,
                            "lean_x_real_time_start_up_and_ticking":
-                               simulated_s / (lean["startup_s"] + lean["ticking_wall_s"])}
+                               simulated_s / (lean["startup_s"] + lean["ticking_wall_s"]),
+                           "product": product}
         verdicts.append(("lean lockstep Example 2 (plants), x real time: start-up + ticking",
                          f"{out['lockstep']['lean_x_real_time_start_up_and_ticking']:.1f}x",
                          f">= {TARGETS['lockstep_x_real_time']:.0f}x total"))
