@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import datetime as dt
 import json
 import logging
 import math
@@ -395,7 +396,11 @@ class Launcher:
         for child in self.children.values():
             child.argv = with_epoch(child.argv, self.epoch)
         bus.put(self.keys.epoch, epoch_reply(self.epoch))  # the waiting processes subscribe to it
-        log.info("every participant ready after %.1f s: epoch fixed", time.monotonic() - self.started)
+        # The wall-clock time of t = 0 as well: what lines the run's log up with the vehicles' own logs (a .tlog
+        # stamps wall time; PX4's ULog its boot time, which the .tlog relates to wall time).
+        t0 = dt.datetime.fromtimestamp(time.time() + (self.epoch - time.monotonic()), dt.UTC)
+        print(f"swarm up: every participant ready after {time.monotonic() - self.started:.1f} s; t = 0 at "
+              f"{t0.isoformat(timespec='milliseconds').replace('+00:00', 'Z')}", flush=True)
 
     def _start_when_ready(self, bus: Bus, now: float) -> str | None:
         """Realtime, before the epoch: fix it once everyone is ready; the reason to give up if that takes too long."""

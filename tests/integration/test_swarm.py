@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -143,9 +145,16 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
         # The first start waited for the launcher's epoch; the restart is given it on its command line.
         argv = Path(f"/proc/{restarted['processes']['follower4']['pid']}/cmdline").read_bytes().split(b"\0")
         assert float(argv[argv.index(b"--epoch") + 1]) == status["epoch"]
-        swarm.wait(60)
+        epoch_wall = time.time() - (time.monotonic() - status["epoch"])  # same host, same monotonic clock
+        output = swarm.wait(60)
     finally:
         swarm.kill()
+    # The launcher says when t = 0 was on the wall clock (to line the run up with the vehicles' own logs); both
+    # come from the same epoch, so only the two clock readings apart differ (0.25 s: this VM stalls ~0.1 s).
+    printed = re.search(r"t = 0 at (\S+)Z", output)
+    assert printed, output
+    t0 = dt.datetime.fromisoformat(printed.group(1)).replace(tzinfo=dt.UTC).timestamp()
+    assert abs(t0 - epoch_wall) < 0.25
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     four = summary["agents"][3]
     assert four["restarts"] == 1
