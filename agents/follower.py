@@ -122,7 +122,9 @@ class Follower:
     def _control(self, tick: int, t_s: float, instant_s: float | None = None) -> None:
         """Measure, decide, command, report. ``instant_s`` (realtime): the MPC instant this decision is due at;
         a decision issued later than it + delta counts as a missed deadline, in this decision's own status."""
-        state = self.link.state()
+        # Realtime: the state at t_k on this host's clock, not at whenever the last sample came (bridge/sample_time).
+        realtime = self.settings.mode == "realtime" and self.settings.epoch is not None
+        state = self.link.state(self.settings.epoch + t_s if realtime else None)
         if state is None or not np.all(np.isfinite(state)):
             log.warning("t=%.2f: no fresh vehicle state: holding the last command", t_s)
             # Still say so: the status table must show a lost vehicle, not the last good row.

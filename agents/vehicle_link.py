@@ -26,8 +26,12 @@ class VehicleLink(Protocol):
     def tick(self, t_s: float) -> None:
         """Advance to simulated time t_s (lockstep) under the held command; a no-op bookkeeping call otherwise."""
 
-    def state(self) -> np.ndarray | None:
-        """The latest measured state x_i (r*n,) in the paper's frame, or None if none is fresh."""
+    def state(self, at_s: float | None = None) -> np.ndarray | None:
+        """The measured state x_i (r*n,) in the paper's frame, or None if none is fresh.
+
+        ``at_s`` (realtime): this host's monotonic time the state is wanted at, the MPC instant. A link whose
+        measurements are taken at known times moves the latest one there (the MAVLink bridge); one that is
+        advanced to the instant by ``tick`` ignores it (the in-process plant)."""
 
     def command(self, u: np.ndarray) -> None:
         """Hold u (m,) from now on, until the next call; the link keeps it applied (or streamed)."""

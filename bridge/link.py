@@ -38,6 +38,7 @@ import numpy as np
 from agents.errors import SwarmError, VehicleLost
 from bridge import frames
 from bridge._mavlink import mavutil
+from bridge.sample_time import SampleClock, state_at
 from bridge.signing import SigningTimestampStore, load_signing_key
 from bridge.tlog import DIRECTION_RECEIVED, DIRECTION_SENT, TlogWriter
 
@@ -170,6 +171,9 @@ class LinkSettings:
     """No vehicle heartbeat for this long (wall time) = vehicle lost."""
     state_max_age_s: float = 0.5
     """Realtime: state() returns None once the last LOCAL_POSITION_NED is older than this."""
+    align_state: bool = True
+    """Realtime: state(at_s) moves the last LOCAL_POSITION_NED along its velocity from when it was taken (its
+    ``time_boot_ms`` on our clock, ``bridge.sample_time``) to ``at_s``; False hands it over as it is."""
     hover_thrust: float | None = None
     """Normalized hover thrust used if the autopilot has no MPC_THR_HOVER / MOT_THST_HOVER parameter."""
     signing_key_path: Path | None = None
@@ -311,6 +315,7 @@ class MavlinkVehicleLink:
         self._state_nwu: np.ndarray | None = None
         self._state_received_s: float | None = None
         self._state_stamp_ms: int | None = None
+        self._sample_clock = SampleClock()  # the vehicle's time_boot_ms on our monotonic clock
         self._local_position_count = 0
         self._attitude_paper_rad: tuple[float, float, float] | None = None
 
@@ -426,20 +431,30 @@ class MavlinkVehicleLink:
                     f"{self.settings.lockstep_timeout_s} s (last stamp seen: {seen})"
                 )
 
-    def state(self) -> np.ndarray | None:
+    def state(self, at_s: float | None = None) -> np.ndarray | None:
         """The follower state x_i (6,) = [position (m); velocity (m/s)] in NWU, or None if none is fresh.
 
-        Realtime: fresh = LOCAL_POSITION_NED received within ``state_max_age_s``. Lockstep: the state of the
-        last stamped telemetry. None while the vehicle is lost.
+        Realtime: fresh = LOCAL_POSITION_NED received within ``state_max_age_s``. With ``at_s`` (this host's
+        monotonic time, the MPC instant) and ``align_state``, the sample is moved along its velocity from when
+        the vehicle took it to ``at_s`` (``bridge.sample_time``); None if that is more than ``state_max_age_s``
+        away. Lockstep: the state of the last stamped telemetry (``at_s`` is ignored: the stamp is the instant).
+        None while the vehicle is lost.
         """
         with self._lock:
             if self._state_nwu is None or self._lost:
                 return None
-            if not self.settings.lockstep:
-                assert self._state_received_s is not None
-                if time.monotonic() - self._state_received_s > self.settings.state_max_age_s:
-                    return None
-            return self._state_nwu.copy()
+            if self.settings.lockstep:
+                return self._state_nwu.copy()
+            assert self._state_received_s is not None and self._state_stamp_ms is not None
+            if time.monotonic() - self._state_received_s > self.settings.state_max_age_s:
+                return None
+            if at_s is None or not self.settings.align_state:
+                return self._state_nwu.copy()
+            sample_s = self._sample_clock.local(self._state_stamp_ms / 1000.0)
+            assert sample_s is not None  # the sample itself went into the clock
+            if abs(at_s - sample_s) > self.settings.state_max_age_s:
+                return None
+            return state_at(self._state_nwu, sample_s, at_s)
 
     def command(self, u: np.ndarray) -> None:
         """Hold u (4,) = [u_F (N), phi, theta, psi (rad)] from now on and send it at once.
@@ -1136,6 +1151,7 @@ class MavlinkVehicleLink:
             self._held = None
             self._held_is_neutral = False
             self._state_nwu = None
+            self._sample_clock.reset()  # what answers next may be a rebooted autopilot: a new clock
             self._cond.notify_all()
         self._log.error(
             "vehicle %s lost: no heartbeat for %.1f s; setpoint stream stopped",
@@ -1274,6 +1290,7 @@ class MavlinkVehicleLink:
                 self._state_nwu = state
                 self._state_received_s = now_s
                 self._state_stamp_ms = int(msg.time_boot_ms)
+                self._sample_clock.add(self._state_stamp_ms / 1000.0, now_s)
                 self._local_position_count += 1
             else:
                 self._counts["malformed"] += 1

@@ -63,8 +63,8 @@ class PlantLink:
             self.plant.advance(self.held, t_s - self.time_s)
             self.time_s = t_s
 
-    def state(self) -> np.ndarray | None:
-        return self.plant.state.copy()
+    def state(self, at_s: float | None = None) -> np.ndarray | None:
+        return self.plant.state.copy()  # tick(t_s) advanced the plant to the instant: at_s adds nothing
 
     def command(self, u: np.ndarray) -> None:
         self.held = np.asarray(u, dtype=float).copy()

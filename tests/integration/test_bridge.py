@@ -132,6 +132,7 @@ class FakeAutopilot:
         self.telemetry_on = autopilot == "px4"  # ArduPilot streams nothing until asked
         self.mute = False  # lockstep: receive but do not answer
         self.sim_time_ms = 0
+        self.sent_stamps_ms: list[int] = []  # realtime LOCAL_POSITION_NED stamps, on this host's monotonic clock
         self.last_setpoint_s: float | None = None
         self.failsafes = 0
         self.stop = threading.Event()
@@ -183,6 +184,7 @@ class FakeAutopilot:
         else:
             (x, y, z), (vx, vy, vz) = PX4_POSITION_NED
             stamp_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
+            self.sent_stamps_ms.append(stamp_ms)
         self.conn.mav.local_position_ned_send(stamp_ms, x, y, z, vx, vy, vz)
         self.conn.mav.attitude_quaternion_send(stamp_ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -345,6 +347,34 @@ def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.Exit
 
     # Telemetry: LOCAL_POSITION_NED (1, 2, -3), (0.1, 0.2, -0.3) is NWU (1, -2, 3), (0.1, -0.2, 0.3).
     np.testing.assert_allclose(link.state(), [1.0, -2.0, 3.0, 0.1, -0.2, 0.3], atol=1e-6)
+
+
+def test_realtime_state_is_moved_to_the_instant_along_the_sampled_velocity(closer: contextlib.ExitStack) -> None:
+    # The fake stamps LOCAL_POSITION_NED with this host's monotonic clock (in ms), so when each sample was taken
+    # is known here. state(at_s) must move the last sample from then to at_s along its velocity; the bridge
+    # learns the vehicle's clock from the samples' arrivals, within the ms the stamps are truncated to plus the
+    # loopback transit (tolerance 3 ms x |v| ~ 1.1 mm, against a 0.3 s move of ~0.11 m).
+    link, fake = make_pair(closer)
+    link.start(timeout_s=10.0)
+    assert wait_for(lambda: len(fake.sent_stamps_ms) > 10, 2.0)
+    fake.telemetry_on = False
+    time.sleep(0.1)  # the last sample has arrived; no other comes
+    last_s = fake.sent_stamps_ms[-1] / 1000.0
+    sampled = np.array([1.0, -2.0, 3.0, 0.1, -0.2, 0.3])  # PX4_POSITION_NED in the paper's NWU
+    np.testing.assert_allclose(link.state(), sampled, atol=1e-6)  # no instant: the sample as it is
+    for dt_s in (0.3, -0.2):  # forwards, and backwards (an instant before the sample)
+        moved = link.state(last_s + dt_s)
+        assert moved is not None
+        np.testing.assert_allclose(moved[3:], sampled[3:], atol=1e-6)  # the velocity is held
+        np.testing.assert_allclose(moved[:3], sampled[:3] + sampled[3:] * dt_s, atol=1.1e-3)
+    assert link.state(last_s + 0.6) is None  # further from the sample than state_max_age_s (0.5 s)
+
+
+def test_realtime_state_is_the_sample_as_it_is_with_align_state_off(closer: contextlib.ExitStack) -> None:
+    link, _fake = make_pair(closer, align_state=False)
+    link.start(timeout_s=10.0)
+    assert wait_for(lambda: link.state() is not None, 2.0)
+    np.testing.assert_allclose(link.state(time.monotonic() + 0.3), [1.0, -2.0, 3.0, 0.1, -0.2, 0.3], atol=1e-6)
 
 
 def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contextlib.ExitStack) -> None:

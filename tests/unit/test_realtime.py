@@ -183,7 +183,7 @@ class FakeLink:
     def tick(self, t_s: float) -> None:
         pass
 
-    def state(self) -> np.ndarray:
+    def state(self, at_s: float | None = None) -> np.ndarray:
         return np.zeros(self.state_dim)
 
     def command(self, u: np.ndarray) -> None:
