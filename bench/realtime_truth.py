@@ -3,9 +3,10 @@
 In realtime the log records the state each follower's MPC used. This script rebuilds the vehicle's state at each
 MPC instant from the telemetry itself: every LOCAL_POSITION_NED of the follower's .tlog (what the bridge
 received), its ``time_boot_ms`` mapped to the .tlog's wall clock (offset = the minimum of arrival - stamp, the
-least delayed sample), moved along its velocity to the instant ``t0 + t_k``, where t0 is the wall-clock time of
-t = 0 that ``swarm up`` prints. With the project's simulated vehicles the telemetry is the simulated state, so
-this is the truth up to float32 and the 30 Hz sampling; with a real vehicle it is the autopilot's estimate.
+least delayed sample), interpolated between the samples on both sides of the instant ``t0 + t_k``, where t0 is
+the wall-clock time of t = 0 that ``swarm up`` prints. With the project's simulated vehicles the telemetry is
+the simulated state, so this is the truth up to float32 and the 30 Hz sampling; with a real vehicle it is the
+autopilot's estimate.
 
 Prints, per follower, the medians over t >= ``--from`` of the logged error, the true error, and the distance
 between the position the MPC used and the true one (which shows a measurement taken at the wrong time).
@@ -57,12 +58,21 @@ def telemetry(tlog: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def true_states(times: np.ndarray, sample_times: np.ndarray, states: np.ndarray) -> np.ndarray:
-    """The state at each of ``times``: the last sample before it, moved along its velocity."""
-    last = np.clip(np.searchsorted(sample_times, times) - 1, 0, len(states) - 1)
-    out = states[last].copy()
+    """The state at each of ``times`` from the samples on both sides of it (the run is over: both are known).
+
+    Position by cubic Hermite interpolation with the sampled velocities, velocity linearly: exact for constant
+    acceleration. (Moving only the earlier sample along its velocity would hold the velocity, off by a x dt.)
+    """
+    after = np.clip(np.searchsorted(sample_times, times), 1, len(states) - 1)
+    before = after - 1
     n = states.shape[1] // 2
-    out[:, :n] += states[last][:, n:] * (times - sample_times[last])[:, None]
-    return out
+    span = (sample_times[after] - sample_times[before])[:, None]
+    s = (times[:, None] - sample_times[before][:, None]) / span
+    p0, p1 = states[before][:, :n], states[after][:, :n]
+    v0, v1 = states[before][:, n:], states[after][:, n:]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    position = h00 * p0 + h10 * span * v0 + h01 * p1 + h11 * span * v1
+    return np.hstack([position, (1 - s) * v0 + s * v1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,8 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         true_error = np.linalg.norm(truth - leader - agent.displacement, axis=1)
         n = rn // 2
         offset = np.linalg.norm(used[:, :n] - truth[:, :n], axis=1)
+        velocity_offset = np.linalg.norm(used[:, n:] - truth[:, n:], axis=1)
         print(f"follower {agent.id}: formation error logged {np.median(logged):.2e}, true {np.median(true_error):.2e} "
-              f"(max {true_error.max():.2e}); the MPC's position against the true one {np.median(offset) * 1e3:.2f} mm")
+              f"(max {true_error.max():.2e}); the MPC's state against the true one: position "
+              f"{np.median(offset) * 1e3:.2f} mm, velocity {np.median(velocity_offset) * 1e3:.2f} mm/s")
     return 0
 
 

@@ -281,8 +281,16 @@ class MavlinkVehicleLink:
     """
 
     def __init__(
-        self, settings: LinkSettings | None = None, /, *, logger: logging.Logger | None = None, **fields_: Any
+        self,
+        settings: LinkSettings | None = None,
+        /,
+        *,
+        logger: logging.Logger | None = None,
+        acceleration: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        **fields_: Any,
     ) -> None:
+        """``acceleration(x, u)``: the follower model's x_i'' in the paper's frame (the MPC's own model). With it,
+        realtime ``state(at_s)`` moves the velocity too, under the held command; without, the velocity is held."""
         if settings is None:
             settings = LinkSettings(**fields_)
         elif fields_:
@@ -316,6 +324,8 @@ class MavlinkVehicleLink:
         self._state_received_s: float | None = None
         self._state_stamp_ms: int | None = None
         self._sample_clock = SampleClock()  # the vehicle's time_boot_ms on our monotonic clock
+        self._acceleration = acceleration
+        self._held_input: np.ndarray | None = None  # the paper-frame u behind _held (None: neutral or nothing)
         self._local_position_count = 0
         self._attitude_paper_rad: tuple[float, float, float] | None = None
 
@@ -454,7 +464,11 @@ class MavlinkVehicleLink:
             assert sample_s is not None  # the sample itself went into the clock
             if abs(at_s - sample_s) > self.settings.state_max_age_s:
                 return None
-            return state_at(self._state_nwu, sample_s, at_s)
+            state, held = self._state_nwu, self._held_input
+        # The model's acceleration under the command the vehicle has been flying since the sample (outside the
+        # lock: it is the follower's code).
+        acceleration = None if self._acceleration is None or held is None else self._acceleration(state, held)
+        return state_at(state, sample_s, at_s, None if acceleration is None else np.asarray(acceleration, float))
 
     def command(self, u: np.ndarray) -> None:
         """Hold u (4,) = [u_F (N), phi, theta, psi (rad)] from now on and send it at once.
@@ -484,6 +498,7 @@ class MavlinkVehicleLink:
                     self._counts["commands_dropped"] += 1
                     return
                 self._held = setpoint
+                self._held_input = np.array(u, dtype=float)
                 self._held_is_neutral = False
                 if setpoint.thrust_clipped:
                     self._counts["thrust_clips"] += 1
@@ -1149,6 +1164,7 @@ class MavlinkVehicleLink:
             # nothing computed before the loss is sent after it.
             self._stream_active = False
             self._held = None
+            self._held_input = None
             self._held_is_neutral = False
             self._state_nwu = None
             self._sample_clock.reset()  # what answers next may be a rebooted autopilot: a new clock

@@ -5,8 +5,10 @@ at 30 Hz on an onboard link, so the newest sample is up to 33 ms old when a foll
 Example 2's speeds (~1.8 m/s) that is up to 6 cm. Worse, the MPC steers the sample onto the reference, so the
 vehicle runs ahead by |v| x the age, and the log (which records the sample) does not show it. With delta = 0.2 s
 = 6 telemetry periods the age at each MPC instant is fixed per vehicle and run. Measured (Example 2, realtime,
-true state rebuilt from the follower's .tlog at the printed t = 0): true formation error 2.8-3.3e-2 for one
-follower with the sample as it is, 2.9-4.5e-3 with the sample moved to the instant (docs/architecture.md).
+true state rebuilt from the follower's .tlog at the printed t = 0, ``bench/realtime_truth.py``): true formation
+error 2.8-3.3e-2 for one follower with the sample as it is, 2.4e-3 with it moved to the instant; for five,
+7.9e-3 to 3.9e-2 before, 1.9-2.5e-3 after. The velocity must move too (with the follower's model under the held
+input): moving only the position left five followers at 2.8e-3 to 2.0e-2 (docs/architecture.md, "Time").
 
 This module is pure: no I/O, no clock reads. ``SampleClock`` maps the vehicle's stamps to this host's monotonic
 clock, and ``state_at`` moves a sample to the instant the MPC decides for.
@@ -57,18 +59,24 @@ class SampleClock:
         self._last_stamp_s = -math.inf
 
 
-def state_at(state: np.ndarray, sample_s: float, at_s: float, order: int = 2) -> np.ndarray:
+def state_at(state: np.ndarray, sample_s: float, at_s: float, acceleration: np.ndarray | None = None,
+             order: int = 2) -> np.ndarray:
     """x_i at ``at_s`` from a sample of x_i = [position; velocity] taken at ``sample_s`` (eq. 1 with r = 2).
 
-    The position moves along the sampled velocity; the velocity is held (the acceleration is not measured).
-    Over the few tens of ms this spans, the error is |a| dt^2 / 2 (~1e-4 m at 0.3 m/s^2 and 30 ms), against
-    |v| dt (~5e-2 m) when the sample is taken as it is. Works backwards too (a sample newer than the instant).
+    With ``acceleration`` (the model's x_i'' under the held input, constant over the move: exact for Example 2's
+    UAV, whose acceleration depends on the input only) position += v dt + a dt^2 / 2 and velocity += a dt;
+    without it the velocity is held, off by |a| dt (~1e-2 m/s at 0.3 m/s^2 and 33 ms). Works backwards too (a
+    sample newer than the instant).
     """
     if order != 2:
         raise ValueError(f"only states [position; velocity] (order 2) can be moved in time, got order {order}")
     n = state.shape[0] // 2
+    dt = at_s - sample_s
     moved = np.array(state, dtype=float, copy=True)
-    moved[:n] += moved[n:] * (at_s - sample_s)
+    moved[:n] += moved[n:] * dt
+    if acceleration is not None:
+        moved[:n] += 0.5 * acceleration * dt * dt
+        moved[n:] += acceleration * dt
     return moved
 
 

@@ -63,7 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.vehicle:
         from bridge.link import MavlinkVehicleLink
 
+        model = spec.model()
         link = MavlinkVehicleLink(
+            # The MPC's own model moves a telemetry sample to the MPC instant (bridge/sample_time.py).
+            acceleration=lambda x, u: model.highest_derivative(x, u),
             url=args.vehicle, autopilot=args.autopilot,
             mass_kg=float(spec.model_params.get("mass_kg", 2.618)),
             gravity_mps2=float(spec.model_params.get("gravity_mps2", 9.81)),

@@ -370,6 +370,32 @@ def test_realtime_state_is_moved_to_the_instant_along_the_sampled_velocity(close
     assert link.state(last_s + 0.6) is None  # further from the sample than state_max_age_s (0.5 s)
 
 
+def test_realtime_state_moves_the_velocity_with_the_models_acceleration_under_the_held_command(
+    closer: contextlib.ExitStack,
+) -> None:
+    # With the follower's model (here a stand-in that depends on u only), the velocity is moved too, under the
+    # command held since the sample; before any command (the neutral hover setpoint) it is held.
+    def acceleration(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.array([u[0], 0.0, -2.0 * u[0]])
+
+    link, fake = make_pair(closer, acceleration=acceleration)
+    link.start(timeout_s=10.0)
+    assert wait_for(lambda: len(fake.sent_stamps_ms) > 10, 2.0)
+    fake.telemetry_on = False
+    time.sleep(0.1)
+    last_s = fake.sent_stamps_ms[-1] / 1000.0
+    sampled = np.array([1.0, -2.0, 3.0, 0.1, -0.2, 0.3])
+    np.testing.assert_allclose(link.state(last_s + 0.3)[3:], sampled[3:], atol=1e-6)  # no command yet
+    link.command(np.array([1.5, 0.0, 0.0, 0.0]))
+    a, dt_s = np.array([1.5, 0.0, -3.0]), 0.3
+    moved = link.state(last_s + dt_s)
+    assert moved is not None
+    # Tolerances: 3 ms of sample-time error (the stamps' ms plus transit), times |a| and times the speed
+    # (~1.1 m/s at the end); leaving the acceleration out would be off by 1 m/s and 0.15 m.
+    np.testing.assert_allclose(moved[3:], sampled[3:] + a * dt_s, atol=3e-3 * np.linalg.norm(a))
+    np.testing.assert_allclose(moved[:3], sampled[:3] + sampled[3:] * dt_s + 0.5 * a * dt_s**2, atol=4e-3)
+
+
 def test_realtime_state_is_the_sample_as_it_is_with_align_state_off(closer: contextlib.ExitStack) -> None:
     link, _fake = make_pair(closer, align_state=False)
     link.start(timeout_s=10.0)

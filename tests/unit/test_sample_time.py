@@ -48,6 +48,15 @@ def test_state_at_moves_the_position_along_the_velocity_and_holds_the_velocity()
     np.testing.assert_array_equal(sample, [1.0, -2.0, 3.0, 0.5, 0.0, -1.0])  # the input is not modified
 
 
+def test_state_at_with_the_models_acceleration_moves_the_velocity_too() -> None:
+    # Constant acceleration (Example 2's UAV under a held input): the move is exact, forwards and backwards.
+    sample, a = np.array([1.0, -2.0, 3.0, 0.5, 0.0, -1.0]), np.array([0.2, -0.4, 1.0])
+    for dt in (0.03, -0.02):
+        moved = state_at(sample, 10.0, 10.0 + dt, acceleration=a)
+        np.testing.assert_allclose(moved[:3], sample[:3] + sample[3:] * dt + 0.5 * a * dt * dt, atol=1e-12)
+        np.testing.assert_allclose(moved[3:], sample[3:] + a * dt, atol=1e-12)
+
+
 def test_state_at_refuses_a_state_of_another_order() -> None:
     with pytest.raises(ValueError, match="order 2"):
         state_at(np.zeros(3), 0.0, 1.0, order=3)
