@@ -172,8 +172,9 @@ class LinkSettings:
     state_max_age_s: float = 0.5
     """Realtime: state() returns None once the last LOCAL_POSITION_NED is older than this."""
     align_state: bool = True
-    """Realtime: state(at_s) moves the last LOCAL_POSITION_NED along its velocity from when it was taken (its
-    ``time_boot_ms`` on our clock, ``bridge.sample_time``) to ``at_s``; False hands it over as it is."""
+    """Realtime: state(at_s) moves the last LOCAL_POSITION_NED from when it was taken (its ``time_boot_ms`` on
+    our clock, ``bridge.sample_time``) to ``at_s``: the position along the velocity, the velocity with the
+    ``acceleration`` model given to the link (else held); False hands the sample over as it is."""
     hover_thrust: float | None = None
     """Normalized hover thrust used if the autopilot has no MPC_THR_HOVER / MOT_THST_HOVER parameter."""
     signing_key_path: Path | None = None
@@ -445,10 +446,10 @@ class MavlinkVehicleLink:
         """The follower state x_i (6,) = [position (m); velocity (m/s)] in NWU, or None if none is fresh.
 
         Realtime: fresh = LOCAL_POSITION_NED received within ``state_max_age_s``. With ``at_s`` (this host's
-        monotonic time, the MPC instant) and ``align_state``, the sample is moved along its velocity from when
-        the vehicle took it to ``at_s`` (``bridge.sample_time``); None if that is more than ``state_max_age_s``
-        away. Lockstep: the state of the last stamped telemetry (``at_s`` is ignored: the stamp is the instant).
-        None while the vehicle is lost.
+        monotonic time, the MPC instant) and ``align_state``, the sample is moved from when the vehicle took it
+        to ``at_s`` (``bridge.sample_time``; the velocity with ``acceleration`` under the held command); None if
+        that is more than ``state_max_age_s`` away. Lockstep: the state of the last stamped telemetry (``at_s``
+        is ignored: the stamp is the instant). None while the vehicle is lost.
         """
         with self._lock:
             if self._state_nwu is None or self._lost:
