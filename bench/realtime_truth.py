@@ -1,12 +1,8 @@
 """Logged against true formation error of a realtime run through MAVLink, from the followers' .tlog files.
 
 In realtime the log records the state each follower's MPC used. This script rebuilds the vehicle's state at each
-MPC instant from the telemetry itself: every LOCAL_POSITION_NED of the follower's .tlog (what the bridge
-received), its ``time_boot_ms`` mapped to the .tlog's wall clock (offset = the minimum of arrival - stamp, the
-least delayed sample), interpolated between the samples on both sides of the instant ``t0 + t_k``, where t0 is
-the wall-clock time of t = 0 that ``swarm up`` prints. With the project's simulated vehicles the telemetry is
-the simulated state, so this is the truth up to float32 and the 30 Hz sampling; with a real vehicle it is the
-autopilot's estimate.
+MPC instant from the telemetry itself (``sim/tlog_truth.py``: the .tlog's samples interpolated at t0 + t_k, t0
+the wall-clock time of t = 0 that ``swarm up`` prints).
 
 Prints, per follower, the medians over t >= ``--from`` of the logged error, the true error, and the distance
 between the position the MPC used and the true one (which shows a measurement taken at the wrong time).
@@ -20,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import datetime as dt
-import re
 import sys
 from pathlib import Path
 
@@ -31,48 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere: the project's packages come from this checkout
 
 from agents.scenario import load_scenario  # noqa: E402
-from bridge import frames  # noqa: E402
-from bridge._mavlink import mavutil  # noqa: E402
-
-
-def t0_from_launcher_output(text: str) -> float:
-    """The Unix time of t = 0 from ``swarm up``'s ``t = 0 at 2026-12-13T22:08:59.359Z`` line."""
-    found = re.search(r"t = 0 at (\S+)Z", text)
-    if not found:
-        raise ValueError("no 't = 0 at ...Z' line: a realtime `swarm up` prints one once every process is ready")
-    return dt.datetime.fromisoformat(found.group(1)).replace(tzinfo=dt.UTC).timestamp()
-
-
-def telemetry(tlog: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(wall-clock sample times, states in the paper's NWU frame) of every LOCAL_POSITION_NED in a .tlog."""
-    reader = mavutil.mavlink_connection(str(tlog))
-    arrivals, stamps, states = [], [], []
-    while (msg := reader.recv_match(type="LOCAL_POSITION_NED")) is not None:
-        arrivals.append(msg._timestamp)
-        stamps.append(msg.time_boot_ms / 1000.0)
-        states.append(frames.follower_state_nwu_from_local_position_ned(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
-    if not states:
-        raise ValueError(f"{tlog}: no LOCAL_POSITION_NED")
-    arrival, stamp = np.asarray(arrivals), np.asarray(stamps)
-    return stamp + np.min(arrival - stamp), np.asarray(states)
-
-
-def true_states(times: np.ndarray, sample_times: np.ndarray, states: np.ndarray) -> np.ndarray:
-    """The state at each of ``times`` from the samples on both sides of it (the run is over: both are known).
-
-    Position by cubic Hermite interpolation with the sampled velocities, velocity linearly: exact for constant
-    acceleration. (Moving only the earlier sample along its velocity would hold the velocity, off by a x dt.)
-    """
-    after = np.clip(np.searchsorted(sample_times, times), 1, len(states) - 1)
-    before = after - 1
-    n = states.shape[1] // 2
-    span = (sample_times[after] - sample_times[before])[:, None]
-    s = (times[:, None] - sample_times[before][:, None]) / span
-    p0, p1 = states[before][:, :n], states[after][:, :n]
-    v0, v1 = states[before][:, n:], states[after][:, n:]
-    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-    position = h00 * p0 + h10 * span * v0 + h01 * p1 + h11 * span * v1
-    return np.hstack([position, (1 - s) * v0 + s * v1])
+from sim.tlog_truth import t0_from_launcher_output, telemetry, true_states  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

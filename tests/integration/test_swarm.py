@@ -11,10 +11,12 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agents.scenario import load_scenario
 from sim.reference import run_reference
+from sim.tlog_truth import t0_from_launcher_output, telemetry, true_states
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log, run_ids_alive
 
 pytestmark = pytest.mark.slow
@@ -223,7 +225,8 @@ def test_sigterm_to_the_launcher_leaves_no_process(tmp_path: Path) -> None:
 def test_one_follower_flies_its_mavlink_vehicle_to_formation_in_realtime(tmp_path: Path) -> None:
     # The bridge's realtime path (20 Hz setpoint stream, offboard handshake, telemetry) against `swarm vehicle`.
     out = tmp_path / "run"
-    Swarm(out, str(ROOT / "deploy" / "scenarios" / "ex2_one.toml"), "--mode", "realtime", "--duration", "25").wait(90)
+    output = Swarm(out, str(ROOT / "deploy" / "scenarios" / "ex2_one.toml"), "--mode", "realtime", "--duration",
+                   "25").wait(90)
     summary = json.loads((out / "summary.json").read_text())
     (agent,) = summary["agents"]
     # Measured 0.016-0.02 m at 25 s in realtime; 0.5 m leaves margin for a loaded machine, against an initial
@@ -234,6 +237,18 @@ def test_one_follower_flies_its_mavlink_vehicle_to_formation_in_realtime(tmp_pat
     assert float(rows[0]["formation_error"]) > 3.0
     vehicle = json.loads((out / "vehicle1.json").read_text())
     assert vehicle, "the vehicle wrote its counters at exit"
+    # The state the MPC used is the vehicle's at each MPC instant (bridge/sample_time.py), not the last telemetry
+    # sample, up to 33 ms old: at ~1.8 m/s up to 6 cm and, held, the velocity up to ~1e-2 m/s off. The truth:
+    # the .tlog's samples interpolated at the instants (sim/tlog_truth.py). Measured after the move 0.03-1.1 mm
+    # and 0.07-0.3 mm/s; before it 7-38 mm. Bounds 5 mm and 2 mm/s: the truth itself comes from 30 Hz samples.
+    t0 = t0_from_launcher_output(output)
+    sample_times, states = telemetry(out / "follower1.tlog")
+    moving = [r for r in rows if r["source"] and float(r["t_s"]) >= 5.0]
+    t = np.array([float(r["t_s"]) for r in moving])
+    used = np.array([[float(r[f"x_{j}"]) for j in range(6)] for r in moving])
+    truth = true_states(t0 + t, sample_times, states)
+    assert np.median(np.linalg.norm(used[:, :3] - truth[:, :3], axis=1)) < 5e-3
+    assert np.median(np.linalg.norm(used[:, 3:] - truth[:, 3:], axis=1)) < 2e-3
 
 
 def test_external_router(tmp_path: Path) -> None:
