@@ -122,9 +122,10 @@ class StatusBoard:
     """What the launcher knows of the swarm from the network (statuses, liveliness)."""
 
     def __init__(self, scenario: Scenario) -> None:
-        from sim.recorder import LeaderTruth
+        from sim.recorder import LeaderTruth, valid_status
 
         self.scenario = scenario
+        self._valid_status = valid_status
         self.truth = LeaderTruth(scenario)
         self.lock = threading.Lock()
         self.last: dict[int, dict[str, Any]] = {}
@@ -138,7 +139,7 @@ class StatusBoard:
         except WireError:
             return
         with self.lock:
-            if kind == "status" and isinstance(obj.get("agent"), int):
+            if kind == "status" and self._valid_status(self.scenario, key, obj):  # (the recorder counts the rest)
                 self.last[obj["agent"]] = obj
                 self.vehicle[obj["agent"]] = obj.get("vehicle", {})
             elif kind == "health" and isinstance(obj.get("agent"), int):

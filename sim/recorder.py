@@ -60,6 +60,41 @@ class LeaderTruth:
         return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state
 
 
+def valid_status(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
+    """Whether a decoded ``status`` message on ``key`` is one a follower of ``scenario`` could have sent.
+
+    Every field the recorder's log, the figures and the launcher's status table read, with its type, shape and
+    finiteness: a status that would fail there (the recorder at the end of the run, losing its results; the
+    launcher's table while it runs) is refused as it arrives. The agent must be the key's.
+    """
+    rn = scenario.leader_initial_state.shape[0]
+    m = scenario.agents[0].input_lower.shape[0]
+
+    def number(value: Any) -> bool:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+    def count(value: Any) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+    try:
+        agent = obj["agent"]
+        weights, rejected = obj.get("weights", {}), obj.get("rejected", {})
+        return bool(
+            count(agent) and str(agent) == key.rsplit("/", 1)[1] and 1 <= agent <= scenario.num_followers
+            and len(obj["x"]) == rn and len(obj["xi"]) == rn and len(obj["S"]) == rn * rn
+            and len(obj["D"]) == rn and len(obj["u"]) == m
+            and all(np.isfinite(np.asarray(obj[k], dtype=float)).all() for k in ("x", "xi", "S", "D", "u"))
+            and all(number(obj[k]) for k in ("t", "solve_ms", "sliding", "cS", "cD"))
+            and number(obj.get("solve_cpu_ms", 0.0))  # absent from older followers
+            and isinstance(obj["source"], str) and isinstance(obj["feasible"], bool)
+            and all(count(obj.get(k, 0)) for k in ("fallbacks", "received"))
+            and isinstance(weights, dict) and all(isinstance(k, str) and number(w) for k, w in weights.items())
+            and isinstance(rejected, dict) and all(count(n) for n in rejected.values())
+        )
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
 class Recorder:
     """Collects statuses; ``write`` produces the run's results."""
 
@@ -103,18 +138,7 @@ class Recorder:
             self.rejected["kind"] = self.rejected.get("kind", 0) + 1
 
     def _valid_status(self, key: str, obj: dict[str, Any]) -> bool:
-        rn = self.scenario.leader_initial_state.shape[0]
-        m = self.scenario.agents[0].input_lower.shape[0]
-        try:
-            agent = int(obj["agent"])
-            ok = (
-                str(agent) == key.rsplit("/", 1)[1] and 1 <= agent <= self.scenario.num_followers
-                and len(obj["x"]) == rn and len(obj["xi"]) == rn and len(obj["S"]) == rn * rn
-                and len(obj["D"]) == rn and len(obj["u"]) == m
-                and all(np.isfinite(np.asarray(obj[k], dtype=float)).all() for k in ("x", "xi", "S", "D", "u"))
-            )
-        except (KeyError, TypeError, ValueError):
-            ok = False
+        ok = valid_status(self.scenario, key, obj)
         if not ok:
             self.rejected["shape"] = self.rejected.get("shape", 0) + 1
         return ok

@@ -60,6 +60,13 @@ def _attack(endpoint: str, root: str, stop: threading.Event, sent: dict[str, int
             bus.put(f"{root}/rx/3/clock", rng.bytes(32))  # a garbage clock
             bus.put(f"{root}/rx/3/clock", msgpack.packb({"v": 1, "k": "clock", "tick": 10**6}))  # a forged jump
             bus.put(f"{root}/status/1", rng.bytes(50))
+            # Right shapes, garbage scalars: accepted, it would have failed the recorder's results at the end.
+            bus.put(f"{root}/status/1", msgpack.packb({
+                "v": 1, "k": "status", "agent": 1, "t": 0.5, "x": [0.0] * 3, "xi": [0.0] * 3, "S": [0.0] * 9,
+                "D": [0.0] * 3, "u": [0.0], "source": "mpc", "solve_ms": "fast", "sliding": 0.0, "feasible": True,
+                "cS": 1.0, "cD": 1.0, "weights": {"0-1": "heavy"},
+            }))
+            sent["status_scalars"] = sent.get("status_scalars", 0) + 1
             time.sleep(0.01)
 
 
@@ -82,6 +89,7 @@ def test_hostile_traffic_is_rejected_counted_and_harmless(tmp_path: Path) -> Non
     rejected = summary["messages"]["rejected_by_proxy"]
     for reason in ("malformed", "version", "shape", "non_finite", "source", "stale", "oversized"):
         assert rejected.get(reason, 0) > 0, (reason, rejected)
+    assert summary["messages"]["rejected_by_recorder"].get("shape", 0) > 0  # the garbage scalars, refused
     by_followers = summary["messages"]["rejected_by_followers"]
     assert by_followers.get("unexpected", 0) > 0 and by_followers.get("malformed", 0) > 0
     assert by_followers.get("source", 0) > 0  # the forged clock jump: not an answer to the follower's join

@@ -30,7 +30,7 @@ from agents.runtime import (
 from agents.scenario import Scenario
 from sim import launch
 from sim.plant_link import PlantLink
-from sim.recorder import Recorder
+from sim.recorder import Recorder, valid_status
 
 ROOT = Path(__file__).resolve().parents[2]
 KEYS = KeySpace("t", "run1")
@@ -303,6 +303,19 @@ def _status(agent: int, t: float, missed: int, late: int, pid: int = 100) -> byt
 
 def _counters(agent: int, pid: int = 100, **counts: int) -> bytes:
     return wire.encode_map("counters", {"agent": agent, "t": 0.4, "pid": pid, "final": True, **counts})
+
+
+@pytest.mark.parametrize("change", [
+    {"solve_ms": "fast"}, {"t": float("nan")}, {"agent": True}, {"agent": 2}, {"cS": None}, {"feasible": 1},
+    {"source": 3}, {"weights": {"0-1": "heavy"}}, {"weights": [1.0]}, {"rejected": {"shape": -1}},
+    {"received": 1.5}, {"solve_cpu_ms": float("inf")}, {"S": [0.0] * 8}, {"x": [0.0, 0.0, float("nan")]},
+])
+def test_a_status_the_log_or_the_table_could_not_use_is_refused(ex1: Scenario, change: dict[str, Any]) -> None:
+    # Each of these passed the recorder's old shape check and then failed its results at the end of the run
+    # (float("fast")), or the launcher's table while it ran. The agent must also be the key's (2 on status/1).
+    good = wire.decode_map(_status(1, 0.2, 0, 0), "status")
+    assert valid_status(ex1, KEYS.status(1), good)
+    assert not valid_status(ex1, KEYS.status(1), {**good, **change})
 
 
 def test_the_recorder_reports_the_final_counters(ex1: Scenario) -> None:
