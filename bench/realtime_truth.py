@@ -1,8 +1,9 @@
 """Logged against true formation error of a realtime run through MAVLink, from the followers' .tlog files.
 
 In realtime the log records the state each follower's MPC used. This script rebuilds the vehicle's state at each
-MPC instant from the telemetry itself (``sim/tlog_truth.py``: the .tlog's samples interpolated at t0 + t_k, t0
-the wall-clock time of t = 0 that ``swarm up`` prints).
+MPC instant from the telemetry itself (``bridge.tlog.read_follower_states`` and ``states_at``: the .tlog's
+samples interpolated at t0 + t_k, t0 the wall-clock time of t = 0 that ``swarm up`` prints,
+``sim.launch.t0_from_output``).
 
 Prints, per follower, the medians over t >= ``--from`` of the logged error, the true error, and the distance
 between the position the MPC used and the true one (which shows a measurement taken at the wrong time).
@@ -25,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere: the project's packages come from this checkout
 
 from agents.scenario import load_scenario  # noqa: E402
-from sim.tlog_truth import t0_from_launcher_output, telemetry, true_states  # noqa: E402
+from bridge.tlog import read_follower_states, states_at  # noqa: E402
+from sim.launch import t0_from_output  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--launcher-output", type=Path, required=True, help="what `swarm up` printed")
     parser.add_argument("--from", dest="from_s", type=float, default=12.0, help="first t_k counted (s)")
     args = parser.parse_args(argv)
-    t0 = t0_from_launcher_output(args.launcher_output.read_text())
+    t0 = t0_from_output(args.launcher_output.read_text())
     scenario = load_scenario(args.scenario)
     rows = list(csv.DictReader((args.run / "log.csv").open()))
     rn = scenario.leader_initial_state.shape[0]
@@ -48,8 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         used = np.array([[float(r[f"x_{j}"]) for j in range(rn)] for r in mine])
         leader = np.array([[float(r[f"xi0_{j}"]) for j in range(rn)] for r in mine])
         logged = np.array([float(r["formation_error"]) for r in mine])
-        sample_times, states = telemetry(args.run / f"follower{agent.id}.tlog")
-        truth = true_states(t0 + t, sample_times, states)
+        sample_times, states = read_follower_states(args.run / f"follower{agent.id}.tlog")
+        truth = states_at(t0 + t, sample_times, states)
         true_error = np.linalg.norm(truth - leader - agent.displacement, axis=1)
         n = rn // 2
         offset = np.linalg.norm(used[:, :n] - truth[:, :n], axis=1)

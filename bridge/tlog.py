@@ -7,6 +7,11 @@ them to say which way a frame went: 0 = received from the vehicle, 1 = sent by t
 
 pymavlink's own ``mavfile.setup_logfile`` does not fit: it logs only received frames, and not at all on UDP
 links (``mavudp.recv_msg`` bypasses it).
+
+Read back after a run (``read_follower_states``, ``states_at``): the vehicle's state at given instants, from
+the telemetry the bridge received; ``bench/realtime_truth.py`` and the realtime MAVLink test compare it with
+the state each MPC decision used. With the project's simulated vehicles the telemetry is the simulated state
+(the truth up to float32 and 30 Hz sampling); with a real vehicle it is the autopilot's estimate.
 """
 
 from __future__ import annotations
@@ -19,6 +24,11 @@ import threading
 import time
 from pathlib import Path
 from typing import BinaryIO
+
+import numpy as np
+
+from bridge import frames
+from bridge._mavlink import mavutil
 
 _LOG = logging.getLogger(__name__)
 
@@ -65,3 +75,39 @@ class TlogWriter:
             with contextlib.suppress(OSError):
                 self._file.close()
             self._file = None
+
+
+def read_follower_states(tlog: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(sample times, states) of every LOCAL_POSITION_NED a bridge's .tlog received, after a run.
+
+    States in the paper's NWU frame, as the bridge hands them to the follower. Sample times on the .tlog's wall
+    clock: ``time_boot_ms`` plus the offset of the least delayed sample (minimum of arrival - stamp).
+    """
+    reader = mavutil.mavlink_connection(str(tlog))
+    arrivals, stamps, states = [], [], []
+    while (msg := reader.recv_match(type="LOCAL_POSITION_NED")) is not None:
+        arrivals.append(msg._timestamp)
+        stamps.append(msg.time_boot_ms / 1000.0)
+        states.append(frames.follower_state_nwu_from_local_position_ned(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
+    if not states:
+        raise ValueError(f"{tlog}: no LOCAL_POSITION_NED")
+    arrival, stamp = np.asarray(arrivals), np.asarray(stamps)
+    return stamp + np.min(arrival - stamp), np.asarray(states)
+
+
+def states_at(times: np.ndarray, sample_times: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """The vehicle's state at each of ``times`` from the samples on both sides of it (after a run: both known).
+
+    Position by cubic Hermite interpolation with the sampled velocities, velocity linearly: exact for constant
+    acceleration. (Moving only the earlier sample along its velocity would hold the velocity, off by a x dt.)
+    """
+    after = np.clip(np.searchsorted(sample_times, times), 1, len(states) - 1)
+    before = after - 1
+    n = states.shape[1] // 2
+    span = (sample_times[after] - sample_times[before])[:, None]
+    s = (times[:, None] - sample_times[before][:, None]) / span
+    p0, p1 = states[before][:, :n], states[after][:, :n]
+    v0, v1 = states[before][:, n:], states[after][:, n:]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    position = h00 * p0 + h10 * span * v0 + h01 * p1 + h11 * span * v1
+    return np.hstack([position, (1 - s) * v0 + s * v1])

@@ -26,6 +26,7 @@ import json
 import logging
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -55,6 +56,18 @@ EPOCH_MARGIN_S = 0.3  # realtime: the epoch is this far after the last participa
 def ready_timeout_s(followers: int) -> float:
     """How long a realtime swarm may take to become ready (imports, MPC builds, vehicle handshakes; 2 cores)."""
     return 60.0 + 2.0 * followers
+
+
+T0_LINE = "t = 0 at "
+"""What precedes the wall-clock time of the realtime t = 0 (ISO 8601, UTC, ``Z``) in ``swarm up``'s output."""
+
+
+def t0_from_output(text: str) -> float:
+    """The Unix time of t = 0 from what ``swarm up`` printed (its ``t = 0 at 2026-12-13T22:08:59.359Z``)."""
+    found = re.search(re.escape(T0_LINE) + r"(\S+)Z", text)
+    if not found:
+        raise ValueError(f"no '{T0_LINE}...Z' line: a realtime `swarm up` prints one once every process is ready")
+    return dt.datetime.fromisoformat(found.group(1)).replace(tzinfo=dt.UTC).timestamp()
 
 
 def with_epoch(argv: list[str], epoch: float) -> list[str]:
@@ -400,8 +413,8 @@ class Launcher:
         # The wall-clock time of t = 0 as well: what lines the run's log up with the vehicles' own logs (a .tlog
         # stamps wall time; PX4's ULog its boot time, which the .tlog relates to wall time).
         t0 = dt.datetime.fromtimestamp(time.time() + (self.epoch - time.monotonic()), dt.UTC)
-        print(f"swarm up: every participant ready after {time.monotonic() - self.started:.1f} s; t = 0 at "
-              f"{t0.isoformat(timespec='milliseconds').replace('+00:00', 'Z')}", flush=True)
+        print(f"swarm up: every participant ready after {time.monotonic() - self.started:.1f} s; "
+              f"{T0_LINE}{t0.isoformat(timespec='milliseconds').replace('+00:00', 'Z')}", flush=True)
 
     def _start_when_ready(self, bus: Bus, now: float) -> str | None:
         """Realtime, before the epoch: fix it once everyone is ready; the reason to give up if that takes too long."""

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import math
 import os
-import re
 import signal
 import time
 from pathlib import Path
@@ -15,8 +13,9 @@ import numpy as np
 import pytest
 
 from agents.scenario import load_scenario
+from bridge.tlog import read_follower_states, states_at
+from sim.launch import t0_from_output
 from sim.reference import run_reference
-from sim.tlog_truth import t0_from_launcher_output, telemetry, true_states
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log, run_ids_alive
 
 pytestmark = pytest.mark.slow
@@ -153,10 +152,7 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
         swarm.kill()
     # The launcher says when t = 0 was on the wall clock (to line the run up with the vehicles' own logs); both
     # come from the same epoch, so only the two clock readings apart differ (0.25 s: this VM stalls ~0.1 s).
-    printed = re.search(r"t = 0 at (\S+)Z", output)
-    assert printed, output
-    t0 = dt.datetime.fromisoformat(printed.group(1)).replace(tzinfo=dt.UTC).timestamp()
-    assert abs(t0 - epoch_wall) < 0.25
+    assert abs(t0_from_output(output) - epoch_wall) < 0.25
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     four = summary["agents"][3]
     assert four["restarts"] == 1
@@ -239,14 +235,14 @@ def test_one_follower_flies_its_mavlink_vehicle_to_formation_in_realtime(tmp_pat
     assert vehicle, "the vehicle wrote its counters at exit"
     # The state the MPC used is the vehicle's at each MPC instant (bridge/sample_time.py), not the last telemetry
     # sample, up to 33 ms old: at ~1.8 m/s up to 6 cm and, held, the velocity up to ~1e-2 m/s off. The truth:
-    # the .tlog's samples interpolated at the instants (sim/tlog_truth.py). Measured after the move 0.03-1.1 mm
+    # the .tlog's samples interpolated at the instants (bridge/tlog.py). Measured after the move 0.03-1.1 mm
     # and 0.07-0.3 mm/s; before it 7-38 mm. Bounds 5 mm and 2 mm/s: the truth itself comes from 30 Hz samples.
-    t0 = t0_from_launcher_output(output)
-    sample_times, states = telemetry(out / "follower1.tlog")
+    t0 = t0_from_output(output)
+    sample_times, states = read_follower_states(out / "follower1.tlog")
     moving = [r for r in rows if r["source"] and float(r["t_s"]) >= 5.0]
     t = np.array([float(r["t_s"]) for r in moving])
     used = np.array([[float(r[f"x_{j}"]) for j in range(6)] for r in moving])
-    truth = true_states(t0 + t, sample_times, states)
+    truth = states_at(t0 + t, sample_times, states)
     assert np.median(np.linalg.norm(used[:, :3] - truth[:, :3], axis=1)) < 5e-3
     assert np.median(np.linalg.norm(used[:, 3:] - truth[:, 3:], axis=1)) < 2e-3
 
