@@ -58,6 +58,7 @@ sys.path.insert(0, str(ROOT))  # run as a script from anywhere: the project's pa
 sys.path.insert(0, str(ROOT / "bench"))
 
 import numpy as np  # noqa: E402
+from swarm import free_port, read_cpu_s  # noqa: E402  (bench/swarm.py: the same /proc and port helpers)
 
 from agents import wire  # noqa: E402
 from agents.bus import Bus  # noqa: E402
@@ -67,7 +68,6 @@ PYTHON = sys.executable
 TARGETS = {"followers": 100, "lockstep_x_real_time": 10.0, "relay_msgs_per_s": 50_000}
 EX2_PARTICIPANTS = 6  # the leader and Example 2's five followers
 EX2_STEP_S = 0.02
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def example2_estimate(source: int, sequence: int) -> bytes:
@@ -418,17 +418,15 @@ def last_json(child: subprocess.Popen[str], timeout_s: float = 60.0) -> dict[str
 
 
 def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of one process (/proc/<pid>/stat)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    """User + system CPU seconds of a process that must still be running (``swarm.read_cpu_s``)."""
+    seconds = read_cpu_s(pid)
+    if seconds is None:
+        raise RuntimeError(f"process {pid} exited while it was being measured")
+    return seconds
 
 
 def free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def cores() -> int:

@@ -60,6 +60,16 @@ class LeaderTruth:
         return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state
 
 
+def _is_number(value: Any) -> bool:
+    """A finite int or float, not a bool (msgpack gives bools as such)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_count(value: Any) -> bool:
+    """A non-negative int, not a bool."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def valid_status(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
     """Whether a decoded ``status`` message on ``key`` is one a follower of ``scenario`` could have sent.
 
@@ -69,13 +79,7 @@ def valid_status(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
     """
     rn = scenario.leader_initial_state.shape[0]
     m = scenario.agents[0].input_lower.shape[0]
-
-    def number(value: Any) -> bool:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-    def count(value: Any) -> bool:
-        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
+    number, count = _is_number, _is_count
     try:
         agent = obj["agent"]
         weights, rejected = obj.get("weights", {}), obj.get("rejected", {})
@@ -145,10 +149,8 @@ class Recorder:
 
     def _valid_counters(self, key: str, obj: dict[str, Any]) -> bool:
         agent = obj.get("agent")
-        ok = (isinstance(agent, int) and not isinstance(agent, bool) and 0 <= agent <= self.scenario.num_followers
-              and str(agent) == key.rsplit("/", 1)[1]
-              and all(isinstance(obj.get(k, 0), int) and not isinstance(obj.get(k, 0), bool) and obj.get(k, 0) >= 0
-                      for k in COUNTERS))
+        ok = (_is_count(agent) and agent <= self.scenario.num_followers and str(agent) == key.rsplit("/", 1)[1]
+              and all(_is_count(obj.get(k, 0)) for k in COUNTERS))
         if not ok:
             self.rejected["shape"] = self.rejected.get("shape", 0) + 1
         return ok
