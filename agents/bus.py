@@ -37,6 +37,8 @@ from typing import Any
 
 import zenoh
 
+from agents.errors import RouterUnreachable
+
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -146,7 +148,7 @@ def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = Fa
         try:
             conf = zenoh.Config.from_file(path)
         except Exception as exc:
-            raise ConnectionError(f"{CONFIG_ENV}={path}: not a usable Zenoh config: {exc}") from None
+            raise RouterUnreachable(f"{CONFIG_ENV}={path}: not a usable Zenoh config: {exc}") from None
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -184,7 +186,9 @@ class Bus:
                     hint = (f" (a router that requires a login also refuses wrong credentials: see {CONFIG_ENV}="
                             f"{login})" if login else " (a router that requires a login needs credentials in "
                             f"{CONFIG_ENV})")
-                    raise ConnectionError(f"cannot reach the Zenoh router at {endpoint}: {exc}{hint}") from None
+                    # Zenoh's message ends with the Rust source location: of no use to an operator.
+                    detail = str(exc).split("  at /")[0].split(" at /")[0].strip()
+                    raise RouterUnreachable(f"cannot reach the Zenoh router at {endpoint}: {detail}{hint}") from None
                 time.sleep(0.1)
                 conf = make_config("router" if router else "client", endpoint, listen=router,
                                    single_thread=single_thread)

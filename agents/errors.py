@@ -28,5 +28,9 @@ class SolverFailed(SwarmError, RuntimeError):
     """The MPC solver did not return a usable solution."""
 
 
+class RouterUnreachable(SwarmError, ConnectionError):
+    """No Zenoh router answered at the endpoint (or it refused this process's credentials)."""
+
+
 class VehicleLost(SwarmError, ConnectionError):
     """The vehicle stopped answering (no heartbeat within the configured time)."""

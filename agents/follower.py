@@ -1,6 +1,6 @@
 """The follower process: one follower's observers and MPC on the bus, driving its vehicle through a link.
 
-Lockstep (DESIGN section 3): on ``rx/<i>/clock`` tick k the follower (k > 0) advances its observers from
+Lockstep (docs/architecture.md, "Time"): on ``rx/<i>/clock`` tick k the follower (k > 0) advances its observers from
 t_{k-1} to t_k with what its in-neighbours sent in tick k - 1 (delivered before the clock), advances its
 vehicle to t_k, decides a new input at MPC instants, and publishes its tick-k estimate on ``tx/<i>``, which
 is also its acknowledgement of the tick; the tick runs in the clock's Zenoh callback (``ClockDriven``).
@@ -39,6 +39,7 @@ from agents.realtime import (
     deadline_missed,
     first_mpc_instant,
     instant_time,
+    last_tick,
     mpc_due,
     ticks_behind,
     undecided_until,
@@ -76,6 +77,7 @@ class Follower:
         self.fallbacks = 0
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
+        self.last_run_tick = last_tick(settings.duration_s, self.step_s)
         if settings.mode == "realtime" and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
         self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
@@ -153,7 +155,7 @@ class Follower:
             "missed_deadlines": self.missed_deadlines, "late_ticks": self.late_ticks, "superseded": self.superseded,
             "vehicle": _jsonable(self.link.status()),
         }
-        self.bus.put(self.keys.status(self.id), wire.encode_map("status", status))
+        self.bus.put(self.keys.status(self.id), wire.encode_report("status", wire.STATUS_FIELDS, status))
 
     # ---------------------------------------------------------------------------------------------- run
     def run(self) -> str:
@@ -178,26 +180,20 @@ class Follower:
             self._reject("unexpected")
             return
         try:
-            clock = wire.decode_map(payload, "clock")
-            tick, end = int(clock["tick"]), bool(clock.get("end", False))
-            if clock.get("inc") != self.incarnation:
-                self._reject("source")  # not the proxy's answer to this process's join
-                return
-            bundle = clock.get("rx", {})
-            if not isinstance(bundle, dict):
-                raise TypeError("rx")
-        except (WireError, KeyError, TypeError, ValueError):
-            self._reject("malformed")
+            clock = wire.decode_clock(payload, self.last_run_tick)
+        except WireError as exc:
+            self._reject(exc.reason)
             return
-        for source_text, deliveries in bundle.items():
+        if clock.incarnation != self.incarnation:
+            self._reject("source")  # not the proxy's answer to this process's join
+            return
+        tick, end = clock.tick, clock.end
+        for source_text, deliveries in clock.deliveries.items():
             source = self._source_of(f"/{source_text}")
-            if source is None or not isinstance(deliveries, list):
+            if source is None:
                 continue
             for delivery in deliveries:
-                if isinstance(delivery, bytes):
-                    self._take(source, delivery)
-                else:
-                    self._reject("type")
+                self._take(source, delivery)
         if end:
             self.stop.set("end of run")
             return
@@ -290,7 +286,7 @@ class Follower:
             "rejected": dict(self.rejected), "fallbacks": self.fallbacks, "missed_deadlines": self.missed_deadlines,
             "late_ticks": self.late_ticks, "superseded": self.superseded,
         }
-        self.bus.put(self.keys.status(self.id), wire.encode_map("counters", counters))
+        self.bus.put(self.keys.status(self.id), wire.encode_report("counters", wire.COUNTER_FIELDS, counters))
 
 
 def _jsonable(value: Any) -> Any:
@@ -307,10 +303,12 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def run_follower(core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings, stop: StopFlag) -> str:
-    """Start the vehicle link, run the follower, always close the link; returns why it stopped."""
+def run_follower(core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings, stop: StopFlag, *,
+                 start_timeout_s: float = 30.0) -> str:
+    """Start the vehicle link (within ``start_timeout_s``), run the follower, always close the link; returns why
+    it stopped."""
     try:
-        link.start(timeout_s=30.0)
+        link.start(timeout_s=start_timeout_s)
     except SwarmError as exc:
         log.error("follower %d: vehicle not ready: %s", core.id, exc)
         raise

@@ -1,50 +1,34 @@
-"""The virtual leader (eq. 2): xi_0' = S_0 xi_0, and its process shell.
+"""The virtual leader's process (node 0): publishes xi_0 and S_0 on tx/0 every tick.
 
-The leader's state at tick k is xi_0(k h) = exp(S_0 h)^k xi_0(0), computed by repeated multiplication with the
-exact transition matrix so the reference simulation and the leader process produce the same numbers.
+The math is ``agents.leader_core.VirtualLeader``; this is its shell, as ``agents.follower`` is the follower's.
+Lockstep: one estimate per proxy clock; realtime: one per tick of the run's epoch, skipping ahead when late.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import math
+import os
+import time
+from pathlib import Path
 
 import numpy as np
 
-from agents.observer import expm
+from agents import wire
+from agents.bus import Bus
+from agents.errors import WireError
+from agents.estimate import Estimate
+from agents.leader_core import VirtualLeader
+from agents.realtime import last_tick, ticks_behind
+from agents.runtime import ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
+from agents.scenario import LEADER_ID, load_scenario
 
 
-class VirtualLeader:
-    """xi_0(t) on the tick grid t = k h."""
-
-    def __init__(self, dynamics_matrix: np.ndarray, initial_state: np.ndarray, step_s: float) -> None:
-        self.dynamics_matrix = np.asarray(dynamics_matrix, dtype=float)
-        self._transition = expm(self.dynamics_matrix * step_s)
-        self.tick = 0
-        self.state = np.asarray(initial_state, dtype=float).copy()
-
-    def advance(self) -> None:
-        """Move to the next tick."""
-        self.state = self._transition @ self.state
-        self.tick += 1
-
-
-def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
+def run_leader(scenario_path: str | Path, bus: Bus, settings: RunSettings, stop: StopFlag) -> str:
     """The leader process: publish xi_0 and S_0 on tx/0 every tick (the proxy forwards them to pinned followers).
 
     Realtime: it also reports its counters (``counters`` on status/0: late ticks, messages published) at every
     MPC instant and once at the end.
     """
-    import math
-    import os
-    import time
-
-    from agents import wire
-    from agents.errors import WireError
-    from agents.estimate import Estimate
-    from agents.realtime import ticks_behind
-    from agents.runtime import ClockDriven, incarnation, realtime_epoch
-    from agents.scenario import LEADER_ID, load_scenario
-
     scenario = load_scenario(scenario_path)
     h = scenario.timing.observer_step_s
     leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, h)
@@ -66,18 +50,19 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
 
     if settings.mode == "lockstep":
         driver = ClockDriven(stop)
+        final_tick = last_tick(settings.duration_s, h)  # a clock beyond it would make seek() loop for ever
 
         def on_clock(_key: str, payload: bytes) -> None:
             try:
-                clock = wire.decode_map(payload, "clock")
-                tick = int(clock["tick"])
-            except (WireError, KeyError, TypeError, ValueError):
+                clock = wire.decode_clock(payload, final_tick)
+            except WireError:
                 return
-            if clock.get("inc") != inc:
+            if clock.incarnation != inc:
                 return  # not the proxy's answer to this process's join
-            if clock.get("end"):
+            if clock.end:
                 stop.set("end of run")
                 return
+            tick = clock.tick
             driver.joined.set()
             seek(tick)
             publish(tick)
@@ -93,7 +78,7 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
         # The leader's status: its real-time counters (it has no decision to log).
         body = {"agent": LEADER_ID, "t": t_s, "pid": os.getpid(), "final": final, "published": seq,
                 "late_ticks": late_ticks}
-        bus.put(keys.status(LEADER_ID), wire.encode_map("counters", body))
+        bus.put(keys.status(LEADER_ID), wire.encode_report("counters", wire.LEADER_COUNTER_FIELDS, body))
 
     tick = max(0, math.floor((time.monotonic() - epoch) / h))  # a restarted leader joins at the current tick
     t_s = tick * h
@@ -117,42 +102,3 @@ def run_leader(scenario_path: str, bus: Any, settings: Any, stop: Any) -> str:
             late_ticks += behind
     report(min(t_s, settings.duration_s), final=True)
     return stop.reason
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`swarm leader`: the virtual leader process."""
-    import argparse
-    import logging
-
-    from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
-    from agents.errors import SwarmError
-    from agents.runtime import EPOCH_HELP, RunSettings, StopFlag, epoch_argument, initial_epoch
-
-    p = argparse.ArgumentParser(prog="swarm leader", description="The virtual leader (node 0) of a swarm.")
-    p.add_argument("--scenario", required=True)
-    p.add_argument("--run", required=True)
-    p.add_argument("--prefix", default="swarm")
-    p.add_argument("--router", default=DEFAULT_ENDPOINT)
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--duration", type=float, required=True)
-    p.add_argument("--epoch", type=epoch_argument, help=EPOCH_HELP)
-    p.add_argument("--log-level", default="INFO")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s leader %(levelname)s %(message)s")
-    log = logging.getLogger("swarm.leader")
-    stop = StopFlag().install()
-    settings = RunSettings(KeySpace(args.prefix, args.run), args.mode, args.duration, initial_epoch(args.epoch))
-    try:
-        with Bus(args.router) as bus:
-            reason = run_leader(args.scenario, bus, settings, stop)
-    except SwarmError as exc:  # e.g. --epoch launcher with no launcher: say so, no traceback
-        log.error("leader: %s", exc)
-        return 1
-    log.info("leader stopping: %s", reason)
-    return 0
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())

@@ -25,6 +25,11 @@ class MpcDue:
     """Due instants before ``instant`` that get no decision: each is a missed deadline."""
 
 
+def last_tick(duration_s: float, step_s: float) -> int:
+    """The last tick of a run of ``duration_s`` at step h (a clock or status beyond it is not of this run)."""
+    return math.floor(duration_s / step_s + 1e-9) + 1
+
+
 def first_mpc_instant(tick: int, ticks_per_mpc: int) -> int:
     """The first MPC instant at or after tick (a loop starting or restarting mid-period waits for it)."""
     return -(-tick // ticks_per_mpc)

@@ -21,9 +21,11 @@ from typing import Any
 import numpy as np
 
 from agents.errors import ScenarioError
-from agents.models import MODEL_NAMES, FollowerModel, build_model, model_dims
+from agents.models import MODEL_NAMES, FollowerModel, UavTranslationalModel, build_model, model_dims
 
 LEADER_ID = 0
+VEHICLE_KINDS = ("sim", "plant", "external")
+"""``[vehicles] kind`` and `swarm up --vehicles`."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,8 +199,9 @@ class Runtime:
 class Vehicles:
     """Vehicles the followers fly (Example 2); Example 1's followers use in-process plants."""
 
-    kind: str = "plant"
-    """'plant' (in-process truth model), 'sim' (a `swarm vehicle` MAVLink process per follower), 'mavlink'."""
+    kind: str = "sim"
+    """What `swarm up` flies UAV followers on: 'sim' (a `swarm vehicle` MAVLink process per follower), 'plant'
+    (in-process truth models) or 'external' (vehicles at each agent's ``vehicle_url``: SITL or real)."""
     autopilot: str = "px4"
     hover_thrust: float = 0.5
     attitude_lag_s: float = 0.0
@@ -368,6 +371,32 @@ AGENT_KEYS = (
 )
 
 
+BUILTIN_SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+"""The scenarios shipped inside the package (the paper's examples, the field template); ``deploy/scenarios/``
+links to them, so the copy a user edits and the one ``swarm reproduce ex2`` runs are the same file."""
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the built-in scenarios (``ex1``, ``ex2``, ...)."""
+    return sorted(p.stem for p in BUILTIN_SCENARIO_DIR.glob("*.toml"))
+
+
+def resolve_scenario(name_or_path: str | Path) -> Path:
+    """A scenario file from a built-in name (``ex1``, ``ex2``, ...) or a path; raises ``ScenarioError`` if neither.
+
+    A path wins over a name (``./ex2.toml`` is the user's file); a bare name without a file of that name is looked
+    up among the built-in scenarios.
+    """
+    candidate = Path(name_or_path)
+    if candidate.suffix == ".toml" or candidate.exists():
+        return candidate
+    named = BUILTIN_SCENARIO_DIR / f"{name_or_path}.toml"
+    if not named.is_file():
+        raise ScenarioError("<file>", f"no scenario named {str(name_or_path)!r} (built-in: "
+                                      f"{', '.join(builtin_scenarios())}; or give a path to a .toml file)")
+    return named
+
+
 def load_scenario(source: str | Path) -> Scenario:
     """Read and validate a scenario file; raises ``ScenarioError`` naming the key and the rule."""
     path = Path(source)
@@ -474,6 +503,9 @@ def _parse_agent(raw: Any, index: int, defaults: _Table, state_dim: int) -> Agen
         for k in params:
             if k not in ("mass_kg", "gravity_mps2"):
                 raise ScenarioError(params_table.key(k), "unknown key; the UAV model takes mass_kg, gravity_mps2")
+        # Example 2's values unless given: one place (the model's defaults) for every reader of the spec.
+        params = {"mass_kg": UavTranslationalModel.mass_kg, "gravity_mps2": UavTranslationalModel.gravity_mps2,
+                  **params}
     elif params:
         raise ScenarioError(params_table.key(next(iter(params))), f"model {model_name} takes no parameters")
     lower = a.vector("input_lower", m)
@@ -648,12 +680,12 @@ def _parse_network_faults(faults: _Table, edges: tuple[Edge, ...]) -> tuple[Netw
 
 
 def _parse_observer(o: _Table) -> ObserverOptions:
-    substeps = o.integer("substeps", 1)
+    substeps = o.integer("substeps", ObserverOptions.substeps)
     if substeps < 1:
         raise ScenarioError(o.key("substeps"), "must be >= 1")
     options = ObserverOptions(
-        substeps=substeps, delay_compensation=o.boolean("delay_compensation", True),
-        adaptive_gains=o.boolean("adaptive_gains", True),
+        substeps=substeps, delay_compensation=o.boolean("delay_compensation", ObserverOptions.delay_compensation),
+        adaptive_gains=o.boolean("adaptive_gains", ObserverOptions.adaptive_gains),
     )
     o.finish()
     return options
@@ -678,10 +710,10 @@ def _parse_mpc(m: _Table) -> MpcOptions:
 
 def _parse_runtime(r: _Table) -> Runtime:
     runtime = Runtime(
-        mode=r.string("mode", "lockstep", choices=("lockstep", "realtime")),
-        links=r.string("links", "proxy", choices=("proxy", "direct")),
-        listen=r.string("listen", "tcp/127.0.0.1:7447"),
-        key_prefix=r.string("key_prefix", "swarm"),
+        mode=r.string("mode", Runtime.mode, choices=("lockstep", "realtime")),
+        links=r.string("links", Runtime.links, choices=("proxy", "direct")),
+        listen=r.string("listen", Runtime.listen),
+        key_prefix=r.string("key_prefix", Runtime.key_prefix),
     )
     r.finish()
     return runtime
@@ -689,10 +721,10 @@ def _parse_runtime(r: _Table) -> Runtime:
 
 def _parse_vehicles(v: _Table) -> Vehicles:
     vehicles = Vehicles(
-        kind=v.string("kind", "plant", choices=("plant", "sim", "mavlink")),
-        autopilot=v.string("autopilot", "px4", choices=("px4", "ardupilot")),
-        hover_thrust=v.number("hover_thrust", 0.5, positive=True),
-        attitude_lag_s=v.number("attitude_lag_s", 0.0, minimum=0.0),
+        kind=v.string("kind", Vehicles.kind, choices=VEHICLE_KINDS),
+        autopilot=v.string("autopilot", Vehicles.autopilot, choices=("px4", "ardupilot")),
+        hover_thrust=v.number("hover_thrust", Vehicles.hover_thrust, positive=True),
+        attitude_lag_s=v.number("attitude_lag_s", Vehicles.attitude_lag_s, minimum=0.0),
     )
     v.finish()
     if vehicles.hover_thrust >= 1.0:

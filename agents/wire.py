@@ -12,9 +12,12 @@ Message kinds:
   join   a participant announcing itself on tx/<j> (lockstep) before it has a tick
   rx     what the proxy delivers on rx/<i>/<j>: edge "j-i", w (the edge weight at forwarding), ft (forwarding time)
          and est (the estimate's bytes, as sent)
-  clock  a lockstep tick from the proxy: tick, t
-  status a follower's or the leader's report at MPC instants (free-form map, validated by the recorder)
-  counters  a process's final (or, for the leader, periodic) realtime counters on status/<i> (free-form map)
+  clock  a lockstep tick from the proxy to one participant (``Clock``): tick, t, end, inc (the incarnation it
+         joined with), rx (the deliveries of the previous tick, by source)
+  status a follower's report at an MPC instant on status/<i> (``STATUS_FIELDS``)
+  health a follower's report when it has no vehicle state to decide on (agent, t, pid, vehicle)
+  counters  a process's final (or, for the leader, periodic) realtime counters on status/<i> (``COUNTER_FIELDS``)
+  proxy, event  the proxy's status and fault events (maps the proxy writes and the recorder/launcher read)
 """
 
 from __future__ import annotations
@@ -127,8 +130,127 @@ def encode_delivery(edge: str, weight: float, forward_s: float, estimate_bytes: 
                           "est": estimate_bytes}, use_bin_type=True)
 
 
-def encode_clock(tick: int, t_s: float) -> bytes:
-    return msgpack.packb({"v": VERSION, "k": "clock", "tick": tick, "t": float(t_s)}, use_bin_type=True)
+@dataclass(frozen=True, eq=False)
+class Clock:
+    """A lockstep clock from the proxy to one participant: run tick ``tick`` (t = tick h)."""
+
+    tick: int
+    """k, 0 <= k <= the run's last tick."""
+    end: bool
+    """The run is over (no tick to run)."""
+    incarnation: int | None
+    """The incarnation the participant joined with: a participant takes no clock meant for another run of it."""
+    deliveries: dict[str, list[bytes]]
+    """What the channel delivers at this tick, by source id (as text): the rx messages of tick k - 1."""
+
+
+def encode_clock(tick: int, t_s: float, incarnation: int | None, deliveries: dict[str, list[bytes]] | None = None,
+                 *, end: bool = False) -> bytes:
+    """Bytes for rx/<i>/clock."""
+    return msgpack.packb({"v": VERSION, "k": "clock", "tick": tick, "t": float(t_s), "end": end,
+                          "rx": deliveries or {}, "inc": incarnation}, use_bin_type=True)
+
+
+def decode_clock(data: bytes, last_tick: int) -> Clock:
+    """Decode a clock; the tick must lie in 0..``last_tick`` (the run's; a later one is a forgery or a bug)."""
+    obj = _loads(data)
+    if obj.get("k") != "clock":
+        raise WireError("kind", f"expected clock, got {obj.get('k')!r}")
+    tick = _integer(obj, "tick")
+    end = obj.get("end", False)
+    if not isinstance(end, bool):
+        raise WireError("type", "end is not a bool")
+    if not (0 <= tick <= last_tick or end):
+        raise WireError("range", f"tick {tick} outside the run's 0..{last_tick}")
+    inc = obj.get("inc")
+    if inc is not None and (isinstance(inc, bool) or not isinstance(inc, int)):
+        raise WireError("type", "inc is not an integer")
+    bundle = obj.get("rx", {})
+    if not isinstance(bundle, dict) or not all(
+            isinstance(k, str) and isinstance(v, list) and all(isinstance(d, bytes) for d in v)
+            for k, v in bundle.items()):
+        raise WireError("type", "rx is not a map of source -> list of bytes")
+    return Clock(tick, end, inc, bundle)
+
+
+# Field kinds of the report messages: what each field must be for the recorder, the figures and the launcher.
+COUNT, INTEGER, NUMBER, FLAG, TEXT, STATE, LEADER, MATRIX, INPUT, WEIGHTS, COUNTS, MAP = (
+    "count", "integer", "number", "flag", "text", "state", "leader", "matrix", "input", "weights", "counts", "map")
+
+STATUS_FIELDS: dict[str, str] = {
+    "agent": COUNT, "t": NUMBER, "tick": INTEGER, "pid": COUNT,
+    "instant": NUMBER,  # the MPC instant t_m this decision is for
+    "x": STATE, "xi": LEADER, "S": MATRIX, "D": LEADER, "u": INPUT,  # x_i, xi_hat_i, S_hat_i (flat), Delta_hat_i
+    "source": TEXT, "solve_ms": NUMBER, "solve_cpu_ms": NUMBER, "sliding": NUMBER, "feasible": FLAG,
+    "cS": NUMBER, "cD": NUMBER,  # the adaptive gains c_S, c_Delta (eqs. 12, 14)
+    "weights": WEIGHTS, "received": COUNT, "rejected": COUNTS, "fallbacks": COUNT,
+    "missed_deadlines": COUNT, "late_ticks": COUNT, "superseded": COUNT, "vehicle": MAP,
+}
+"""A follower's status at an MPC instant (status/<i>): field -> kind."""
+
+COUNTER_FIELDS: dict[str, str] = {
+    "agent": COUNT, "t": NUMBER, "pid": COUNT, "final": FLAG, "received": COUNT, "rejected": COUNTS,
+    "fallbacks": COUNT, "missed_deadlines": COUNT, "late_ticks": COUNT, "superseded": COUNT,
+}
+"""A follower's final realtime counters (status/<i>): field -> kind."""
+
+LEADER_COUNTER_FIELDS: dict[str, str] = {
+    "agent": COUNT, "t": NUMBER, "pid": COUNT, "final": FLAG, "published": COUNT, "late_ticks": COUNT,
+}
+"""The leader's realtime counters (status/0): field -> kind."""
+
+
+@dataclass(frozen=True)
+class ReportShape:
+    """What the sizes of a report's arrays must be: from the scenario, for the agent the key names."""
+
+    state_dim: int
+    """r n, the size of x_i, xi_hat_i and Delta_hat_i."""
+    input_dim: int
+    """m_i, the size of agent i's input."""
+
+
+def _valid_field(kind: str, value: Any, shape: ReportShape) -> bool:
+    if kind in (COUNT, INTEGER):
+        return isinstance(value, int) and not isinstance(value, bool) and (kind == INTEGER or value >= 0)
+    if kind == NUMBER:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if kind == FLAG:
+        return isinstance(value, bool)
+    if kind == TEXT:
+        return isinstance(value, str)
+    if kind == MAP:
+        return isinstance(value, dict)
+    if kind in (WEIGHTS, COUNTS):
+        want = COUNT if kind == COUNTS else NUMBER
+        return isinstance(value, dict) and all(isinstance(k, str) and _valid_field(want, v, shape)
+                                               for k, v in value.items())
+    size = {STATE: shape.state_dim, LEADER: shape.state_dim, MATRIX: shape.state_dim ** 2,
+            INPUT: shape.input_dim}[kind]
+    return isinstance(value, list) and len(value) == size and all(_valid_field(NUMBER, v, shape) for v in value)
+
+
+def check_report(obj: dict[str, Any], fields: dict[str, str], shape: ReportShape, key_agent: int) -> str | None:
+    """Why a decoded report (status or counters) breaks its schema, or None if it is well-formed.
+
+    Every field must be present with its kind and size (from ``shape``), and the agent must be the one whose
+    key it arrived on (``key_agent``).
+    """
+    for name, kind in fields.items():
+        if name not in obj:
+            return f"no field {name}"
+        if not _valid_field(kind, obj[name], shape):
+            return f"field {name} is not a valid {kind}"
+    if obj["agent"] != key_agent:
+        return f"agent {obj['agent']} on the key of {key_agent}"
+    return None
+
+
+def encode_report(kind: str, fields: dict[str, str], body: dict[str, Any]) -> bytes:
+    """Bytes of a report (``status``, ``counters``) with exactly the schema's fields (a bug otherwise)."""
+    if set(body) != set(fields):
+        raise ValueError(f"{kind} fields {sorted(set(body) ^ set(fields))} do not match the schema")
+    return encode_map(kind, body)
 
 
 def encode_map(kind: str, body: dict[str, Any]) -> bytes:

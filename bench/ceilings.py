@@ -13,7 +13,7 @@ followers  N null followers (``--followers``, default 100) in a binary tree, eac
            publishes an estimate of Example 2's size on tx/<i> and keeps the latest estimate of its parent
            (i // 2) from a subscription, nothing else; a router-mode process between them routes in Zenoh only.
            The math a follower must do per simulated second (observer, MPC, plant) is measured in one process
-           by the reference simulation (``sim.reference.ClosedLoop``) on the same scenario ``bench/swarm.py
+           by the reference simulation (``sim.world.reference.ClosedLoop``) on the same scenario ``bench/swarm.py
            --only scale`` runs (h = 50 ms, delta = 0.2 s, T = 0.8 s), warm caches. Ceiling: the N for which
            N x (null + math) + the router's CPU fills every core: reached only at 100 % CPU, with no proxy
            logic, no recorder, no cache misses and no margin for a deadline.
@@ -132,7 +132,7 @@ def role_lean_follower(endpoint: str, ident: int, scenario_path: str, start_at: 
     proxy, no edge weights (1), no status, no recorder, no checkpoint, no catch-up: the least a follower does."""
     from agents.follower_core import FollowerCore
     from agents.scenario import load_scenario
-    from sim.plant_link import PlantLink
+    from sim.world.plant_link import PlantLink
 
     scenario = load_scenario(scenario_path)
     core = FollowerCore(scenario, ident)
@@ -271,7 +271,7 @@ def role_lean_participant(endpoint: str, ident: int, scenario_path: str) -> None
     estimates of the previous tick from the clock, steps, and answers with its own estimate."""
     import msgpack
 
-    from agents.leader import VirtualLeader
+    from agents.leader_core import VirtualLeader
     from agents.scenario import LEADER_ID, load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -292,7 +292,7 @@ def role_lean_participant(endpoint: str, ident: int, scenario_path: str) -> None
             return None
     else:
         from agents.follower_core import FollowerCore
-        from sim.plant_link import PlantLink
+        from sim.world.plant_link import PlantLink
 
         core = FollowerCore(scenario, ident)
         link = PlantLink(core.spec)
@@ -439,7 +439,7 @@ def follower_math_ms_per_s(step_s: float, seconds: float = 15.0, followers: int 
     from swarm import generate_scenario
 
     from agents.scenario import load_scenario
-    from sim.reference import ClosedLoop
+    from sim.world.reference import ClosedLoop
 
     with tempfile.TemporaryDirectory() as tmp:
         scenario = load_scenario(generate_scenario(followers, "tree", Path(tmp) / "tree.toml",
@@ -525,7 +525,7 @@ def measure_lockstep(ticks: int, *, lean: bool) -> dict[str, Any]:
 def example2_compute_cpu_s() -> float:
     """CPU seconds of the reference simulation of Example 2 over 60 s (the math of a lockstep run, one process)."""
     from agents.scenario import load_scenario
-    from sim.reference import ClosedLoop
+    from sim.world.reference import ClosedLoop
 
     loop = ClosedLoop(load_scenario(ROOT / "deploy" / "scenarios" / "ex2.toml"), seed=1)
     loop.start()

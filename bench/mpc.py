@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.mpc import FormationMpc
 from agents.scenario import load_scenario
-from sim.reference import run_reference
+from sim.world.reference import run_reference
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 

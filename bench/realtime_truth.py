@@ -3,7 +3,7 @@
 In realtime the log records the state each follower's MPC used. This script rebuilds the vehicle's state at each
 MPC instant from the telemetry itself (``bridge.tlog.read_follower_states`` and ``states_at``: the .tlog's
 samples interpolated at t0 + t_k, t0 the wall-clock time of t = 0 that ``swarm up`` prints,
-``sim.launch.t0_from_output``).
+``sim.cli.up.t0_from_output``).
 
 Prints, per follower, the medians over t >= ``--from`` of the logged error, the true error, and the distance
 between the position the MPC used and the true one (which shows a measurement taken at the wrong time).
@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))  # run as a script from anywhere: the project's pa
 
 from agents.scenario import load_scenario  # noqa: E402
 from bridge.tlog import read_follower_states, states_at  # noqa: E402
-from sim.launch import t0_from_output  # noqa: E402
+from sim.cli.up import t0_from_output  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

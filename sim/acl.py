@@ -205,8 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     nodes: list[int] | None = None
     scenario_name = None
     if args.scenario:
-        from agents.scenario import LEADER_ID, load_scenario
-        from sim.cli import resolve_scenario
+        from agents.scenario import LEADER_ID, load_scenario, resolve_scenario
 
         scenario = load_scenario(resolve_scenario(args.scenario))
         scenario_name = scenario.name

@@ -1,7 +1,7 @@
 """Resilience benchmark (issue 5): where do the adaptive observers of eqs. (9)-(15) beat fixed gains, and against
 which link faults? The engine runs the observers exactly as the product runs them, and writes the report.
 
-What runs (``run_task``): the reference simulation's loop itself (``sim.reference.ClosedLoop``), given the swept
+What runs (``run_task``): the reference simulation's loop itself (``sim.world.reference.ClosedLoop``), given the swept
 link faults and, where a case needs them, its hooks (a bias on a transmitted value, a counterfactual scheme).
 Tick k of the observer step h: each follower advances its observers from (k-1)h to kh with
 ``agents.follower_core.FollowerCore.step_observer`` (the product's exponential/RK4 scheme, neighbour values held,
@@ -52,7 +52,7 @@ from agents.follower_core import FollowerCore
 from agents.observer import NeighbourEstimate, ObserverState, expm_action, observer_step
 from agents.scenario import NetworkFault, Scenario
 from sim.faults import EdgeFaults, LinkFaults
-from sim.reference import ClosedLoop
+from sim.world.reference import ClosedLoop
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import pytest
 
 from agents.bus import Bus
 from agents.scenario import load_scenario
-from sim.reference import run_reference
+from sim.world.reference import run_reference
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log
 
 pytestmark = pytest.mark.slow
@@ -96,7 +96,7 @@ def test_hostile_traffic_is_rejected_counted_and_harmless(tmp_path: Path) -> Non
     # Results unaffected: the run still equals the reference to 1e-9.
     scenario = load_scenario(EX1)
     reference = run_reference(scenario)
-    reference.log.write(tmp_path / "ref", scenario.timing.duration_s, figures=False)
+    reference.log.write(tmp_path / "ref", scenario.timing.duration_s)
     a, b = read_log(out / "log.csv"), read_log(tmp_path / "ref" / "log.csv")
     assert len(a) == len(b)
     for ra, rb in zip(a, b, strict=True):

@@ -14,8 +14,8 @@ import pytest
 
 from agents.scenario import load_scenario
 from bridge.tlog import read_follower_states, states_at
-from sim.launch import t0_from_output
-from sim.reference import run_reference
+from sim.cli.up import t0_from_output
+from sim.world.reference import run_reference
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log, run_ids_alive
 
 pytestmark = pytest.mark.slow
@@ -29,7 +29,7 @@ SKIP = TIMINGS | {"source"}  # 'source' is compared separately
 def _reference_rows(path: Path, duration: float, tmp: Path) -> list[dict[str, str]]:
     scenario = load_scenario(path)
     result = run_reference(scenario, duration_s=duration)
-    result.log.write(tmp, duration, figures=False)
+    result.log.write(tmp, duration)
     return read_log(tmp / "log.csv")
 
 
@@ -158,7 +158,7 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
     assert four["restarts"] == 1
     # The epoch was fixed once every follower was ready: each made its first decision at its first MPC instant,
     # its phase (realtime MPC instants are phased over delta, sim/launch.py: mpc_phase), so none started late.
-    from sim.launch import mpc_phase
+    from sim.cli.up import mpc_phase
 
     timing = load_scenario(EX2).timing
     rows = read_log(tmp_path / "run" / "log.csv")

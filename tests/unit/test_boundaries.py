@@ -1,51 +1,95 @@
-"""Import boundaries of DESIGN section 6: agents/ imports nothing of ours but agents/; the simulated vehicle and
-the bridge never import each other (two independent sides of one protocol); only the composition root joins them."""
+"""Import boundaries, as folder rules (docs/architecture.md, "Which way imports point").
+
+- ``agents/**`` imports nothing of ours but ``agents``; in it only the bus imports zenoh, only the wire msgpack.
+- ``bridge/**`` never imports ``sim``.
+- ``sim/cli/**`` is the composition root: it may import anything, and nothing imports ``sim.cli``.
+- ``sim/vehicle/**`` imports neither ``agents`` nor ``bridge``: the simulated vehicle and the bridge are the two
+  sides of one protocol, written independently, so a shared bug in frames or thrust cannot cancel out.
+- No other ``sim/**`` imports ``bridge``.
+"""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
-COMPOSITION_ROOT = {"sim/cli.py", "sim/launch.py", "sim/agent_main.py", "sim/admin.py"}
+CODE = ("agents", "bridge", "sim", "bench", "tests")
 
 
-def _imports(path: Path) -> set[str]:
+def _imported_modules(path: Path) -> set[str]:
+    """Every absolute module an import statement of ``path`` names (``from a.b import c`` gives a.b and a.b.c)."""
     tree = ast.parse(path.read_text())
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names.update(alias.name.split(".")[0] for alias in node.names)
+            names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
     return names
 
 
-def _files(package: str) -> list[Path]:
-    return sorted((ROOT / package).rglob("*.py"))
+def _top_levels(path: Path) -> set[str]:
+    return {name.split(".")[0] for name in _imported_modules(path)}
+
+
+def _files(folder: str) -> list[Path]:
+    return sorted((ROOT / folder).rglob("*.py"))
+
+
+def _relative(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix()
 
 
 def test_agents_import_only_agents() -> None:
     for path in _files("agents"):
-        assert not _imports(path) & {"sim", "bridge"}, path
+        assert not _top_levels(path) & {"sim", "bridge"}, path
 
 
 def test_bridge_never_imports_sim() -> None:
     for path in _files("bridge"):
-        assert "sim" not in _imports(path), path
+        assert "sim" not in _top_levels(path), path
 
 
-def test_sim_never_imports_bridge_outside_the_composition_root() -> None:
+def test_the_simulated_vehicle_imports_neither_agents_nor_bridge() -> None:
+    files = _files("sim/vehicle")
+    if not files:
+        pytest.skip("no sim/vehicle/ package in this tree")
+    for path in files:
+        assert not _top_levels(path) & {"agents", "bridge"}, path
+
+
+def test_only_the_composition_root_of_sim_imports_bridge() -> None:
     for path in _files("sim"):
-        if str(path.relative_to(ROOT)) in COMPOSITION_ROOT:
+        if _relative(path).startswith("sim/cli/"):
             continue
-        assert "bridge" not in _imports(path), path
+        assert "bridge" not in _top_levels(path), path
+
+
+def test_nothing_imports_the_composition_root() -> None:
+    # Tests and benchmarks start commands as processes (`python -m sim.cli ...`) or call them the same way.
+    for folder in ("agents", "bridge", "sim"):
+        for path in _files(folder):
+            if _relative(path).startswith("sim/cli/"):
+                continue
+            offending = {m for m in _imported_modules(path) if m == "sim.cli" or m.startswith("sim.cli.")}
+            assert not offending, (path, offending)
 
 
 def test_only_the_bus_imports_zenoh_and_only_the_wire_imports_msgpack_in_agents() -> None:
     for path in _files("agents"):
-        imports = _imports(path)
+        imports = _top_levels(path)
         if "zenoh" in imports:
             assert path.name == "bus.py", path
         if "msgpack" in imports:
             assert path.name == "wire.py", path
+
+
+def test_the_folder_rules_see_imports_inside_functions(tmp_path: Path) -> None:
+    # The rules read every import statement, not only the module's top: a function-local import counts.
+    probe = tmp_path / "probe.py"
+    probe.write_text("def f():\n    from sim.cli.up import Launcher\n    import bridge.link\n")
+    assert {"sim.cli.up", "sim.cli.up.Launcher", "bridge.link"} <= _imported_modules(probe)

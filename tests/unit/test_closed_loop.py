@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from agents.scenario import Scenario
-from sim.reference import run_reference
+from sim.world.reference import run_reference
 
 
 def _check(scenario: Scenario, duration: float, tail_s: float, formation_bound: float, seed: int | None = None):

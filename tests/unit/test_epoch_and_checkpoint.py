@@ -28,9 +28,9 @@ from agents.runtime import (
     realtime_epoch,
 )
 from agents.scenario import Scenario
-from sim import launch
-from sim.plant_link import PlantLink
-from sim.recorder import Recorder, valid_status
+from sim.cli import up as launch
+from sim.results.recorder import Recorder, valid_status
+from sim.world.plant_link import PlantLink
 
 ROOT = Path(__file__).resolve().parents[2]
 KEYS = KeySpace("t", "run1")
@@ -297,12 +297,18 @@ def test_a_plant_that_never_started_does_not_overwrite_the_checkpoint_at_close(e
 def _status(agent: int, t: float, missed: int, late: int, pid: int = 100) -> bytes:
     body = {"agent": agent, "t": t, "pid": pid, "x": [0.0] * 3, "xi": [0.0] * 3, "S": [0.0] * 9, "D": [0.0] * 3,
             "u": [0.0], "source": "mpc", "solve_ms": 1.0, "sliding": 0.0, "feasible": True, "cS": 1.0, "cD": 1.0,
-            "missed_deadlines": missed, "late_ticks": late, "superseded": 0, "received": 0, "rejected": {}}
+            "missed_deadlines": missed, "late_ticks": late, "superseded": 0, "received": 0, "rejected": {},
+            "tick": round(t / 0.01), "instant": t, "solve_cpu_ms": 1.0, "weights": {}, "fallbacks": 0, "vehicle": {}}
     return wire.encode_map("status", body)
 
 
 def _counters(agent: int, pid: int = 100, **counts: int) -> bytes:
-    return wire.encode_map("counters", {"agent": agent, "t": 0.4, "pid": pid, "final": True, **counts})
+    if agent == 0:
+        body = {"agent": 0, "t": 0.4, "pid": pid, "final": True, "published": 10, "late_ticks": 0}
+    else:
+        body = {"agent": agent, "t": 0.4, "pid": pid, "final": True, "received": 0, "rejected": {}, "fallbacks": 0,
+                "missed_deadlines": 0, "late_ticks": 0, "superseded": 0}
+    return wire.encode_map("counters", {**body, **counts})
 
 
 @pytest.mark.parametrize("change", [

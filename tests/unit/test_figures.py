@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from agents.scenario import load_scenario
-from sim.figures import write_figures
-from sim.reference import run_reference
+from sim.results.figures import write_figures
+from sim.world.reference import run_reference
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -7,7 +7,7 @@ import pytest
 
 from agents.models import CasadiOps, thrust_direction
 from agents.scenario import Scenario
-from sim.dynamics import Plant
+from sim.world.dynamics import Plant
 
 
 @pytest.mark.parametrize("name", ["ex1", "ex2"])

@@ -10,7 +10,7 @@ import pytest
 
 from agents.observer import NeighbourEstimate, ObserverState, expm, observer_step
 from agents.scenario import Scenario
-from sim.reference import run_reference
+from sim.world.reference import run_reference
 
 
 def _observers_only(scenario: Scenario, duration_s: float, step_s: float | None = None, **observer: object):

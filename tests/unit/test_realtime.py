@@ -318,7 +318,7 @@ def test_a_phased_follower_decides_on_its_own_instants_and_is_judged_against_the
 
 
 def test_mpc_phase_round_robin_spreads_the_followers_over_delta() -> None:
-    from sim.launch import mpc_phase
+    from sim.cli.up import mpc_phase
 
     phases = [mpc_phase(i, 4) for i in range(1, 10)]
     assert phases == [0, 1, 2, 3, 0, 1, 2, 3, 0]

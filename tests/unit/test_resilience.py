@@ -21,8 +21,8 @@ import pytest
 
 from agents.scenario import NetworkFault, Scenario
 from sim import resilience as R
-from sim.bench_cli import main as bench_main
-from sim.reference import run_reference
+from sim.cli.bench import main as bench_main
+from sim.world.reference import run_reference
 
 SEEDS = (1, 2, 3)
 

@@ -1,7 +1,7 @@
 """The recorder: writes a distributed run's log from what crosses the network.
 
 It subscribes to every follower's ``status/<i>`` (one per MPC instant), the proxy's ``status/proxy`` and
-``proxy/events``, and on stop writes the same results as ``swarm reproduce`` (log.csv, summary.json, figures)
+``proxy/events``, and on stop writes the same results as ``swarm reproduce`` (log.csv, summary.json)
 plus ``messages`` (sent, delivered, dropped by fault, rejected by reason) and ``events.jsonl`` (fault changes).
 In realtime, ``realtime`` holds each node's real-time counters (missed MPC deadlines, late ticks) as last
 reported by each of its incarnations (a restarted process counts from zero), summed: a follower's final
@@ -11,29 +11,19 @@ The leader's state in the log is the truth xi_0(t), computed here exactly as the
 
 from __future__ import annotations
 
-import argparse
 import json
-import logging
 import math
-import queue
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agents import wire
-from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
 from agents.errors import WireError
-from agents.leader import VirtualLeader
+from agents.leader_core import VirtualLeader
 from agents.observer import expm
-from agents.runtime import StopFlag
-from agents.scenario import Scenario, load_scenario
-from sim.figures import preload as preload_figures
-from sim.report import RunLog
-
-log = logging.getLogger("swarm.recorder")
+from agents.scenario import Scenario
+from sim.results.runlog import RunLog
 
 COUNTERS = ("missed_deadlines", "late_ticks", "superseded")
 """The real-time counters a follower reports (the leader reports late_ticks)."""
@@ -60,52 +50,57 @@ class LeaderTruth:
         return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state
 
 
-def _is_number(value: Any) -> bool:
-    """A finite int or float, not a bool (msgpack gives bools as such)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+def report_shape(scenario: Scenario, agent: int) -> wire.ReportShape:
+    """The array sizes a report of ``agent`` must have (its own input size: followers may differ)."""
+    return wire.ReportShape(scenario.leader_initial_state.shape[0], scenario.agent(agent).input_lower.shape[0])
 
 
-def _is_count(value: Any) -> bool:
-    """A non-negative int, not a bool."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+def _key_agent(scenario: Scenario, key: str, *, leader: bool = False) -> int | None:
+    """The node a status key names (status/<i>), if it is a follower of the scenario (or the leader)."""
+    tail = key.rsplit("/", 1)[1]
+    if not tail.isdigit() or len(tail) > 6:
+        return None
+    agent = int(tail)
+    return agent if (leader and agent == 0) or 1 <= agent <= scenario.num_followers else None
 
 
-def valid_status(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
+def run_time_bound(scenario: Scenario, duration_s: float) -> float:
+    """The latest time a report of a run of ``duration_s`` may carry (one MPC period of slack)."""
+    return duration_s + scenario.timing.mpc_period_s
+
+
+def valid_status(scenario: Scenario, key: str, obj: dict[str, Any], duration_s: float | None = None) -> bool:
     """Whether a decoded ``status`` message on ``key`` is one a follower of ``scenario`` could have sent.
 
-    Every field the recorder's log, the figures and the launcher's status table read, with its type, shape and
-    finiteness: a status that would fail there (the recorder at the end of the run, losing its results; the
-    launcher's table while it runs) is refused as it arrives. The agent must be the key's.
+    Every field of ``agents.wire.STATUS_FIELDS`` with its kind and size (the log, the figures and the launcher's
+    status table read them: a status that would fail there is refused as it arrives), the agent the key's, and
+    its time inside the run (0..duration + delta: the leader's truth at a forged t = 1e12 would take hours).
     """
-    rn = scenario.leader_initial_state.shape[0]
-    m = scenario.agents[0].input_lower.shape[0]
-    number, count = _is_number, _is_count
-    try:
-        agent = obj["agent"]
-        weights, rejected = obj.get("weights", {}), obj.get("rejected", {})
-        return bool(
-            count(agent) and str(agent) == key.rsplit("/", 1)[1] and 1 <= agent <= scenario.num_followers
-            and len(obj["x"]) == rn and len(obj["xi"]) == rn and len(obj["S"]) == rn * rn
-            and len(obj["D"]) == rn and len(obj["u"]) == m
-            and all(np.isfinite(np.asarray(obj[k], dtype=float)).all() for k in ("x", "xi", "S", "D", "u"))
-            and all(number(obj[k]) for k in ("t", "solve_ms", "sliding", "cS", "cD"))
-            and number(obj.get("solve_cpu_ms", 0.0))  # absent from older followers
-            and isinstance(obj["source"], str) and isinstance(obj["feasible"], bool)
-            and all(count(obj.get(k, 0)) for k in ("fallbacks", "received"))
-            and isinstance(weights, dict) and all(isinstance(k, str) and number(w) for k, w in weights.items())
-            and isinstance(rejected, dict) and all(count(n) for n in rejected.values())
-        )
-    except (KeyError, TypeError, ValueError):
+    agent = _key_agent(scenario, key)
+    if agent is None or wire.check_report(obj, wire.STATUS_FIELDS, report_shape(scenario, agent), agent):
         return False
+    end = run_time_bound(scenario, scenario.timing.duration_s if duration_s is None else duration_s)
+    return 0.0 <= obj["t"] <= end and 0.0 <= obj["instant"] <= end
+
+
+def valid_counters(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
+    """Whether a decoded ``counters`` message on ``key`` is one a follower (or, on status/0, the leader) sent."""
+    agent = _key_agent(scenario, key, leader=True)
+    if agent is None:
+        return False
+    fields = wire.LEADER_COUNTER_FIELDS if agent == 0 else wire.COUNTER_FIELDS
+    shape = report_shape(scenario, max(agent, 1))
+    return wire.check_report(obj, fields, shape, agent) is None
 
 
 class Recorder:
     """Collects statuses; ``write`` produces the run's results."""
 
-    def __init__(self, scenario: Scenario, seed: int, mode: str) -> None:
+    def __init__(self, scenario: Scenario, seed: int, mode: str, duration_s: float | None = None) -> None:
         self.scenario = scenario
         self.seed = seed
         self.mode = mode
+        self.duration_s = scenario.timing.duration_s if duration_s is None else duration_s
         self.statuses: list[dict[str, Any]] = []
         self.proxy: dict[str, Any] = {}
         self.events: list[dict[str, Any]] = []
@@ -142,15 +137,13 @@ class Recorder:
             self.rejected["kind"] = self.rejected.get("kind", 0) + 1
 
     def _valid_status(self, key: str, obj: dict[str, Any]) -> bool:
-        ok = valid_status(self.scenario, key, obj)
+        ok = valid_status(self.scenario, key, obj, self.duration_s)
         if not ok:
             self.rejected["shape"] = self.rejected.get("shape", 0) + 1
         return ok
 
     def _valid_counters(self, key: str, obj: dict[str, Any]) -> bool:
-        agent = obj.get("agent")
-        ok = (_is_count(agent) and agent <= self.scenario.num_followers and str(agent) == key.rsplit("/", 1)[1]
-              and all(_is_count(obj.get(k, 0)) for k in COUNTERS))
+        ok = valid_counters(self.scenario, key, obj)
         if not ok:
             self.rejected["shape"] = self.rejected.get("shape", 0) + 1
         return ok
@@ -227,50 +220,3 @@ class Recorder:
         if self.mode == "realtime":
             info["realtime"] = self.realtime_counters()
         return info
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="swarm recorder", description="Record a running swarm's log.")
-    p.add_argument("--scenario", required=True)
-    p.add_argument("--run", required=True)
-    p.add_argument("--prefix", default="swarm")
-    p.add_argument("--router", default=DEFAULT_ENDPOINT)
-    p.add_argument("--mode", default="lockstep")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--duration", type=float)
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--log-level", default="INFO")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s recorder %(levelname)s %(message)s")
-    scenario = load_scenario(args.scenario)
-    seed = scenario.seed if args.seed is None else args.seed
-    keys = KeySpace(args.prefix, args.run)
-    stop = StopFlag().install()
-    recorder = Recorder(scenario, seed, args.mode)
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-    with Bus(args.router) as bus:
-        bus.subscribe_queue(f"{keys.root}/status/*", inbox)
-        bus.subscribe_queue(keys.events, inbox)
-        # matplotlib's import (~0.35 s of CPU) while the swarm starts rather than after the run, and before the
-        # token: the realtime epoch and the lockstep tick 0 wait for it, so the burst never competes with the
-        # run (statuses already queue in the inbox).
-        preload_figures()
-        bus.token(keys.alive("recorder"))
-        stop.in_setup = False
-        while not stop.stopped:
-            try:
-                key, payload = inbox.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            recorder.take(key, payload)
-        time.sleep(0.3)  # the last statuses in flight
-        while not inbox.empty():
-            recorder.take(*inbox.get_nowait())
-    duration = args.duration or scenario.timing.duration_s
-    summary = recorder.write(args.out, duration)
-    log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, len(recorder.statuses), args.out)
-    return 0 if summary else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -37,15 +37,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from agents import wire
-from agents.bus import CONFIG_ENV, DEFAULT_ENDPOINT, Bus, KeySpace, role_environment
-from agents.errors import SwarmError, WireError
+from agents.bus import CONFIG_ENV, Bus, KeySpace, role_environment
+from agents.errors import SwarmError
 from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
-from agents.scenario import LEADER_ID, Scenario, load_scenario
+from agents.scenario import LEADER_ID, VEHICLE_KINDS
 from sim.acl import node_user
-from sim.cli import resolve_scenario
+from sim.cli.common import add_run_arguments, print_summary, resolve_run
+from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")
 
@@ -77,6 +75,30 @@ def with_epoch(argv: list[str], epoch: float) -> list[str]:
         if out[k] == "--epoch" and out[k + 1] == EPOCH_FROM_LAUNCHER:
             out[k + 1] = repr(epoch)
     return out
+
+
+PX4_SITL_API_PORT = 14540
+"""PX4 SITL instance i sends its offboard/API link to UDP 14540 + i: the default URL of external vehicle i."""
+
+
+def external_vehicle_url(url: str | None, agent_id: int) -> str:
+    """Follower i's vehicle in ``--vehicles external``: the scenario's ``vehicle_url``, else PX4 SITL's convention."""
+    return url or f"udpin:0.0.0.0:{PX4_SITL_API_PORT + agent_id}"
+
+
+def safe_output_dir(given: str | None, default: Path) -> Path:
+    """The results directory: as given (the user's choice), or the default, which must stay under runs/.
+
+    The default is built from the scenario's name, which a scenario file sets: ``name = "../../.."`` must not
+    write outside runs/.
+    """
+    if given:
+        return Path(given)
+    runs = Path("runs").resolve()
+    if runs not in default.resolve().parents:
+        raise SwarmError(f"scenario name gives results directory {default}, outside runs/: rename the scenario "
+                         f"or give --out")
+    return default
 
 
 def mpc_phase(agent_id: int, ticks_per_mpc: int) -> int:
@@ -131,125 +153,29 @@ class Child:
         return self.process is not None and self.process.poll() is None
 
 
-class StatusBoard:
-    """What the launcher knows of the swarm from the network (statuses, liveliness)."""
-
-    def __init__(self, scenario: Scenario) -> None:
-        from sim.recorder import LeaderTruth, valid_status
-
-        self.scenario = scenario
-        self._valid_status = valid_status
-        self.truth = LeaderTruth(scenario)
-        self.lock = threading.Lock()
-        self.last: dict[int, dict[str, Any]] = {}
-        self.vehicle: dict[int, dict[str, Any]] = {}
-        self.alive: set[str] = set()
-        self.proxy: dict[str, Any] = {}
-
-    def take(self, key: str, payload: bytes) -> None:
-        try:
-            kind, obj = wire.peek_kind(payload)
-        except WireError:
-            return
-        with self.lock:
-            if kind == "status" and self._valid_status(self.scenario, key, obj):  # (the recorder counts the rest)
-                self.last[obj["agent"]] = obj
-                self.vehicle[obj["agent"]] = obj.get("vehicle", {})
-            elif kind == "health" and isinstance(obj.get("agent"), int):
-                self.vehicle[obj["agent"]] = obj.get("vehicle", {})
-            elif kind == "proxy":
-                self.proxy = obj
-
-    def on_alive(self, key: str, alive: bool) -> None:
-        with self.lock:
-            (self.alive.add if alive else self.alive.discard)(key.rsplit("/", 1)[1])
-
-    def rows(self, children: dict[str, Child]) -> list[dict[str, Any]]:
-        out = []
-        with self.lock:
-            dropped = self.proxy.get("stats", {}).get("dropped_by_edge", {})
-            for spec in self.scenario.agents:
-                s = self.last.get(spec.id)
-                child = children.get(f"follower{spec.id}")
-                row: dict[str, Any] = {
-                    "agent": spec.id, "alive": str(spec.id) in self.alive,
-                    "pid": child.pid if child else None, "restarts": child.restarts if child else 0,
-                    "dropped": sum(n for edge, n in dropped.items() if edge.endswith(f"-{spec.id}")),
-                    "vehicle": _vehicle_text(self.vehicle.get(spec.id, {})),
-                }
-                if s is not None:
-                    rn = self.scenario.leader_initial_state.shape[0]
-                    xi0 = self.truth.at(float(s["t"]))
-                    row.update({
-                        "t_s": float(s["t"]),
-                        "formation_error": float(np.linalg.norm(np.asarray(s["x"]) - xi0 - spec.displacement)),
-                        "leader_state_error": float(np.linalg.norm(np.asarray(s["xi"]) - xi0)),
-                        "dynamics_error": float(np.linalg.norm(
-                            np.asarray(s["S"]).reshape(rn, rn) - self.scenario.leader_dynamics_matrix)),
-                        "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
-                        "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
-                        "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
-                        "weights": s.get("weights", {}),
-                    })
-                out.append(row)
-        return out
-
-
-def _vehicle_text(status: dict[str, Any]) -> str:
-    """A vehicle link's status in a few characters: LOST, or mode and armed state."""
-    if not status:
-        return "-"
-    if status.get("kind") == "plant":
-        return "plant"
-    if status.get("lost"):
-        return "LOST"
-    mode = str(status.get("mode") or "?")
-    return f"{mode}{'/armed' if status.get('armed') else ''}"
-
-
-def format_table(rows: list[dict[str, Any]], header: str) -> str:
-    """The live status table."""
-    lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
-                     f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
-                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6}  vehicle"]
-    def num(r: dict[str, Any], key: str, fmt: str) -> str:
-        v = r.get(key)
-        if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
-            return format(v, fmt)
-        return format("-", f">{fmt.split('.')[0].rstrip('de')}")
-
-    for r in rows:
-        lines.append(
-            f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
-            f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
-            f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
-            f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'dropped', '7d')} "
-            f"{num(r, 'rejected', '6d')}  {r.get('vehicle', '-')}"
-        )
-    return "\n".join(lines)
-
-
 class Launcher:
     """Builds, starts, supervises and stops a swarm."""
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
-        self.scenario_path = resolve_scenario(args.scenario)
-        self.scenario = load_scenario(self.scenario_path)
-        self.seed = args.seed if args.seed is not None else self.scenario.seed
-        self.mode = args.mode or self.scenario.runtime.mode
-        self.duration = args.duration if args.duration is not None else self.scenario.timing.duration_s
-        self.out = Path(args.out) if args.out else Path("runs") / f"{self.scenario.name}-{self.mode}-seed{self.seed}"
-        self.run_id = args.run or f"{self.scenario.name}-{os.getpid()}-{int(time.time()) % 100000}"
-        self.keys = KeySpace(args.prefix, self.run_id)
+        options = resolve_run(args)
+        self.scenario_path = options.scenario_path
+        self.scenario = options.scenario
+        self.seed = options.seed
+        self.mode = options.mode
+        self.duration = options.duration_s
+        self.out = safe_output_dir(args.out, Path("runs") / f"{self.scenario.name}-{self.mode}-seed{self.seed}")
+        self.run_id = options.run or f"{self.scenario.name}-{os.getpid()}-{int(time.time()) % 100000}"
+        self.prefix = options.prefix
+        self.keys = KeySpace(self.prefix, self.run_id)
         self.external_router = args.router
-        self.endpoint = args.router or args.listen
-        vehicles = args.vehicles or ("sim" if self.scenario.agents[0].model_name == "uav" else "plant")
-        self.vehicles = vehicles if self.scenario.agents[0].model_name == "uav" else "plant"
+        self.endpoint = args.router or args.listen or self.scenario.runtime.listen
+        uav = self.scenario.agents[0].model_name == "uav"
+        self.vehicles = (args.vehicles or self.scenario.vehicles.kind) if uav else "plant"
         self.children: dict[str, Child] = {}
         self.stop_reason = ""
         self.stop_event = threading.Event()
-        self.board = StatusBoard(self.scenario)
+        self.board = StatusBoard(self.scenario, self.duration)
         self.started = time.monotonic()
         self.epoch: float | None = None  # realtime: None until every participant is ready (_fix_epoch)
         self.ready_by = math.inf
@@ -259,7 +185,7 @@ class Launcher:
         return [sys.executable, "-m", module, *rest]
 
     def build(self) -> None:
-        common = ["--scenario", str(self.scenario_path), "--run", self.run_id, "--prefix", self.args.prefix]
+        common = ["--scenario", str(self.scenario_path), "--run", self.run_id, "--prefix", self.prefix]
         logs = self.out / "logs"
         if self.mode == "realtime":
             epoch_arg = EPOCH_FROM_LAUNCHER  # fixed when everyone is ready (_fix_epoch)
@@ -271,14 +197,14 @@ class Launcher:
         # Lockstep: no tick before the recorder listens (it would miss the first statuses of a fast run).
         proxy = ["--seed", str(self.seed), *timing, "--await", "recorder", "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
-        self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
+        self.children["proxy"] = Child("proxy", self._py("sim.cli.proxy", *common, *proxy), logs / "proxy.log",
                                        restartable=False, essential=True, roles=("proxy",))
         self.children["recorder"] = Child("recorder", self._py(
-            "sim.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),
+            "sim.cli.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),
             "--duration", str(self.duration), "--out", str(self.out)), logs / "recorder.log", restartable=True,
             roles=("ground",))
         for spec in self.scenario.agents:
-            agent_args = [*common[:2], "--run", self.run_id, "--prefix", self.args.prefix, "--id", str(spec.id),
+            agent_args = [*common, "--id", str(spec.id),
                           "--router", self.endpoint, *timing, "--log-level", self.args.log_level]
             if self.vehicles == "sim":
                 api_port, api_local, gcs_local = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), \
@@ -291,8 +217,8 @@ class Launcher:
                     "--api-local-port", str(api_local), "--gcs-local-port", str(gcs_local),
                     "--init-ned", ",".join(repr(float(v)) for v in ned[:3]),
                     "--init-vel-ned", ",".join(repr(float(v)) for v in ned[3:]),
-                    "--mass-kg", repr(float(spec.model_params.get("mass_kg", 2.618))),
-                    "--gravity", repr(float(spec.model_params.get("gravity_mps2", 9.81))),
+                    "--mass-kg", repr(float(spec.model_params["mass_kg"])),
+                    "--gravity", repr(float(spec.model_params["gravity_mps2"])),
                     "--hover-thrust", repr(self.scenario.vehicles.hover_thrust),
                     "--attitude-lag-s", repr(self.scenario.vehicles.attitude_lag_s),
                     "--seed", str(self.seed * 100 + spec.id), "--stats-file", str(self.out / f"vehicle{spec.id}.json"),
@@ -307,6 +233,11 @@ class Launcher:
                     restartable=True)
                 agent_args += ["--vehicle", f"udpin:127.0.0.1:{api_port}", "--auto-reengage",
                                "--tlog", str(self.out / f"follower{spec.id}.tlog")]
+            elif self.vehicles == "external":
+                # Vehicles this launcher does not own (PX4/ArduPilot SITL, real ones): never re-engaged by itself.
+                agent_args += ["--vehicle", external_vehicle_url(spec.vehicle_url, spec.id),
+                               "--autopilot", self.scenario.vehicles.autopilot,
+                               "--tlog", str(self.out / f"follower{spec.id}.tlog")]
             else:
                 agent_args += ["--checkpoint", str(self.out / f"plant{spec.id}.json")]
             if self.mode == "realtime":
@@ -314,10 +245,10 @@ class Launcher:
                 # solve of the swarm lands on the same tick, and the last to run waits for all the others.
                 agent_args += ["--mpc-phase", str(mpc_phase(spec.id, self.scenario.timing.ticks_per_mpc))]
             self.children[f"follower{spec.id}"] = Child(
-                f"follower{spec.id}", self._py("sim.agent_main", *agent_args), logs / f"follower{spec.id}.log",
+                f"follower{spec.id}", self._py("sim.cli.agent", *agent_args), logs / f"follower{spec.id}.log",
                 restartable=True, roles=(node_user(spec.id), "agent"))
         self.children["leader"] = Child("leader", self._py(
-            "agents.leader", *common, "--router", self.endpoint, *timing, "--log-level", self.args.log_level),
+            "sim.cli.leader", *common, "--router", self.endpoint, *timing, "--log-level", self.args.log_level),
             logs / "leader.log", restartable=True, roles=(node_user(LEADER_ID), "agent"))
 
     # -------------------------------------------------------------------------------------------- run
@@ -526,36 +457,34 @@ class Launcher:
         for agent in summary.get("agents", []):
             agent["restarts"] = self.children[f"follower{agent['id']}"].restarts
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
-        from sim.cli import _print_summary
-
         print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
-        _print_summary(summary, self.out)
+        print_summary(summary, self.out)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """`swarm up`'s command line (the run flags are ``sim.cli.common``'s, as in every process command)."""
     p = argparse.ArgumentParser(prog="swarm up", description=__doc__.split("\n")[0])
-    p.add_argument("scenario", nargs="?", default="ex2", help="ex1, ex2 or a scenario .toml (default ex2)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), help="default: the scenario's (lockstep)")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
-    p.add_argument("--seed", type=int)
+    add_run_arguments(p, scenario_positional=True, scenario_default="ex2", run_default=None, epoch=False)
     p.add_argument("--out", help="results directory (default runs/<scenario>-<mode>-seed<N>)")
-    p.add_argument("--router", help="use an external Zenoh router at this endpoint (e.g. tcp/127.0.0.1:7447); "
-                   "a router with logins takes each child's credentials from SWARM_ZENOH_CONFIG_<ID>: PROXY, "
-                   "GROUND, NODE<i> (0 = the leader), else AGENT (see `swarm acl`)")
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"endpoint of the embedded router ({DEFAULT_ENDPOINT})")
-    p.add_argument("--prefix", default="swarm", help="Zenoh key prefix (swarms sharing a router need different runs)")
-    p.add_argument("--run", help="run id (default: generated)")
-    p.add_argument("--vehicles", choices=("plant", "sim"), help="UAVs: simulated MAVLink vehicles (default) or plants")
+    p.add_argument("--listen", help="endpoint of the embedded router (default: the scenario's [runtime] listen)")
+    p.add_argument("--vehicles", choices=VEHICLE_KINDS,
+                   help="UAVs: 'sim' (a simulated MAVLink vehicle per follower), 'plant' (in-process plants) or "
+                        "'external' (vehicles at the scenario's vehicle_url, default PX4 SITL's "
+                        "udpin:0.0.0.0:14540+i); default: the scenario's [vehicles] kind")
     p.add_argument("--no-gcs", action="store_true", help="simulated vehicles open no GCS link (UDP 14550)")
     p.add_argument("--quiet", action="store_true", help="no live table")
-    p.add_argument("--log-level", default="INFO")
+    for action in p._actions:
+        if action.dest == "router":  # the one flag whose meaning differs for the launcher
+            action.help = ("use an external Zenoh router at this endpoint instead of embedding one; a router with "
+                           "logins takes each child's credentials from SWARM_ZENOH_CONFIG_<ID>: PROXY, GROUND, "
+                           "NODE<i> (0 = the leader), else AGENT (see `swarm acl`)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level="WARNING", format="%(asctime)s up %(levelname)s %(message)s")
-    launcher = Launcher(args)
+    launcher = Launcher(args)  # a bad scenario or flag: SwarmError, one line (sim.cli.common.run_command)
 
     def stop(signum: int, _frame: object) -> None:
         launcher.stop_reason = f"signal {signal.Signals(signum).name}"

@@ -1,7 +1,7 @@
 """`swarm bench ...`: benchmarks of the observers on the reference simulation (composition root, like sim/cli.py).
 
     swarm bench resilience [--quick] [--out DIR] [--workers N] [--seeds N] [--no-figures] [--replot DIR]
-    python -m sim.bench_cli resilience --quick
+    python -m sim.cli.bench resilience --quick
 
 The work is in ``sim.resilience``; this module only parses arguments, loads the scenarios and prints progress.
 """
@@ -15,8 +15,6 @@ import time
 from pathlib import Path
 
 from agents.errors import SwarmError
-
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 
 
 class _Progress:
@@ -60,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _resilience(args: argparse.Namespace) -> int:
-    from agents.scenario import load_scenario
+    from agents.scenario import load_scenario, resolve_scenario
     from sim import resilience
 
     if args.replot:
@@ -69,7 +67,7 @@ def _resilience(args: argparse.Namespace) -> int:
         return 0
     if args.seeds is not None and args.seeds < 3:
         raise SwarmError("--seeds must be at least 3 (orderings are only claimed when they hold across seeds)")
-    scenarios = {name: load_scenario(SCENARIO_DIR / f"{name}.toml") for name in resilience.EXAMPLES}
+    scenarios = {name: load_scenario(resolve_scenario(name)) for name in resilience.EXAMPLES}
     if args.quick:
         seeds = tuple(range(1, 1 + (args.seeds or len(resilience.QUICK_SEEDS))))
         tasks = resilience.quick_plan(seeds)

@@ -27,14 +27,14 @@ from typing import Any
 import numpy as np
 
 from agents.scenario import AgentSpec
-from sim.dynamics import Plant
+from sim.world.dynamics import Plant
 
 CHECKPOINT_RECORD_BYTES = 1024
 """The checkpoint record's least size (within one page, so that one ``pwrite`` writes it whole)."""
 
 
 class PlantLink:
-    """``agents.vehicle_link.VehicleLink`` over ``sim.dynamics.Plant``."""
+    """``agents.vehicle_link.VehicleLink`` over ``sim.world.dynamics.Plant``."""
 
     def __init__(self, spec: AgentSpec, checkpoint: Path | None = None, *, min_interval_s: float = 0.0) -> None:
         """``min_interval_s``: the least wall time between two checkpoint writes at commands (0: every one)."""

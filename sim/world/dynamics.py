@@ -45,11 +45,9 @@ class Plant:
     @staticmethod
     def for_agent(spec: AgentSpec) -> Plant:
         """The truth plant of follower i at its initial state."""
-        return Plant(
-            spec.model_name, spec.initial_state.astype(float).copy(),
-            mass_kg=float(spec.model_params.get("mass_kg", 2.618)),
-            gravity_mps2=float(spec.model_params.get("gravity_mps2", 9.81)),
-        )
+        # The scenario gives a UAV its mass and gravity (Example 2's unless set); other models have none.
+        return Plant(spec.model_name, spec.initial_state.astype(float).copy(),
+                     **{k: float(v) for k, v in spec.model_params.items() if k in ("mass_kg", "gravity_mps2")})
 
     def advance(self, u: np.ndarray, duration_s: float) -> None:
         """Integrate over duration_s with u held."""

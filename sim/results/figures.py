@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from sim.report import RunLog
+    from sim.results.runlog import RunLog
 
 COLORS = ["tab:blue", "tab:orange", "gold", "tab:purple", "tab:green", "tab:red", "tab:brown", "tab:pink"]
 

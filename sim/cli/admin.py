@@ -57,7 +57,7 @@ def status_main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(status, indent=2))
         return 0
-    from sim.launch import format_table
+    from sim.results.status import format_table
 
     header = (f"run {status['run']}  scenario {status['scenario']}  mode {status['mode']}  seed {status['seed']}\n"
               f"router {status['router']}  keys {status['key_prefix']}/**  elapsed {status['elapsed_s']:.1f} s")

@@ -157,9 +157,8 @@ class RunLog:
             out.update(extra)
         return out
 
-    def write(self, out_dir: Path, duration_s: float, extra: Mapping[str, Any] | None = None,
-              figures: bool = True, parallel_figures: bool = False) -> dict[str, Any]:
-        """Write log.csv, summary.json and (optionally) figures/ into out_dir; returns the summary."""
+    def write(self, out_dir: Path, duration_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Write log.csv and summary.json into out_dir; returns the summary (figures: ``sim.results.figures``)."""
         out_dir.mkdir(parents=True, exist_ok=True)
         with (out_dir / "log.csv").open("w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=self.columns)
@@ -167,11 +166,7 @@ class RunLog:
             for row in self.rows:
                 writer.writerow({k: _fmt(v) for k, v in row.items()})
         summary = self.summary(duration_s, extra)
-        (out_dir / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
-        if figures:
-            from sim.figures import write_figures
-
-            write_figures(self, out_dir / "figures", parallel=parallel_figures)
+        (out_dir / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
         return summary
 
 
@@ -181,11 +176,12 @@ def _fmt(value: Any) -> Any:
     return value
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value

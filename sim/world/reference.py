@@ -21,14 +21,14 @@ import numpy as np
 
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
-from agents.leader import VirtualLeader
+from agents.leader_core import VirtualLeader
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.scenario import LEADER_ID, Scenario
-from sim.dynamics import Plant
 from sim.faults import EdgeFaults, LinkFaults
 from sim.network import LinkChannel
-from sim.report import RunLog
+from sim.results.runlog import RunLog
+from sim.world.dynamics import Plant
 
 
 @dataclass

@@ -1,0 +1,26 @@
+"""The virtual leader (eq. 2): xi_0' = S_0 xi_0, pure (no I/O, no clock).
+
+The leader's state at tick k is xi_0(k h) = exp(S_0 h)^k xi_0(0), computed by repeated multiplication with the
+exact transition matrix so the reference simulation and the leader process produce the same numbers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.observer import expm
+
+
+class VirtualLeader:
+    """xi_0(t) on the tick grid t = k h."""
+
+    def __init__(self, dynamics_matrix: np.ndarray, initial_state: np.ndarray, step_s: float) -> None:
+        self.dynamics_matrix = np.asarray(dynamics_matrix, dtype=float)
+        self._transition = expm(self.dynamics_matrix * step_s)
+        self.tick = 0
+        self.state = np.asarray(initial_state, dtype=float).copy()
+
+    def advance(self) -> None:
+        """Move to the next tick."""
+        self.state = self._transition @ self.state
+        self.tick += 1

@@ -1,0 +1,71 @@
+"""`swarm recorder`: records a running swarm's statuses and fault events, and writes its results at the end."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import time
+from pathlib import Path
+
+from agents.bus import Bus, KeySpace
+from agents.runtime import StopFlag
+from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
+from sim.results.figures import preload as preload_figures
+from sim.results.figures import write_figures
+from sim.results.recorder import Recorder
+
+log = logging.getLogger("swarm.recorder")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """`swarm recorder`'s command line (the run flags are ``sim.cli.common``'s)."""
+    p = argparse.ArgumentParser(prog="swarm recorder", description="Record a running swarm's log.")
+    add_run_arguments(p, epoch=False)
+    p.add_argument("--out", required=True, type=Path, help="results directory (log.csv, summary.json, figures/)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    return p
+
+
+def _run(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level, "recorder")
+    options = resolve_run(args)
+    keys = KeySpace(options.prefix, options.run or DEFAULT_RUN)
+    stop = StopFlag().install()
+    recorder = Recorder(options.scenario, options.seed, options.mode, options.duration_s)
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    with Bus(options.router) as bus:
+        bus.subscribe_queue(f"{keys.root}/status/*", inbox)
+        bus.subscribe_queue(keys.events, inbox)
+        # matplotlib's import (~0.35 s of CPU) while the swarm starts rather than after the run, and before the
+        # token: the realtime epoch and the lockstep tick 0 wait for it, so the burst never competes with the
+        # run (statuses already queue in the inbox).
+        if not args.no_figures:
+            preload_figures()
+        bus.token(keys.alive("recorder"))
+        stop.in_setup = False
+        while not stop.stopped:
+            try:
+                key, payload = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            recorder.take(key, payload)
+        time.sleep(0.3)  # the last statuses in flight
+        while not inbox.empty():
+            recorder.take(*inbox.get_nowait())
+    summary = recorder.write(args.out, options.duration_s)
+    if summary and not args.no_figures:
+        write_figures(recorder.run_log(), args.out / "figures")
+    log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, len(recorder.statuses), args.out)
+    return 0 if summary else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`swarm recorder`: a bad scenario or an unreachable router is one line on stderr and exit code 1."""
+    args = build_parser().parse_args(argv)
+    return run_command("swarm recorder", lambda: _run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""The live view of a running swarm: what the launcher knows from the network, and the table it prints.
+
+``StatusBoard`` takes the followers' statuses, their liveliness and the proxy's status as they arrive (each
+checked as the recorder checks it: a forged or malformed report changes nothing); ``format_table`` is the table
+``swarm up`` shows and ``swarm status`` prints.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any, Protocol
+
+import numpy as np
+
+from agents import wire
+from agents.errors import WireError
+from agents.scenario import Scenario
+from sim.results.recorder import LeaderTruth, run_time_bound, valid_status
+
+
+class Supervised(Protocol):
+    """What the table needs of a supervised process."""
+
+    @property
+    def pid(self) -> int | None: ...
+
+    restarts: int
+
+
+class StatusBoard:
+    """What the launcher knows of the swarm from the network (statuses, liveliness)."""
+
+    def __init__(self, scenario: Scenario, duration_s: float | None = None) -> None:
+        self.scenario = scenario
+        self.duration_s = scenario.timing.duration_s if duration_s is None else duration_s
+        self.truth = LeaderTruth(scenario)
+        self.lock = threading.Lock()
+        self.last: dict[int, dict[str, Any]] = {}
+        self.vehicle: dict[int, dict[str, Any]] = {}
+        self.alive: set[str] = set()
+        self.proxy: dict[str, Any] = {}
+
+    def take(self, key: str, payload: bytes) -> None:
+        try:
+            kind, obj = wire.peek_kind(payload)
+        except WireError:
+            return
+        with self.lock:
+            if kind == "status" and valid_status(self.scenario, key, obj, self.duration_s):
+                # (the recorder counts the invalid ones)
+                self.last[obj["agent"]] = obj
+                self.vehicle[obj["agent"]] = obj["vehicle"]
+            elif kind == "health" and self._health_agent(key, obj) is not None:
+                self.vehicle[obj["agent"]] = obj["vehicle"]
+            elif kind == "proxy" and key.endswith("/status/proxy") and isinstance(obj.get("stats"), dict):
+                self.proxy = obj
+
+    def _health_agent(self, key: str, obj: dict[str, Any]) -> int | None:
+        """The follower of a ``health`` report, if it is well-formed and on that follower's key."""
+        agent, t_s = obj.get("agent"), obj.get("t")
+        if (isinstance(agent, int) and not isinstance(agent, bool) and key.endswith(f"/status/{agent}")
+                and 1 <= agent <= self.scenario.num_followers and isinstance(obj.get("vehicle"), dict)
+                and isinstance(t_s, (int, float)) and 0.0 <= t_s <= run_time_bound(self.scenario, self.duration_s)):
+            return agent
+        return None
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        with self.lock:
+            (self.alive.add if alive else self.alive.discard)(key.rsplit("/", 1)[1])
+
+    def rows(self, children: dict[str, Supervised]) -> list[dict[str, Any]]:
+        """One row of the table per follower: its process, liveliness and latest status."""
+        out = []
+        with self.lock:
+            dropped = self.proxy.get("stats", {}).get("dropped_by_edge", {})
+            if not isinstance(dropped, dict):
+                dropped = {}
+            for spec in self.scenario.agents:
+                s = self.last.get(spec.id)
+                child = children.get(f"follower{spec.id}")
+                row: dict[str, Any] = {
+                    "agent": spec.id, "alive": str(spec.id) in self.alive,
+                    "pid": child.pid if child else None, "restarts": child.restarts if child else 0,
+                    "dropped": sum(n for edge, n in dropped.items() if isinstance(edge, str)
+                                   and edge.endswith(f"-{spec.id}") and isinstance(n, int)),
+                    "vehicle": _vehicle_text(self.vehicle.get(spec.id, {})),
+                }
+                if s is not None:
+                    rn = self.scenario.leader_initial_state.shape[0]
+                    xi0 = self.truth.at(float(s["t"]))
+                    row.update({
+                        "t_s": float(s["t"]),
+                        "formation_error": float(np.linalg.norm(np.asarray(s["x"]) - xi0 - spec.displacement)),
+                        "leader_state_error": float(np.linalg.norm(np.asarray(s["xi"]) - xi0)),
+                        "dynamics_error": float(np.linalg.norm(
+                            np.asarray(s["S"]).reshape(rn, rn) - self.scenario.leader_dynamics_matrix)),
+                        "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
+                        "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
+                        "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
+                        "weights": s.get("weights", {}),
+                    })
+                out.append(row)
+        return out
+
+
+def _vehicle_text(status: dict[str, Any]) -> str:
+    """A vehicle link's status in a few characters: LOST, or mode and armed state."""
+    if not status:
+        return "-"
+    if status.get("kind") == "plant":
+        return "plant"
+    if status.get("lost"):
+        return "LOST"
+    mode = str(status.get("mode") or "?")
+    return f"{mode}{'/armed' if status.get('armed') else ''}"
+
+
+def format_table(rows: list[dict[str, Any]], header: str) -> str:
+    """The live status table."""
+    lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
+                     f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
+                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6}  vehicle"]
+    def num(r: dict[str, Any], key: str, fmt: str) -> str:
+        v = r.get(key)
+        if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
+            return format(v, fmt)
+        return format("-", f">{fmt.split('.')[0].rstrip('de')}")
+
+    for r in rows:
+        lines.append(
+            f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
+            f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
+            f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
+            f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'dropped', '7d')} "
+            f"{num(r, 'rejected', '6d')}  {r.get('vehicle', '-')}"
+        )
+    return "\n".join(lines)
