@@ -61,30 +61,33 @@ def main(argv: list[str] | None = None) -> int:
 
 def _resilience(args: argparse.Namespace) -> int:
     from agents.scenario import load_scenario
-    from sim import resilience
+    from sim.resilience.engine import default_workers, run_benchmark
+    from sim.resilience.plan import EXAMPLES, FULL_SEEDS, QUICK_SEEDS, full_plan, quick_plan
+    from sim.resilience.report import headline, write_report
+    from sim.resilience.results import load_result
 
     if args.replot:
-        result = resilience.load_result(Path(args.replot))
-        print(f"report: {resilience.write_report(result, Path(args.replot), figures=not args.no_figures)}")
+        result = load_result(Path(args.replot))
+        print(f"report: {write_report(result, Path(args.replot), figures=not args.no_figures)}")
         return 0
     if args.seeds is not None and args.seeds < 3:
         raise SwarmError("--seeds must be at least 3 (orderings are only claimed when they hold across seeds)")
-    scenarios = {name: load_scenario(SCENARIO_DIR / f"{name}.toml") for name in resilience.EXAMPLES}
+    scenarios = {name: load_scenario(SCENARIO_DIR / f"{name}.toml") for name in EXAMPLES}
     if args.quick:
-        seeds = tuple(range(1, 1 + (args.seeds or len(resilience.QUICK_SEEDS))))
-        tasks = resilience.quick_plan(seeds)
+        seeds = tuple(range(1, 1 + (args.seeds or len(QUICK_SEEDS))))
+        tasks = quick_plan(seeds)
     else:
-        seeds = tuple(range(1, 1 + (args.seeds or len(resilience.FULL_SEEDS))))
-        tasks = resilience.full_plan(seeds)
-    workers = args.workers if args.workers is not None else resilience.default_workers()
+        seeds = tuple(range(1, 1 + (args.seeds or len(FULL_SEEDS))))
+        tasks = full_plan(seeds)
+    workers = args.workers if args.workers is not None else default_workers()
     out = Path(args.out) if args.out else Path("runs") / f"bench-resilience{'-quick' if args.quick else ''}"
     print(f"bench resilience{' --quick' if args.quick else ''}: {len(tasks)} runs, seeds {seeds[0]}..{seeds[-1]}, "
           f"{workers} worker(s) -> {out}", file=sys.stderr)
-    result = resilience.run_benchmark(tasks, scenarios, workers=workers, progress=_Progress("bench resilience"),
-                                      quick=args.quick)
-    report = resilience.write_report(result, out, figures=not args.no_figures)
+    result = run_benchmark(tasks, scenarios, workers=workers, progress=_Progress("bench resilience"),
+                           quick=args.quick)
+    report = write_report(result, out, figures=not args.no_figures)
     print(f"{len(result.records)} runs in {result.wall_s:.0f} s; report: {report}")
-    for line in resilience.headline(result.records):
+    for line in headline(result.records):
         print(line)
     return 0
 
