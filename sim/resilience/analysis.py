@@ -35,6 +35,7 @@ def field_of(record: dict[str, Any], path: str) -> float:
 
 
 def stat(records: Sequence[dict[str, Any]], path: str, how: str = "median") -> float:
+    """The median (or ``how`` = 'min', 'max') of ``field_of(record, path)`` over the records (seeds)."""
     values = np.array([field_of(r, path) for r in records])
     if how == "max":
         return float(np.max(values))
@@ -44,6 +45,7 @@ def stat(records: Sequence[dict[str, Any]], path: str, how: str = "median") -> f
 
 
 def cases_of(records: Iterable[dict[str, Any]], example: str, sweep: str) -> list[str]:
+    """The case labels of one sweep on one example, in plan order."""
     seen: dict[str, None] = {}
     for r in records:
         if r["example"] == example and r["sweep"] == sweep:
@@ -52,6 +54,7 @@ def cases_of(records: Iterable[dict[str, Any]], example: str, sweep: str) -> lis
 
 
 def observers_of(records: Iterable[dict[str, Any]], example: str, sweep: str) -> list[str]:
+    """The observer names run in one sweep on one example, in plan order."""
     seen: dict[str, None] = {}
     for r in records:
         if r["example"] == example and r["sweep"] == sweep:
@@ -94,7 +97,8 @@ SETTLE_PATHS = tuple(f"{k}.t_{t:g}" for k in ERROR_KINDS for t in THRESHOLDS)
 
 
 def delay_compensation_verdict(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The leader-state floor with and without delay compensation, 200 ms on every link (issue 5 target)."""
+    """The leader-state floor with and without delay compensation per network case (the benchmark's target: with
+    200 ms on every link, Example 2's floor down >= 10x)."""
     groups = group(records)
     out = []
     for example in EXAMPLES:
@@ -116,6 +120,7 @@ def delay_compensation_verdict(records: Sequence[dict[str, Any]]) -> list[dict[s
 
 
 def diverged_runs(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The runs that diverged (example, sweep, case, observer, seed)."""
     return [{"example": r["example"], "sweep": r["sweep"], "case": r["case"], "observer": r["observer"],
              "seed": r["seed"]} for r in records if r["diverged"]]
 

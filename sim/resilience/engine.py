@@ -127,8 +127,8 @@ def run_task(task: Task, scenario: Scenario) -> dict[str, Any]:
     }
 
 
-
 def _run_one(args: tuple[Task, Scenario]) -> dict[str, Any]:
+    """``run_task`` with one argument, for ``ProcessPoolExecutor.map`` (a module-level function: picklable)."""
     return run_task(*args)
 
 
@@ -159,10 +159,12 @@ def run_benchmark(tasks: Sequence[Task], scenarios: dict[str, Scenario], *, work
 
 
 def _cost(task: Task) -> float:
+    """A task's relative cost: agents x observer ticks, closed loop (MPC and plants) 4x."""
     agents = 5.0 if task.case.example == "ex2" else 3.0
     return agents * task.case.duration_s / task.case.step_s * (4.0 if task.case.closed_loop else 1.0)
 
 
 def default_workers() -> int:
+    """Worker processes by default: one per CPU, at most 2."""
     return max(1, min(2, os.cpu_count() or 1))
 

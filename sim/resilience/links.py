@@ -71,5 +71,6 @@ def edge_faults(scenario: Scenario, original: Scenario, case: Case, seed: int) -
 
 
 def _fading_factor(signal: SmoothFadingSignal, eps: float) -> Callable[[float], float]:
+    """t -> eps + (1 - eps) g(t): the faulty weight over its unfaded value, in [eps, 1]."""
     return lambda t_s: eps + (1.0 - eps) * signal(t_s)  # weight = nominal (eps + (1 - eps) g(t))
 

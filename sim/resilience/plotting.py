@@ -5,6 +5,7 @@ finding a run's error series. matplotlib is imported only when a figure is drawn
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from sim.resilience.analysis import cases_of, group, observers_of, stat
 from sim.resilience.plan import ADAPTIVE, FIXED_1, FIXED_TUNED, Task, euler, uncompensated
@@ -25,6 +26,7 @@ NOT_SETTLED_Y = 60.0
 
 
 def pyplot():  # type: ignore[no-untyped-def]
+    """matplotlib.pyplot with the Agg backend (no screen needed) and the benchmark's font sizes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -35,7 +37,7 @@ def pyplot():  # type: ignore[no-untyped-def]
 
 
 def settle_axes(ax, records, example: str, sweep: str, path: str, x_of: Callable[[str], float],  # type: ignore[no-untyped-def]
-                 observers: Sequence[str] | None = None) -> None:
+                observers: Sequence[str] | None = None) -> None:
     """Median settling time (bars: min..max over seeds) against the swept parameter, one line per observer."""
     groups = group(records)
     cases = cases_of(records, example, sweep)
@@ -65,7 +67,9 @@ def settle_axes(ax, records, example: str, sweep: str, path: str, x_of: Callable
     ax.grid(alpha=0.3, which="both")
 
 
-def series_of(result: BenchResult, example: str, sweep: str, case: str, observer: str, seed: int | None = None):  # type: ignore[no-untyped-def]
+def series_of(result: BenchResult, example: str, sweep: str, case: str, observer: str,
+              seed: int | None = None) -> dict[str, Any] | None:
+    """The outcome (times, error series) of one run, the first seed's unless ``seed`` is given; None if absent."""
     for outcome in result.outcomes:
         t: Task = outcome["task"]
         if (t.case.example, t.case.sweep, t.case.label, t.variant.name) == (example, sweep, case, observer) and (

@@ -1,5 +1,6 @@
 """The resilience package's structure: ``import sim.resilience`` imports nothing (callers import the module they
-use), and no import cycle runs through its modules or through ``sim/figures.py`` and ``sim/report.py``."""
+use), no import cycle runs through its modules or through ``sim/figures.py`` and ``sim/report.py``, and the
+report's modules do not need the solver (re-drawing a finished run's report must not build or load CasADi)."""
 
 from __future__ import annotations
 
@@ -88,3 +89,10 @@ def test_importing_the_package_imports_none_of_its_modules() -> None:
             "print(sorted(m for m in sys.modules if m.startswith('sim.resilience.') or m in ('numpy', 'casadi')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_report_modules_do_not_import_the_solver() -> None:
+    code = ("import sys, sim.resilience.report, sim.resilience.results; "
+            "print('casadi' in sys.modules, 'agents.follower_core' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
