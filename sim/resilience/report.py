@@ -176,8 +176,8 @@ def _claims(found: dict[str, Any]) -> list[str]:
         worst = min(d["ratio_min_over_seeds"] for d in target)
         verdict = "met" if worst >= 10.0 else "NOT met"
         losses = ", ".join(f"{d['loss']:g}" for d in target)
-        lines.append(f"- **Issue 5 target** (Example 2, 200 ms delay, floor down >= 10x): {verdict}; the smallest "
-                     f"ratio over losses {{{losses}}} and seeds is {worst:.1e}.")
+        lines.append(f"- **Delay-compensation target** (Example 2, 200 ms delay, floor down >= 10x): {verdict}; the "
+                     f"smallest ratio over losses {{{losses}}} and seeds is {worst:.1e}.")
     for example, times in found["tuning"].items():
         lines.append(f"- **Tuning, {example}** (paper faults, time until all three < 1e-4, median): "
                      + ", ".join(f"c = {c}: {_t(v)} s" for c, v in times.items())

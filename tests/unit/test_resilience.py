@@ -114,7 +114,7 @@ def test_explicit_euler_breaks_where_the_product_scheme_does_not(ex2: Scenario) 
 def test_report_is_written(bench: results.BenchResult, tmp_path) -> None:  # type: ignore[no-untyped-def]
     path = report.write_report(bench, tmp_path, figures=True)
     text = path.read_text()
-    assert "Issue 5 target" in text and "met" in text
+    assert "Delay-compensation target" in text and "met" in text
     document = json.loads((tmp_path / "results.json").read_text())
     assert len(document["records"]) == len(bench.records)
     assert document["findings"]["adaptive_vs_fixed_1"]["exceptions"] == []
