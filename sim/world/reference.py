@@ -46,7 +46,7 @@ class ClosedLoop:
     """The whole multi-agent system in one process, advanced one tick at a time (the scheme above).
 
     The one implementation of the reference loop: ``run_reference`` logs it; the resilience benchmark
-    (``sim/resilience.py``) drives it with its own link faults and hooks.
+    (``sim/resilience/engine.py``) drives it with its own link faults and hooks.
 
     Args:
         scenario: the validated scenario.

@@ -59,6 +59,7 @@ def _attack(endpoint: str, root: str, stop: threading.Event, sent: dict[str, int
             bus.put(f"{root}/rx/2/1", rng.bytes(64))  # rx of a lockstep follower: not from the proxy
             bus.put(f"{root}/rx/3/clock", rng.bytes(32))  # a garbage clock
             bus.put(f"{root}/rx/3/clock", msgpack.packb({"v": 1, "k": "clock", "tick": 10**6}))  # a forged jump
+            bus.put(f"{root}/rx/3/clock", msgpack.packb({"v": 1, "k": "clock", "tick": 5}))  # in range, blind
             bus.put(f"{root}/status/1", rng.bytes(50))
             # Right shapes, garbage scalars: accepted, it would have failed the recorder's results at the end.
             bus.put(f"{root}/status/1", msgpack.packb({
@@ -92,7 +93,8 @@ def test_hostile_traffic_is_rejected_counted_and_harmless(tmp_path: Path) -> Non
     assert summary["messages"]["rejected_by_recorder"].get("shape", 0) > 0  # the garbage scalars, refused
     by_followers = summary["messages"]["rejected_by_followers"]
     assert by_followers.get("unexpected", 0) > 0 and by_followers.get("malformed", 0) > 0
-    assert by_followers.get("source", 0) > 0  # the forged clock jump: not an answer to the follower's join
+    assert by_followers.get("range", 0) > 0  # the forged clock jump: beyond the run's last tick
+    assert by_followers.get("source", 0) > 0  # the blind clock: not an answer to the follower's join
     # Results unaffected: the run still equals the reference to 1e-9.
     scenario = load_scenario(EX1)
     reference = run_reference(scenario)
