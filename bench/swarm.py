@@ -1093,7 +1093,7 @@ class ProxyUnderTest:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.keys = KeySpace("swarm", f"benchproxy{os.getpid()}{tag}")
-        self.argv = [PYTHON, "-m", "sim.proxy", "--scenario", str(self.scenario), "--run", self.keys.run,
+        self.argv = [PYTHON, "-m", "sim.network.proxy", "--scenario", str(self.scenario), "--run", self.keys.run,
                      "--mode", "realtime", "--listen", self.endpoint, "--duration", "3600", "--log-level", "WARNING"]
         self.process = PROCS.start(self.argv, work / f"proxy-{tag}.log")
         wait_for_port(self.port, 30.0, lambda: self.process.poll() is None)

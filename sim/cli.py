@@ -94,14 +94,14 @@ def _passthrough(module: str) -> Callable[[list[str]], int]:
 
 # Subcommands whose own module parses the rest of the command line.
 PASSTHROUGH = {
-    "acl": "sim.acl",
+    "acl": "sim.network.acl",
     "vehicle": "sim.vehicle",
     "agent": "sim.agent_main",
     "leader": "agents.leader",
     "up": "sim.launch",
     "status": "sim.admin:status_main",
     "fault": "sim.admin:fault_main",
-    "proxy": "sim.proxy",
+    "proxy": "sim.network.proxy",
     "recorder": "sim.recorder",
     "bench": "sim.bench_cli",
 }

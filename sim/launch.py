@@ -44,8 +44,8 @@ from agents.bus import CONFIG_ENV, DEFAULT_ENDPOINT, Bus, KeySpace, role_environ
 from agents.errors import SwarmError, WireError
 from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, Scenario, load_scenario
-from sim.acl import node_user
 from sim.cli import resolve_scenario
+from sim.network.acl import node_user
 
 log = logging.getLogger("swarm.up")
 
@@ -271,7 +271,7 @@ class Launcher:
         # Lockstep: no tick before the recorder listens (it would miss the first statuses of a fast run).
         proxy = ["--seed", str(self.seed), *timing, "--await", "recorder", "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
-        self.children["proxy"] = Child("proxy", self._py("sim.proxy", *common, *proxy), logs / "proxy.log",
+        self.children["proxy"] = Child("proxy", self._py("sim.network.proxy", *common, *proxy), logs / "proxy.log",
                                        restartable=False, essential=True, roles=("proxy",))
         self.children["recorder"] = Child("recorder", self._py(
             "sim.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),

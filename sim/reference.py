@@ -26,8 +26,8 @@ from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.scenario import LEADER_ID, Scenario
 from sim.dynamics import Plant
-from sim.faults import EdgeFaults, LinkFaults
-from sim.network import LinkChannel
+from sim.network.channel import LinkChannel
+from sim.network.faults import EdgeFaults, LinkFaults
 from sim.report import RunLog
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from agents.follower_core import FollowerCore
 from agents.mpc import ControlDecision
 from agents.scenario import Scenario
-from sim.faults import LinkFaults
+from sim.network.faults import LinkFaults
 
 # An applied input counts as outside its bounds only beyond float rounding.
 BOUND_SLACK = 1e-9

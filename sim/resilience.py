@@ -51,7 +51,7 @@ from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
 from agents.observer import NeighbourEstimate, ObserverState, expm_action, observer_step
 from agents.scenario import NetworkFault, Scenario
-from sim.faults import EdgeFaults, LinkFaults
+from sim.network.faults import EdgeFaults, LinkFaults
 from sim.reference import ClosedLoop
 
 log = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from agents.bus import CONFIG_ENV, Bus
-from sim.acl import main as acl_main
+from sim.network.acl import main as acl_main
 from tests.integration.swarm_helpers import ROOT, Swarm, free_tcp_port, read_log
 from tests.integration.test_swarm import EX1, _max_differences, _reference_rows
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from agents.bus import role_environment
-from sim.acl import SHIPPED_DICTIONARY, main, render, router_config
+from sim.network.acl import SHIPPED_DICTIONARY, main, render, router_config
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -25,8 +25,8 @@ import pytest
 from agents.follower_core import Estimate, FollowerCore
 from agents.observer import NeighbourEstimate, ObserverState, observer_step
 from agents.scenario import NetworkFault, Scenario
-from sim.faults import EdgeFaults
-from sim.network import LinkChannel
+from sim.network.channel import LinkChannel
+from sim.network.faults import EdgeFaults
 
 S0 = np.array([[0.0, 1.0], [0.0, 0.0]])
 P0, V = 10.0, 3.0  # m, m/s

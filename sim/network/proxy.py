@@ -4,19 +4,16 @@ For every directed edge (j, i) of the scenario (pinning edges (0, i) included) t
 publishes on ``tx/<j>``, validates it, decides its fate on that link (``sim.network.fate``: loss, delay with
 jitter, duplication, reordering, outage, corruption) and delivers it on ``rx/<i>/<j>`` stamped with the edge's
 weight at forwarding time (the paper's faulty weight a_ij^f(t), eq. 4). Faults come from the scenario's
-schedule and from ``swarm fault`` requests on the ``proxy/faults`` queryable; every change is logged with
-its time and published on ``proxy/events``.
+schedule (``sim.network.faults``) and from ``swarm fault`` requests on the ``proxy/faults`` queryable
+(``sim.network.admin``); every change is logged with its time and published on ``proxy/events``.
 
-Time (DESIGN section 3):
-  lockstep  the proxy is the clock, one per participant (conservative synchronisation, no global barrier):
-            participant i may do tick k + 1 once it and each of its in-neighbours has sent its tick-k estimate,
-            since everything due to i by tick k + 1 was sent at tick k or before. The proxy then sends
-            ``rx/<i>/clock`` (k + 1) with those deliveries inside it. Participants therefore run up to
-            ``LOCKSTEP_WINDOW_MPC_PERIODS`` MPC periods apart (the window bounds the leader, which has no
-            in-neighbour, and the proxy's queues), and a participant's inputs, hence the run's log, are the
-            same whatever the interleaving. Delays count in ticks. Participants that die (their liveliness token
-            goes) leave the tick set; a (re)starting participant sends ``join`` and is resynchronised at the
-            slowest participant's tick.
+Time:
+  lockstep  the proxy is the clock, one per participant (``sim.network.lockstep``: conservative
+            synchronisation, no global barrier). Participant i gets ``rx/<i>/clock`` (k + 1), with its
+            deliveries due by then inside it, once it and each of its in-neighbours has sent its tick-k estimate.
+            Delays count in ticks. Participants that die (their liveliness token goes) or stop answering leave
+            the tick set; a (re)starting participant sends ``join`` and is resynchronised at the slowest
+            participant's tick.
   realtime  forward on receipt, or at receipt + delay from a timer heap; the run's monotonic clock is shared
             through ``--epoch`` (one host; see docs/architecture.md for several).
 """
@@ -33,29 +30,20 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from agents import wire
 from agents.bus import DEFAULT_ENDPOINT, Bus, KeySpace
 from agents.errors import SwarmError, WireError
 from agents.runtime import EPOCH_FROM_LAUNCHER, EPOCH_HELP, await_epoch, epoch_argument
-from agents.scenario import NetworkFault, Scenario, load_scenario
-from sim.faults import FaultRequestError, LinkFaults
-from sim.network import fate
-
-LOCKSTEP_WINDOW_MPC_PERIODS = 2
-"""Lockstep: how far (in MPC periods) a participant may run ahead of the slowest one. Wider lets the ticks that
-solve the MPC overlap with others' cheap ticks; it also bounds the proxy's queues."""
+from agents.scenario import Scenario, load_scenario
+from sim.network.admin import FaultAdmin, describe_edges
+from sim.network.fate import CORRUPTION_STREAM, IDEAL_FATE, corrupt_bytes, due_tick, edge_rng, fate
+from sim.network.faults import LinkFaults
+from sim.network.lockstep import ClockTick, LockstepClock, Output
 
 log = logging.getLogger("swarm.proxy")
-
-NETWORK_FIELDS = ("drop", "delay_ms", "jitter_ms", "duplicate", "reorder", "corrupt")
-# What ``fate`` decides on an edge with no network fault in force: computed by ``fate`` itself (it draws nothing
-# for an ideal link), so the forwarding fast path below cannot drift from it.
-IDEAL_FATE = fate(None, np.random.default_rng(0))
 
 
 @dataclass
@@ -74,6 +62,7 @@ class ProxyStats:
     older ones of a source that would not fit in one clock message (the follower keeps only the newest)."""
 
     def as_dict(self) -> dict[str, Any]:
+        """The counters as plain JSON values."""
         return {
             "received": self.received, "forwarded": self.forwarded, "dropped_by_fault": dict(self.dropped_by_fault),
             "dropped_by_edge": dict(self.dropped_by_edge),
@@ -82,46 +71,14 @@ class ProxyStats:
         }
 
 
-def parse_fault_request(request: dict[str, Any], faults: LinkFaults) -> tuple[list[str], dict[str, Any]]:
-    """Validate a `swarm fault set` request; returns the edges and the changes. Raises FaultRequestError."""
-    edge = request.get("edge")
-    if edge == "all":
-        edges = sorted(faults.edges)
-    elif isinstance(edge, str) and edge in faults.edges:
-        edges = [edge]
-    else:
-        raise FaultRequestError(f"unknown edge {edge!r}; edges are J-I (link from J to I, 0 = leader): "
-                                f"{', '.join(sorted(faults.edges))}, or all")
-    changes: dict[str, Any] = {}
-    for name in NETWORK_FIELDS:
-        if request.get(name) is None:
-            continue
-        value = request[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise FaultRequestError(f"--{name.replace('_', '-')} must be a finite number, got {value!r}")
-        if name in ("drop", "duplicate", "reorder", "corrupt") and not 0.0 <= value <= 1.0:
-            raise FaultRequestError(f"--{name} is a probability: it must lie in [0, 1], got {value}")
-        if name in ("delay_ms", "jitter_ms") and value < 0.0:
-            raise FaultRequestError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
-        changes[name] = float(value)
-    if request.get("cut_s") is not None:
-        cut = request["cut_s"]
-        if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not math.isfinite(cut) or cut <= 0.0:
-            raise FaultRequestError(f"--cut-s must be a positive duration in seconds, got {cut!r}")
-        changes["cut_s"] = float(cut)
-    if request.get("weight_scale") is not None:
-        scale = request["weight_scale"]
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
-            raise FaultRequestError(f"--weight-scale must be a number, got {scale!r}")
-        changes["weight_scale"] = float(scale)
-    if not changes:
-        raise FaultRequestError("nothing to set: give at least one of --drop --delay-ms --jitter-ms "
-                                "--weight-scale --cut-s --duplicate --reorder --corrupt")
-    return edges, changes
-
-
 class Proxy:
-    """The proxy's state and loop; ``run`` until stopped."""
+    """The proxy's state and loop; ``run`` until stopped.
+
+    ``bus`` needs ``put`` to construct (tests pass a fake) and ``subscribe``, ``watch_alive``, ``serve`` and
+    ``token`` to ``run``. ``awaited`` (lockstep): liveliness tokens besides the participants' joins that must be up
+    before tick 0, e.g. the recorder's: its subscriptions are declared before its token, so from then on it
+    misses no status.
+    """
 
     def __init__(self, scenario: Scenario, bus: Bus, keys: KeySpace, *, mode: str, seed: int,
                  duration_s: float, epoch: float, join_timeout_s: float = 120.0, tick_timeout_s: float = 10.0,
@@ -135,33 +92,27 @@ class Proxy:
         self.total_ticks = round(duration_s / self.step_s)
         self.epoch = epoch
         self.join_timeout_s = join_timeout_s
-        # Lockstep: liveliness tokens (besides the participants' joins) that must be up before tick 0, e.g. the
-        # recorder's: its subscriptions are declared before its token, so from then on it misses no status.
-        self.awaited = set(awaited)
         self.tick_timeout_s = tick_timeout_s
         self.faults = LinkFaults(scenario, seed)
         self.fault_lock = threading.Lock()
+        self.admin = FaultAdmin(self.faults, self.fault_lock, now_s=self.now_s, describe=self.describe,
+                                publish_event=lambda event: self.bus.put(self.keys.events,
+                                                                         wire.encode_map("event", event)))
         self.stats = ProxyStats()
-        self.events: list[dict[str, Any]] = []
         self.out_edges: dict[int, list[str]] = {}
-        self.out_nodes: dict[int, list[int]] = {}
-        self.in_nodes: dict[int, list[int]] = {}
         self.edge_ends: dict[str, tuple[int, int]] = {}  # edge name -> (source, target), not parsed per message
         for e in scenario.edges:
             self.out_edges.setdefault(e.source, []).append(e.name)
-            self.out_nodes.setdefault(e.source, []).append(e.target)
-            self.in_nodes.setdefault(e.target, []).append(e.source)
             self.edge_ends[e.name] = (e.source, e.target)
         # rx/<i>/<j> of every edge, built once: forwarding is the per-message hot path (bench/swarm.py).
         self.rx_keys = {e.name: keys.rx(e.target, e.source) for e in scenario.edges}
-        self.rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 7])
-                     for name, f in self.faults.edges.items()}
-        # Per edge, like the fates: in lockstep an edge's messages come in tick order, whatever the interleaving
-        # of the participants, so the corrupted bytes are reproducible.
-        self.corrupt_rngs = {name: np.random.default_rng([seed, f.edge.source, f.edge.target, 99])
-                             for name, f in self.faults.edges.items()}
+        # The same per-edge streams as the reference loop's channels: in lockstep an edge's messages come in tick
+        # order whatever the interleaving of the participants, so fates and corrupted bytes are reproducible.
+        self.rngs = {name: edge_rng(seed, f.edge) for name, f in self.faults.edges.items()}
+        self.corrupt_rngs = {name: edge_rng(seed, f.edge, CORRUPTION_STREAM) for name, f in self.faults.edges.items()}
         self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
         self.participants = set(range(0, scenario.num_followers + 1))
+        self.clock = LockstepClock.for_scenario(scenario, self.total_ticks, awaited)
         # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to
         # another thread per message). This lock serialises them (the router has several threads) with the
         # main thread, which in realtime forwards delayed messages (the heap) and publishes the proxy's status,
@@ -171,21 +122,16 @@ class Proxy:
         self.wake = threading.Event()
         self.stop_event = threading.Event()
         self.stop_reason = "end of run"
-        self.tick = -1  # lockstep: the slowest participant's tick (-1 until all have joined)
         self._order = itertools.count()
         self._pending: list[tuple[float, int, str, bytes]] = []  # realtime: (due time, order, edge, estimate bytes)
-        # Lockstep, per participant: deliveries waiting for it (due tick, order, edge, bytes), the tick of its
-        # last clock, the tick of its last estimate, and when that clock was sent (the watchdog's).
-        self._queues: dict[int, list[tuple[int, int, str, bytes]]] = {}
-        self.node_tick: dict[int, int] = {}
-        self.done_tick: dict[int, int] = {}
-        self.clock_sent_at: dict[int, float] = {}
-        self.active: set[int] = set()  # in the tick set
-        self.ended: set[int] = set()  # sent the end of the run
-        self.window_ticks = max(1, LOCKSTEP_WINDOW_MPC_PERIODS * scenario.timing.ticks_per_mpc)
-        self.ticking_since = 0.0
-        self.joined: set[int] = set()
+        self.clock_sent_at: dict[int, float] = {}  # lockstep: when each participant's last clock went (watchdog)
+        self.ticking_since: float | None = None  # lockstep: when tick 0 went (the run's real-time factor)
         self.join_incarnation: dict[int, int] = {}
+
+    @property
+    def tick(self) -> int:
+        """Lockstep: the slowest participant's tick (-1 until all have joined, and in realtime)."""
+        return self.clock.tick
 
     # ---------------------------------------------------------------------------------------------- time
     def now_s(self) -> float:
@@ -194,71 +140,17 @@ class Proxy:
             return max(0, self.tick) * self.step_s
         return time.monotonic() - self.epoch
 
-    # ------------------------------------------------------------------------------------------- admin
     def handle_admin(self, payload: bytes) -> bytes:
-        """The ``proxy/faults`` queryable: JSON requests {op: list|set|clear, ...}."""
-        try:
-            request = json.loads(payload.decode() or "{}")
-            if not isinstance(request, dict):
-                raise FaultRequestError("a request is a JSON object")
-            op = request.get("op", "list")
-            with self.fault_lock:
-                if op == "list":
-                    return json.dumps({"ok": True, **self.describe()}).encode()
-                if op == "set":
-                    self._set(request)
-                elif op == "clear":
-                    self._clear(request)
-                else:
-                    raise FaultRequestError(f"unknown op {op!r} (list, set, clear)")
-                return json.dumps({"ok": True, **self.describe()}).encode()
-        except (FaultRequestError, ValueError) as exc:
-            return json.dumps({"ok": False, "error": str(exc)}).encode()
+        """The ``proxy/faults`` queryable: JSON requests {op: list|set|clear, ...} (``sim.network.admin``)."""
+        return self.admin.handle(payload)
 
-    def _set(self, request: dict[str, Any]) -> None:
-        now = self.now_s()
-        edges, changes = parse_fault_request(request, self.faults)
-        network = None
-        net_changes = {k: v for k, v in changes.items() if k in NETWORK_FIELDS or k == "cut_s"}
-        if net_changes:
-            # Merge with what is already set at runtime on the (first) edge; a cut lasts cut_s from now.
-            base = self.faults.edges[edges[0]].runtime_network or NetworkFault(edge=edges[0], start_s=now)
-            fields = {k: v for k, v in net_changes.items() if k != "cut_s"}
-            network = replace(base, start_s=now, **fields)
-            if "cut_s" in net_changes:
-                network = replace(network, cut=True, stop_s=now + net_changes["cut_s"])
-        self.faults.set_runtime(edges, weight_scale=changes.get("weight_scale"), network=network)
-        self._event("set", edges, changes, now)
-
-    def _clear(self, request: dict[str, Any]) -> None:
-        edge = request.get("edge")
-        edges = sorted(self.faults.edges) if edge == "all" else [edge]
-        self.faults.clear_runtime(edges)  # raises on an unknown edge, changing nothing
-        self._event("clear", edges, {}, self.now_s())
-
-    def _event(self, op: str, edges: list[str], changes: dict[str, Any], now: float) -> None:
-        event = {"t_s": round(now, 6), "op": op, "edges": edges, "changes": changes}
-        self.events.append(event)
-        log.warning("fault %s at t=%.3f s on %s: %s", op, now, ",".join(edges), changes or "-")
-        self.bus.put(self.keys.events, wire.encode_map("event", event))
-
-    def describe(self) -> dict[str, Any]:
-        now = self.now_s()
-        edges = []
-        for name in sorted(self.faults.edges):
-            f = self.faults.edges[name]
-            network = f.network_at(now)
-            edges.append({
-                "edge": name, "nominal_weight": f.edge.weight, "weight_now": f.weight(now),
-                "runtime_weight_scale": f.runtime_scale,
-                "network_now": None if network is None else {
-                    **{k: getattr(network, k) for k in NETWORK_FIELDS}, "cut": network.cut,
-                    "until_s": None if math.isinf(network.stop_s) else network.stop_s,
-                },
-                "scheduled_weight_faults": [wf.kind for wf, _ in f.weight_faults],
-            })
-        return {"t_s": now, "mode": self.mode, "tick": self.tick, "edges": edges, "events": self.events[-50:],
-                "stats": self.stats.as_dict()}
+    def describe(self, tick: int | None = None) -> dict[str, Any]:
+        """The proxy's status: every edge's faults, the recent fault events, the counters (at ``tick`` in
+        lockstep, default the current one)."""
+        tick = self.tick if tick is None else tick
+        now = max(0, tick) * self.step_s if self.mode == "lockstep" else self.now_s()
+        return {"t_s": now, "mode": self.mode, "tick": tick, "edges": describe_edges(self.faults, now),
+                "events": self.admin.events[-50:], "stats": self.stats.as_dict()}
 
     # ---------------------------------------------------------------------------------------- forwarding
     def _reject(self, reason: str) -> None:
@@ -274,28 +166,22 @@ class Proxy:
                 self.stats.dropped_by_fault[outcome.reason] = self.stats.dropped_by_fault.get(outcome.reason, 0) + 1
                 self.stats.dropped_by_edge[name] = self.stats.dropped_by_edge.get(name, 0) + 1
                 continue
-            body = self._corrupt(payload, name) if outcome.corrupt else payload
+            if outcome.corrupt:
+                self.stats.corrupted += 1
+                body = corrupt_bytes(payload, self.corrupt_rngs[name])
+            else:
+                body = payload
             self.stats.duplicated += len(outcome.delays_s) - 1
             for delay_s in outcome.delays_s:
                 if self.mode == "lockstep":
-                    due = tick + 1 + max(0, math.ceil(delay_s / self.step_s - 1e-9))
-                    target = self.edge_ends[name][1]
-                    if target not in self.active:
-                        self.stats.undeliverable += 1  # it gets no clock to carry it; restarted, it starts fresh
-                        continue
-                    heapq.heappush(self._queues.setdefault(target, []), (due, next(self._order), name, body))
+                    # A participant out of the tick set gets no clock to carry it; restarted, it starts fresh.
+                    if not self.clock.enqueue(self.edge_ends[name][1], due_tick(tick, delay_s, self.step_s),
+                                              name, body):
+                        self.stats.undeliverable += 1
                 elif delay_s <= 0.0:
                     self._forward(name, body, now)
                 else:
                     heapq.heappush(self._pending, (now + delay_s, next(self._order), name, body))
-
-    def _corrupt(self, payload: bytes, edge_name: str) -> bytes:
-        self.stats.corrupted += 1
-        data = bytearray(payload)
-        rng = self.corrupt_rngs[edge_name]
-        for index in rng.integers(0, len(data), size=max(1, len(data) // 50)):
-            data[int(index)] ^= 0xFF
-        return bytes(data)
 
     def _delivery(self, edge_name: str, payload: bytes, forward_s: float) -> bytes:
         """The rx message of an estimate on an edge, stamped with the edge's weight at forwarding time."""
@@ -342,20 +228,20 @@ class Proxy:
 
     # --------------------------------------------------------------------------------------------- loops
     def on_alive(self, key: str, alive: bool) -> None:
+        """A liveliness token came or went: an awaited one before tick 0, or a participant that is gone."""
         name = key.rsplit("/", 1)[1]
         if not name.isdigit():
-            if name in self.awaited and alive and self.mode == "lockstep":
+            if alive and self.mode == "lockstep" and name in self.clock.awaited:
                 with self.lock:
-                    self.awaited.discard(name)
-                    self._maybe_start()
+                    self._send(self.clock.token_up(name))
             return
         node = int(name)
         if alive:
             return
         with self.lock:
-            if self.mode == "lockstep" and self.tick >= 0 and node in self.active - self.ended:
-                log.warning("tick %d: participant %d is gone (liveliness): leaving it out", self.node_tick[node],
-                            node)
+            if self.mode == "lockstep" and self.tick >= 0 and node in self.clock.active - self.clock.ended:
+                log.warning("tick %d: participant %d is gone (liveliness): leaving it out",
+                            self.clock.node_tick[node], node)
                 self._leave_out({node})
 
     def on_tx_realtime(self, key: str, payload: bytes) -> None:
@@ -382,125 +268,79 @@ class Proxy:
             if accepted is None:
                 return
             kind, node, decoded = accepted
-            if self.tick < 0:  # phase 1: every participant says it is there
+            if not self.clock.started:  # phase 1: every participant says it is there; estimates wait
                 if kind == "join":
-                    self.joined.add(node)
-                    self._maybe_start()
+                    self._send(self.clock.join(node))
                 return
             if kind == "join":
-                self._rejoin(node)
+                if node not in self.clock.ended:
+                    log.warning("tick %d: participant %d (re)joined",
+                                self.clock.node_tick[node] if node in self.clock.active else self.tick, node)
+                self._send(self.clock.join(node))
                 return
-            if node not in self.active or decoded.tick != self.node_tick[node]:
+            verdict = self.clock.accept(node, decoded.tick)
+            if verdict == "stale":
                 self._reject("stale")
                 return
-            if self.done_tick[node] == decoded.tick:
+            if verdict == "duplicate":
                 return  # a duplicate of this tick's estimate
-            self.done_tick[node] = decoded.tick
             self._route(node, payload, decoded.tick * self.step_s, decoded.tick)
-            self._advance({node, *self.out_nodes.get(node, ())})
-
-    def _maybe_start(self) -> None:
-        """Tick 0 once every participant has joined and every awaited token is up (under ``self.lock``)."""
-        if self.tick >= 0 or self.joined != self.participants or self.awaited:
-            return
-        log.info("lockstep: all %d participants joined: tick 0", len(self.joined))
-        self.ticking_since = time.monotonic()
-        self.tick = 0
-        for each in sorted(self.participants):
-            self.active.add(each)
-            self.done_tick[each] = -1
-            self._send_clock(each, 0)
-
-    def _rejoin(self, node: int) -> None:
-        """A (re)started participant: its next clock, at its own tick if it is still in the tick set (its
-        previous process died before its liveliness did), else at the slowest participant's."""
-        if node in self.ended:
-            self._send_clock(node, self.total_ticks, end=True)
-            return
-        if node not in self.active:
-            self.active.add(node)
-            self.node_tick[node] = self.tick
-            self.done_tick[node] = self.tick - 1
-        log.warning("tick %d: participant %d (re)joined", self.node_tick[node], node)
-        self._send_clock(node, self.node_tick[node])
+            self._send(self.clock.advance_from(node))
 
     def _leave_out(self, nodes: set[int]) -> None:
         """Take ``nodes`` out of the tick set: nobody waits for them any more (under ``self.lock``)."""
-        self.active -= nodes
-        waiting = set()
-        for node in nodes:
-            waiting.update(self.out_nodes.get(node, ()))
-            self.stats.undeliverable += len(self._queues.pop(node, []))
-        self._advance(waiting)
+        clocks, discarded = self.clock.leave_out(nodes)
+        self.stats.undeliverable += discarded
+        self._send(clocks)
 
-    def _ready(self, node: int) -> bool:
-        """Whether ``node`` may do its next tick: it and its active in-neighbours are done with its current one,
-        and the next is inside the window over the slowest participant."""
-        tick = self.node_tick[node]
-        if self.done_tick[node] < tick or tick + 1 > self.tick + self.window_ticks:
-            return False
-        return all(self.done_tick[j] >= tick for j in self.in_nodes.get(node, ()) if j in self.active)
-
-    def _advance(self, candidates: set[int]) -> None:
-        """Send every clock that has become due among ``candidates`` and, when the slowest participant moves,
-        among those the window held back (under ``self.lock``)."""
-        while True:
-            for node in sorted(candidates):
-                if node not in self.active or node in self.ended or not self._ready(node):
-                    continue
-                if self.node_tick[node] >= self.total_ticks:
-                    self.ended.add(node)
-                    self._send_clock(node, self.total_ticks, end=True)
-                    continue
-                self._deliver_and_tick(node)
-            # Always: the slowest may have moved without any candidate (it left the tick set, or it ended).
-            running = [self.node_tick[n] for n in self.active if n not in self.ended]
-            slowest = min(running) if running else self.total_ticks
-            if slowest <= self.tick:
-                break
-            if slowest // self.scenario.timing.ticks_per_mpc > self.tick // self.scenario.timing.ticks_per_mpc:
-                self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe()))
-            self.tick = slowest
-            candidates = {n for n in self.active if n not in self.ended and self.done_tick[n] == self.node_tick[n]}
-        if self.active <= self.ended and not self.finished.is_set():
+    def _send(self, outputs: list[Output]) -> None:
+        """Send the clocks the scheduler gave, in order, and the status at each MPC period the slowest participant
+        enters (under ``self.lock``)."""
+        if self.ticking_since is None and self.clock.started:
+            log.info("lockstep: all %d participants joined: tick 0", len(self.clock.joined))
+            self.ticking_since = time.monotonic()
+        ticks_per_mpc = self.scenario.timing.ticks_per_mpc
+        for output in outputs:
+            if isinstance(output, ClockTick):
+                self._send_clock(output)
+            elif output.after // ticks_per_mpc > output.before // ticks_per_mpc:
+                self.bus.put(self.keys.status("proxy"), wire.encode_map("proxy", self.describe(output.before)))
+        if self.clock.finished and not self.finished.is_set():
             self._finish()
 
-    def _deliver_and_tick(self, node: int) -> None:
-        """Clock k + 1 of ``node`` with what is due to it by then, stamped at forwarding time t_k.
+    def _finish(self) -> None:
+        """Every participant has done the last tick (or left): the run's figure."""
+        self.stop_reason = "end of run"
+        self.finished.set()
+        wall = time.monotonic() - (self.ticking_since or time.monotonic())
+        simulated = self.total_ticks * self.step_s
+        log.info("lockstep: %d ticks (%.1f s simulated) in %.2f s: %.1fx real time", self.total_ticks, simulated,
+                 wall, simulated / wall if wall > 0 else math.inf)
+
+    def _send_clock(self, clock: ClockTick) -> None:
+        """``rx/<i>/clock``: the tick, with the deliveries due by then, each stamped at forwarding time t_(k-1).
 
         Each participant's deliveries of the tick travel inside its clock message (one message per participant
         per tick instead of one per edge: the tick's cost is per-message overhead); each delivery is the same
-        rx message, validated the same way, as on rx/<i>/<j> in realtime.
+        rx message, validated the same way, as on rx/<i>/<j> in realtime. Each clock echoes the incarnation its
+        participant joined with: a participant takes no clock that was not meant for this run of it (a blind
+        forgery, or one left over from before a restart).
         """
-        tick = self.node_tick[node]
-        forward_s = tick * self.step_s
-        due: list[tuple[str, bytes]] = []
-        queue = self._queues.get(node, [])
-        while queue and queue[0][0] <= tick + 1:
-            _, _, name, body = heapq.heappop(queue)
-            due.append((name, body))
+        due = list(clock.deliveries)
         if sum(len(body) for _, body in due) > wire.MAX_MESSAGE_BYTES // 2:
             # Too many for one message (long delays, duplicates): the newest of each source, which is all the
             # follower keeps (the observer holds the last value of each in-edge).
             newest = {name: (name, body) for name, body in due}
             self.stats.undeliverable += len(due) - len(newest)
             due = list(newest.values())
+        forward_s = (clock.tick - 1) * self.step_s
         bundle: dict[str, list[bytes]] = {}
         for name, body in due:
             bundle.setdefault(str(self.edge_ends[name][0]), []).append(self._delivery(name, body, forward_s))
-        self._send_clock(node, tick + 1, bundle)
-
-    def _finish(self) -> None:
-        """Every participant has done the last tick (or left): the end clocks, and the run's figure."""
-        for node in sorted(self.participants - self.ended):
-            self._send_clock(node, self.total_ticks, end=True)
-        self.stop_reason = "end of run"
-        self.tick = self.total_ticks
-        self.finished.set()
-        wall = time.monotonic() - self.ticking_since
-        simulated = self.total_ticks * self.step_s
-        log.info("lockstep: %d ticks (%.1f s simulated) in %.2f s: %.1fx real time", self.total_ticks, simulated,
-                 wall, simulated / wall if wall > 0 else math.inf)
+        self.clock_sent_at[clock.node] = time.monotonic()
+        body = {"tick": clock.tick, "t": clock.tick * self.step_s, "end": clock.end, "rx": bundle,
+                "inc": self.join_incarnation.get(clock.node)}
+        self.bus.put(self.keys.rx_clock(clock.node), wire.encode_map("clock", body))
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""
@@ -542,33 +382,23 @@ class Proxy:
         while not self.stop_event.is_set() and not self.finished.wait(0.2):
             with self.lock:
                 now = time.monotonic()
-                if self.tick < 0:
+                if not self.clock.started:
                     if now > deadline:
-                        missing = sorted(self.participants - self.joined)
+                        missing = self.clock.missing()
                         self.stop_reason = (f"participants {missing} never joined" if missing else
-                                            f"{', '.join(sorted(self.awaited))} never came up")
+                                            f"{', '.join(sorted(self.clock.awaited))} never came up")
                         log.error("lockstep: %s", self.stop_reason)
                         self.finished.set()
                     continue
-                silent = {n for n in self.active - self.ended if self.done_tick[n] < self.node_tick[n]
-                          and now - self.clock_sent_at[n] > self.tick_timeout_s}
+                silent = {n for n in self.clock.awaiting() if now - self.clock_sent_at[n] > self.tick_timeout_s}
                 if silent:
                     log.warning("tick %d: no estimate from %s in %.0f s: leaving them out", self.tick,
                                 sorted(silent), self.tick_timeout_s)
                     self._leave_out(silent)
 
-    def _send_clock(self, node: int, tick: int, bundle: dict[str, list[bytes]] | None = None,
-                    end: bool = False) -> None:
-        # Each clock echoes the incarnation its participant joined with: a participant takes no clock that was
-        # not meant for this run of it (a blind forgery, or one left over from before a restart).
-        self.node_tick[node] = tick
-        self.clock_sent_at[node] = time.monotonic()
-        body = {"tick": tick, "t": tick * self.step_s, "end": end, "rx": bundle or {},
-                "inc": self.join_incarnation.get(node)}
-        self.bus.put(self.keys.rx_clock(node), wire.encode_map("clock", body))
-
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line of `swarm proxy`."""
     p = argparse.ArgumentParser(prog="swarm proxy", description="The fault-injecting Zenoh router of a swarm.")
     p.add_argument("--scenario", required=True)
     p.add_argument("--run", required=True, help="run id (key space <prefix>/<run>)")

@@ -1,4 +1,5 @@
-"""Link faults: the paper's time-varying edge weights (eq. 4) and radio-like network faults.
+"""Link faults: which faults are in force on which edge when, the paper's time-varying edge weights (eq. 4)
+included. What a network fault in force does to a message is ``sim.network.fate``'s.
 
 Everything here is a pure, seeded function of (scenario, seed, edge, time), so the reference simulation and the
 proxy compute the same weights for the same run: a fault is reproducible from its seed alone.
@@ -92,6 +93,7 @@ class LinkFaults:
                     faults.network.append(fault)
 
     def weight(self, edge_name: str, t_s: float) -> float:
+        """The faulty weight of edge ``edge_name`` ('J-I') at ``t_s`` (eq. 4)."""
         return self.edges[edge_name].weight(t_s)
 
     def lowest_weight(self, edge_name: str, scale: float | None = None) -> float:
@@ -127,6 +129,7 @@ class LinkFaults:
                 faults.runtime_network = replace(network, edge=name)
 
     def clear_runtime(self, edge_names: list[str]) -> None:
+        """Remove the runtime faults of edges atomically (or raise on an unknown edge, changing nothing)."""
         for name in edge_names:
             if name not in self.edges:
                 raise FaultRequestError(f"unknown edge {name!r}")
