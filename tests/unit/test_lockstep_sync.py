@@ -3,7 +3,7 @@
 Participant i gets clock k + 1 once it and its in-neighbours have sent their tick-k estimates, never more than
 the window ahead of the slowest; what each participant receives is the same whatever the order the others
 answer in, faults included. The scheduler (``LockstepClock``) is driven directly; the last tests drive the whole
-proxy (fates, weights, the clock messages) through a fake bus.
+proxy (fates, weights, the clock messages) through a fake bus, and tie its deliveries to the reference loop's.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from agents import wire
 from agents.bus import KeySpace
 from agents.estimate import Estimate
 from agents.scenario import load_scenario
+from sim.network.channel import LinkChannel
+from sim.network.fate import CORRUPTION_STREAM, edge_rng
 from sim.network.lockstep import ClockTick, LockstepClock, Output
 from sim.network.proxy import Proxy
 
@@ -262,3 +264,47 @@ def test_the_proxy_reports_its_status_as_the_slowest_enters_each_mpc_period() ->
     statuses = [wire.decode_map(p, "proxy") for k, p in bus.puts if k == KEYS.status("proxy")]
     assert [s["tick"] for s in statuses] == [9, 19] and proxy.tick == 20
     assert statuses[-1]["stats"]["received"] < proxy.stats.received  # a snapshot, not the final counters
+
+
+# ------------------------------------------------------------------------------- lockstep = reference
+@pytest.mark.parametrize("network", [
+    {"drop": 0.2, "delay_ms": 30.0, "jitter_ms": 25.0, "duplicate": 0.2, "reorder": 0.2},
+    {"delay_ms": 140.0},  # exactly 7 ticks, but 0.14 / 0.02 = 7.000000000000001: the rounding's edge case
+])
+def test_the_proxy_and_the_reference_channel_deliver_the_same_messages_at_the_same_ticks(network: dict) -> None:
+    # The same edge, seed and fault through both paths: the proxy in lockstep (fates from its per-edge streams,
+    # due ticks from its queues) and the reference loop's LinkChannel (sim/reference.py). If either built its
+    # stream or rounded its delays its own way, the arrivals would differ: two independent streams agree on
+    # whether each of 30 messages is dropped at p = 0.2 with probability 0.68^30 ~ 1e-5, jitter aside.
+    proxy, bus = drive_proxy(1, 0.6, {"edge": "0-1", **network})
+    assert _arrivals_at_1(bus) == _reference_arrivals(proxy, edge_rng(proxy.seed, EX2.edge("0-1")))
+    assert len(_arrivals_at_1(bus)) > 10  # something arrived: not a vacuous equality
+
+
+def test_the_tie_fails_when_the_reference_draws_from_another_stream() -> None:
+    # The check above can fail: the same run with the channel's stream one purpose off differs.
+    proxy, bus = drive_proxy(1, 0.6, {"edge": "0-1", "drop": 0.2, "delay_ms": 30.0, "jitter_ms": 25.0})
+    other = edge_rng(proxy.seed, EX2.edge("0-1"), CORRUPTION_STREAM)
+    assert _arrivals_at_1(bus) != _reference_arrivals(proxy, other)
+
+
+def _arrivals_at_1(bus: ClockBus) -> list[tuple[int, int, float]]:
+    """What the proxy delivered to follower 1 from the leader: (clock tick, sent tick, weight)."""
+    out = []
+    for clock in bus.clocks_of(1):
+        for delivery in clock["rx"].get("0", []):
+            rx = wire.decode_map(delivery, "rx")
+            out.append((clock["tick"], wire.decode_map(rx["est"], "est")["tick"], rx["w"]))
+    return out
+
+
+def _reference_arrivals(proxy: Proxy, rng: np.random.Generator) -> list[tuple[int, int, float]]:
+    """The same for the reference loop's channel of edge 0-1 (the proxy's own faults, so the same fault)."""
+    step_s = EX2.timing.observer_step_s
+    channel = LinkChannel(proxy.faults.edges["0-1"], proxy.seed, step_s)
+    channel.rng = rng
+    out = []
+    for tick in range(proxy.total_ticks + 1):
+        out += [(tick, sent, weight) for sent, weight in channel.deliver_due(tick)]
+        channel.transmit(tick, tick * step_s, tick)  # the leader's tick-k estimate, sent in tick k
+    return out
