@@ -6,8 +6,9 @@ seconds in realtime) both call it, so a fault means the same thing everywhere. F
 must also draw from the same per-edge stream (``edge_rng``) and round a delay to the same tick (``due_tick``):
 both are defined here, once. Draws happen in a fixed order per message, so a seed reproduces a run.
 
-Adding a network fault kind: a field of ``agents.scenario.NetworkFault``, its entry in ``KNOBS`` (which the fault
-admin validates from), and its effect in ``fate``.
+Adding a network fault kind: its effect in ``fate`` and its entry in ``KNOBS`` here (the fault admin validates
+runtime requests from it), a field of ``agents.scenario.NetworkFault`` with its scenario parsing, and its
+`swarm fault` option (``sim/admin.py``).
 """
 
 from __future__ import annotations
