@@ -29,7 +29,7 @@ scale     the largest number of follower processes that run in real time with no
           (``stall_probe``) gives the machine's own wake-up floor. RSS, PSS and USS (Private_Clean +
           Private_Dirty of /proc/<pid>/smaps_rollup) and CPU of every follower are sampled every 3 s while it
           runs (pids from the launcher's status queryable, which is what ``swarm status --json`` prints).
-proxy     the proxy alone (``python -m sim.proxy ... --mode realtime --listen ... --duration 3600``) on a
+proxy     the proxy alone (``python -m sim.cli.proxy ... --mode realtime --listen ... --duration 3600``) on a
           generated 2-follower chain (leader -> 1 -> 2: tx/1 has one out-edge), driven by two client sessions of
           this process (agents.bus.Bus) with valid estimates (agents.wire.encode_estimate, increasing sequence):
             latency     one message every 0.5 ms, alternating between the proxy path (tx/1 -> rx/2/1) and a plain
@@ -1084,7 +1084,7 @@ def _distribution(values_ms: Sequence[float]) -> dict[str, float]:
 
 
 class ProxyUnderTest:
-    """`python -m sim.proxy` alone on a generated 2-follower chain, with a sender and a receiver session."""
+    """`python -m sim.cli.proxy` alone on a generated 2-follower chain, with a sender and a receiver session."""
 
     def __init__(self, work: Path, tag: str, model: str) -> None:
         self.scenario = generate_scenario(2, "tree", work / f"proxy-chain2-{model}.toml", model=model,

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from agents.scenario import LEADER_ID, load_scenario, resolve_scenario
-from sim.acl import SHIPPED_DICTIONARY, node_user, render, router_config, write_node_credentials
+from sim.network.acl import SHIPPED_DICTIONARY, node_user, render, router_config, write_node_credentials
 
 
 def build_parser() -> argparse.ArgumentParser:

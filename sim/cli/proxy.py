@@ -15,7 +15,7 @@ from agents.bus import Bus, KeySpace
 from agents.errors import SwarmError
 from agents.runtime import EPOCH_FROM_LAUNCHER, await_epoch
 from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
-from sim.proxy import Proxy
+from sim.network.proxy import Proxy
 
 log = logging.getLogger("swarm.proxy")
 

@@ -41,8 +41,8 @@ from agents.bus import CONFIG_ENV, Bus, KeySpace, role_environment
 from agents.errors import SwarmError
 from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS
-from sim.acl import node_user
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
+from sim.network.acl import node_user
 from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from agents.scenario import NetworkFault, Scenario
-from sim.faults import EdgeFaults, LinkFaults
+from sim.network.faults import EdgeFaults, LinkFaults
 from sim.resilience.plan import Case
 from sim.resilience.signals import OnOffSchedule, SmoothFadingSignal
 

@@ -25,8 +25,8 @@ from agents.leader_core import VirtualLeader
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.scenario import LEADER_ID, Scenario
-from sim.faults import EdgeFaults, LinkFaults
-from sim.network import LinkChannel
+from sim.network.channel import LinkChannel
+from sim.network.faults import EdgeFaults, LinkFaults
 from sim.results.runlog import RunLog
 from sim.world.dynamics import Plant
 

@@ -178,7 +178,7 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
 
 
 def test_lockstep_a_killed_follower_rejoins_at_the_slowest_tick_and_reconverges(tmp_path: Path) -> None:
-    # Lockstep has no global barrier (sim/proxy.py): the others go on without the dead follower, its restart
+    # Lockstep has no global barrier (sim/network/lockstep.py): the others go on without the dead follower, its restart
     # rejoins at the slowest participant's tick with fresh estimates, and the run ends normally.
     swarm = Swarm(tmp_path / "run", str(EX2), "--mode", "lockstep", "--duration", "60", "--vehicles", "plant")
     try:

@@ -1,6 +1,7 @@
 """The resilience package's structure: ``import sim.resilience`` imports nothing (callers import the module they
-use), no import cycle runs through its modules or through ``sim/results/figures.py`` and ``sim/results/runlog.py``, and the
-report's modules do not need the solver (re-drawing a finished run's report must not build or load CasADi)."""
+use), no import cycle runs through its modules or through ``sim/results/figures.py`` and
+``sim/results/runlog.py``, and the report's modules do not need the solver (re-drawing a finished run's report
+must not build or load CasADi)."""
 
 from __future__ import annotations
 
