@@ -96,13 +96,18 @@ def configure_logging(level: str, name: str) -> None:
     logging.basicConfig(level=level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
 
 
+ERROR_EXIT_CODE = 2
+"""Exit code of a command that could not do what was asked (a ``SwarmError``), as argparse's for a bad flag."""
+
+
 def run_command(prog: str, body: Callable[[], int]) -> int:
-    """Run a command's body; a ``SwarmError`` (bad scenario, unreachable router, ...) is one line, exit code 1."""
+    """Run a command's body; a ``SwarmError`` (bad scenario, unreachable router, ...) is one line on stderr and
+    ``ERROR_EXIT_CODE``, never a traceback."""
     try:
         return int(body())
     except SwarmError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
-        return 1
+        return ERROR_EXIT_CODE
 
 
 class ProgressBar:

@@ -13,7 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-from agents.errors import SwarmError
 from agents.scenario import builtin_scenarios, load_scenario, resolve_scenario
 from sim.cli.common import ProgressBar, print_summary, run_command
 
@@ -97,11 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=(args.log_level or "WARNING").upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        return _reproduce(args)
-    except SwarmError as exc:
-        print(f"swarm: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command("swarm reproduce", lambda: _reproduce(args))
 
 
 if __name__ == "__main__":

@@ -204,7 +204,10 @@ def test_lockstep_a_killed_follower_rejoins_at_the_slowest_tick_and_reconverges(
 def test_sigterm_to_the_launcher_leaves_no_process(tmp_path: Path) -> None:
     swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "realtime", "--duration", "300")
     try:
-        swarm.wait_until(lambda s: all(a["alive"] for a in s["agents"]), 30, "followers alive")
+        # The run must have started (every participant ready, the recorder included: the epoch is fixed), or a
+        # recorder still importing would stop in its set-up and rightly write nothing.
+        swarm.wait_until(lambda s: all(a["alive"] for a in s["agents"]) and s["epoch"] is not None, 60,
+                         "followers alive and the epoch fixed")
         assert len(run_ids_alive(swarm.run_id)) >= 6
         started = time.monotonic()
         swarm.process.send_signal(signal.SIGTERM)

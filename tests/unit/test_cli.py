@@ -49,7 +49,7 @@ def test_a_command_error_is_one_line_not_a_traceback(capsys: pytest.CaptureFixtu
     def unreachable() -> int:
         raise RouterUnreachable("cannot reach the Zenoh router at tcp/127.0.0.1:1: Unable to connect")
 
-    assert run_command("swarm leader", unreachable) == 1
+    assert run_command("swarm leader", unreachable) == 2
     err = capsys.readouterr().err
     assert err == "swarm leader: error: cannot reach the Zenoh router at tcp/127.0.0.1:1: Unable to connect\n"
 
