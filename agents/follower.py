@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from agents import wire
+from agents.bounds import Plausibility, estimate_decoder
 from agents.bus import Bus
 from agents.errors import SwarmError, WireError
 from agents.estimate import Estimate
@@ -50,7 +51,6 @@ from agents.vehicle_link import VehicleLink
 
 log = logging.getLogger("swarm.follower")
 
-
 class Follower:
     """Follower i as a process: ``run`` until the end of the run or a stop signal."""
 
@@ -65,7 +65,9 @@ class Follower:
         self.id = core.id
         self.step_s = core.step_s
         self.ticks_per_mpc = core.scenario.timing.ticks_per_mpc
-        self.decoder = wire.EstimateDecoder(core.state_dim)
+        self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
+        """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
+        self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.step_s)
         self.held: dict[int, tuple[Estimate, float]] = {}
         self.incarnation = incarnation()
         self.sequence = 0
@@ -96,7 +98,8 @@ class Follower:
                 message = self.decoder.decode(payload, source)
                 weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
             else:
-                delivery = wire.decode_delivery(payload, self.decoder, source, self.id)
+                delivery = wire.decode_delivery(payload, self.decoder, source, self.id,
+                                                self.plausibility.weight_bound)
                 message, weight = delivery.estimate, delivery.weight
         except WireError as exc:
             self._reject(exc.reason)

@@ -1,6 +1,6 @@
 """One follower's local control system (Fig. 1): its observers and its MPC, with no I/O.
 
-The reference simulation (``sim/reference.py``) and the follower process (``agents/follower.py``) both drive
+The reference simulation (``sim/world/reference.py``) and the follower process (``agents/follower.py``) both drive
 this class, so the distributed run computes exactly what the reference computes. It knows only what the paper
 lets follower i know: its own state, its in-neighbours' messages, and, if pinned, the leader's messages and its
 own displacement Delta_i; otherwise the relative displacements Delta_ij to its in-neighbours.
@@ -19,7 +19,6 @@ from agents.scenario import LEADER_ID, Scenario
 
 LONG_STEP_SUBSTEPS = 4
 """Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
-
 
 class FollowerCore:
     """Observers (eqs. 9-15) and MPC (problem 16) of follower i."""
@@ -40,6 +39,8 @@ class FollowerCore:
         )
         self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc)
         self.step_s = scenario.timing.observer_step_s
+        self.observer_guards = 0
+        """Observer steps whose result was not finite and was discarded (the estimates held instead)."""
 
     def own_estimate(self, stamp_s: float) -> Estimate:
         """The message this follower sends on tx/<i>."""
@@ -69,13 +70,19 @@ class FollowerCore:
         if step_s is not None and step_s != self.step_s:
             length, long = step_s, True
             substeps *= max(1, min(LONG_STEP_SUBSTEPS, math.ceil(step_s / self.step_s - 1e-9)))
-        self.observer = observer_step(
+        stepped = observer_step(
             self.observer, neighbours, self.spec.leader_state_gain, length,
             substeps=substeps,
             delay_compensation=self.scenario.observer.delay_compensation,
             adaptive_gains=self.scenario.observer.adaptive_gains,
             exact_leader_state=long,
         )
+        if stepped.is_finite():
+            self.observer = stepped
+        else:
+            # Only values nothing genuine produces get here (received values are bounded first): keep the
+            # estimates as they were rather than hand NaN to the MPC, and count it.
+            self.observer_guards += 1
 
     def decide(self, state: np.ndarray) -> ControlDecision:
         """The MPC decision at an MPC instant from the measured state x_i."""

@@ -9,7 +9,7 @@ For follower i with in-neighbours j (weights a_ij(t)) and, if pinned, the leader
     eps_Delta_i = sum_j a_ij (Delta_hat_i - Delta_hat_j - Delta_ij) + b_i (Delta_hat_i - Delta_i)  (13a)
     Delta_hat_i' = -(c_Delta_i + c_Delta_i') eps_Delta_i, c_Delta_i' = eps_Delta_i^T eps_Delta_i  (13), (14)
 
-Discretisation (DESIGN section 3, docs/architecture.md): the observer advances in steps of h; over a step the
+Discretisation (docs/architecture.md, "Time"): the observer advances in steps of h; over a step the
 weights and the neighbours' values are held at what was last received (zero-order hold). Then each local error
 is affine in the follower's own estimate, eps = d * own - w with the in-degree d = sum_j a_ij + b_i and
 w = sum_j a_ij (neighbour term) + b_i (leader term), and for S and Delta the error only shrinks along its
@@ -19,7 +19,7 @@ We integrate that scalar pair with a midpoint exponential rule (phi <- phi exp(-
 unconditionally stable however large the adaptive gain grows, and exact as tau -> 0. The leader-state
 estimate uses classical RK4 with S_hat interpolated over the substep. With ``delay_compensation`` each
 neighbour's leader-state estimate is first propagated over its age with exp(S_hat_i age), and keeps being
-propagated with S_hat_i over the step (beyond the paper: docs/architecture.md, issue 5).
+propagated with S_hat_i over the step (beyond the paper: docs/architecture.md, "Delay compensation").
 """
 
 from __future__ import annotations
@@ -53,6 +53,12 @@ class ObserverState:
             np.zeros(state_dim), np.zeros((state_dim, state_dim)), np.zeros(state_dim),
             float(dynamics_gain), float(displacement_gain),
         )
+
+    def is_finite(self) -> bool:
+        """Every estimate and gain is finite (what the MPC may be given)."""
+        return bool(np.isfinite(self.leader_state_estimate).all() and np.isfinite(self.dynamics_matrix_estimate).all()
+                    and np.isfinite(self.displacement_estimate).all()
+                    and math.isfinite(self.dynamics_gain) and math.isfinite(self.displacement_gain))
 
 
 @dataclass(frozen=True, eq=False)

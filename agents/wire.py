@@ -23,6 +23,7 @@ Message kinds:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -276,10 +277,20 @@ def peek_kind(data: bytes) -> tuple[str, dict[str, Any]]:
 
 
 class EstimateDecoder:
-    """Validates estimates from a fixed set of sources with known shapes, remembering the last accepted order."""
+    """Validates estimates from a fixed set of sources with known shapes, remembering the last accepted order.
 
-    def __init__(self, state_dim: int) -> None:
+    Beyond types and shapes, the receiver may bound the meaning: ``plausible`` says why an estimate's values are
+    out of the scenario's range (None if fine), ``max_incarnation`` and ``max_sequence`` bound the order numbers
+    (a forged incarnation 2^64 - 1 would make every later genuine message "stale" for ever). Only an estimate
+    that passes everything advances the remembered order.
+    """
+
+    def __init__(self, state_dim: int, *, plausible: Callable[[Estimate], str | None] | None = None,
+                 max_incarnation: int | None = None, max_sequence: int | None = None) -> None:
         self.state_dim = state_dim
+        self.plausible = plausible
+        self.max_incarnation = max_incarnation
+        self.max_sequence = max_sequence
         self._last: dict[int, tuple[int, int]] = {}
 
     def decode(self, data: bytes, expected_source: int, *, obj: dict[str, Any] | None = None) -> WireEstimate:
@@ -294,12 +305,20 @@ class EstimateDecoder:
         stamp = _number(obj, "t")
         rn = self.state_dim
         xi, s_hat, delta = _unpack_arrays(obj, (("xi", (rn,)), ("S", (rn, rn)), ("D", (rn,))))
+        if self.max_incarnation is not None and not 0 <= incarnation <= self.max_incarnation:
+            raise WireError("range", f"incarnation {incarnation} outside 0..{self.max_incarnation}")
+        if self.max_sequence is not None and not 0 <= sequence <= self.max_sequence:
+            raise WireError("range", f"sequence {sequence} outside 0..{self.max_sequence}")
         order = (incarnation, sequence)
         last = self._last.get(source)
         if last is not None and order <= last:
             raise WireError("stale", f"sequence {order} not after {last}")
+        estimate = Estimate(source, stamp, xi, s_hat, delta)
+        why = self.plausible(estimate) if self.plausible is not None else None
+        if why is not None:
+            raise WireError("range", why)
         self._last[source] = order
-        return WireEstimate(Estimate(source, stamp, xi, s_hat, delta), incarnation, sequence, tick)
+        return WireEstimate(estimate, incarnation, sequence, tick)
 
 
 @dataclass(frozen=True, eq=False)
@@ -311,8 +330,10 @@ class Delivery:
     forward_s: float
 
 
-def decode_delivery(data: bytes, decoder: EstimateDecoder, source: int, target: int) -> Delivery:
-    """Decode rx/<target>/<source>; the embedded estimate is validated by ``decoder``."""
+def decode_delivery(data: bytes, decoder: EstimateDecoder, source: int, target: int,
+                    max_weight: float = math.inf) -> Delivery:
+    """Decode rx/<target>/<source>; the embedded estimate is validated by ``decoder``, the weight must lie in
+    (0, ``max_weight``]."""
     obj = _loads(data)
     if obj.get("k") != "rx":
         raise WireError("kind", f"expected rx, got {obj.get('k')!r}")
@@ -321,6 +342,8 @@ def decode_delivery(data: bytes, decoder: EstimateDecoder, source: int, target: 
     weight = _number(obj, "w")
     if weight <= 0.0:
         raise WireError("weight", f"edge weight {weight} <= 0 breaks Assumption 2")
+    if weight > max_weight:
+        raise WireError("range", f"edge weight {weight:g} beyond {max_weight:g}")
     forward = _number(obj, "ft")
     inner = obj.get("est")
     if not isinstance(inner, bytes):

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents import wire
+from agents.bounds import Plausibility, estimate_decoder
 from agents.bus import Bus, KeySpace
 from agents.errors import WireError
 from agents.scenario import Scenario
@@ -105,7 +106,9 @@ class Proxy:
         # order whatever the interleaving of the participants, so fates and corrupted bytes are reproducible.
         self.rngs = {name: edge_rng(seed, f.edge) for name, f in self.faults.edges.items()}
         self.corrupt_rngs = {name: edge_rng(seed, f.edge, CORRUPTION_STREAM) for name, f in self.faults.edges.items()}
-        self.decoder = wire.EstimateDecoder(scenario.leader_initial_state.shape[0])
+        # The same bounds as the followers': a well-formed absurd estimate is refused before it is forwarded.
+        self.decoder = estimate_decoder(Plausibility(scenario, max(duration_s, scenario.timing.duration_s)),
+                                        duration_s, self.step_s)
         self.participants = set(range(0, scenario.num_followers + 1))
         self.clock = LockstepClock.for_scenario(scenario, self.total_ticks, awaited)
         # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to

@@ -1,7 +1,7 @@
 """The in-process reference closed loop: leader, every follower's observers and MPC, the truth plants, faults.
 
-It uses the distributed runtime's discrete-time scheme (DESIGN section 3), so an ideal-network lockstep run of the
-distributed swarm reproduces it:
+It uses the distributed runtime's discrete-time scheme (docs/architecture.md, "Time"), so an ideal-network
+lockstep run of the distributed swarm reproduces it:
 
   tick 0: every node publishes its initial estimate; every follower decides u_i(0) from x_i(0).
   tick k >= 1 (t = k h): each follower advances its observers from t - h to t holding what its in-neighbours

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import site
 import subprocess
 import sys
@@ -29,8 +30,12 @@ def _run(argv: list[str], cwd: Path, timeout_s: float = 300.0) -> subprocess.Com
 
 
 def test_an_installed_wheel_reproduces_a_built_in_scenario_from_another_directory(tmp_path: Path) -> None:
+    # From a copy of the sources: a build/ left in the checkout by an earlier build would ship stale modules.
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "runs", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache"))
     dist = tmp_path / "dist"
-    built = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(ROOT)], tmp_path)
+    built = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(source)], tmp_path)
     assert built.returncode == 0, built.stderr[-2000:]
     (wheel,) = dist.glob("ado_swarm-*.whl")
     env_dir = tmp_path / "venv"
