@@ -63,6 +63,12 @@ def lyapunov_margin(model: FollowerModel, state: np.ndarray, u: np.ndarray, term
     return float(s @ (terms.drift + model.highest_derivative(state, u)) + control_gain * (s @ s))
 
 
+def lyapunov_rate(model: FollowerModel, state: np.ndarray, u: np.ndarray, terms: TrackingTerms) -> float:
+    """dV/dt = s^T s' of V = |s|^2 / 2 under input u at t_k (estimates held): s^T (b + a(x, u))."""
+    s = terms.sliding
+    return float(s @ (terms.drift + model.highest_derivative(state, u)))
+
+
 @dataclass(frozen=True, eq=False)
 class FallbackResult:
     """Lemma 1's control and what is known about (16g) at this instant."""
@@ -74,7 +80,8 @@ class FallbackResult:
     meets_lyapunov: bool
     """``input`` meets (16g)."""
     repaired: bool
-    """Eq. (17)'s saturated input broke a feasible (16g); the steepest input was used instead."""
+    """The steepest input replaced eq. (17)'s saturated input: that broke a feasible (16g), or, (16g) being
+    infeasible, did not make V decrease."""
 
 
 def feasible_control(
@@ -99,4 +106,8 @@ def feasible_control(
     feasible = lyapunov_margin(model, state, steepest, terms, control_gain) <= LYAPUNOV_TOLERANCE
     if feasible:
         return FallbackResult(steepest, True, True, True)
-    return FallbackResult(candidate, False, False, False)
+    # (16g) is out of reach: keep (17) if it still makes V = |s|^2 / 2 decrease, else the box's steepest descent
+    # of V (which decreases V whenever any input of the box does).
+    if lyapunov_rate(model, state, candidate, terms) < 0.0:
+        return FallbackResult(candidate, False, False, False)
+    return FallbackResult(steepest, False, False, True)

@@ -151,6 +151,16 @@ class UavTranslationalModel(FollowerModel):
         return gravity + direction * (thrust_n / self.mass_kg)
 
     def invert(self, x: np.ndarray, desired_highest_derivative: np.ndarray) -> np.ndarray:
+        """Thrust and attitude (yaw 0) that realise ``desired`` when they can, and come closest when they cannot.
+
+        The wanted thrust vector is T = m (a + g e3). When it points up (T_z >= 0) it is realised exactly: thrust
+        |T| along r = T / |T|. When it points down (a wanted vertical acceleration below -g) no thrust can realise
+        it: a multirotor cannot pull down. Then the body axis r is T mirrored into the upper half space,
+        (T_x, T_y, -T_z) / |T| (the horizontal part of the wish keeps its direction; the further down the wish
+        points, the more level the vehicle), and the thrust is F = r . T, the thrust along r closest to the wish:
+        it falls as the wish points further down (a vehicle further above never gets more thrust), is negative
+        once the wish points more down than sideways (saturated to the lower bound), and meets |T| at T_z = 0.
+        """
         # Thrust vector m (a + g e3); its norm is the total thrust, its direction fixes roll and pitch at
         # yaw psi = 0 (the middle of the yaw box: yaw does not enter the translational error).
         thrust_vector = self.mass_kg * (desired_highest_derivative + np.array([0.0, 0.0, self.gravity_mps2]))
@@ -158,6 +168,9 @@ class UavTranslationalModel(FollowerModel):
         if thrust_n < 1e-9:
             return np.array([-self.mass_kg * self.gravity_mps2, 0.0, 0.0, 0.0])
         zx, zy, zz = thrust_vector / thrust_n
+        if zz < 0.0:  # downward wish: mirror the axis up; thrust r . T = |T| (zx^2 + zy^2 - zz^2)
+            thrust_n *= zx * zx + zy * zy - zz * zz
+            zz = -zz
         phi = math.asin(max(-1.0, min(1.0, -zy)))  # r_y = -sin(phi) at psi = 0
         theta = math.atan2(zx, zz)  # r_x / r_z = tan(theta)
         return np.array([thrust_n - self.mass_kg * self.gravity_mps2, phi, theta, 0.0])
