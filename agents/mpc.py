@@ -41,6 +41,7 @@ from agents.control import (
     TrackingTerms,
     feasible_control,
     lyapunov_margin,
+    lyapunov_rate,
     tracking_terms,
 )
 from agents.models import CasadiOps, FollowerModel
@@ -52,6 +53,11 @@ BOUND_TOLERANCE = 1e-7
 # SQP stopping tolerance (primal and dual): at 1e-6 most warm-started solves stop after 2 iterations; the first
 # input then agrees with a tight IPOPT solve to ~1e-4 (bench/mpc.py measures it).
 SQP_TOLERANCE = 1e-6
+# L1 penalty on the slack of soft (16g), per unit of d|s|/dt (the constraint is divided by |s|). Exact where
+# (16g) is feasible when it exceeds the constraint's multiplier there: measured over both examples' closed loops,
+# at most 0.035 (Example 1) and 20 (Example 2, near the edge of feasibility). Where (16g) is infeasible it makes
+# the first move all but minimise the violation, i.e. descend V as fast as the box allows.
+LYAPUNOV_PENALTY = 1e3
 
 
 def _matrix_root(weight: np.ndarray) -> np.ndarray:
@@ -118,6 +124,7 @@ class FormationMpc:
         self._warm_u: np.ndarray | None = None
         self._warm_lam_x: np.ndarray | None = None
         self._warm_lam_g: np.ndarray | None = None
+        self.soft = options.lyapunov == "soft"
         self._build(tight)
 
     # ------------------------------------------------------------------------------------------------
@@ -177,6 +184,20 @@ class FormationMpc:
             spec.control_gain * ca.dot(sliding0, sliding0)
         params = ca.vertcat(x0, ca.vec(leader), displacement, sliding0, drift0)
         decision = ca.vec(u_moves)
+        if self.soft:
+            # (16g) / |s(t_k)| <= slack, slack >= 0, + LYAPUNOV_PENALTY * slack in the cost. Divided by |s| the
+            # constraint reads d|s|/dt <= -c |s| + slack: its multiplier stays bounded as s -> 0 (the raw form's
+            # grows like 1 / |s|), so one penalty is exact from far away down to the formation.
+            slack = ca.SX.sym("slack")
+            inverse_sliding_norm = ca.SX.sym("inv_s")
+            lyapunov = lyapunov * inverse_sliding_norm - slack
+            # The whole objective times 1 / (1 + |s|^2) (same minimiser, same exactness): far away the cost is
+            # ~1e5 and the SQP's absolute tolerances and qpOASES failed on cold starts (half of 80 instants 60 m
+            # off; all 80 solve scaled).
+            cost_scale = ca.SX.sym("cost_scale")
+            cost = cost_scale * (cost + LYAPUNOV_PENALTY * slack)
+            params = ca.vertcat(params, inverse_sliding_norm, cost_scale)
+            decision = ca.vertcat(decision, slack)
         nlp = {"x": decision, "p": params, "f": cost, "g": lyapunov}
         if self.options.solver == "ipopt" or tight:
             opts = {
@@ -195,6 +216,9 @@ class FormationMpc:
                 self._solver = ca.nlpsol("mpc", "sqpmethod", nlp, opts)
         self._lbx = np.tile(self.model.input_lower, self.moves)
         self._ubx = np.tile(self.model.input_upper, self.moves)
+        if self.soft:
+            self._lbx = np.append(self._lbx, 0.0)
+            self._ubx = np.append(self._ubx, np.inf)
 
     # ------------------------------------------------------------------------------------------------
     def decide(
@@ -211,7 +235,7 @@ class FormationMpc:
         fallback = feasible_control(model, state, terms, spec.control_gain, opts.fallback_switching_gain,
                                     opts.fallback_saturation_lower)
         sliding_norm = float(np.linalg.norm(terms.sliding))
-        if not fallback.lyapunov_feasible:
+        if not fallback.lyapunov_feasible and not self.soft:
             self._remember(fallback.input)
             return self._from_fallback(fallback, "infeasible", 0.0, 0, sliding_norm)
 
@@ -219,6 +243,12 @@ class FormationMpc:
                                    self.move_s / self.substeps, self.grid_points)
         params = np.concatenate([state, leader.reshape(-1), displacement_estimate, terms.sliding, terms.drift])
         x_init = self._warm_start(fallback.input)
+        if self.soft:
+            inverse_sliding_norm = 1.0 / sliding_norm if sliding_norm > 0.0 else 0.0  # s = 0: (16g) reads 0 <= 0
+            params = np.append(params, [inverse_sliding_norm, 1.0 / (1.0 + sliding_norm**2)])
+            first = x_init[: model.input_dim]
+            slack0 = lyapunov_margin(model, state, first, terms, spec.control_gain) * inverse_sliding_norm
+            x_init = np.append(x_init, max(0.0, slack0))  # the slack the warm start needs
         args = {"x0": x_init, "p": params, "lbx": self._lbx, "ubx": self._ubx, "lbg": -np.inf, "ubg": 0.0}
         if self._warm_lam_x is not None:
             args["lam_x0"] = self._warm_lam_x
@@ -228,13 +258,13 @@ class FormationMpc:
         try:
             solution = self._solver(**args)
             stats = self._solver.stats()
+            iterations = int(stats.get("iter_count", 0))
         except RuntimeError:
             elapsed, elapsed_cpu = time.perf_counter() - started, time.thread_time() - started_cpu
             self._remember(fallback.input)
             return self._from_fallback(fallback, "solver_failed", elapsed, 0, sliding_norm, elapsed_cpu)
         elapsed = time.perf_counter() - started
         elapsed_cpu = time.thread_time() - started_cpu
-        iterations = int(stats.get("iter_count", 0))
         u_all = np.asarray(solution["x"]).reshape(-1)
         if not stats.get("success", False) or not np.all(np.isfinite(u_all)):
             self._remember(fallback.input)
@@ -248,16 +278,24 @@ class FormationMpc:
         meets = lyapunov_margin(model, state, applied, terms, spec.control_gain) <= max(
             LYAPUNOV_TOLERANCE, 1e-7 * (1.0 + sliding_norm**2)
         )
-        if not inside or not meets:
+        # Soft (16g) where it is infeasible: the solution must still make V = |s|^2 / 2 fall wherever some input
+        # of the box does (the fallback's input does exactly then), as the fallback guarantees.
+        acceptable = meets if fallback.lyapunov_feasible else (
+            lyapunov_rate(model, state, applied, terms) < 0.0
+            or lyapunov_rate(model, state, fallback.input, terms) >= 0.0
+        )
+        if not inside or not acceptable:
             self._remember(fallback.input)
             return self._from_fallback(fallback, "invalid_solution", elapsed, iterations, sliding_norm, elapsed_cpu)
-        self._warm_u = np.clip(u_all, self._lbx, self._ubx)
+        self._warm_u = np.clip(u_all[: self.moves * model.input_dim], self._lbx[: self.moves * model.input_dim],
+                               self._ubx[: self.moves * model.input_dim])
         self._warm_lam_x = np.asarray(solution["lam_x"]).reshape(-1)
         self._warm_lam_g = np.asarray(solution["lam_g"]).reshape(-1)
-        return ControlDecision(applied, "mpc", elapsed, iterations, True, True, sliding_norm, elapsed_cpu)
+        return ControlDecision(applied, "mpc", elapsed, iterations, fallback.lyapunov_feasible, meets, sliding_norm,
+                               elapsed_cpu)
 
     def _warm_start(self, fallback_input: np.ndarray) -> np.ndarray:
-        """The last solution shifted by one move (its last move repeated), or the fallback held."""
+        """The last solution's inputs shifted by one move (its last move repeated), or the fallback held."""
         m = self.model.input_dim
         if self._warm_u is None:
             return np.tile(fallback_input, self.moves)

@@ -179,6 +179,9 @@ class MpcOptions:
     """The diagonal of chi_lower in eq. (17d) (eq. 17f: 0 < chi_lower <= chi <= I)."""
     substeps_per_move: int = 2
     """RK4 steps per move in the prediction model (16c); the cost integral uses Simpson's rule on them."""
+    lyapunov: str = "hard"
+    """(16g) 'hard' (the paper: Lemma 1's control where it is infeasible) or 'soft' (a slack with an exact L1
+    penalty: the MPC still solves where (16g) cannot hold)."""
 
 
 @dataclass(frozen=True)
@@ -667,6 +670,7 @@ def _parse_mpc(m: _Table) -> MpcOptions:
         fallback_switching_gain=m.number("fallback_switching_gain", 0.05, minimum=0.0),
         fallback_saturation_lower=m.number("fallback_saturation_lower", 0.5, positive=True),
         substeps_per_move=m.integer("substeps_per_move", 2),
+        lyapunov=m.string("lyapunov", "hard", choices=("hard", "soft")),
     )
     if options.fallback_saturation_lower > 1.0:
         raise ScenarioError(m.key("fallback_saturation_lower"), "eq. (17f): 0 < chi_lower <= I")
