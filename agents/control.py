@@ -14,7 +14,10 @@ Lemma 1 claims u^0 always meets (16g). Under tight bounds it does not (DESIGN se
 examples no input in the box meets (16g). So the fallback reports whether (16g) is feasible at all (its
 left side minimised over the box by ``model.steepest_input``) and whether u^0 meets it; where (16g) is
 feasible but the saturation of u^0 breaks it (possible when the input map is not affine, as for the UAV),
-the fallback applies the steepest input instead, which does meet it. Either way the input lies in the box.
+the fallback applies the steepest input instead, which does meet it. Where (16g) is infeasible, u^0 is kept
+only if it still makes V = |s|^2 / 2 decrease, else the steepest input is applied (it decreases V whenever any
+input of the box does). Either way the input lies in the box. ``altitude_guard`` (beyond the paper, optional)
+keeps a UAV able to stop above an altitude floor.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.models import FollowerModel
+from agents.models import FollowerModel, UavTranslationalModel
 
 # Slack on (16g) when checking a candidate: float rounding, not a modelling tolerance.
 LYAPUNOV_TOLERANCE = 1e-9
@@ -111,3 +114,28 @@ def feasible_control(
     if lyapunov_rate(model, state, candidate, terms) < 0.0:
         return FallbackResult(candidate, False, False, False)
     return FallbackResult(steepest, False, False, True)
+
+
+def altitude_guard(model: FollowerModel, state: np.ndarray, u: np.ndarray, floor_m: float,
+                   hold_s: float) -> np.ndarray | None:
+    """Full level thrust if holding ``u`` for ``hold_s`` would leave the UAV unable to stop above ``floor_m``.
+
+    Beyond the paper (optional). With the most upward acceleration the box allows level, a_b = u_F_max / m, a
+    vehicle at altitude z sinking at w = -z' > 0 can stop above z - w^2 / (2 a_b). The state at the end of the
+    held move (z, z' under ``u``, constant acceleration) must keep that above the floor; along the move the
+    stopping altitude only falls while sinking, so the end is the worst point. If it would not, brake now:
+    a state from which braking stops above the floor stays so under braking, so by induction the vehicle
+    never goes below the floor (the paper's model: no drag, no attitude lag). Returns None when ``u`` is safe.
+    """
+    if not isinstance(model, UavTranslationalModel):
+        raise ValueError(f"an altitude floor needs the UAV model, not {model.name!r}")
+    brake = np.array([float(model.input_upper[0]), 0.0, 0.0, 0.0])
+    braking_mps2 = float(model.highest_derivative(state, brake)[2])  # u_F_max / m, level
+    if braking_mps2 <= 0.0:
+        raise ValueError("an altitude floor needs an upper thrust bound above hover")
+    z, w = float(state[2]), float(state[5])
+    a = float(model.highest_derivative(state, u)[2])
+    z_end, w_end = z + w * hold_s + 0.5 * a * hold_s**2, w + a * hold_s
+    stopping_end = z_end - max(0.0, -w_end) ** 2 / (2.0 * braking_mps2)
+    return None if stopping_end >= floor_m else brake
+

@@ -13,9 +13,11 @@ applied input for delta, DESIGN section 10); x^p by RK4 with ``substeps_per_move
 linear, so it is computed exactly (exp(S_hat tau)) in numpy and passed as a parameter; the cost integral by
 Simpson's rule on the RK4 grid (exact for u, which is piecewise constant).
 
-Every call returns a ``ControlDecision`` saying where the input came from. The solver is not asked to solve an
-infeasible problem: if no input in the box meets (16g) (checked with ``model.steepest_input``), Lemma 1's
-control is applied and counted. A solver failure, a solution outside the box or breaking (16g), or (if a
+Every call returns a ``ControlDecision`` saying where the input came from. With ``[mpc] lyapunov = "hard"`` (the
+paper's form, the default) the solver is not asked to solve an infeasible problem: if no input in the box meets
+(16g) (checked with ``model.steepest_input``), Lemma 1's control is applied and counted. With ``"soft"``,
+(16g) / |s(t_k)| <= sigma, sigma >= 0, with LYAPUNOV_PENALTY * sigma added to the cost (an exact penalty), so the
+MPC also solves where (16g) is infeasible. A solver failure, a solution outside the box or breaking (16g), or (if a
 time budget is set, realtime only) a slow solve all fall back to Lemma 1 too. The budget is on the calling
 thread's CPU time, checked when the solve returns: time the process spends preempted under CPU load is not
 the solver's doing, and counting it made loaded solves spuriously fall back as 'timeout'.
@@ -30,7 +32,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -39,6 +41,7 @@ from agents.control import (
     LYAPUNOV_TOLERANCE,
     FallbackResult,
     TrackingTerms,
+    altitude_guard,
     feasible_control,
     lyapunov_margin,
     lyapunov_rate,
@@ -90,7 +93,8 @@ class ControlDecision:
     input: np.ndarray
     """u_i(t_k) (m,), always inside the input box."""
     source: str
-    """'mpc', or the fallback's reason: 'infeasible', 'solver_failed', 'timeout', 'invalid_solution'."""
+    """'mpc', or the fallback's reason: 'infeasible', 'solver_failed', 'timeout', 'invalid_solution', or
+    'altitude_guard' (braking to keep the optional altitude floor)."""
     solve_s: float
     """Wall time spent in the NLP solver (0 when it was not called); the budget is checked on CPU time."""
     iterations: int
@@ -109,8 +113,14 @@ class ControlDecision:
 class FormationMpc:
     """Problem (16) for one follower; call ``decide`` at every MPC instant t_k."""
 
-    def __init__(self, spec: AgentSpec, timing: Timing, options: MpcOptions, *, tight: bool = False) -> None:
-        """Build the NLP once. ``tight`` builds an IPOPT reference with strict tolerances (benchmarks, tests)."""
+    def __init__(self, spec: AgentSpec, timing: Timing, options: MpcOptions, *, tight: bool = False,
+                 min_altitude_m: float | None = None) -> None:
+        """Build the NLP once. ``tight`` builds an IPOPT reference with strict tolerances (benchmarks, tests).
+
+        ``min_altitude_m`` (UAV only, beyond the paper, off by default): an altitude floor (e.g. the take-off
+        height) kept by ``agents.control.altitude_guard`` on every decision, MPC or fallback.
+        """
+        self.min_altitude_m = min_altitude_m
         self.spec = spec
         self.model: FollowerModel = spec.model()
         self.options = options
@@ -229,6 +239,22 @@ class FormationMpc:
         displacement_estimate: np.ndarray,
     ) -> ControlDecision:
         """Solve (16) at t_k from x_i(t_k) and the observer's estimates; never returns an input outside the box."""
+        decision = self._decide(state, leader_state_estimate, dynamics_matrix_estimate, displacement_estimate)
+        if self.min_altitude_m is None:
+            return decision
+        brake = altitude_guard(self.model, state, decision.input, self.min_altitude_m, self.move_s)
+        if brake is None:
+            return decision
+        self._remember(brake)
+        return replace(decision, input=brake, source="altitude_guard")
+
+    def _decide(
+        self,
+        state: np.ndarray,
+        leader_state_estimate: np.ndarray,
+        dynamics_matrix_estimate: np.ndarray,
+        displacement_estimate: np.ndarray,
+    ) -> ControlDecision:
         model, spec, opts = self.model, self.spec, self.options
         terms = tracking_terms(model, state, leader_state_estimate, dynamics_matrix_estimate,
                                displacement_estimate, spec.sliding_lambdas)
