@@ -11,7 +11,7 @@ r(u_eta) times thrust), so a model also provides the two input maps Lemma 1 need
 ``steepest_input(x, s)``, the box-constrained input that makes s^T a(x, u) smallest (used to decide whether the
 Lyapunov constraint (16g) is feasible at all, and to repair eq. 17 where its saturation breaks (16g)).
 
-These are prediction models (what flies on the agent). The truth models live apart in ``sim/dynamics.py`` on
+These are prediction models (what flies on the agent). The truth models live apart in ``sim/world/dynamics.py`` on
 purpose, so a model mismatch stays visible.
 """
 

@@ -696,18 +696,21 @@ def _parse_observer(o: _Table) -> ObserverOptions:
 
 def _parse_mpc(m: _Table) -> MpcOptions:
     options = MpcOptions(
-        solver=m.string("solver", "sqp", choices=("sqp", "ipopt")),
-        time_budget_s=m.number("time_budget_s", 0.05, positive=True),
-        max_iterations=m.integer("max_iterations", 30),
-        fallback_switching_gain=m.number("fallback_switching_gain", 0.05, minimum=0.0),
-        fallback_saturation_lower=m.number("fallback_saturation_lower", 0.5, positive=True),
-        substeps_per_move=m.integer("substeps_per_move", 2),
-        lyapunov=m.string("lyapunov", "hard", choices=("hard", "soft")),
+        solver=m.string("solver", MpcOptions.solver, choices=("sqp", "ipopt")),
+        time_budget_s=m.number("time_budget_s", MpcOptions.time_budget_s, positive=True),
+        max_iterations=m.integer("max_iterations", MpcOptions.max_iterations),
+        fallback_switching_gain=m.number("fallback_switching_gain", MpcOptions.fallback_switching_gain, minimum=0.0),
+        fallback_saturation_lower=m.number("fallback_saturation_lower", MpcOptions.fallback_saturation_lower,
+                                           positive=True),
+        substeps_per_move=m.integer("substeps_per_move", MpcOptions.substeps_per_move),
+        lyapunov=m.string("lyapunov", MpcOptions.lyapunov, choices=("hard", "soft")),
     )
     if options.fallback_saturation_lower > 1.0:
         raise ScenarioError(m.key("fallback_saturation_lower"), "eq. (17f): 0 < chi_lower <= I")
     if options.substeps_per_move < 1:
         raise ScenarioError(m.key("substeps_per_move"), "must be >= 1")
+    if options.max_iterations < 1:
+        raise ScenarioError(m.key("max_iterations"), "must be >= 1 (the solver must be allowed one iteration)")
     m.finish()
     return options
 

@@ -15,8 +15,8 @@ import agents.follower_core as follower_core
 from agents.control import altitude_guard
 from agents.mpc import FormationMpc
 from agents.scenario import Scenario
-from sim.dynamics import Plant
-from sim.reference import run_reference
+from sim.world.dynamics import Plant
+from sim.world.reference import run_reference
 
 
 def _braking_mps2(spec) -> float:

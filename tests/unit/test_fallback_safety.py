@@ -6,7 +6,7 @@ places follower 1 of ``deploy/scenarios/ex2.toml`` somewhere in its state space 
 aside, fast, or all at once) and checks, under the input the fallback applies:
 
 - d|s|^2/dt < 0 whenever some input of the box makes it negative (V = |s|^2 / 2 of (16b) never rises when it
-  could fall), with the rate derived here from the truth model (``sim/dynamics.py``) and the leader's motion,
+  could fall), with the rate derived here from the truth model (``sim/world/dynamics.py``) and the leader's motion,
   independently of ``agents/control.py``'s terms;
 - far above (at rest or climbing), the vertical part of the thrust is below the weight; far below (at rest or
   sinking), above it.
@@ -21,7 +21,7 @@ import pytest
 
 from agents.control import feasible_control, tracking_terms
 from agents.scenario import AgentSpec, Scenario
-from sim.dynamics import Plant
+from sim.world.dynamics import Plant
 
 FAR_ABOVE_M = (10.0, 20.0, 57.0, 100.0)
 FAR_BELOW_M = (-10.0, -20.0, -57.0, -100.0)
@@ -44,7 +44,7 @@ def _rate_of_squared_sliding(spec: AgentSpec, state: np.ndarray, u: np.ndarray, 
                              s_hat: np.ndarray, delta_hat: np.ndarray) -> float:
     """d|s|^2/dt with s = (v - v_ref) + lambda (p - p_ref), ref = xi_hat + Delta_hat moving as xi_hat' = S_hat xi_hat.
 
-    The acceleration is the truth model's (sim/dynamics.py), not the prediction model's.
+    The acceleration is the truth model's (sim/world/dynamics.py), not the prediction model's.
     """
     plant = Plant.for_agent(spec)
     plant.state = state.copy()
