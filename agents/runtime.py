@@ -210,8 +210,16 @@ def epoch_reply(epoch: float | None) -> bytes:
     return json.dumps({"epoch": epoch}).encode()
 
 
-def _epoch_of(payload: bytes) -> tuple[bool, float | None]:
-    """(well-formed launcher answer, its epoch or None if not fixed yet)."""
+EPOCH_MAX_LEAD_S = 60.0
+"""A launcher's epoch lies at most this far ahead (it fixes t = 0 0.3 s ahead): a later one is not a launcher's
+(a forged epoch 1e6 s ahead kept every process of a run waiting)."""
+EPOCH_MAX_LAG_S = 30.0
+"""... and at most this far behind when it is heard (the query is repeated every 0.5 s)."""
+
+
+def _epoch_of(payload: bytes, now: float | None = None) -> tuple[bool, float | None]:
+    """(well-formed launcher answer, its epoch or None if not fixed yet); an epoch outside
+    [now - ``EPOCH_MAX_LAG_S``, now + ``EPOCH_MAX_LEAD_S``] on the monotonic clock is not well-formed."""
     try:
         value = json.loads(payload).get("epoch")
     except (ValueError, AttributeError):
@@ -219,6 +227,10 @@ def _epoch_of(payload: bytes) -> tuple[bool, float | None]:
     if value is None:
         return True, None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return False, None
+    now = time.monotonic() if now is None else now
+    if not now - EPOCH_MAX_LAG_S <= value <= now + EPOCH_MAX_LEAD_S:
+        log.warning("ignoring an epoch %.1f s from now on the launcher's key: no launcher sends that", value - now)
         return False, None
     return True, float(value)
 

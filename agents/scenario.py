@@ -24,6 +24,21 @@ from agents.errors import ScenarioError
 from agents.models import MODEL_NAMES, FollowerModel, UavTranslationalModel, build_model, model_dims
 
 LEADER_ID = 0
+
+# Resource limits, checked at load so that a scenario cannot ask for an unbounded run: each message names its limit.
+MAX_FILE_BYTES = 1_000_000
+MAX_MAGNITUDE = 1e9
+"""Every number of a scenario lies within +-1e9 (1e300 initial states overflowed the math)."""
+MAX_DURATION_S = 86_400.0
+MAX_TICKS = 10_000_000
+"""duration / h: the run's observer steps."""
+MAX_MOVES = 50
+"""T / delta: the MPC's moves (the NLP grows with them)."""
+MAX_SUBSTEPS = 64
+"""[observer] substeps and [mpc] substeps_per_move."""
+MAX_FOLLOWERS = 200
+MAX_STATE_DIM = 64
+"""r n, the leader's state size (the observers carry (r n)^2 matrices)."""
 VEHICLE_KINDS = ("sim", "plant", "external")
 """``[vehicles] kind`` and `swarm up --vehicles`."""
 
@@ -294,10 +309,15 @@ class _Table:
             raise ScenarioError(self.key(name), f"is a probability: must lie in [0, 1], got {value}")
         return value
 
-    def integer(self, name: str, default: Any = ...) -> int:
+    def integer(self, name: str, default: Any = ..., *, minimum: int | None = None,
+                maximum: int | None = None) -> int:
         value = self.raw(name, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise ScenarioError(self.key(name), f"must be an integer, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise ScenarioError(self.key(name), f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise ScenarioError(self.key(name), f"must be <= {maximum} (a resource limit), got {value}")
         return value
 
     def string(self, name: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
@@ -331,8 +351,12 @@ class _Table:
 def _finite(value: Any, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(key, f"must be a number, got {value!r}")
+    if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:
+        raise ScenarioError(key, f"must lie within +-{MAX_MAGNITUDE:g}, got {value}")
     if not math.isfinite(float(value)):
         raise ScenarioError(key, f"must be a finite number, got {value!r}")
+    if abs(float(value)) > MAX_MAGNITUDE:
+        raise ScenarioError(key, f"must lie within +-{MAX_MAGNITUDE:g}, got {value!r}")
     return float(value)
 
 
@@ -404,11 +428,22 @@ def load_scenario(source: str | Path) -> Scenario:
     """Read and validate a scenario file; raises ``ScenarioError`` naming the key and the rule."""
     path = Path(source)
     try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError("<file>", f"scenario file {path} does not exist") from None
+        if not path.exists():
+            raise ScenarioError("<file>", f"scenario file {path} does not exist")
+        if not path.is_file():  # a directory, or a FIFO that would block the read for ever
+            raise ScenarioError("<file>", f"{path} is not a regular file")
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError("<file>", f"{path} is larger than {MAX_FILE_BYTES} bytes (a resource limit)")
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError("<file>", f"{path} is not UTF-8 text (TOML must be): {exc.reason} at byte "
+                                      f"{exc.start}") from None
+    except OSError as exc:
+        raise ScenarioError("<file>", f"{path} cannot be read: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError("<file>", f"{path} is not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError("<file>", f"{path} nests too deeply") from None
     return parse_scenario(data, source_path=str(path))
 
 
@@ -417,7 +452,7 @@ def parse_scenario(data: dict[str, Any], source_path: str = "") -> Scenario:
     root = _Table(data, "")
     name = root.string("name")
     description = root.string("description", "")
-    seed = root.integer("seed", 0)
+    seed = root.integer("seed", 0, minimum=0, maximum=2**63 - 1)
 
     timing = _parse_timing(root.table("timing"))
 
@@ -426,6 +461,9 @@ def parse_scenario(data: dict[str, Any], source_path: str = "") -> Scenario:
     if not isinstance(xi0_raw, list) or not xi0_raw:
         raise ScenarioError(leader_table.key("initial_state"), "must be a non-empty list of numbers")
     state_dim = len(xi0_raw)
+    if state_dim > MAX_STATE_DIM:
+        raise ScenarioError(leader_table.key("initial_state"), f"has {state_dim} entries: at most {MAX_STATE_DIM} "
+                                                               f"(a resource limit)")
     leader_initial_state = leader_table.vector("initial_state", state_dim)
     leader_dynamics_matrix = _matrix(
         leader_table.raw("dynamics_matrix"), state_dim, leader_table.key("dynamics_matrix"), allow_diagonal=False
@@ -436,6 +474,9 @@ def parse_scenario(data: dict[str, Any], source_path: str = "") -> Scenario:
     agents_raw = root.raw("agents")
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ScenarioError("agents", "must be a non-empty array of tables ([[agents]])")
+    if len(agents_raw) > MAX_FOLLOWERS:
+        raise ScenarioError("agents", f"has {len(agents_raw)} followers: at most {MAX_FOLLOWERS} (a resource limit: "
+                                      f"one process each)")
     agents = tuple(
         _parse_agent(raw, k + 1, defaults, state_dim) for k, raw in enumerate(agents_raw)
     )
@@ -470,6 +511,14 @@ def _parse_timing(t: _Table) -> Timing:
     horizon = t.number("horizon_s", positive=True)
     duration = t.number("duration_s", positive=True)
     t.finish()
+    if duration > MAX_DURATION_S:
+        raise ScenarioError(t.key("duration_s"), f"must be <= {MAX_DURATION_S:g} s (a resource limit)")
+    if duration / h > MAX_TICKS:
+        raise ScenarioError(t.key("observer_step_s"), f"gives {duration / h:.3g} steps over duration_s: at most "
+                                                      f"{MAX_TICKS} (a resource limit)")
+    if horizon / delta > MAX_MOVES + 1e-9:
+        raise ScenarioError(t.key("horizon_s"), f"gives {horizon / delta:.3g} moves of mpc_period_s: at most "
+                                                f"{MAX_MOVES} (a resource limit)")
     if abs(delta / h - round(delta / h)) > 1e-9 or round(delta / h) < 1:
         raise ScenarioError(t.key("mpc_period_s"), f"must be a whole multiple of observer_step_s ({h})")
     if abs(horizon / delta - round(horizon / delta)) > 1e-9 or round(horizon / delta) < 2:
@@ -683,9 +732,7 @@ def _parse_network_faults(faults: _Table, edges: tuple[Edge, ...]) -> tuple[Netw
 
 
 def _parse_observer(o: _Table) -> ObserverOptions:
-    substeps = o.integer("substeps", ObserverOptions.substeps)
-    if substeps < 1:
-        raise ScenarioError(o.key("substeps"), "must be >= 1")
+    substeps = o.integer("substeps", ObserverOptions.substeps, minimum=1, maximum=MAX_SUBSTEPS)
     options = ObserverOptions(
         substeps=substeps, delay_compensation=o.boolean("delay_compensation", ObserverOptions.delay_compensation),
         adaptive_gains=o.boolean("adaptive_gains", ObserverOptions.adaptive_gains),
@@ -698,19 +745,18 @@ def _parse_mpc(m: _Table) -> MpcOptions:
     options = MpcOptions(
         solver=m.string("solver", MpcOptions.solver, choices=("sqp", "ipopt")),
         time_budget_s=m.number("time_budget_s", MpcOptions.time_budget_s, positive=True),
-        max_iterations=m.integer("max_iterations", MpcOptions.max_iterations),
+        max_iterations=m.integer("max_iterations", MpcOptions.max_iterations, minimum=1, maximum=10_000),
         fallback_switching_gain=m.number("fallback_switching_gain", MpcOptions.fallback_switching_gain, minimum=0.0),
         fallback_saturation_lower=m.number("fallback_saturation_lower", MpcOptions.fallback_saturation_lower,
                                            positive=True),
-        substeps_per_move=m.integer("substeps_per_move", MpcOptions.substeps_per_move),
+        substeps_per_move=m.integer("substeps_per_move", MpcOptions.substeps_per_move, minimum=1,
+                                    maximum=MAX_SUBSTEPS),
         lyapunov=m.string("lyapunov", MpcOptions.lyapunov, choices=("hard", "soft")),
     )
     if options.fallback_saturation_lower > 1.0:
         raise ScenarioError(m.key("fallback_saturation_lower"), "eq. (17f): 0 < chi_lower <= I")
     if options.substeps_per_move < 1:
         raise ScenarioError(m.key("substeps_per_move"), "must be >= 1")
-    if options.max_iterations < 1:
-        raise ScenarioError(m.key("max_iterations"), "must be >= 1 (the solver must be allowed one iteration)")
     m.finish()
     return options
 

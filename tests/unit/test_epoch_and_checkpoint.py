@@ -96,14 +96,25 @@ def test_an_epoch_without_a_zone_or_of_no_known_form_is_refused_with_the_reason(
 
 
 def test_await_epoch_waits_while_the_launcher_says_not_yet() -> None:
-    bus = _LauncherBus([None, None, 1234.5])
-    assert await_epoch(bus, KEYS, threading.Event(), poll_s=0.01) == 1234.5  # type: ignore[arg-type]
+    epoch = time.monotonic() + 0.3
+    bus = _LauncherBus([None, None, epoch])
+    assert await_epoch(bus, KEYS, threading.Event(), poll_s=0.01) == epoch  # type: ignore[arg-type]
     assert bus.queries == 3 and bus.subscriptions[0][0] == KEYS.epoch
 
 
 def test_await_epoch_hears_the_published_epoch() -> None:
-    bus = _LauncherBus([None], publish_after=2, published=99.0)
-    assert await_epoch(bus, KEYS, threading.Event(), poll_s=0.01) == 99.0  # type: ignore[arg-type]
+    epoch = time.monotonic() + 0.3
+    bus = _LauncherBus([None], publish_after=2, published=epoch)
+    assert await_epoch(bus, KEYS, threading.Event(), poll_s=0.01) == epoch  # type: ignore[arg-type]
+
+
+def test_an_epoch_no_launcher_would_send_is_ignored() -> None:
+    # A forged epoch 1e6 s ahead kept every process of a run waiting ("the run did not finish in time").
+    now = time.monotonic()
+    genuine = now + 0.3
+    bus = _LauncherBus([now + 1e6, now - 1e4, genuine])
+    assert await_epoch(bus, KEYS, threading.Event(), poll_s=0.01) == genuine  # type: ignore[arg-type]
+    assert bus.queries == 3
 
 
 def test_await_epoch_without_a_launcher_fails_clearly() -> None:
