@@ -1,0 +1,165 @@
+"""What the vehicle last said: its heartbeat (mode, armed) and its telemetry (the follower state, attitude).
+
+Pure bookkeeping: the I/O thread feeds messages in with their arrival time (this host's monotonic clock, passed
+in), under the link's lock; nothing here reads a clock or does I/O. Frame conversions are `bridge.frames`'.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge import frames
+from bridge._mavlink import mavutil
+from bridge.profiles import FlightMode
+from bridge.sample_time import SampleClock, state_at
+
+_MAV = mavutil.mavlink
+
+_NOT_A_VEHICLE_TYPES = frozenset(
+    {_MAV.MAV_TYPE_GCS, _MAV.MAV_TYPE_ONBOARD_CONTROLLER, _MAV.MAV_TYPE_GIMBAL, _MAV.MAV_TYPE_ADSB}
+)
+
+
+@dataclass
+class VehicleView:
+    """What the vehicle's heartbeats said last."""
+
+    system_id: int | None = None
+    autopilot_type: int | None = None
+    mav_type: int | None = None
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    mode_name: str = "UNKNOWN"
+    armed: bool = False
+    last_heartbeat_s: float | None = None  # arrival, this host's monotonic clock
+    heartbeats_received: int = 0
+    last_statustext: str | None = None  # what the autopilot said last (refusals quote it)
+
+    def is_autopilot_heartbeat(self, msg: Any, src_system: int, src_component: int, target_component: int) -> bool:
+        """True if this HEARTBEAT is our vehicle's autopilot (component, type, and system once known)."""
+        if src_component != target_component or msg.autopilot == _MAV.MAV_AUTOPILOT_INVALID:
+            return False
+        if msg.type in _NOT_A_VEHICLE_TYPES:
+            return False
+        return self.system_id is None or src_system == self.system_id
+
+    def update(self, msg: Any, now_s: float) -> None:
+        """Take one of our autopilot's heartbeats, received at ``now_s``."""
+        self.autopilot_type = msg.autopilot
+        self.mav_type = msg.type
+        self.base_mode = msg.base_mode
+        self.custom_mode = msg.custom_mode
+        self.system_status = msg.system_status
+        self.armed = bool(msg.base_mode & _MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.mode_name = mavutil.mode_string_v10(msg)
+        self.last_heartbeat_s = now_s
+        self.heartbeats_received += 1
+
+    def in_mode(self, mode: FlightMode) -> bool:
+        """True if the last heartbeat shows ``mode``."""
+        if self.last_heartbeat_s is None or not self.base_mode & _MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return False
+        return mode.shown_by(self.custom_mode)
+
+
+class Telemetry:
+    """The follower state from LOCAL_POSITION_NED (NWU) and the attitude, with when they were taken."""
+
+    def __init__(self) -> None:
+        self.state_nwu: np.ndarray | None = None
+        """(6,) [position (m); velocity (m/s)] in NWU, the last finite LOCAL_POSITION_NED; None once forgotten."""
+        self.received_s: float | None = None
+        """When that sample arrived (this host's monotonic clock)."""
+        self.stamp_ms: int | None = None
+        """Its ``time_boot_ms`` (the vehicle's clock; in lockstep the simulated time)."""
+        self.local_position_count = 0
+        self.attitude_paper_rad: tuple[float, float, float] | None = None
+        """(phi, theta, psi) of the paper from ATTITUDE_QUATERNION / ATTITUDE."""
+        self._sample_clock = SampleClock()  # the vehicle's time_boot_ms on our monotonic clock
+
+    def on_local_position(self, msg: Any, now_s: float) -> bool:
+        """Take a LOCAL_POSITION_NED received at ``now_s``; False if it is not finite (dropped)."""
+        state = frames.follower_state_nwu_from_local_position_ned(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        if not np.all(np.isfinite(state)):
+            return False
+        self.state_nwu = state
+        self.received_s = now_s
+        self.stamp_ms = int(msg.time_boot_ms)
+        self._sample_clock.add(self.stamp_ms / 1000.0, now_s)
+        self.local_position_count += 1
+        return True
+
+    def on_attitude_quaternion(self, msg: Any) -> None:
+        """Take an ATTITUDE_QUATERNION (q = [w, x, y, z], NED to FRD); a non-unit one is ignored."""
+        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+        if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+            self.attitude_paper_rad = frames.paper_euler_from_quaternion_ned_frd(q)
+
+    def on_attitude(self, msg: Any) -> None:
+        """Take an ATTITUDE (roll, pitch, yaw in NED/FRD)."""
+        self.attitude_paper_rad = frames.paper_euler_from_ned_frd(msg.roll, msg.pitch, msg.yaw)
+
+    def forget(self) -> None:
+        """The vehicle was lost: no state until a new sample; what answers next may be a rebooted autopilot."""
+        self.state_nwu = None
+        self._sample_clock.reset()
+
+    def fresh_since(self, since_s: float | None) -> bool:
+        """True if a sample arrived after ``since_s``."""
+        return self.received_s is not None and since_s is not None and self.received_s > since_s
+
+    def realtime_state(
+        self,
+        now_s: float,
+        at_s: float | None,
+        *,
+        max_age_s: float,
+        align: bool,
+    ) -> tuple[np.ndarray, float, float] | np.ndarray | None:
+        """Realtime: the state to hand over, or what moving it to ``at_s`` needs.
+
+        None if there is no sample, it arrived more than ``max_age_s`` before ``now_s``, or ``at_s`` is more than
+        ``max_age_s`` from when it was taken. A copy of the sample if ``at_s`` is None or ``align`` is off.
+        Otherwise (sample, sample time, at_s) for `moved_state`, which runs the follower's model outside the lock.
+        """
+        if self.state_nwu is None or self.received_s is None or self.stamp_ms is None:
+            return None
+        if now_s - self.received_s > max_age_s:
+            return None
+        if at_s is None or not align:
+            return self.state_nwu.copy()
+        sample_s = self._sample_clock.local(self.stamp_ms / 1000.0)
+        assert sample_s is not None  # the sample itself went into the clock
+        if abs(at_s - sample_s) > max_age_s:
+            return None
+        return self.state_nwu, sample_s, at_s
+
+
+def moved_state(
+    sample: tuple[np.ndarray, float, float],
+    held_input: np.ndarray | None,
+    acceleration: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+) -> np.ndarray:
+    """The sample moved to the instant (`bridge.sample_time.state_at`), the velocity with the follower model's
+    ``acceleration(x, u)`` under the held command if both are known, else held."""
+    state, sample_s, at_s = sample
+    accel = None if acceleration is None or held_input is None else acceleration(state, held_input)
+    return state_at(state, sample_s, at_s, None if accel is None else np.asarray(accel, float))
+
+
+def neutral_setpoint(
+    hover_thrust: float | None, attitude_paper_rad: tuple[float, float, float] | None
+) -> frames.AttitudeThrustSetpoint:
+    """Level hover at the vehicle's current yaw (a fixed yaw would turn a vehicle on the ground or in flight)."""
+    hover = hover_thrust if hover_thrust is not None else 0.5
+    yaw_paper_rad = attitude_paper_rad[2] if attitude_paper_rad is not None else 0.0
+    return frames.level_hover_setpoint(hover, yaw_paper_rad)
+
+
+__all__ = ["Telemetry", "VehicleView", "moved_state", "neutral_setpoint"]
+
