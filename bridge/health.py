@@ -1,17 +1,23 @@
-"""Link health: lost vehicle, its return, fresh telemetry before commands, re-engage, mode changes.
+"""Link health: who flies the vehicle, lost vehicle and its return, failsafes, the safety envelope's breach.
 
-Rules (pure: time is an argument; called under the link's lock):
+Rules (pure: time is an argument; everything runs under the link's lock):
 
+- ``engaged``: the link flies the vehicle (it armed it, or took it armed, in the control mode).
 - No vehicle heartbeat for ``heartbeat_timeout_s``: lost. The link stops streaming and forgets the held command.
 - When heartbeats return: commands are dropped until telemetry newer than the return has arrived and a command
-  is given after that. A vehicle we flew that came back out of the control mode or disarmed needs re-engage,
-  done only by ``reengage()`` or, with ``auto_reengage``, on the next accepted command.
-- A mode change away from the control mode while the link is up is logged once and respected.
+  is given after that.
+- A vehicle we flew that is out of the control mode (it came back out of it, or left it while the link was up:
+  PX4 shows its failsafes only by the HEARTBEAT's mode on the API link) is reported (``failsafe_mode``, one
+  WARNING with the mode's name) and needs re-engage: by ``reengage()``, or with ``auto_reengage`` on the next
+  accepted command. Nothing else takes it back.
+- A breach of the safety envelope is final for the link: no command, no re-engage.
 """
 
 from __future__ import annotations
 
 import logging
+
+import numpy as np
 
 from bridge.telemetry import Telemetry, VehicleView
 
@@ -19,19 +25,35 @@ _REENGAGE_BACKOFF_S = 2.0
 
 
 class LinkHealth:
-    """The lost / returned / re-engage state of one link."""
+    """Who flies the vehicle, and the lost / returned / failsafe / breach state of one link."""
 
     def __init__(self, log: logging.Logger, control_mode_name: str, auto_reengage: bool) -> None:
         self._log = log
         self._control_mode_name = control_mode_name
         self._auto_reengage = auto_reengage
+        self.engaged = False
+        """The link flies the vehicle (armed it, or took it armed, in the control mode)."""
+        self.origin_nwu_m: np.ndarray | None = None
+        """(3,) NWU position where the link started flying the vehicle: the envelope's take-off point."""
         self.lost = False
         self.lost_since_s: float | None = None
         self.returned_s: float | None = None
+        """When heartbeats last came back after a loss (monotonic)."""
         self.awaiting_fresh_command = False
         self.needs_reengage = False
-        self._override_logged = False
+        self.failsafe_mode: str | None = None
+        """The mode a vehicle we flew is in instead of the control mode (None while in it)."""
+        self.breach: str | None = None
+        """Why the safety envelope was breached (None: it was not)."""
         self._next_reengage_s = 0.0
+
+    def engage(self, position_nwu_m: np.ndarray | None) -> None:
+        """The link now flies the vehicle; the take-off point is where it is (kept from a first engage)."""
+        self.engaged = True
+        self.needs_reengage = False
+        self.failsafe_mode = None
+        if self.origin_nwu_m is None and position_nwu_m is not None:
+            self.origin_nwu_m = np.array(position_nwu_m[:3], dtype=float)
 
     def check_timeout(self, last_heartbeat_s: float | None, now_s: float, timeout_s: float) -> bool:
         """True if the vehicle is lost as of now (it was not before)."""
@@ -41,10 +63,11 @@ class LinkHealth:
         self.lost_since_s = now_s
         return True
 
-    def on_heartbeat(self, vehicle: VehicleView, was_in_mode: bool, in_mode: bool, engaged: bool, now_s: float) -> None:
+    def on_heartbeat(self, vehicle: VehicleView, was_in_mode: bool, in_mode: bool, now_s: float) -> None:
         """A heartbeat of our vehicle arrived at ``now_s`` (``vehicle`` already updated with it)."""
         system = vehicle.system_id
-        if self.lost:
+        returned = self.lost
+        if returned:
             self.lost = False
             self.returned_s = now_s
             self.awaiting_fresh_command = True
@@ -54,27 +77,37 @@ class LinkHealth:
                 system, now_s - (self.lost_since_s or now_s), vehicle.mode_name,
                 "armed" if vehicle.armed else "disarmed",
             )
-            if engaged and not (in_mode and vehicle.armed):
-                self.needs_reengage = True
-                self._log.warning(
-                    "vehicle %s needs re-engage (%s)",
-                    system, "automatic" if self._auto_reengage else "call reengage()",
-                )
-        elif engaged and was_in_mode and not in_mode and not self._override_logged:
-            self._log.warning(
-                "vehicle %s left %s for %s while the link was up (pilot/GCS/failsafe); "
-                "the bridge does not take control back",
-                system, self._control_mode_name, vehicle.mode_name,
-            )
-            self._override_logged = True
+        ours = self.engaged and self.breach is None  # after a breach we handed it to the hold ourselves
         if in_mode:
-            self._override_logged = False
-        if self.needs_reengage and in_mode and vehicle.armed:
-            self.needs_reengage = False
+            self.failsafe_mode = None
+            if vehicle.armed:
+                self.needs_reengage = False
+            elif returned and ours:
+                self.needs_reengage = True  # back in the mode but disarmed: re-engage arms it
+                self._log.warning("vehicle %s came back disarmed; it needs re-engage", system)
+            return
+        if not ours:
+            return
+        if self.failsafe_mode is None and (returned or was_in_mode):
+            self.needs_reengage = True
+            self._log.warning(
+                "vehicle %s %s %s for %s (%s): an autopilot failsafe, a pilot or a GCS has it; %s",
+                system, "came back out of" if returned else "left", self._control_mode_name, vehicle.mode_name,
+                "armed" if vehicle.armed else "disarmed",
+                "re-engaging on the next command (auto_reengage)" if self._auto_reengage
+                else "the bridge does not take it back (reengage() does)",
+            )
+        if self.failsafe_mode is not None or self.needs_reengage:
+            self.failsafe_mode = vehicle.mode_name
+
+    def on_breach(self, reason: str) -> None:
+        """The safety envelope was breached: the link stops flying the vehicle for good."""
+        self.breach = reason
+        self.needs_reengage = False
 
     def accept_command(self, telemetry: Telemetry, system: int | None) -> bool:
-        """False while lost, and after a return until telemetry newer than the return has arrived."""
-        if self.lost:
+        """False while lost, after a breach, and after a return until telemetry newer than the return arrived."""
+        if self.lost or self.breach is not None:
             return False
         if self.awaiting_fresh_command:
             if not telemetry.fresh_since(self.returned_s):

@@ -22,8 +22,8 @@ and wait on the link's condition variable for what the I/O thread receives).
 
 from __future__ import annotations
 
-import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -34,18 +34,14 @@ import numpy as np
 from agents.errors import SwarmError, VehicleLost
 from bridge import frames
 from bridge._mavlink import mavutil
+from bridge.envelope import SafetyEnvelope
 from bridge.handshake import VehicleSetup
 from bridge.health import LinkHealth
+from bridge.io_thread import LinkIO
 from bridge.microservices import CommandClient, ParameterClient
+from bridge.parts import LinkParts
 from bridge.profiles import profile_for
-from bridge.settings import (
-    MAV_COMP_ID_ONBOARD_COMPUTER,
-    CommandRejected,
-    HandshakeTimeout,
-    LinkConfigError,
-    LinkSettings,
-    LinkSetupError,
-)
+from bridge.settings import CommandRejected, HandshakeTimeout, LinkConfigError, LinkSettings, LinkSetupError
 from bridge.stream import SetpointStream
 from bridge.sync import LinkSync
 from bridge.telemetry import Telemetry, VehicleView, moved_state, neutral_setpoint
@@ -63,11 +59,8 @@ _LOCKSTEP_QUIET_STREAMS = (
     _MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, _MAV.MAVLINK_MSG_ID_GPS_RAW_INT, _MAV.MAVLINK_MSG_ID_SYS_STATUS,
     _MAV.MAVLINK_MSG_ID_ALTITUDE, _MAV.MAVLINK_MSG_ID_VFR_HUD, _MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET,
 )
-
-_HEARTBEAT_PERIOD_S = 1.0
-_IO_MAX_WAIT_S = 0.1
-_STREAM_REREQUEST_PERIOD_S = 1.0
 _LOCKSTEP_RESEND_S = 0.5
+_WORKER_TIMEOUT_S = 10.0  # background re-engage / hold: at least this long for mode and arming answers
 
 
 class MavlinkVehicleLink:
@@ -76,7 +69,8 @@ class MavlinkVehicleLink:
     Construct with a `LinkSettings` or with its fields as keywords::
 
         link = MavlinkVehicleLink(url="udpin:0.0.0.0:14541", autopilot="px4", mass_kg=2.618)
-        link.start(timeout_s=30.0)
+        link.start(timeout_s=30.0)  # handshake: control mode selected, setpoints streaming, NOT armed
+        link.arm(timeout_s=10.0)    # just before closed-loop control starts (t = 0)
         link.command(np.array([u_F_n, phi_rad, theta_rad, psi_rad]))
         x_nwu = link.state()        # (6,) [position (m); velocity (m/s)] in NWU, or None
         link.close()
@@ -100,60 +94,71 @@ class MavlinkVehicleLink:
         elif fields_:
             raise TypeError("pass either a LinkSettings or its fields as keywords, not both")
         self.settings: LinkSettings = settings
-        self._profile = profile_for(settings.autopilot)
-        self._log = logger if logger is not None else _LOG
-        self._sync = LinkSync()
-        self._lock = self._sync.lock
-        self._cond = self._sync.cond
-        self._transport = MavlinkTransport(settings, self._log, self._sync.stop)
-        self._vehicle = VehicleView(system_id=settings.target_system)
-        self._telemetry = Telemetry()
-        target = self._target_system
-        self._commands = CommandClient(self._transport, self._sync, settings, target)
-        self._params = ParameterClient(self._transport, self._sync, settings, self._profile, target)
-        self._setup = VehicleSetup(
-            settings, self._profile, self._sync, self._vehicle, self._commands, self._params, self._log,
-            lambda: self._last_statustext,
+        self._profile = profile = profile_for(settings.autopilot)
+        log = logger if logger is not None else _LOG
+        sync = LinkSync()
+        transport = MavlinkTransport(settings, log, sync.stop)
+        vehicle = VehicleView(system_id=settings.target_system)
+        target = lambda: vehicle.system_id or 0  # noqa: E731 (the vehicle's id once its heartbeat is seen)
+        tilt = settings.max_tilt_deg
+        self._p = LinkParts(
+            settings=settings, profile=profile, log=log, sync=sync, transport=transport, vehicle=vehicle,
+            telemetry=Telemetry(), stream=SetpointStream(settings, transport, sync.lock),
+            health=LinkHealth(log, profile.control_mode.name, settings.auto_reengage),
+            commands=CommandClient(transport, sync, settings, target),
+            params=ParameterClient(transport, sync, settings, profile, target),
+            envelope=SafetyEnvelope(
+                settings.max_altitude_m, settings.max_distance_m, None if tilt is None else math.radians(tilt)
+            ),
         )
-        self._stream = SetpointStream(settings, self._transport, self._lock)
-        self._health = LinkHealth(self._log, self._profile.control_mode.name, settings.auto_reengage)
-        self._io_thread: threading.Thread | None = None
-        self._reengage_thread: threading.Thread | None = None
+        p = self._p
+        self._log, self._lock, self._sync = log, sync.lock, sync
+        self._vehicle, self._telemetry, self._stream, self._health = vehicle, p.telemetry, p.stream, p.health
+        self._setup = VehicleSetup(
+            settings, profile, sync, vehicle, p.commands, p.params, log, lambda: vehicle.last_statustext
+        )
+        self._io = LinkIO(p, self._neutral_setpoint_locked, self._on_breach)
+        self._workers: dict[str, threading.Thread] = {}  # "re-engage" / "hold": background mode changes
         self._closed = False
-        self._started = False
-
+        self._opened = False
+        self._ready = False  # start() done: control mode selected, setpoints streaming
+        self._hold_mode: str | None = None  # after a breach: the hold mode the autopilot accepted, or "failed"
         self._hover_thrust: float | None = settings.hover_thrust
         self._hover_thrust_source = "configuration" if settings.hover_thrust is not None else "unknown"
         self._tilt_compensation = bool(settings.angle_boost_compensation)
         self._acceleration = acceleration
 
-        # We flew it: armed in the control mode by start() / reengage() (a return out of it needs re-engage).
-        self._engaged = False
-        self._last_statustext: str | None = None
-        self._counts: collections.Counter[str] = collections.Counter()
-
     # ------------------------------------------------------------------------------------------------ public
 
     def start(self, timeout_s: float) -> None:
-        """Connect, find the autopilot, read hover thrust, stream, set OFFBOARD / GUIDED_NOGPS, arm.
+        """The handshake, without arming: connect, find the autopilot, configure it, stream, select the mode.
+
+        Afterwards the vehicle is in OFFBOARD / GUIDED_NOGPS (both accept it disarmed) with the level hover
+        setpoint (or the held command) streaming; call arm() just before closed-loop control starts. A vehicle
+        already armed in the control mode (a restarted follower within the autopilot's stream timeout) is
+        flown on at once. A vehicle armed in another mode (a pilot, or the autopilot's failsafe after a
+        follower stopped) is refused with LinkSetupError naming its mode, unless ``take_armed_vehicle`` or
+        ``auto_reengage``; then it is switched to the control mode.
 
         Raises HandshakeTimeout (a VehicleLost) naming the step that got no answer, LinkSetupError /
         CommandRejected if a step was refused, LinkConfigError / SigningKeyError for local problems. On
-        failure the stream stops; call close(). A vehicle that is already armed (e.g. took off under a
-        pilot) is not re-armed, only switched to the control mode.
+        failure the stream stops; call close() (or start() again, which reuses the open socket).
         """
         if self._closed:
             raise LinkSetupError("start", "the link is closed")
-        if self._engaged:
+        if self._ready:
             return
-        s = self.settings
+        p, s = self._p, self.settings
         mode = self._profile.control_mode
         deadline = time.monotonic() + timeout_s
-        if not self._transport.is_open:  # a start() that failed after connecting may be retried on the socket
-            self._open(deadline)
-        self._started = True
+        if not self._opened:
+            p.transport.open(deadline)
+            self._opened = True
+            p.stream.set_origin(time.monotonic())
+            self._io.start()
         try:
-            self._setup.wait_heartbeat(deadline, lambda: self._transport.counters()["bad_signature"])
+            self._setup.wait_heartbeat(deadline, lambda: p.transport.counters()["bad_signature"])
+            self._refuse_armed_elsewhere("start")  # before anything is streamed or set
             self._setup.request_streams(deadline)
             self._setup.ensure_required_params(deadline)
             hover = self._setup.read_hover_thrust(deadline)
@@ -163,22 +168,59 @@ class MavlinkVehicleLink:
             if s.lockstep:
                 self._setup.set_message_intervals(_LOCKSTEP_QUIET_STREAMS, -1.0, deadline)
             self._tilt_compensation = self._setup.tilt_compensation(deadline)
-            self._begin_handshake_stream()
-            self._wait_stream_and_telemetry(deadline)
-            self._setup.set_mode(mode, deadline, step=f"set mode {mode.name}")
-            self._setup.arm(deadline)
             with self._lock:
-                self._engaged = True
-                self._stream.handshake = False
+                p.stream.begin_locked(time.monotonic(), self._neutral_setpoint_locked())
+            self._wait_stream_and_telemetry(deadline)
+            self._refuse_armed_elsewhere("start")  # it may have been armed meanwhile
+            self._setup.set_mode(mode, deadline, step=f"set mode {mode.name}")
+            with self._lock:
+                self._ready = True
+                p.stream.handshake = False
+                armed = p.vehicle.armed
+                if armed:
+                    p.health.engage(p.telemetry.state_nwu)
         except BaseException:
             with self._lock:
-                self._stream.stop_locked()
+                p.stream.stop_locked()
             raise
         self._log.info(
-            "vehicle %s engaged: %s, armed, hover thrust %.3f (%s)%s",
-            self._vehicle.system_id, mode.name, self._hover_thrust, self._hover_thrust_source,
+            "vehicle %s ready: %s, %s, hover thrust %.3f (%s)%s", p.vehicle.system_id, mode.name,
+            "armed (flown on)" if armed else "disarmed until arm()", self._hover_thrust, self._hover_thrust_source,
             ", thrust tilt-compensated" if self._tilt_compensation else "",
         )
+
+    def arm(self, timeout_s: float) -> None:
+        """Arm the vehicle in the control mode: call it just before closed-loop control starts (t = 0).
+
+        Needs start(). A vehicle already armed in the control mode is left as it is; a disarmed one that left
+        the control mode is put back first. Refusals of the arming command (pre-arm checks, EKF settling) are
+        retried every second until ``timeout_s``. Raises like start(), and LinkSetupError if the vehicle is
+        armed in another mode (unless ``take_armed_vehicle`` / ``auto_reengage``) or the envelope was breached.
+        """
+        p = self._p
+        mode = self._profile.control_mode
+        with self._lock:
+            if not self._ready:
+                raise LinkSetupError("arm", "call start() first")
+            if p.health.breach is not None:
+                raise LinkSetupError("arm", f"the safety envelope was breached ({p.health.breach})")
+            if p.health.lost:
+                raise HandshakeTimeout("arm", "the vehicle is lost (no heartbeat)")
+            if p.health.engaged and p.vehicle.armed and p.vehicle.in_mode(mode):
+                return
+            if self.settings.lockstep:
+                p.stream.handshake = True  # the vehicle sees a live stream while it arms
+        deadline = time.monotonic() + timeout_s
+        try:
+            self._refuse_armed_elsewhere("arm")
+            self._setup.set_mode(mode, deadline, step=f"arm: set mode {mode.name}")
+            self._setup.arm(deadline)
+            with self._lock:
+                p.health.engage(p.telemetry.state_nwu)
+        finally:
+            with self._lock:
+                p.stream.handshake = False
+        self._log.info("vehicle %s armed in %s: the link flies it", p.vehicle.system_id, mode.name)
 
     def tick(self, t_s: float) -> None:
         """Realtime: bookkeeping only. Lockstep: send the held setpoint stamped round(t_s * 1000) ms and wait
@@ -240,8 +282,8 @@ class MavlinkVehicleLink:
         """Hold u (4,) = [u_F (N), phi, theta, psi (rad)] from now on and send it at once.
 
         Raises ValueError for a malformed u. Dropped (counted in ``commands_dropped``) while the vehicle is
-        lost, and after it returns until fresh telemetry has arrived: a command computed from an old state is
-        never sent to a vehicle that has been out of contact.
+        lost, after it returns until fresh telemetry has arrived (a command computed from an old state is never
+        sent to a vehicle that has been out of contact), and after a breach of the safety envelope.
         """
         s = self.settings
         with self._lock:
@@ -252,33 +294,30 @@ class MavlinkVehicleLink:
             u, mass_kg=s.mass_kg, gravity_mps2=s.gravity_mps2, hover_thrust_normalized=hover,
             tilt_compensation=self._tilt_compensation,
         )
-        with self._transport.send_lock:
+        counts = self._p.counts
+        with self._p.transport.send_lock:
             now_s = time.monotonic()
             with self._lock:
                 if not self._health.accept_command(self._telemetry, self._vehicle.system_id):
-                    self._counts["commands_dropped"] += 1
+                    counts["commands_dropped"] += 1
                     return
-                self._stream.hold_locked(setpoint, u, now_s, stream=self._started and not s.lockstep)
+                self._stream.hold_locked(setpoint, u, now_s, stream=self._ready and not s.lockstep)
                 if setpoint.thrust_clipped:
-                    self._counts["thrust_clips"] += 1
+                    counts["thrust_clips"] += 1
                 stamp_ms = self._stream.stamp_ms(now_s)
-                target = self._vehicle.system_id if self._started else None
-                worker = self._reengage_thread
-                want_reengage = self._health.want_auto_reengage(now_s, worker is not None and worker.is_alive())
+                target = self._vehicle.system_id if self._ready else None
+                want_reengage = self._health.want_auto_reengage(now_s, self._worker_running("re-engage"))
             self._stream.send(setpoint, stamp_ms, target)
         if want_reengage:
-            thread = threading.Thread(target=self._reengage_worker, name="mavlink-reengage", daemon=True)
-            with self._lock:
-                self._reengage_thread = thread
-            thread.start()
+            self._start_worker("re-engage", self._reengage_worker)
 
     def reengage(self, timeout_s: float) -> None:
-        """Put the vehicle back under control (mode + arm) after a lost link, streaming the held command.
-
-        Needs a command() accepted after the vehicle came back. Raises like start().
-        """
+        """Put the vehicle back under control (mode + arm) after a lost link or a failsafe, streaming the held
+        command. Needs a command() accepted after the vehicle came back. Raises like start()."""
         with self._lock:
             health = self._health
+            if health.breach is not None:
+                raise LinkSetupError("re-engage", f"the safety envelope was breached ({health.breach})")
             if self._stream.held is None or health.awaiting_fresh_command or health.lost:
                 raise LinkSetupError("re-engage", "needs the vehicle back, fresh telemetry and a new command()")
             if self.settings.lockstep:
@@ -290,26 +329,29 @@ class MavlinkVehicleLink:
             self._setup.set_mode(mode, deadline, step=f"re-engage: set mode {mode.name}")
             self._setup.arm(deadline)
             with self._lock:
-                self._health.needs_reengage = False
-                self._engaged = True
-            self._log.warning("vehicle %s re-engaged after a lost link", self._vehicle.system_id)
+                health.engage(self._telemetry.state_nwu)
+            self._log.warning("vehicle %s re-engaged", self._vehicle.system_id)
         finally:
             with self._lock:
                 self._stream.handshake = False
 
     def status(self) -> dict[str, Any]:
-        """Health and counters: connected, lost, engaged, needs_reengage, mode, armed, counters (see docs)."""
+        """Health and counters: connected, lost, engaged, failsafe_mode, envelope_breach, counters (see docs)."""
         now_s = time.monotonic()
-        transport = self._transport.counters()
+        transport = self._p.transport.counters()
         with self._lock:
-            v, telemetry, health = self._vehicle, self._telemetry, self._health
+            v, telemetry, health, counts = self._vehicle, self._telemetry, self._health, self._p.counts
             in_mode = v.in_mode(self._profile.control_mode)
             return {
                 "connected": v.last_heartbeat_s is not None and not health.lost,
                 "lost": health.lost,
-                "engaged": self._engaged and in_mode and v.armed and not health.lost,
+                "ready": self._ready,
+                "engaged": health.engaged and in_mode and v.armed and not health.lost,
                 "needs_reengage": health.needs_reengage,
                 "awaiting_fresh_command": health.awaiting_fresh_command,
+                "failsafe_mode": health.failsafe_mode,
+                "envelope_breach": health.breach,
+                "hold_mode": self._hold_mode,
                 "mode": v.mode_name,
                 "in_control_mode": in_mode,
                 "armed": v.armed,
@@ -326,29 +368,26 @@ class MavlinkVehicleLink:
                 "streaming": self._stream.streaming,
                 "signing": self.settings.signing_key_path is not None,
                 "setpoints_sent": self._stream.sent,
-                "telemetry_received": self._counts["telemetry_received"],
+                "telemetry_received": counts["telemetry_received"],
                 "local_position_received": telemetry.local_position_count,
                 "heartbeats_received": v.heartbeats_received,
-                "garbage": transport["garbage"],
-                "bad_crc": transport["bad_crc"],
-                "bad_signature": transport["bad_signature"],
-                "malformed": transport["malformed"] + self._counts["malformed"],
+                **{name: transport[name] for name in ("garbage", "bad_crc", "bad_signature")},
+                "malformed": transport["malformed"] + counts["malformed"],
                 "truncated": transport["truncated"],
                 "unknown_messages": transport["unknown_messages"],
-                "thrust_clips": self._counts["thrust_clips"],
-                "commands_dropped": self._counts["commands_dropped"],
+                "thrust_clips": counts["thrust_clips"],
+                "commands_dropped": counts["commands_dropped"],
                 "send_errors": transport["send_errors"],
-                "io_errors": self._counts["io_errors"],
-                "last_statustext": self._last_statustext,
+                "io_errors": counts["io_errors"],
+                "last_statustext": v.last_statustext,
             }
 
     def close(self) -> None:
         """Stop streaming and the I/O thread, persist the signing timestamp, close tlog and socket.
 
-        Idempotent.
-
-        Does not disarm unless ``disarm_on_close``: a flying multicopter would fall. When the stream stops the
-        autopilot's own failsafe takes over (PX4: COM_OF_LOSS_T then COM_OBL_RC_ACT; ArduPilot: GUID_TIMEOUT).
+        Idempotent. Does not disarm unless ``disarm_on_close``: a flying multicopter would fall. When the stream
+        stops the autopilot's own failsafe takes over (PX4: COM_OF_LOSS_T then COM_OBL_RC_ACT; ArduPilot:
+        GUID_TIMEOUT).
         """
         with self._lock:
             if self._closed:
@@ -356,17 +395,17 @@ class MavlinkVehicleLink:
             self._closed = True
             self._stream.stop_locked()
             armed = self._vehicle.armed
-        if self.settings.disarm_on_close and armed and self._transport.is_open:
+        if self.settings.disarm_on_close and armed and self._opened:
             try:
                 self._setup.disarm(time.monotonic() + self.settings.command_timeout_s * 2)
             except SwarmError as exc:
                 self._log.warning("disarm on close failed: %s", exc)
         self._sync.stop.set()
-        if self._io_thread is not None:
-            self._io_thread.join(timeout=2.0)
-        if self._reengage_thread is not None and self._reengage_thread is not threading.current_thread():
-            self._reengage_thread.join(timeout=2.0)
-        self._transport.close()
+        self._io.join(timeout_s=2.0)
+        for worker in list(self._workers.values()):
+            if worker is not threading.current_thread():
+                worker.join(timeout=2.0)
+        self._p.transport.close()
 
     def __enter__(self) -> MavlinkVehicleLink:
         return self
@@ -374,17 +413,23 @@ class MavlinkVehicleLink:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    # ---------------------------------------------------------------------------------------- start() steps
+    # -------------------------------------------------------------------------------------------- helpers
 
-    def _open(self, deadline: float) -> None:
-        self._transport.open(deadline)
-        self._stream.set_origin(time.monotonic())
-        self._io_thread = threading.Thread(target=self._io_loop, name="mavlink-io", daemon=True)
-        self._io_thread.start()
-
-    def _begin_handshake_stream(self) -> None:
+    def _refuse_armed_elsewhere(self, step: str) -> None:
+        """LinkSetupError if the vehicle is armed outside the control mode and we may not take it."""
+        s = self.settings
+        mode = self._profile.control_mode
         with self._lock:
-            self._stream.begin_locked(time.monotonic(), self._neutral_setpoint_locked())
+            v = self._vehicle
+            taken_elsewhere = v.armed and not v.in_mode(mode)
+            system, mode_name = v.system_id, v.mode_name
+        if taken_elsewhere and not (s.take_armed_vehicle or s.auto_reengage):
+            raise LinkSetupError(
+                step,
+                f"vehicle {system} is armed in {mode_name}, not {mode.name}: a pilot or the autopilot (a failsafe, "
+                "e.g. after a follower stopped) is flying it; refusing to take it (take_armed_vehicle=True "
+                "takes an armed vehicle)",
+            )
 
     def _wait_stream_and_telemetry(self, deadline: float) -> None:
         s = self.settings
@@ -407,158 +452,50 @@ class MavlinkVehicleLink:
                 raise HandshakeTimeout("telemetry", "no LOCAL_POSITION_NED from the vehicle (no position estimate?)")
             raise HandshakeTimeout("stream setpoints", f"start timeout before {s.pre_stream_s} s of stream")
 
-    # ----------------------------------------------------------------------------------------- re-engage
-
-    def _reengage_worker(self) -> None:
-        try:
-            self.reengage(timeout_s=max(10.0, 3 * self.settings.mode_confirm_timeout_s))
-        except SwarmError as exc:
-            self._log.error("automatic re-engage failed (will retry on a later command): %s", exc)
-
-    # -------------------------------------------------------------------------------------------- helpers
-
-    def _target_system(self) -> int:
-        return self._vehicle.system_id or 0
-
     def _neutral_setpoint_locked(self) -> frames.AttitudeThrustSetpoint:
         return neutral_setpoint(self._hover_thrust, self._telemetry.attitude_paper_rad)
 
-    def _send_heartbeat(self) -> None:
-        mav_type = (
-            _MAV.MAV_TYPE_ONBOARD_CONTROLLER
-            if self.settings.source_component == MAV_COMP_ID_ONBOARD_COMPUTER
-            else _MAV.MAV_TYPE_GCS
-        )
-        self._transport.send(
-            self._transport.mav.heartbeat_encode(mav_type, _MAV.MAV_AUTOPILOT_INVALID, 0, 0, _MAV.MAV_STATE_ACTIVE)
-        )
+    def _worker_running(self, name: str) -> bool:
+        worker = self._workers.get(name)
+        return worker is not None and worker.is_alive()
 
-    # ------------------------------------------------------------------------------------------ I/O thread
+    def _start_worker(self, name: str, target: Callable[[], None]) -> None:
+        thread = threading.Thread(target=target, name=f"mavlink-{name}", daemon=True)
+        with self._lock:
+            self._workers[name] = thread
+        thread.start()
 
-    def _io_loop(self) -> None:
-        next_heartbeat_s = next_stream_request_s = time.monotonic()
-        while not self._sync.stop.is_set():
+    def _reengage_worker(self) -> None:
+        try:
+            self.reengage(timeout_s=max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s))
+        except SwarmError as exc:
+            self._log.error("automatic re-engage failed (will retry on a later command): %s", exc)
+
+    def _on_breach(self, reason: str) -> None:
+        """The I/O thread found the vehicle outside the safety envelope (and stopped the stream)."""
+        holds = ", ".join(mode.name for mode in self._profile.hold_modes)
+        self._log.error(
+            "vehicle %s left the safety envelope: %s; setpoint stream stopped, handing it to the autopilot's "
+            "hold (%s)", self._vehicle.system_id, reason, holds,
+        )
+        self._start_worker("hold", self._hold_worker)
+
+    def _hold_worker(self) -> None:
+        deadline = time.monotonic() + max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s)
+        for mode in self._profile.hold_modes:
             try:
-                now_s = time.monotonic()
-                wake_s = min(next_heartbeat_s, now_s + _IO_MAX_WAIT_S)
-                with self._lock:
-                    if self._stream.streaming:
-                        wake_s = min(wake_s, self._stream.next_s)
-                messages = self._transport.poll(max(0.0, wake_s - now_s))
-                if messages:
-                    self._handle(messages)
-                now_s = time.monotonic()
-                if now_s >= next_heartbeat_s:
-                    self._send_heartbeat()
-                    next_heartbeat_s = now_s + _HEARTBEAT_PERIOD_S
-                self._transport.save_signing_timestamp_if_due(now_s)
-                self._watchdog(now_s)
-                if now_s >= next_stream_request_s:
-                    self._rerequest_streams_if_needed()
-                    next_stream_request_s = now_s + _STREAM_REREQUEST_PERIOD_S
-                self._stream_due(now_s)
-            except Exception:  # the link must outlive any one bad input or transient socket error
-                with self._lock:
-                    self._counts["io_errors"] += 1
-                    first = self._counts["io_errors"] == 1
-                if first:
-                    self._log.exception("MAVLink I/O error (further ones are only counted)")
-                self._sync.pause(0.05)
-
-    def _rerequest_streams_if_needed(self) -> None:
-        """An autopilot that streams only when asked, back without telemetry (e.g. rebooted): ask again.
-
-        Fire and forget (no ack wait on the I/O thread); repeated each second until telemetry flows.
-        """
-        if not self._profile.requested_streams:
+                self._setup.set_mode(mode, deadline, step=f"hold: set mode {mode.name}")
+            except SwarmError as exc:
+                self._log.error("hold mode %s not taken: %s", mode.name, exc)
+                continue
+            with self._lock:
+                self._hold_mode = mode.name
+            self._log.warning("vehicle %s handed to %s after the breach", self._vehicle.system_id, mode.name)
             return
         with self._lock:
-            needed = self._health.wants_streams(self._telemetry)
-            target = self._vehicle.system_id
-        if not needed or target is None:
-            return
-        interval_us = 1e6 / self.settings.telemetry_rate_hz
-        for msg_id in self._profile.requested_streams:
-            self._commands.fire(_MAV.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us])
+            self._hold_mode = "failed"
+        self._log.error("no hold mode taken: the autopilot's own stream-loss failsafe takes over")
 
-    def _stream_due(self, now_s: float) -> None:
-        with self._transport.send_lock:  # held across choosing and sending: a newer command cannot overtake
-            with self._lock:
-                due = self._stream.due_locked(now_s, self._neutral_setpoint_locked)
-                target = self._vehicle.system_id
-            if due is not None:
-                self._stream.send(*due, target)
-
-    def _watchdog(self, now_s: float) -> None:
-        with self._cond:
-            last = self._vehicle.last_heartbeat_s
-            if not self._health.check_timeout(last, now_s, self.settings.heartbeat_timeout_s):
-                return
-            assert last is not None
-            # Nobody to command and nothing fresh to command with: stop, and forget the held command so that
-            # nothing computed before the loss is sent after it.
-            self._stream.forget_locked()
-            self._telemetry.forget()
-            self._cond.notify_all()
-        self._log.error(
-            "vehicle %s lost: no heartbeat for %.1f s; setpoint stream stopped", self._vehicle.system_id, now_s - last
-        )
-
-    def _handle(self, messages: list[Any]) -> None:
-        with self._cond:
-            for msg in messages:
-                self._handle_locked(msg)
-            self._cond.notify_all()
-
-    def _handle_locked(self, msg: Any) -> None:
-        """Update state from one valid parsed message (lock held)."""
-        msg_type = msg.get_type()
-        src_system, src_component = msg.get_srcSystem(), msg.get_srcComponent()
-        if msg_type == "HEARTBEAT":
-            if self._vehicle.is_autopilot_heartbeat(msg, src_system, src_component, self.settings.target_component):
-                self._handle_heartbeat_locked(msg, src_system)
-            return
-        if self._vehicle.system_id is None or src_system != self._vehicle.system_id:
-            return
-        self._counts["telemetry_received"] += 1
-        if msg_type == "LOCAL_POSITION_NED":
-            if not self._telemetry.on_local_position(msg, time.monotonic()):
-                self._counts["malformed"] += 1
-        elif msg_type == "ATTITUDE_QUATERNION":
-            self._telemetry.on_attitude_quaternion(msg)
-        elif msg_type == "ATTITUDE":
-            self._telemetry.on_attitude(msg)
-        elif msg_type == "COMMAND_ACK":
-            self._commands.on_ack_locked(msg)
-        elif msg_type == "PARAM_VALUE":
-            self._params.on_value_locked(msg, src_component)
-        elif msg_type == "STATUSTEXT":
-            self._handle_statustext_locked(msg, src_system)
-
-    def _handle_statustext_locked(self, msg: Any, src_system: int) -> None:
-        text = str(msg.text).rstrip("\x00")
-        self._last_statustext = text
-        if msg.severity <= 3:
-            level = logging.ERROR
-        elif msg.severity == 4:
-            level = logging.WARNING
-        else:
-            level = logging.INFO if msg.severity <= 6 else logging.DEBUG
-        self._log.log(level, "vehicle %d says: %s", src_system, text)
-
-    def _handle_heartbeat_locked(self, msg: Any, src_system: int) -> None:
-        v = self._vehicle
-        if v.system_id is None:
-            v.system_id = src_system
-            self._log.info(
-                "found autopilot: system %d, MAV_AUTOPILOT %d, MAV_TYPE %d", src_system, msg.autopilot, msg.type
-            )
-        now_s = time.monotonic()
-        control_mode = self._profile.control_mode
-        was_in_mode = v.in_mode(control_mode)
-        v.update(msg, now_s)
-        self._counts["telemetry_received"] += 1
-        self._health.on_heartbeat(v, was_in_mode, v.in_mode(control_mode), self._engaged, now_s)
 
 __all__ = [
     "CommandRejected",

@@ -120,7 +120,19 @@ class LinkSettings:
     lockstep_timeout_s: float = 5.0
     """Lockstep: tick() raises VehicleLost if the stamped telemetry does not come within this time."""
     auto_reengage: bool = False
-    """After a lost link, put the vehicle back in OFFBOARD / GUIDED_NOGPS and arm by itself (see docs)."""
+    """Take the vehicle back by itself (control mode, and arming if it was armed before): after a lost link,
+    after leaving the control mode while armed (a failsafe), and at start() if it is armed in another mode.
+    For simulation: after a failsafe a person should decide."""
+    take_armed_vehicle: bool = False
+    """start() may take a vehicle that is already armed outside the control mode (a pilot flying it, or an
+    autopilot failsafe after a crashed follower); off: start() refuses with LinkSetupError naming its mode."""
+    max_altitude_m: float | None = 30.0
+    """Safety envelope: highest height above the take-off point (where the link armed or took the vehicle),
+    m; above it the link hands the vehicle to the autopilot's hold. None = no limit."""
+    max_distance_m: float | None = 100.0
+    """Safety envelope: largest horizontal distance from the take-off point, m. None = no limit."""
+    max_tilt_deg: float | None = 60.0
+    """Safety envelope: largest tilt of the body up axis from vertical, degrees. None = no limit."""
     command_timeout_s: float = 0.5
     """Wait for each COMMAND_ACK / PARAM_VALUE (MAVSDK: 0.5 s)."""
     command_retries: int = 3
@@ -169,6 +181,14 @@ class LinkSettings:
         need(self.mode_confirm_timeout_s > 0.0, "mode_confirm_timeout_s", "must be positive")
         need(self.pre_stream_s >= 0.0, "pre_stream_s", "must be >= 0")
         need(0.0 < self.telemetry_rate_hz <= 400.0, "telemetry_rate_hz", "must be in (0, 400] Hz")
+        for name in ("max_altitude_m", "max_distance_m"):
+            value = getattr(self, name)
+            need(value is None or (math.isfinite(value) and value > 0.0), name, "must be positive or None")
+        need(
+            self.max_tilt_deg is None or 0.0 < self.max_tilt_deg <= 90.0,
+            "max_tilt_deg",
+            "must be in (0, 90] degrees or None",
+        )
         for name in ("signing_key_path", "signing_timestamp_path", "tlog_path"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):

@@ -1,7 +1,7 @@
 """MavlinkVehicleLink against a scripted MAVLink peer on loopback UDP (real sockets, free ports).
 
 The peer (`FakeAutopilot`, written here with pymavlink, independent of bridge/ and sim/) behaves like the
-parts of PX4 / ArduPilot the bridge relies on (see /work/shared/MAVLINK-NOTES.md): heartbeats from component
+parts of PX4 / ArduPilot the bridge relies on (docs/field.md): heartbeats from component
 1 with PX4's or ArduCopter's mode encoding, COMMAND_ACK for every COMMAND_LONG, PARAM_VALUE answers, PX4's
 offboard-loss failsafe (leave OFFBOARD for AUTO.LOITER once setpoints stop for COM_OF_LOSS_T while armed),
 ArduPilot's silence until SET_MESSAGE_INTERVAL, and the project's lockstep protocol. It records everything
@@ -11,6 +11,7 @@ the bridge sends. Its heartbeat is 4 Hz instead of 1 Hz only to keep the file fa
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import os
 import random
@@ -29,13 +30,15 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: it picks the wire
 from pymavlink import mavutil
 
 from agents.errors import VehicleLost
-from bridge.link import HandshakeTimeout, MavlinkVehicleLink
+from bridge.link import HandshakeTimeout, LinkSetupError, MavlinkVehicleLink
 
 MAV = mavutil.mavlink
 MASS_KG = 2.618
 G_MPS2 = 9.81
 PX4_OFFBOARD = 6 << 16
 PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+PX4_AUTO_LAND = (4 << 16) | (6 << 24)
+PX4_POSCTL = 3 << 16
 PX4_POSITION_NED = ((1.0, 2.0, -3.0), (0.1, 0.2, -0.3))  # (x, y, z) m, (vx, vy, vz) m/s, fixed in realtime
 
 
@@ -111,6 +114,8 @@ class FakeAutopilot:
         heartbeat_hz: float = 4.0,
         telemetry_hz: float = 30.0,
         offboard_loss_s: float = 1.0,
+        armed: bool = False,
+        custom_mode: int = 0,
     ) -> None:
         self.autopilot = autopilot
         self.params = dict(params or {})
@@ -126,8 +131,10 @@ class FakeAutopilot:
         self.lock = threading.Lock()
         self.received: list[tuple[float, Any]] = []
         self.bad_data: list[Any] = []
-        self.custom_mode = 0  # PX4: no main mode yet; ArduCopter: 0 = STABILIZE
-        self.armed = False
+        self.custom_mode = custom_mode  # 0: PX4 no main mode yet; ArduCopter STABILIZE
+        self.armed = armed
+        self.position_ned = PX4_POSITION_NED  # realtime telemetry; a test may move the vehicle
+        self.attitude_q = (1.0, 0.0, 0.0, 0.0)  # ATTITUDE_QUATERNION [w, x, y, z], NED -> FRD
         self.heartbeats_on = True
         self.telemetry_on = autopilot == "px4"  # ArduPilot streams nothing until asked
         self.mute = False  # lockstep: receive but do not answer
@@ -182,11 +189,11 @@ class FakeAutopilot:
             (x, y, z), (vx, vy, vz) = lockstep_position_ned(self.sim_time_ms / 1000.0)
             stamp_ms = self.sim_time_ms
         else:
-            (x, y, z), (vx, vy, vz) = PX4_POSITION_NED
+            (x, y, z), (vx, vy, vz) = self.position_ned
             stamp_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
             self.sent_stamps_ms.append(stamp_ms)
         self.conn.mav.local_position_ned_send(stamp_ms, x, y, z, vx, vy, vz)
-        self.conn.mav.attitude_quaternion_send(stamp_ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.conn.mav.attitude_quaternion_send(stamp_ms, *self.attitude_q, 0.0, 0.0, 0.0)
 
     def _ack(self, msg: Any, result: int) -> None:
         self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
@@ -293,6 +300,13 @@ def test_start_without_a_vehicle_times_out_naming_the_step(closer: contextlib.Ex
 def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.ExitStack) -> None:
     link, fake = make_pair(closer, pre_stream_s=1.0)  # the default, PX4's > 1 s of proof of life
     link.start(timeout_s=10.0)
+    # start() selects OFFBOARD (PX4 accepts it disarmed) and streams, but does not arm: arm() does, when the
+    # follower's closed loop is about to start.
+    assert fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM) == []
+    status = link.status()
+    assert status["ready"] and status["mode"] == "OFFBOARD" and not status["armed"] and not status["engaged"]
+    assert status["streaming"]
+    link.arm(timeout_s=5.0)
 
     # Order: setpoints streamed (for pre_stream_s) before DO_SET_MODE(1, 6, 0), then ARM(1).
     setpoints = fake.messages("SET_ATTITUDE_TARGET")
@@ -406,6 +420,7 @@ def test_realtime_state_is_the_sample_as_it_is_with_align_state_off(closer: cont
 def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contextlib.ExitStack) -> None:
     link, fake = make_pair(closer, heartbeat_timeout_s=0.6)
     link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
     u_old = np.array([2.0, 0.05, 0.0, 0.0])
     link.command(u_old)
 
@@ -444,6 +459,7 @@ def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contex
 def test_auto_reengage_after_the_failsafe(closer: contextlib.ExitStack) -> None:
     link, fake = make_pair(closer, heartbeat_timeout_s=0.6, auto_reengage=True)
     link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
     fake.heartbeats_on = fake.telemetry_on = False
     assert wait_for(lambda: link.status()["lost"], 1.5)
     assert wait_for(lambda: fake.failsafes > 0, 1.5)
@@ -467,6 +483,8 @@ def test_ardupilot_guided_nogps_path(closer: contextlib.ExitStack) -> None:
     }
     link, fake = make_pair(closer, autopilot="ardupilot", peer={"params": params})
     link.start(timeout_s=10.0)
+    assert fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM) == []  # GUIDED_NOGPS is selected disarmed
+    link.arm(timeout_s=5.0)
 
     reads = [m.param_id for _, m in fake.messages("PARAM_REQUEST_READ")]
     assert "GUID_OPTIONS" in reads and "MOT_THST_HOVER" in reads
@@ -535,6 +553,10 @@ def test_lockstep_tick_sends_stamped_setpoints_and_waits_for_stamped_telemetry(
     intervals = {int(m.param1): m.param2 for _, m in fake.commands(MAV.MAV_CMD_SET_MESSAGE_INTERVAL)}
     assert intervals[MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == -1.0
     assert intervals[MAV.MAVLINK_MSG_ID_ATTITUDE] == -1.0 and MAV.MAVLINK_MSG_ID_HEARTBEAT not in intervals
+    assert fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM) == [] and not fake.armed
+    link.arm(timeout_s=5.0)  # the lockstep vehicle arms while the handshake stream (stamped 0) runs
+    assert link.status()["engaged"]
+    assert {m.time_boot_ms for _, m in fake.messages("SET_ATTITUDE_TARGET")} == {0}
 
     # No background stream in lockstep (a 20 Hz stream would put ~6 setpoints in the window). The window opens
     # 0.2 s after start() so a last handshake setpoint still in flight on a loaded machine is not counted.
@@ -635,6 +657,7 @@ def test_tlog_has_both_directions_and_reads_back_with_pymavlink(
     t_before = time.time()
     link, _fake = make_pair(closer, tlog_path=tlog_path)
     link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
     link.command(np.zeros(4))
     time.sleep(0.2)
     link.close()
@@ -654,6 +677,121 @@ def test_tlog_has_both_directions_and_reads_back_with_pymavlink(
     assert seen[("COMMAND_LONG", 255, 1)] >= 2
 
 
+@pytest.mark.parametrize(
+    ("custom_mode", "mode_name"), [(PX4_AUTO_LOITER, "LOITER"), (PX4_POSCTL, "POSCTL"), (PX4_AUTO_LAND, "LAND")]
+)
+def test_start_refuses_a_vehicle_armed_in_another_mode(
+    closer: contextlib.ExitStack, custom_mode: int, mode_name: str
+) -> None:
+    # A restarted follower finds its vehicle armed in PX4's offboard-loss failsafe: it must not retake it.
+    link, fake = make_pair(closer, peer={"armed": True, "custom_mode": custom_mode})
+    with pytest.raises(LinkSetupError) as excinfo:
+        link.start(timeout_s=5.0)
+    assert excinfo.value.step == "start" and mode_name in str(excinfo.value)
+    assert fake.commands(MAV.MAV_CMD_DO_SET_MODE) == [] and fake.messages("SET_ATTITUDE_TARGET") == []
+    assert fake.custom_mode == custom_mode and not link.status()["streaming"]
+
+
+def test_a_restarted_link_does_not_retake_the_vehicle_from_its_failsafe(closer: contextlib.ExitStack) -> None:
+    # kill -9 of the follower: its stream stops, PX4 fails safe to AUTO.LOITER after COM_OF_LOSS_T; the
+    # restarted follower's new link (same port) must refuse, and never send OFFBOARD.
+    link, fake = make_pair(closer, peer={"offboard_loss_s": 0.3})
+    link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
+    link.command(np.zeros(4))
+    link.close()
+    assert wait_for(lambda: fake.failsafes > 0, 2.0)
+    restarted = MavlinkVehicleLink(link.settings)
+    closer.callback(restarted.close)
+    t_restart = time.monotonic()
+    with pytest.raises(LinkSetupError, match="armed in LOITER"):
+        restarted.start(timeout_s=5.0)
+    assert [t for t, _ in fake.commands(MAV.MAV_CMD_DO_SET_MODE) if t > t_restart] == []
+    assert fake.custom_mode == PX4_AUTO_LOITER and fake.armed
+
+
+def test_take_armed_vehicle_switches_an_armed_vehicle_without_arming(closer: contextlib.ExitStack) -> None:
+    link, fake = make_pair(closer, take_armed_vehicle=True, peer={"armed": True, "custom_mode": PX4_POSCTL})
+    link.start(timeout_s=10.0)
+    ((_, set_mode),) = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    assert set_mode.param1 == 129.0  # custom mode enabled | SAFETY_ARMED, as MAVSDK sends it to an armed vehicle
+    assert link.status()["engaged"]  # flown on at once; arm() has nothing to do
+    link.arm(timeout_s=2.0)
+    assert fake.commands(MAV.MAV_CMD_COMPONENT_ARM_DISARM) == []
+
+
+def test_a_failsafe_while_the_link_is_up_is_reported_once_and_not_fought(
+    closer: contextlib.ExitStack, caplog: pytest.LogCaptureFixture
+) -> None:
+    link, fake = make_pair(closer)
+    link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
+    link.command(np.zeros(4))
+    caplog.set_level(logging.WARNING)
+    fake.custom_mode = PX4_AUTO_LOITER  # PX4 says it only in the heartbeat's custom_mode (no STATUSTEXT)
+    assert wait_for(lambda: link.status()["failsafe_mode"] == "LOITER", 1.5)
+    for _ in range(10):  # the follower keeps commanding: still no re-entry
+        link.command(np.array([0.5, 0.0, 0.0, 0.0]))
+        time.sleep(0.1)
+    status = link.status()
+    assert status["needs_reengage"] and not status["engaged"] and status["armed"]
+    assert len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 1 and fake.custom_mode == PX4_AUTO_LOITER
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "LOITER" in r.getMessage()]
+    assert len(warnings) == 1 and "OFFBOARD" in warnings[0]
+    fake.custom_mode = PX4_OFFBOARD  # a pilot hands it back: reported as under control again
+    assert wait_for(lambda: link.status()["engaged"], 1.5)
+    assert link.status()["failsafe_mode"] is None
+
+
+def test_auto_reengage_takes_the_vehicle_back_after_a_failsafe_with_the_link_up(closer: contextlib.ExitStack) -> None:
+    link, fake = make_pair(closer, auto_reengage=True)
+    link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
+    fake.custom_mode = PX4_AUTO_LOITER
+    assert wait_for(lambda: link.status()["needs_reengage"], 1.5)
+    link.command(np.zeros(4))
+    assert wait_for(lambda: link.status()["engaged"], 3.0)
+    modes = fake.commands(MAV.MAV_CMD_DO_SET_MODE)
+    assert len(modes) == 2 and modes[1][1].param2 == 6.0 and modes[1][1].param1 == 129.0
+
+
+def _roll_quaternion(roll_rad: float) -> tuple[float, float, float, float]:
+    return (math.cos(roll_rad / 2), math.sin(roll_rad / 2), 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("move", "reason"),
+    [
+        ({"position_ned": ((1.0, 2.0, -5.5), (0.0, 0.0, -1.0))}, "above the take-off point"),  # 2.5 m up
+        ({"position_ned": ((4.0, 6.0, -3.0), (1.0, 1.0, 0.0))}, "horizontally"),  # 5 m away
+        ({"attitude_q": _roll_quaternion(math.radians(50.0))}, "tilted 50.0 deg"),
+    ],
+)
+def test_an_envelope_breach_hands_the_vehicle_to_hold_and_stops_the_stream(
+    closer: contextlib.ExitStack, move: dict[str, Any], reason: str
+) -> None:
+    link, fake = make_pair(closer, max_altitude_m=2.0, max_distance_m=4.0, max_tilt_deg=45.0)
+    link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)  # the take-off point: PX4_POSITION_NED, level
+    link.command(np.zeros(4))
+    time.sleep(0.3)
+    assert link.status()["envelope_breach"] is None  # inside the envelope: nothing happens
+    for name, value in move.items():
+        setattr(fake, name, value)
+    assert wait_for(lambda: link.status()["hold_mode"] == "LOITER", 3.0)
+    status = link.status()
+    assert reason in status["envelope_breach"] and not status["streaming"]
+    set_mode = fake.commands(MAV.MAV_CMD_DO_SET_MODE)[-1][1]
+    assert (set_mode.param2, set_mode.param3) == (4.0, 3.0) and fake.custom_mode == PX4_AUTO_LOITER
+    t_hold = time.monotonic()
+    link.command(np.zeros(4))  # dropped: the follower no longer flies it
+    with pytest.raises(LinkSetupError):
+        link.reengage(timeout_s=1.0)
+    time.sleep(0.3)
+    assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_hold + 0.05) == []
+    assert link.status()["commands_dropped"] >= 1 and len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 2
+
+
 def test_settings_are_validated_and_name_the_field(tmp_path: Path) -> None:
     from bridge.link import LinkConfigError, LinkSettings
 
@@ -667,6 +805,8 @@ def test_settings_are_validated_and_name_the_field(tmp_path: Path) -> None:
         ({"stream_rate_hz": 10.0}, "stream_rate_hz"),  # below the 20 Hz floor unless lowered
         ({"min_stream_rate_hz": 2.0, "stream_rate_hz": 2.0}, "min_stream_rate_hz"),  # PX4 needs > 2 Hz
         ({"hover_thrust": 1.2}, "hover_thrust"),
+        ({"max_altitude_m": 0.0}, "max_altitude_m"),
+        ({"max_tilt_deg": 120.0}, "max_tilt_deg"),
     ):
         fields = {"url": "udpin:0.0.0.0:14540", "autopilot": "px4", "mass_kg": 2.0, **bad}
         with pytest.raises(LinkConfigError) as excinfo:
