@@ -11,6 +11,7 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 
+from agents.errors import SwarmError
 from bridge._mavlink import mavutil
 from bridge.microservices import CommandClient, ParameterClient
 from bridge.profiles import AutopilotProfile, FlightMode
@@ -178,6 +179,33 @@ class VehicleSetup:
                 raise CommandRejected(step, result, self._last_statustext())
             self._log.info("arming answered %s (%s); retrying", result_name(result), self._last_statustext())
             self._sync.pause(_ARM_RETRY_S)
+
+    def refuse_armed_elsewhere(self, step: str, *, may_take: bool) -> None:
+        """LinkSetupError if the vehicle is armed outside the control mode (a pilot, or the autopilot's failsafe
+        after a follower stopped, flies it) and ``may_take`` is False."""
+        mode = self._profile.control_mode
+        with self._sync.lock:
+            v = self._vehicle
+            flown_elsewhere = v.armed and not v.in_mode(mode)
+            system, mode_name = v.system_id, v.mode_name
+        if flown_elsewhere and not may_take:
+            raise LinkSetupError(
+                step,
+                f"vehicle {system} is armed in {mode_name}, not {mode.name}: a pilot or the autopilot (a failsafe, "
+                "e.g. after a follower stopped) is flying it; refusing to take it (take_armed_vehicle=True "
+                "takes an armed vehicle)",
+            )
+
+    def hold(self, deadline: float) -> str | None:
+        """Hand the vehicle to the autopilot's own hold: the profile's hold modes in turn; the one taken, or None."""
+        for mode in self._profile.hold_modes:
+            try:
+                self.set_mode(mode, deadline, step=f"hold: set mode {mode.name}")
+            except SwarmError as exc:
+                self._log.error("hold mode %s not taken: %s", mode.name, exc)
+                continue
+            return mode.name
+        return None
 
     def disarm(self, deadline: float) -> int:
         """COMPONENT_ARM_DISARM(0), never forced (PX4 refuses it in flight); the MAV_RESULT."""

@@ -9,14 +9,17 @@ What goes over the wire (MAVLink 2):
 - in: HEARTBEAT (mode, armed), LOCAL_POSITION_NED (the follower state), ATTITUDE_QUATERNION / ATTITUDE
   (status only), COMMAND_ACK, PARAM_VALUE, STATUSTEXT (logged). Anything malformed is counted and dropped.
 
-This module is the link's state machine: the handshake, the setpoint stream, telemetry -> state, the watchdog
-(lost vehicle) and re-engage. Around it: `bridge.settings` (settings, errors), `bridge.profiles` (what differs
-between autopilots, as data), `bridge.transport` (connection, parsing, signing, .tlog), `bridge.microservices`
-(commands and parameters), `bridge.handshake` (set-up, mode and arming steps), `bridge.telemetry` (what the
-vehicle said). All frame and thrust conversions are in `bridge.frames`.
+This module is the link's state machine: the handshake (start() without arming, then arm() just before
+closed-loop control), the setpoint stream, telemetry -> state, the watchdog (lost vehicle), failsafes, re-engage
+and the safety envelope. Around it: `bridge.settings` (settings, errors), `bridge.profiles` (what differs between
+autopilots, as data), `bridge.transport` (connection, parsing, signing, .tlog), `bridge.microservices` (commands
+and parameters), `bridge.handshake` (set-up, mode and arming steps), `bridge.telemetry` (what the vehicle said),
+`bridge.stream` (the held setpoint), `bridge.health` (lost, failsafe, breach), `bridge.envelope` (the limits),
+`bridge.io_thread` (the I/O thread). All frame and thrust conversions are in `bridge.frames`.
 
-Threads: one I/O thread (receives, sends the periodic heartbeat and setpoint, watches the vehicle's heartbeat)
-and the caller's thread (start / tick / command / close, which send directly under the transport's send lock
+Threads: the I/O thread (receives, sends the periodic heartbeat and setpoint, watches the vehicle's heartbeat and
+the envelope); background workers for re-engage and hold (they wait for answers, which the I/O thread cannot);
+the caller's thread (start / arm / tick / command / close, which send directly under the transport's send lock
 and wait on the link's condition variable for what the I/O thread receives).
 """
 
@@ -99,7 +102,10 @@ class MavlinkVehicleLink:
         sync = LinkSync()
         transport = MavlinkTransport(settings, log, sync.stop)
         vehicle = VehicleView(system_id=settings.target_system)
-        target = lambda: vehicle.system_id or 0  # noqa: E731 (the vehicle's id once its heartbeat is seen)
+
+        def target() -> int:  # the vehicle's id once its heartbeat is seen (0 = broadcast before)
+            return vehicle.system_id or 0
+
         tilt = settings.max_tilt_deg
         self._p = LinkParts(
             settings=settings, profile=profile, log=log, sync=sync, transport=transport, vehicle=vehicle,
@@ -338,9 +344,8 @@ class MavlinkVehicleLink:
     def status(self) -> dict[str, Any]:
         """Health and counters: connected, lost, engaged, failsafe_mode, envelope_breach, counters (see docs)."""
         now_s = time.monotonic()
-        transport = self._p.transport.counters()
         with self._lock:
-            v, telemetry, health, counts = self._vehicle, self._telemetry, self._health, self._p.counts
+            v, telemetry, health = self._vehicle, self._telemetry, self._health
             in_mode = v.in_mode(self._profile.control_mode)
             return {
                 "connected": v.last_heartbeat_s is not None and not health.lost,
@@ -367,18 +372,7 @@ class MavlinkVehicleLink:
                 "attitude_paper_rad": telemetry.attitude_paper_rad,
                 "streaming": self._stream.streaming,
                 "signing": self.settings.signing_key_path is not None,
-                "setpoints_sent": self._stream.sent,
-                "telemetry_received": counts["telemetry_received"],
-                "local_position_received": telemetry.local_position_count,
-                "heartbeats_received": v.heartbeats_received,
-                **{name: transport[name] for name in ("garbage", "bad_crc", "bad_signature")},
-                "malformed": transport["malformed"] + counts["malformed"],
-                "truncated": transport["truncated"],
-                "unknown_messages": transport["unknown_messages"],
-                "thrust_clips": counts["thrust_clips"],
-                "commands_dropped": counts["commands_dropped"],
-                "send_errors": transport["send_errors"],
-                "io_errors": counts["io_errors"],
+                **self._p.counters_locked(),
                 "last_statustext": v.last_statustext,
             }
 
@@ -416,20 +410,8 @@ class MavlinkVehicleLink:
     # -------------------------------------------------------------------------------------------- helpers
 
     def _refuse_armed_elsewhere(self, step: str) -> None:
-        """LinkSetupError if the vehicle is armed outside the control mode and we may not take it."""
         s = self.settings
-        mode = self._profile.control_mode
-        with self._lock:
-            v = self._vehicle
-            taken_elsewhere = v.armed and not v.in_mode(mode)
-            system, mode_name = v.system_id, v.mode_name
-        if taken_elsewhere and not (s.take_armed_vehicle or s.auto_reengage):
-            raise LinkSetupError(
-                step,
-                f"vehicle {system} is armed in {mode_name}, not {mode.name}: a pilot or the autopilot (a failsafe, "
-                "e.g. after a follower stopped) is flying it; refusing to take it (take_armed_vehicle=True "
-                "takes an armed vehicle)",
-            )
+        self._setup.refuse_armed_elsewhere(step, may_take=s.take_armed_vehicle or s.auto_reengage)
 
     def _wait_stream_and_telemetry(self, deadline: float) -> None:
         s = self.settings
@@ -481,21 +463,13 @@ class MavlinkVehicleLink:
         self._start_worker("hold", self._hold_worker)
 
     def _hold_worker(self) -> None:
-        deadline = time.monotonic() + max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s)
-        for mode in self._profile.hold_modes:
-            try:
-                self._setup.set_mode(mode, deadline, step=f"hold: set mode {mode.name}")
-            except SwarmError as exc:
-                self._log.error("hold mode %s not taken: %s", mode.name, exc)
-                continue
-            with self._lock:
-                self._hold_mode = mode.name
-            self._log.warning("vehicle %s handed to %s after the breach", self._vehicle.system_id, mode.name)
-            return
+        taken = self._setup.hold(time.monotonic() + max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s))
         with self._lock:
-            self._hold_mode = "failed"
-        self._log.error("no hold mode taken: the autopilot's own stream-loss failsafe takes over")
-
+            self._hold_mode = taken or "failed"
+        if taken is None:
+            self._log.error("no hold mode taken: the autopilot's own stream-loss failsafe takes over")
+        else:
+            self._log.warning("vehicle %s handed to %s after the breach", self._vehicle.system_id, taken)
 
 __all__ = [
     "CommandRejected",

@@ -35,3 +35,21 @@ class LinkParts:
     envelope: SafetyEnvelope
     counts: collections.Counter[str] = field(default_factory=collections.Counter)
     """The link's own counters (the transport keeps its own)."""
+
+    def counters_locked(self) -> dict[str, int]:
+        """Every counter of the link, for status() (lock held; the transport's take their own lock)."""
+        transport, counts = self.transport.counters(), self.counts
+        return {
+            "setpoints_sent": self.stream.sent,
+            "telemetry_received": counts["telemetry_received"],
+            "local_position_received": self.telemetry.local_position_count,
+            "heartbeats_received": self.vehicle.heartbeats_received,
+            **{name: transport[name] for name in ("garbage", "bad_crc", "bad_signature")},
+            "malformed": transport["malformed"] + counts["malformed"],
+            "truncated": transport["truncated"],
+            "unknown_messages": transport["unknown_messages"],
+            "thrust_clips": counts["thrust_clips"],
+            "commands_dropped": counts["commands_dropped"],
+            "send_errors": transport["send_errors"],
+            "io_errors": counts["io_errors"],
+        }
