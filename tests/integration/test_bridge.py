@@ -17,6 +17,8 @@ import os
 import random
 import select
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -790,6 +792,57 @@ def test_an_envelope_breach_hands_the_vehicle_to_hold_and_stops_the_stream(
     time.sleep(0.3)
     assert fake.messages("SET_ATTITUDE_TARGET", since_s=t_hold + 0.05) == []
     assert link.status()["commands_dropped"] >= 1 and len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 2
+
+
+def test_the_simulated_px4_stays_in_its_failsafe_when_the_follower_restarts(
+    closer: contextlib.ExitStack, tmp_path: Path
+) -> None:
+    # The field incident, against the project's PX4-like vehicle (its own offboard-loss failsafe, COM_OF_LOSS_T
+    # 1 s, COM_OBL_RC_ACT hold = AUTO.LOITER): start() leaves it disarmed on the ground; arm() arms; the follower
+    # dies mid-flight (its stream stops, as after kill -9); the restarted follower's link must leave it in LOITER.
+    api_remote, api_local = free_udp_port(), free_udp_port()
+    log_path = tmp_path / "vehicle.log"
+    log_file = closer.enter_context(log_path.open("wb"))
+    root = Path(__file__).resolve().parents[2]
+    vehicle = subprocess.Popen(
+        [sys.executable, "-m", "sim.vehicle", "--no-gcs", "--failsafe", "hold", "--api-remote-port",
+         str(api_remote), "--api-local-port", str(api_local)],
+        cwd=root, stdout=log_file, stderr=subprocess.STDOUT,
+    )
+
+    def stop_vehicle() -> None:
+        vehicle.terminate()
+        try:
+            vehicle.wait(10.0)
+        except subprocess.TimeoutExpired:
+            vehicle.kill()
+            vehicle.wait(5.0)
+
+    closer.callback(stop_vehicle)
+    settings = {"url": f"udpin:127.0.0.1:{api_remote}", "autopilot": "px4", "mass_kg": MASS_KG, "pre_stream_s": 0.5}
+    link = MavlinkVehicleLink(**settings)
+    closer.callback(link.close)
+    link.start(timeout_s=20.0)
+    time.sleep(1.0)
+    status = link.status()
+    assert status["mode"] == "OFFBOARD" and not status["armed"], (status, log_path.read_text())
+    on_ground = link.state()
+    assert on_ground is not None and abs(on_ground[2]) < 0.05 and abs(on_ground[5]) < 0.05  # not moving at all
+    link.arm(timeout_s=10.0)
+    link.command(np.array([3.0, 0.0, 0.0, 0.0]))  # climb at ~1.1 m/s^2 for 1.5 s: airborne when it dies
+    time.sleep(1.5)
+    link.command(np.zeros(4))
+    airborne = link.state()
+    assert airborne is not None and airborne[2] > 0.5
+    link.close()  # the follower is gone; close() does not disarm
+    restarted = MavlinkVehicleLink(**settings)
+    closer.callback(restarted.close)
+    time.sleep(2.0)  # > COM_OF_LOSS_T: the vehicle is in its failsafe
+    with pytest.raises(LinkSetupError, match="armed in LOITER"):
+        restarted.start(timeout_s=10.0)
+    time.sleep(1.5)  # nothing the refused link does puts it back in OFFBOARD
+    status = restarted.status()
+    assert status["mode"] == "LOITER" and status["armed"] and not status["streaming"]
 
 
 def test_settings_are_validated_and_name_the_field(tmp_path: Path) -> None:
