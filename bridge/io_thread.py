@@ -174,6 +174,8 @@ class LinkIO:
         health = p.health
         if not health.engaged or health.breach is not None or health.lost:
             return None
+        if not (p.vehicle.armed and p.vehicle.in_mode(p.profile.control_mode)):
+            return None  # the autopilot flies it (a failsafe, a pilot): taking it to a hold would fight it
         state = p.telemetry.state_nwu
         reason = p.envelope.breach(
             None if state is None else state[:3], health.origin_nwu_m, p.telemetry.attitude_paper_rad

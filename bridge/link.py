@@ -332,6 +332,9 @@ class MavlinkVehicleLink:
         deadline = time.monotonic() + timeout_s
         try:
             self._sync.pause(min(deadline - time.monotonic(), self.settings.pre_stream_s))
+            with self._lock:
+                if health.breach is not None:  # breached while the setpoints streamed: never retake it
+                    raise LinkSetupError("re-engage", f"the safety envelope was breached ({health.breach})")
             self._setup.set_mode(mode, deadline, step=f"re-engage: set mode {mode.name}")
             self._setup.arm(deadline)
             with self._lock:

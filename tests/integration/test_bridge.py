@@ -794,6 +794,18 @@ def test_an_envelope_breach_hands_the_vehicle_to_hold_and_stops_the_stream(
     assert link.status()["commands_dropped"] >= 1 and len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 2
 
 
+def test_the_envelope_does_not_override_the_autopilots_own_failsafe(closer: contextlib.ExitStack) -> None:
+    # Out of the control mode the autopilot flies (e.g. PX4's RTL from far away): a breach then is not ours.
+    link, fake = make_pair(closer, max_distance_m=4.0)
+    link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
+    fake.custom_mode = PX4_AUTO_LAND
+    assert wait_for(lambda: link.status()["failsafe_mode"] == "LAND", 1.5)
+    fake.position_ned = ((40.0, 2.0, -3.0), (0.0, 0.0, 0.0))  # 39 m away
+    time.sleep(0.5)
+    assert link.status()["envelope_breach"] is None and len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 1
+
+
 def test_the_simulated_px4_stays_in_its_failsafe_when_the_follower_restarts(
     closer: contextlib.ExitStack, tmp_path: Path
 ) -> None:
