@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -46,7 +45,7 @@ from bridge.parts import LinkParts
 from bridge.profiles import profile_for
 from bridge.settings import CommandRejected, HandshakeTimeout, LinkConfigError, LinkSettings, LinkSetupError
 from bridge.stream import SetpointStream
-from bridge.sync import LinkSync
+from bridge.sync import LinkSync, Workers
 from bridge.telemetry import Telemetry, VehicleView, moved_state, neutral_setpoint
 from bridge.transport import MavlinkTransport
 
@@ -124,7 +123,7 @@ class MavlinkVehicleLink:
             settings, profile, sync, vehicle, p.commands, p.params, log, lambda: vehicle.last_statustext
         )
         self._io = LinkIO(p, self._neutral_setpoint_locked, self._on_breach)
-        self._workers: dict[str, threading.Thread] = {}  # "re-engage" / "hold": background mode changes
+        self._workers = Workers(sync.lock)  # "re-engage", "hold": mode changes that wait for answers
         self._closed = False
         self._opened = False
         self._ready = False  # start() done: control mode selected, setpoints streaming
@@ -312,10 +311,10 @@ class MavlinkVehicleLink:
                     counts["thrust_clips"] += 1
                 stamp_ms = self._stream.stamp_ms(now_s)
                 target = self._vehicle.system_id if self._ready else None
-                want_reengage = self._health.want_auto_reengage(now_s, self._worker_running("re-engage"))
+                want_reengage = self._health.want_auto_reengage(now_s, self._workers.running("re-engage"))
             self._stream.send(setpoint, stamp_ms, target)
         if want_reengage:
-            self._start_worker("re-engage", self._reengage_worker)
+            self._workers.start("re-engage", self._reengage_worker)
 
     def reengage(self, timeout_s: float) -> None:
         """Put the vehicle back under control (mode + arm) after a lost link or a failsafe, streaming the held
@@ -399,9 +398,7 @@ class MavlinkVehicleLink:
                 self._log.warning("disarm on close failed: %s", exc)
         self._sync.stop.set()
         self._io.join(timeout_s=2.0)
-        for worker in list(self._workers.values()):
-            if worker is not threading.current_thread():
-                worker.join(timeout=2.0)
+        self._workers.join(timeout_s=2.0)
         self._p.transport.close()
 
     def __enter__(self) -> MavlinkVehicleLink:
@@ -440,16 +437,6 @@ class MavlinkVehicleLink:
     def _neutral_setpoint_locked(self) -> frames.AttitudeThrustSetpoint:
         return neutral_setpoint(self._hover_thrust, self._telemetry.attitude_paper_rad)
 
-    def _worker_running(self, name: str) -> bool:
-        worker = self._workers.get(name)
-        return worker is not None and worker.is_alive()
-
-    def _start_worker(self, name: str, target: Callable[[], None]) -> None:
-        thread = threading.Thread(target=target, name=f"mavlink-{name}", daemon=True)
-        with self._lock:
-            self._workers[name] = thread
-        thread.start()
-
     def _reengage_worker(self) -> None:
         try:
             self.reengage(timeout_s=max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s))
@@ -463,7 +450,7 @@ class MavlinkVehicleLink:
             "vehicle %s left the safety envelope: %s; setpoint stream stopped, handing it to the autopilot's "
             "hold (%s)", self._vehicle.system_id, reason, holds,
         )
-        self._start_worker("hold", self._hold_worker)
+        self._workers.start("hold", self._hold_worker)
 
     def _hold_worker(self) -> None:
         taken = self._setup.hold(time.monotonic() + max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s))

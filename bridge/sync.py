@@ -37,3 +37,32 @@ class LinkSync:
     def pause(self, duration_s: float) -> None:
         """Sleep ``duration_s`` or until the link stops."""
         self.stop.wait(max(0.0, duration_s))
+
+
+class Workers:
+    """Named background threads (re-engage, hold): mode changes that wait for answers off the caller's thread."""
+
+    def __init__(self, lock: threading.Lock) -> None:
+        self._lock = lock
+        self._threads: dict[str, threading.Thread] = {}
+
+    def running(self, name: str) -> bool:
+        """True while the worker ``name`` runs (lock held or not: a dict read)."""
+        thread = self._threads.get(name)
+        return thread is not None and thread.is_alive()
+
+    def start(self, name: str, target: Callable[[], None]) -> None:
+        """Run ``target`` on a new daemon thread named after ``name`` (lock not held)."""
+        thread = threading.Thread(target=target, name=f"mavlink-{name}", daemon=True)
+        with self._lock:
+            self._threads[name] = thread
+        thread.start()
+
+    def join(self, timeout_s: float) -> None:
+        """Wait for every worker but the calling thread (a worker may close the link)."""
+        with self._lock:
+            threads = list(self._threads.values())
+        for thread in threads:
+            if thread is not threading.current_thread():
+                thread.join(timeout=timeout_s)
+
