@@ -188,10 +188,10 @@ class MavlinkVehicleLink:
             with self._lock:
                 p.stream.stop_locked()
             raise
-        self._log.info(
-            "vehicle %s ready: %s, %s, hover thrust %.3f (%s)%s", p.vehicle.system_id, mode.name,
-            "armed (flown on)" if armed else "disarmed until arm()", self._hover_thrust, self._hover_thrust_source,
-            ", thrust tilt-compensated" if self._tilt_compensation else "",
+        self._log.info(  # "engaged:" (armed, the link flies it) is what log readers look for
+            "vehicle %s %s: %s, %s, hover thrust %.3f (%s)%s", p.vehicle.system_id, "engaged" if armed else "ready",
+            mode.name, "armed (flown on)" if armed else "disarmed until arm()", self._hover_thrust,
+            self._hover_thrust_source, ", thrust tilt-compensated" if self._tilt_compensation else "",
         )
 
     def arm(self, timeout_s: float) -> None:
@@ -225,7 +225,7 @@ class MavlinkVehicleLink:
         finally:
             with self._lock:
                 p.stream.handshake = False
-        self._log.info("vehicle %s armed in %s: the link flies it", p.vehicle.system_id, mode.name)
+        self._log.info("vehicle %s engaged: armed in %s, the link flies it", p.vehicle.system_id, mode.name)
 
     def tick(self, t_s: float) -> None:
         """Realtime: bookkeeping only. Lockstep: send the held setpoint stamped round(t_s * 1000) ms and wait

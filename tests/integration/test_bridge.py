@@ -794,6 +794,21 @@ def test_an_envelope_breach_hands_the_vehicle_to_hold_and_stops_the_stream(
     assert link.status()["commands_dropped"] >= 1 and len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 2
 
 
+def test_an_ardupilot_breach_hands_the_vehicle_to_brake(closer: contextlib.ExitStack) -> None:
+    params = {
+        "GUID_OPTIONS": (8.0, MAV.MAV_PARAM_TYPE_INT32),
+        "MOT_THST_HOVER": (0.35, MAV.MAV_PARAM_TYPE_REAL32),
+        "ATC_ANGLE_BOOST": (1.0, MAV.MAV_PARAM_TYPE_INT8),
+    }
+    link, fake = make_pair(closer, autopilot="ardupilot", max_altitude_m=2.0, peer={"params": params})
+    link.start(timeout_s=10.0)
+    link.arm(timeout_s=5.0)
+    fake.position_ned = ((1.0, 2.0, -5.5), (0.0, 0.0, -1.0))  # 2.5 m above the take-off point
+    assert wait_for(lambda: link.status()["hold_mode"] == "BRAKE", 3.0)
+    set_mode = fake.commands(MAV.MAV_CMD_DO_SET_MODE)[-1][1]
+    assert set_mode.param2 == 17.0 and fake.custom_mode == 17 and not link.status()["streaming"]
+
+
 def test_the_envelope_does_not_override_the_autopilots_own_failsafe(closer: contextlib.ExitStack) -> None:
     # Out of the control mode the autopilot flies (e.g. PX4's RTL from far away): a breach then is not ours.
     link, fake = make_pair(closer, max_distance_m=4.0)
