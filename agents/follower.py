@@ -45,11 +45,18 @@ from agents.realtime import (
     ticks_behind,
     undecided_until,
 )
-from agents.runtime import ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
+from agents.runtime import ARM_LEAD_S, ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
 
 log = logging.getLogger("swarm.follower")
+
+ARM_TIMEOUT_S = 30.0
+"""How long arming may take (pre-arm checks are retried by the link until then)."""
+
+NEIGHBOUR_SILENCE_S = 2.0
+"""Realtime: no estimate from any in-neighbour for this long is reported loudly (a wrong router, a dead proxy)."""
+
 
 class Follower:
     """Follower i as a process: ``run`` until the end of the run or a stop signal."""
@@ -85,6 +92,10 @@ class Follower:
         self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
         self._latest: dict[int, bytes] = {}
         self._latest_lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._last_heard: float | None = None
+        """Monotonic time of the last accepted in-neighbour estimate (realtime)."""
+        self._silent = False
 
     # ----------------------------------------------------------------------------------------- receive
     def _reject(self, reason: str) -> None:
@@ -105,6 +116,10 @@ class Follower:
             self._reject(exc.reason)
             return
         self.held[source] = (message.estimate, weight)
+        self._last_heard = time.monotonic()
+        if self._silent:
+            self._silent = False
+            log.warning("hearing in-neighbours again")
 
     def _source_of(self, key: str) -> int | None:
         tail = key.rsplit("/", 1)[1]
@@ -156,6 +171,7 @@ class Follower:
             "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},
             "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
             "missed_deadlines": self.missed_deadlines, "late_ticks": self.late_ticks, "superseded": self.superseded,
+            "silent_s": self._silent_s(self.settings.epoch) if realtime else 0.0,
             "vehicle": _jsonable(self.link.status()),
         }
         self.bus.put(self.keys.status(self.id), wire.encode_report("status", wire.STATUS_FIELDS, status))
@@ -164,10 +180,53 @@ class Follower:
     def run(self) -> str:
         """Take part in the run; returns why it stopped."""
         self.stop.in_setup = False
-        self.bus.token(self.keys.alive(self.id))
+        self.bus.watch_alive(self.keys.alive("*"), self._on_alive)
         if self.settings.mode == "lockstep":
+            self.link.arm(ARM_TIMEOUT_S)  # the vehicle's time only moves with the ticks: nothing flies before them
+            self.bus.token(self.keys.alive(self.id))
             return self._run_lockstep()
+        self.bus.token(self.keys.alive(self.id))
         return self._run_realtime()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        (self._alive.add if alive else self._alive.discard)(key.rsplit("/", 1)[1])
+
+    def _swarm_heard(self) -> bool:
+        """Whether what this follower listens to exists: the proxy (links via the proxy), else an in-neighbour."""
+        if self.settings.links == "proxy":
+            return "proxy" in self._alive
+        return any(str(j) in self._alive for j in self.core.in_sources)
+
+    def _arm_for(self, epoch: float) -> bool:
+        """Arm ``ARM_LEAD_S`` before t = 0, and only once the swarm is heard; False if stopped first."""
+        if self.stop.sleep(epoch - ARM_LEAD_S - time.monotonic()):
+            return False
+        waited_since = time.monotonic()
+        while not self._swarm_heard():
+            if waited_since is not None and time.monotonic() - waited_since >= 1.0:
+                what = "the proxy (alive/proxy)" if self.settings.links == "proxy" else \
+                    f"no in-neighbour of {list(self.core.in_sources)}"
+                log.error("NOT ARMING: %s is not on the router %s under %s (wrong --router, --prefix or --run? the "
+                          "proxy not running?); waiting", what, getattr(self.bus, "endpoint", "?"), self.keys.root)
+                waited_since = None
+            if self.stop.sleep(0.5):
+                return False
+            if time.monotonic() - epoch > self.settings.duration_s:
+                self.stop.set("end of run (never armed: the swarm was not heard)")
+                return False
+        self.link.arm(ARM_TIMEOUT_S)
+        return True
+
+    def _silent_s(self, epoch: float) -> float:
+        """Realtime: seconds since the last accepted in-neighbour estimate (since t = 0 if none yet)."""
+        return max(0.0, time.monotonic() - (self._last_heard if self._last_heard is not None else epoch))
+
+    def _watch_silence(self, epoch: float) -> None:
+        silent = self._silent_s(epoch)
+        if silent > NEIGHBOUR_SILENCE_S and not self._silent:
+            self._silent = True
+            log.error("NO ESTIMATE from any in-neighbour %s for %.1f s: the observers hold what they had",
+                      list(self.core.in_sources), silent)
 
     def _run_lockstep(self) -> str:
         driver = self._lockstep
@@ -231,7 +290,7 @@ class Follower:
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe(pattern, on_delivery)
         epoch = realtime_epoch(self.settings, self.bus, self.stop)  # alive (ready): the launcher may now fix it
-        if epoch is None:
+        if epoch is None or not self._arm_for(epoch):
             return self.stop.reason
         self.settings = replace(self.settings, epoch=epoch)
         h, per_mpc = self.step_s, self.ticks_per_mpc
@@ -266,6 +325,7 @@ class Follower:
                     self.core.step_observer(self._neighbours(past * h), steps * h if steps > 1 else None)
                     past += steps
             last_stepped = tick
+            self._watch_silence(epoch)
             self.link.tick(t_s)
             due = mpc_due(tick - phase, next_instant, per_mpc)
             if due.instant is not None:

@@ -31,6 +31,11 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+ARM_LEAD_S = 2.5
+"""Realtime: a follower arms its vehicle this long before t = 0 (PX4 confirms the mode and arming with its 1 Hz
+heartbeat: ~1-2 s), so that it is armed when closed-loop control starts and not earlier (nothing flies open loop);
+``swarm up`` fixes the epoch far enough ahead for it."""
+
 EPOCH_FROM_LAUNCHER = "launcher"
 """The ``--epoch`` value that means: ask the launcher (``await_epoch``) once this process is ready."""
 

@@ -21,7 +21,12 @@ class VehicleLink(Protocol):
     """What a follower needs from its vehicle."""
 
     def start(self, timeout_s: float) -> None:
-        """Connect and make the vehicle ready to take commands (for an autopilot: offboard and armed)."""
+        """Connect and make the vehicle ready to take commands, without arming it (for an autopilot: its control
+        mode selected, a level setpoint streaming, disarmed on the ground)."""
+
+    def arm(self, timeout_s: float) -> None:
+        """Arm: called only when closed-loop control starts (just before the run's t = 0), so nothing flies open
+        loop while the swarm gets ready. Returns once armed; a no-op for a vehicle that needs no arming."""
 
     def tick(self, t_s: float) -> None:
         """Advance to simulated time t_s (lockstep) under the held command; a no-op bookkeeping call otherwise."""

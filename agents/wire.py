@@ -185,7 +185,9 @@ STATUS_FIELDS: dict[str, str] = {
     "source": TEXT, "solve_ms": NUMBER, "solve_cpu_ms": NUMBER, "sliding": NUMBER, "feasible": FLAG,
     "cS": NUMBER, "cD": NUMBER,  # the adaptive gains c_S, c_Delta (eqs. 12, 14)
     "weights": WEIGHTS, "received": COUNT, "rejected": COUNTS, "fallbacks": COUNT,
-    "missed_deadlines": COUNT, "late_ticks": COUNT, "superseded": COUNT, "vehicle": MAP,
+    "missed_deadlines": COUNT, "late_ticks": COUNT, "superseded": COUNT,
+    "silent_s": NUMBER,  # realtime: seconds since the last accepted in-neighbour estimate
+    "vehicle": MAP,
 }
 """A follower's status at an MPC instant (status/<i>): field -> kind."""
 

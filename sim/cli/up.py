@@ -39,7 +39,7 @@ from typing import Any
 
 from agents.bus import CONFIG_ENV, Bus, KeySpace, role_environment
 from agents.errors import SwarmError
-from agents.runtime import EPOCH_FROM_LAUNCHER, epoch_reply
+from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
 from sim.network.acl import node_user
@@ -49,6 +49,9 @@ log = logging.getLogger("swarm.up")
 
 MAX_RESTARTS = 8  # a child that keeps dying is broken, not unlucky: give up on the run
 EPOCH_MARGIN_S = 0.3  # realtime: the epoch is this far after the last participant is ready (time to hear it)
+ARMING_MARGIN_S = ARM_LEAD_S + 1.0
+"""Realtime with MAVLink vehicles: the epoch this far ahead, so that the followers (arming ``ARM_LEAD_S`` before
+t = 0) are armed when it comes."""
 
 
 def ready_timeout_s(followers: int) -> float:
@@ -337,7 +340,7 @@ class Launcher:
 
     def _fix_epoch(self, bus: Bus) -> None:
         """Everyone is ready: fix the epoch a margin from now, tell them, and give it to every later restart."""
-        self.epoch = time.monotonic() + EPOCH_MARGIN_S
+        self.epoch = time.monotonic() + (EPOCH_MARGIN_S if self.vehicles == "plant" else ARMING_MARGIN_S)
         for child in self.children.values():
             child.argv = with_epoch(child.argv, self.epoch)
         bus.put(self.keys.epoch, epoch_reply(self.epoch))  # the waiting processes subscribe to it

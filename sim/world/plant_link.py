@@ -85,6 +85,9 @@ class PlantLink:
     def status(self) -> dict[str, Any]:
         return {"kind": "plant", "connected": True, "resumed": self.resumed, "t": self.time_s}
 
+    def arm(self, timeout_s: float) -> None:
+        """An in-process plant needs no arming."""
+
     def close(self) -> None:
         # The newest state for whoever runs this plant next (only if it ran: never overwrite with a fresh plant).
         if self.checkpoint is not None and self._started:

@@ -309,7 +309,8 @@ def _status(agent: int, t: float, missed: int, late: int, pid: int = 100) -> byt
     body = {"agent": agent, "t": t, "pid": pid, "x": [0.0] * 3, "xi": [0.0] * 3, "S": [0.0] * 9, "D": [0.0] * 3,
             "u": [0.0], "source": "mpc", "solve_ms": 1.0, "sliding": 0.0, "feasible": True, "cS": 1.0, "cD": 1.0,
             "missed_deadlines": missed, "late_ticks": late, "superseded": 0, "received": 0, "rejected": {},
-            "tick": round(t / 0.01), "instant": t, "solve_cpu_ms": 1.0, "weights": {}, "fallbacks": 0, "vehicle": {}}
+            "tick": round(t / 0.01), "instant": t, "solve_cpu_ms": 1.0, "weights": {}, "fallbacks": 0, "silent_s": 0.0,
+            "vehicle": {}}
     return wire.encode_map("status", body)
 
 

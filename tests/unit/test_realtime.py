@@ -165,6 +165,9 @@ class FakeBus:
     def token(self, key: str) -> None:
         pass
 
+    def watch_alive(self, key: str, callback: Any) -> None:
+        callback(key.replace("*", "proxy"), True)  # the proxy is there: the follower may arm
+
     def messages(self, kind: str) -> list[dict[str, Any]]:
         out = []
         for _, payload in self.puts:
@@ -182,6 +185,9 @@ class FakeLink:
 
     def tick(self, t_s: float) -> None:
         pass
+
+    def arm(self, timeout_s: float) -> None:
+        self.armed_at = self.clock.now
 
     def state(self, at_s: float | None = None) -> np.ndarray:
         return np.zeros(self.state_dim)
