@@ -95,7 +95,7 @@ def _passthrough(module: str) -> Callable[[list[str]], int]:
 # Subcommands whose own module parses the rest of the command line.
 PASSTHROUGH = {
     "acl": "sim.acl",
-    "vehicle": "sim.vehicle",
+    "vehicle": "sim.vehicle.cli:main",
     "agent": "sim.agent_main",
     "leader": "agents.leader",
     "up": "sim.launch",

@@ -1,4 +1,4 @@
-"""Truth model of the simulated vehicle (sim.vehicle_physics): closed forms of constant-acceleration motion.
+"""Truth model of the simulated vehicle (sim.vehicle.physics): closed forms of constant-acceleration motion.
 
 Reference for every expected value: Newton's second law with the model's own statement (module docstring),
 a = [0, 0, g] - (g u / u_hover) R(q)[:, 2], integrated in closed form (p = p0 + v0 t + a t^2 / 2). Tolerances:
@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.vehicle_physics import (
+from sim.vehicle.physics import (
     MAX_SUBSTEP_S,
     Actuation,
     PhysicsParams,

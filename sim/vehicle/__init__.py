@@ -1,0 +1,14 @@
+"""``swarm vehicle``: one simulated PX4-like multicopter on MAVLink 2 over UDP, like one PX4 SITL instance.
+
+Modules, from pure to I/O (docs/vehicle.md has the table and the PX4 behaviour emulated):
+
+* ``physics``: the truth model (translational dynamics under attitude and thrust).
+* ``modes``, ``params``, ``position_control``, ``navigator``, ``autopilot``: PX4's commander, navigator and
+  position controller as a MAVLink client observes them; pure (time is an argument, no sockets).
+* ``framing`` (datagrams, signing), ``links`` (UDP sockets, peers, outbox), ``telemetry`` (one encoder per
+  streamed message), ``commands`` (one handler per COMMAND_LONG / COMMAND_INT command), ``microservices``
+  (parameter, mission, time sync and ping protocols), ``node`` (the loop, setpoints, lockstep, ``main``).
+
+Run it with ``python -m sim.vehicle`` (or ``swarm vehicle``). This package never imports ``bridge`` or
+``agents``: the agent side of the protocol is written independently so a shared bug cannot cancel out.
+"""

@@ -1,0 +1,141 @@
+"""MAVLink request/answer protocols other than commands: parameters (PARAM_*), missions (answered empty),
+time sync and ping; one handler per incoming message type in ``MESSAGE_HANDLERS``.
+
+A handler is called as ``handler(node, link, msg, addr)`` and answers through ``node.send(link, reply,
+[addr])``. To act on another incoming message type: write a handler and add it to the table (and, if the
+message has target fields, to the node's ``TARGETED_MSG_TYPES``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim.vehicle.params import int_from_float_bits
+
+if TYPE_CHECKING:
+    from sim.vehicle.links import Address, Link
+    from sim.vehicle.node import VehicleNode
+
+logger = logging.getLogger(__name__)
+
+MAV = mavlink2  # enum and message constants of the common dialect
+
+
+# ---------------------------------------------------------------- parameters
+
+
+def _send_param(node: VehicleNode, link: Link, addr: Address, name: str) -> None:
+    store = node.autopilot.params
+    value, ptype = store.wire_value(name)
+    msg = link.mav.param_value_encode(name.encode(), value, ptype, len(store), store.index(name))
+    node.send(link, msg, [addr])
+
+
+def _param_name(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return str(raw).rstrip("\x00")
+
+
+def _on_param_request_list(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    for name in node.autopilot.params.names:
+        _send_param(node, link, addr, name)
+
+
+def _on_param_request_read(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    store = node.autopilot.params
+    index = int(msg.param_index)
+    if index >= 0:
+        if index >= len(store):
+            node.counters["param_unknown"] += 1
+            return
+        name = store.names[index]
+    else:
+        name = _param_name(msg.param_id)
+        if name not in store:
+            node.counters["param_unknown"] += 1
+            node.statustext(MAV.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+            return
+    _send_param(node, link, addr, name)
+
+
+def _on_param_set(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    store = node.autopilot.params
+    name = _param_name(msg.param_id)
+    if name not in store:
+        node.counters["param_unknown"] += 1
+        node.statustext(MAV.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+        return
+    expected = MAV.MAV_PARAM_TYPE_INT32 if store.is_int(name) else MAV.MAV_PARAM_TYPE_REAL32
+    if int(msg.param_type) != expected:
+        node.counters["param_type_mismatch"] += 1
+        node.statustext(MAV.MAV_SEVERITY_INFO, f"[pm] param types mismatch param: {name}")
+        return
+    value = float(int_from_float_bits(msg.param_value)) if store.is_int(name) else float(msg.param_value)
+    if not math.isfinite(value) or (name == "MPC_THR_HOVER" and not 0.01 <= value <= 1.0):
+        # the physics needs 0 < hover <= 1; answer with the unchanged value so the client sees the refusal
+        node.counters["param_rejected"] += 1
+        node.statustext(MAV.MAV_SEVERITY_WARNING, f"[pm] value rejected for {name}")
+    else:
+        node.catch_up()  # the old value applied until now
+        store.set(name, value)
+        node.autopilot.on_param_changed(name)
+        logger.info("param %s set to %g", name, store.get(name))
+    _send_param(node, link, addr, name)
+
+
+# ---------------------------------------------------------------- mission (always empty)
+
+
+def _on_mission_request_list(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    mission_type = int(getattr(msg, "mission_type", 0))
+    reply = link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mission_type)
+    node.send(link, reply, [addr])
+
+
+def _on_mission_count(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    mission_type = int(getattr(msg, "mission_type", 0))
+    result = MAV.MAV_MISSION_ACCEPTED if int(msg.count) == 0 else MAV.MAV_MISSION_UNSUPPORTED
+    reply = link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type)
+    node.send(link, reply, [addr])
+
+
+def _on_mission_clear_all(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    mission_type = int(getattr(msg, "mission_type", 0))
+    reply = link.mav.mission_ack_encode(
+        msg.get_srcSystem(), msg.get_srcComponent(), MAV.MAV_MISSION_ACCEPTED, mission_type
+    )
+    node.send(link, reply, [addr])
+
+
+# ---------------------------------------------------------------- time sync, ping
+
+
+def _on_timesync(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    if int(msg.tc1) == 0:  # a request: answer with our time in ns, echoing theirs
+        now_ns = int(node.now_s() * 1e9)
+        node.send(link, link.mav.timesync_encode(now_ns, int(msg.ts1)), [addr])
+
+
+def _on_ping(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    if int(msg.target_system) == 0 and int(msg.target_component) == 0:
+        reply = link.mav.ping_encode(int(msg.time_usec), int(msg.seq), msg.get_srcSystem(), msg.get_srcComponent())
+        node.send(link, reply, [addr])
+
+
+MESSAGE_HANDLERS: dict[str, Callable[[VehicleNode, Link, Any, Address], None]] = {
+    "PARAM_REQUEST_LIST": _on_param_request_list,
+    "PARAM_REQUEST_READ": _on_param_request_read,
+    "PARAM_SET": _on_param_set,
+    "MISSION_REQUEST_LIST": _on_mission_request_list,
+    "MISSION_COUNT": _on_mission_count,
+    "MISSION_CLEAR_ALL": _on_mission_clear_all,
+    "TIMESYNC": _on_timesync,
+    "PING": _on_ping,
+}
+"""Incoming message type -> handler (setpoints and commands are the node's own)."""
