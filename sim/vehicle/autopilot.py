@@ -88,7 +88,7 @@ def landing_candidate(
 
 
 class Autopilot:
-    """The observable part of PX4's commander + navigator + position controller for one multicopter.
+    """The observable part of PX4's commander for one multicopter (auto-mode targets: ``self.navigator``).
 
     No clock and no socket: time enters only through ``advance_to(t_s)`` (physics time), and commands act at
     the current physics time ``self.t``. Texts for the user (STATUSTEXT) accumulate in ``messages``.
