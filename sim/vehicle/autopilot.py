@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -28,6 +29,7 @@ from sim.vehicle.modes import (
 from sim.vehicle.navigator import Navigator
 from sim.vehicle.params import ParamStore
 from sim.vehicle.physics import Actuation, PhysicsParams, VehicleState, advance, lag_body_rates
+from sim.vehicle.profiles import IDEAL, ResponseProfile
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +74,7 @@ def landing_candidate(
     p = params
     if nav in AUTO_MODES:
         thr_min = p.get("MPC_THR_MIN")
-        min_thrust = thr_min + (physics.hover_thrust - thr_min) * 0.1
+        min_thrust = thr_min + (p.get("MPC_THR_HOVER") - thr_min) * 0.1  # the controller's belief
     else:
         min_thrust = p.get("MPC_MANTHR_MIN") + 0.01
     v = state.velocity_ned_mps
@@ -80,7 +82,7 @@ def landing_candidate(
         return False
     if math.hypot(v[0], v[1]) > p.get("LNDMC_XY_VEL_MAX"):
         return False
-    # an accelerometer on the ground reads g; in the air it reads the thrust acceleration only
+    # an accelerometer on the ground reads g; in the air it reads the (true) thrust acceleration only
     specific_force = (
         physics.gravity_mps2 if state.on_ground else (physics.gravity_mps2 * applied.thrust / physics.hover_thrust)
     )
@@ -92,11 +94,21 @@ class Autopilot:
 
     No clock and no socket: time enters only through ``advance_to(t_s)`` (physics time), and commands act at
     the current physics time ``self.t``. Texts for the user (STATUSTEXT) accumulate in ``messages``.
+    ``profile`` says how the vehicle responds (``sim.vehicle.profiles``): the delay of offboard setpoints and
+    whether the physics' hover thrust follows MPC_THR_HOVER; the attitude lag is ``physics.attitude_lag_s``.
     """
 
-    def __init__(self, physics: PhysicsParams, params: ParamStore, state: VehicleState, t0_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        physics: PhysicsParams,
+        params: ParamStore,
+        state: VehicleState,
+        t0_s: float = 0.0,
+        profile: ResponseProfile = IDEAL,
+    ) -> None:
         self.physics = physics
         self.params = params
+        self.profile = profile
         self.state = state
         self.t = t0_s
         self.armed = False
@@ -105,7 +117,9 @@ class Autopilot:
         self.mode_after_disarm = NavState.AUTO_LOITER
         self.nav = NavState.AUTO_LOITER
         self.failsafe_action: str | None = None  # active offboard-loss fallback: hold, land, rtl, terminate
-        self.offboard_setpoint: OffboardSetpoint | None = None
+        self.offboard_setpoint: OffboardSetpoint | None = None  # the newest one received
+        self._flown_setpoint: OffboardSetpoint | None = None  # the one in effect (profile.attitude_delay_s later)
+        self._pending: deque[tuple[float, OffboardSetpoint]] = deque()  # (time it acts, setpoint)
         self.last_proof_t: float | None = None
         self.landed = True
         self.have_taken_off = False
@@ -125,8 +139,8 @@ class Autopilot:
         self.navigator.origin_alt_amsl_m = alt_amsl_m
 
     def on_param_changed(self, name: str) -> None:
-        """React to a parameter change (MPC_THR_HOVER changes the physics thrust mapping)."""
-        if name == "MPC_THR_HOVER":
+        """React to a parameter change (ideal profile: MPC_THR_HOVER changes the physics thrust mapping)."""
+        if name == "MPC_THR_HOVER" and self.profile.hover_thrust_ratio is None:
             self.physics = replace(self.physics, hover_thrust=self.params.get(name))
 
     # ---------------------------------------------------------------- derived status
@@ -206,10 +220,20 @@ class Autopilot:
     # ---------------------------------------------------------------- commands (act at self.t)
 
     def latch_offboard_setpoint(self, setpoint: OffboardSetpoint) -> None:
-        """Store a proof-of-life setpoint; it is applied only while the navigation state is OFFBOARD."""
+        """Store a proof-of-life setpoint; it is applied only while the navigation state is OFFBOARD, from
+        profile.attitude_delay_s on (the offboard signal counts from now)."""
         self.offboard_setpoint = setpoint
         self.last_proof_t = self.t
+        if self.profile.attitude_delay_s > 0.0:
+            self._pending.append((self.t + self.profile.attitude_delay_s, setpoint))
+        else:
+            self._flown_setpoint = setpoint
         self._update_modes()
+
+    def _activate_pending(self) -> None:
+        """Put into effect the delayed setpoints whose time has come."""
+        while self._pending and self._pending[0][0] <= self.t + 1e-12:
+            self._flown_setpoint = self._pending.popleft()[1]
 
     def change_mode(self, nav: NavState, signal_ok: bool) -> bool:
         """PX4 UserModeIntention::change: always allowed while disarmed, else only if the mode can run."""
@@ -307,7 +331,9 @@ class Autopilot:
         """Integrate the world and run the autopilot up to physics time t_s (no-op if t_s <= t)."""
         if not self.armed and self.state.on_ground and self.t < t_s:
             self.t = t_s  # resting, disarmed: nothing moves (the common idle case, kept cheap)
+            self._activate_pending()
         while self.t < t_s:
+            self._activate_pending()
             self._update_modes()
             remaining = t_s - self.t
             dt = min(remaining, self._chunk_limit())
@@ -317,10 +343,10 @@ class Autopilot:
             actuation = self._actuation()
             self.applied = actuation
             self.state, end_actuation = advance(self.state, actuation, dt, self.physics)
-            sp = self.offboard_setpoint
+            sp = self._flown_setpoint
             if self.nav == NavState.OFFBOARD and self.armed and sp is not None and sp.body_rates_radps is not None:
                 # the rate integration continues from where it got to
-                self.offboard_setpoint = replace(sp, attitude_q=end_actuation.attitude_q)
+                self._flown_setpoint = replace(sp, attitude_q=end_actuation.attitude_q)
             self.t = t_s if dt >= remaining else self.t + dt
             self._after_step()
         self._update_modes()
@@ -330,8 +356,9 @@ class Autopilot:
         return CONTROL_DT_S if uses_controller else OFFBOARD_CHUNK_S
 
     def _next_deadline(self) -> float | None:
-        """Physics time of the next offboard-loss or auto-disarm event, to end a chunk exactly there."""
-        deadlines = []
+        """Physics time of the next offboard-loss, auto-disarm or delayed-setpoint event, to end a chunk
+        exactly there."""
+        deadlines = [self._pending[0][0]] if self._pending else []
         if self.armed and not self.landed and self._landing_candidate_since is not None:
             deadlines.append(self._landing_candidate_since + self.params.get("LNDMC_TRIG_TIME"))
         if self.armed and self.user_mode == NavState.OFFBOARD and self.last_proof_t is not None:
@@ -433,8 +460,8 @@ class Autopilot:
         if not self.armed or self.nav == NavState.TERMINATION:
             return Actuation(self.state.attitude_q, 0.0)
         if self.nav == NavState.OFFBOARD:
-            sp = self.offboard_setpoint
+            sp = self._flown_setpoint
             if sp is None:
                 return Actuation(self.navigator.level_attitude(), 0.0)
             return Actuation(sp.attitude_q, sp.thrust, sp.body_rates_radps)
-        return self.navigator.actuation(self.nav, self.state, self.landed, self.home_ned, self.physics)
+        return self.navigator.actuation(self.nav, self.state, self.landed, self.home_ned, self.physics.gravity_mps2)

@@ -13,6 +13,7 @@ import math
 import os
 import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from sim.vehicle.autopilot import Autopilot
@@ -21,6 +22,7 @@ from sim.vehicle.links import LinkConfig
 from sim.vehicle.node import NodeConfig, VehicleNode
 from sim.vehicle.params import ParamStore
 from sim.vehicle.physics import PhysicsParams, VehicleState
+from sim.vehicle.profiles import PROFILES
 from sim.vehicle.telemetry import GeoOrigin
 
 logger = logging.getLogger(__name__)
@@ -72,7 +74,19 @@ def build_parser() -> argparse.ArgumentParser:
     phy = p.add_argument_group("physics")
     phy.add_argument("--mass-kg", type=float, default=2.618, help="vehicle mass [kg]")
     phy.add_argument("--gravity", type=float, default=9.81, help="gravity [m/s^2]")
-    phy.add_argument("--hover-thrust", type=float, default=0.5, help="initial MPC_THR_HOVER; F = m g u / MPC_THR_HOVER")
+    phy.add_argument(
+        "--profile",
+        choices=tuple(PROFILES),
+        default="ideal",
+        help="response profile: ideal (instant attitude, true hover = MPC_THR_HOVER) or px4 (PX4 SIH's "
+        "identified attitude delay and lag, true hover thrust 2 %% below MPC_THR_HOVER); see docs/vehicle.md",
+    )
+    phy.add_argument(
+        "--hover-thrust",
+        type=float,
+        default=0.5,
+        help="initial MPC_THR_HOVER; F = m g u / u_hover with u_hover = MPC_THR_HOVER (ideal) or the profile's",
+    )
     phy.add_argument("--init-ned", type=_triple, default=(0.0, 0.0, 0.0), help="initial position N,E,D [m]")
     phy.add_argument("--init-vel-ned", type=_triple, default=(0.0, 0.0, 0.0), help="initial velocity N,E,D [m/s]")
     phy.add_argument(
@@ -81,7 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=(47.397742, 8.545594, 488.0),
         help="LAT,LON,ALT [deg, deg, m AMSL] of the local NED origin (PX4 SITL's default home)",
     )
-    phy.add_argument("--attitude-lag-s", type=float, default=0.0, help="attitude response time constant [s]")
+    phy.add_argument(
+        "--attitude-lag-s", type=float, default=None, help="attitude response time constant [s]; unset: the profile's"
+    )
+    phy.add_argument(
+        "--attitude-delay-s", type=float, default=None, help="offboard setpoint delay [s]; unset: the profile's"
+    )
     phy.add_argument("--noise-std", type=float, default=0.0, help="position [m] / velocity [m/s] noise std")
     phy.add_argument("--seed", type=int, default=None, help="noise seed (default: random, logged)")
     phy.add_argument("--ground-down-m", type=float, default=0.0, help="NED down coordinate of the ground [m]")
@@ -119,11 +138,16 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         raise ValueError("--telemetry-rate-scale must be > 0")
     if not (math.isfinite(args.noise_std) and args.noise_std >= 0.0):
         raise ValueError("--noise-std must be >= 0")
+    profile = PROFILES[args.profile]
+    if args.attitude_lag_s is not None:
+        profile = replace(profile, attitude_lag_s=args.attitude_lag_s)
+    if args.attitude_delay_s is not None:
+        profile = replace(profile, attitude_delay_s=args.attitude_delay_s)
     physics = PhysicsParams(
         mass_kg=args.mass_kg,
         gravity_mps2=args.gravity,
-        hover_thrust=args.hover_thrust,
-        attitude_lag_s=args.attitude_lag_s,
+        hover_thrust=profile.true_hover_thrust(args.hover_thrust),
+        attitude_lag_s=profile.attitude_lag_s,
         ground_down_m=None if args.no_ground else args.ground_down_m,
     )
     params = ParamStore(
@@ -134,7 +158,15 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         }
     )
     state = VehicleState.initial(args.init_ned, args.init_vel_ned, 0.0, physics)
-    autopilot = Autopilot(physics, params, state)
+    autopilot = Autopilot(physics, params, state, profile=profile)
+    logger.info(
+        "response profile %s: setpoint delay %.3f s, attitude lag %.3f s, true hover thrust %.4f (MPC_THR_HOVER %.4f)",
+        profile.name,
+        profile.attitude_delay_s,
+        profile.attitude_lag_s,
+        physics.hover_thrust,
+        args.hover_thrust,
+    )
     signing_key = load_signing_key(args.signing_key) if args.signing_key is not None else None
     seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little")
     if args.noise_std > 0.0:

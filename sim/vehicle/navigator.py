@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.vehicle.modes import NavState
 from sim.vehicle.params import ParamStore
-from sim.vehicle.physics import Actuation, PhysicsParams, VehicleState, quat_from_euler, quat_to_euler
+from sim.vehicle.physics import Actuation, VehicleState, quat_from_euler, quat_to_euler
 from sim.vehicle.position_control import landing_speed, position_velocity_command, velocity_control
 
 SEVERITY_CRITICAL = mavlink2.MAV_SEVERITY_CRITICAL
@@ -112,7 +112,7 @@ class Navigator:
         state: VehicleState,
         landed: bool,
         home_ned: np.ndarray,
-        physics: PhysicsParams,
+        gravity_mps2: float,
     ) -> Actuation:
         """What the attitude controller holds in an auto mode (and in any other armed, non-offboard one)."""
         params = self._params
@@ -146,4 +146,5 @@ class Navigator:
                 params.get("MPC_Z_VEL_MAX_UP"),
                 params.get("MPC_Z_VEL_MAX_DN"),
             )
-        return velocity_control(v_cmd, state, self.hold_yaw_rad, physics, acc, tilt)
+        hover = params.get("MPC_THR_HOVER")  # the controller's belief, not the physics' truth
+        return velocity_control(v_cmd, state, self.hold_yaw_rad, gravity_mps2, hover, acc, tilt)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from sim.vehicle.params import ParamStore
-from sim.vehicle.physics import Actuation, PhysicsParams, VehicleState, quat_from_rotation_matrix
+from sim.vehicle.physics import Actuation, VehicleState, quat_from_rotation_matrix
 
 K_P_XY = 0.95  # MPC_XY_P
 K_P_Z = 1.0  # MPC_Z_P
@@ -27,16 +27,18 @@ def velocity_control(
     velocity_cmd_ned: np.ndarray,
     state: VehicleState,
     yaw_rad: float,
-    physics: PhysicsParams,
+    gravity_mps2: float,
+    hover_thrust: float,
     acc_hor_max: float,
     tilt_max_rad: float,
 ) -> Actuation:
     """Attitude and thrust that track a velocity command (P on velocity, acceleration limits), pure.
 
     The commanded acceleration a_cmd is turned into the thrust acceleration f = a_cmd - g e_z; the body z axis
-    is aligned with -f, the heading kept at yaw_rad, and the thrust is |f| u_hover / g.
+    is aligned with -f, the heading kept at yaw_rad, and the thrust is |f| u_hover / g (u_hover: what the
+    controller believes, MPC_THR_HOVER).
     """
-    g = physics.gravity_mps2
+    g = gravity_mps2
     err = velocity_cmd_ned - state.velocity_ned_mps
     a_xy = K_V_XY * err[:2]
     a_z = min(ACC_DOWN_MAX, max(-ACC_UP_MAX, K_V_Z * err[2]))
@@ -53,7 +55,7 @@ def velocity_control(
     b2 /= math.sqrt(float(b2 @ b2))
     b1 = np.cross(b2, b3)
     q = quat_from_rotation_matrix(np.column_stack((b1, b2, b3)))
-    thrust = min(1.0, max(0.0, mag * physics.hover_thrust / g))
+    thrust = min(1.0, max(0.0, mag * hover_thrust / g))
     return Actuation(q, thrust)
 
 
