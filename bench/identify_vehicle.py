@@ -113,6 +113,7 @@ def read_recording(path: str) -> Recording:
     log = mavutil.mavlink_connection(path, dialect="common")
     cmd: list[tuple[float, float, float, float, float]] = []
     att: list[tuple[float, int, float, float, float]] = []
+    att_q: list[tuple[float, int, float, float, float]] = []
     pos: list[tuple[float, int, float, float, float]] = []
     beats: list[tuple[float, bool]] = []
     autopilot = "px4"
@@ -125,6 +126,9 @@ def read_recording(path: str) -> Recording:
             cmd.append((t, *quat_to_euler(np.asarray(msg.q, dtype=float)), float(msg.thrust)))
         elif not sent and kind == "ATTITUDE":
             att.append((t, int(msg.time_boot_ms), msg.roll, msg.pitch, msg.yaw))
+        elif not sent and kind == "ATTITUDE_QUATERNION":  # ArduCopter streams this one, not ATTITUDE
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+            att_q.append((t, int(msg.time_boot_ms), *quat_to_euler(q)))
         elif not sent and kind == "LOCAL_POSITION_NED":
             pos.append((t, int(msg.time_boot_ms), msg.vx, msg.vy, msg.vz))
         elif not sent and kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != 6:
@@ -134,6 +138,7 @@ def read_recording(path: str) -> Recording:
             else:
                 flying = msg.custom_mode == PX4_OFFBOARD
             beats.append((t, flying and bool(msg.base_mode & SAFETY_ARMED)))
+    att = att or att_q
     if not cmd or not att or not pos:
         raise ValueError(f"{path}: no SET_ATTITUDE_TARGET, ATTITUDE or LOCAL_POSITION_NED")
     a = np.array(att)
@@ -264,7 +269,9 @@ def hover_thrust(rec: Recording, thrust_delay_s: float) -> HoverFit:
         pitch = np.interp(t, rec.att_t, rec.att_euler[:, 1])
         a_down = (np.interp(t + 0.1, t, vd) - np.interp(t - 0.1, t, vd)) / 0.2
         keep = (t > t[0] + 0.2) & (t < t[-1] - 0.2)
-        xs.append((u * np.cos(roll) * np.cos(pitch))[keep])
+        # ArduCopter's angle boost divides the thrust by the actual cos(tilt): its vertical part is u itself
+        tilt_factor = 1.0 if rec.autopilot == "ardupilot" else np.cos(roll) * np.cos(pitch)
+        xs.append((u * tilt_factor)[keep])
         vs.append(vd[keep])
         ys.append(G_MPS2 - a_down[keep])
     x, v, y = np.concatenate(xs), np.concatenate(vs), np.concatenate(ys)

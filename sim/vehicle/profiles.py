@@ -55,12 +55,15 @@ IDEAL = ResponseProfile("ideal", attitude_delay_s=0.0, attitude_lag_s=0.0, hover
 
 PX4 = ResponseProfile(
     "px4",
-    # roll and pitch of PX4 SIH, identified from two recordings (96 s of OFFBOARD flight): delay 64-106 ms,
-    # lag 64-74 ms (one fit 158 ms); the total, ~150-180 ms, is what "180-190 ms late" measures by eye
-    attitude_delay_s=0.085,
-    attitude_lag_s=0.07,
-    # true hover ~0.49 against MPC_THR_HOVER 0.5: least squares with linear drag 0.49-0.50, and the
-    # open-loop hover at u = 0.5 climbing steadily at 0.19 m/s against drag gives 0.491
+    # PX4 SIH's roll and pitch, one delay and lag for both (bench/identify_vehicle.py on two recordings, 96 s
+    # of OFFBOARD flight): 72 ms + 68 ms (ex2_one), 106 ms + 118 ms (ex2 follower 1, noisier); the replay of
+    # both through this profile is within 0.38 / 0.31 deg and 0.72 / 1.40 deg RMS (roll / pitch), against
+    # 1.28 / 1.47 and 1.72 / 3.38 deg for the ideal response. Yaw is barely excited there and not fitted: it
+    # gets the same response (the lag acts on the whole rotation).
+    attitude_delay_s=0.08,
+    attitude_lag_s=0.08,
+    # true hover ~0.49 against MPC_THR_HOVER 0.5: least squares with a linear drag term 0.492-0.500, and the
+    # open-loop hover at u = 0.5 climbing steadily at 0.19 m/s against that drag gives 0.491
     hover_thrust_ratio=0.98,
 )
 

@@ -6,14 +6,14 @@ recorded times, into the pure ``Autopilot`` with the ``px4`` profile (setpoint d
 lag), and its attitude is compared with the recorded one at the recorded sample times.
 
 Tolerance: RMS of the roll and pitch errors below 0.5 deg. The identification (``bench/identify_vehicle.py``)
-fits this recording to 0.35 deg (roll) and 0.23 deg (pitch) with a delay and a lag per axis; the profile uses
-one pair for all axes, along the geodesic, so it is allowed a little more. The ``ideal`` profile (commanded
-attitude applied at once) must be at least 2.5 times worse (it is ~1.3-1.4 deg), so the test can fail.
+fits this recording to 0.30 deg with its own delay and lag (72 ms, 68 ms); the profile's pair (80 ms, 80 ms)
+is a compromise with a second recording, and replays this one to 0.38 / 0.31 deg (roll / pitch). The ``ideal``
+profile (commanded attitude applied at once: 1.28 / 1.47 deg) must be at least 2.5 times worse, so the test
+can fail.
 """
 
 from __future__ import annotations
 
-import math
 import struct
 from pathlib import Path
 
@@ -144,4 +144,5 @@ def test_px4_profile_true_hover_thrust_is_below_its_parameter() -> None:
     # recorded: MPC_THR_HOVER reads 0.5, the identified true hover thrust is ~0.49
     assert PX4.true_hover_thrust(0.5) == pytest.approx(0.49, abs=0.005)
     assert IDEAL.true_hover_thrust(0.5) == 0.5
-    assert math.isclose(PX4.attitude_delay_s + PX4.attitude_lag_s, 0.155, abs_tol=0.03)
+    # identified total lateness (delay + lag) of roll and pitch: 140 ms and 224 ms in two recordings
+    assert 0.14 <= PX4.attitude_delay_s + PX4.attitude_lag_s <= 0.224
