@@ -29,7 +29,13 @@ from sim.vehicle.modes import (
 from sim.vehicle.navigator import Navigator
 from sim.vehicle.params import ParamStore
 from sim.vehicle.physics import Actuation, PhysicsParams, VehicleState, advance, lag_body_rates
-from sim.vehicle.profiles import IDEAL, ResponseProfile
+from sim.vehicle.profiles import (
+    IDEAL,
+    ResponseProfile,
+    angle_boost_factor,
+    hover_learning_applies,
+    learned_hover_thrust,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +43,7 @@ MAV = mavlink2  # enum and message constants of the common dialect
 
 CONTROL_DT_S = 0.01  # internal position controller period (auto modes), in physics time
 OFFBOARD_CHUNK_S = 0.05  # longest physics chunk while no internal controller runs (exact integration anyway)
+BOOST_CHUNK_S = 0.0025  # angle boost re-evaluated at ArduCopter's 400 Hz loop (the tilt moves under the lag)
 
 # MAV_RESULT
 ACCEPTED = MAV.MAV_RESULT_ACCEPTED
@@ -348,12 +355,23 @@ class Autopilot:
                 # the rate integration continues from where it got to
                 self._flown_setpoint = replace(sp, attitude_q=end_actuation.attitude_q)
             self.t = t_s if dt >= remaining else self.t + dt
+            if self.profile.hover_learning:
+                self._learn_hover_thrust(dt)
             self._after_step()
         self._update_modes()
 
     def _chunk_limit(self) -> float:
         uses_controller = self.armed and self.nav not in (NavState.OFFBOARD, NavState.TERMINATION)
+        boosts = self.profile.angle_boost and self.armed and self.nav == NavState.OFFBOARD  # boost follows tilt
+        if boosts:
+            return BOOST_CHUNK_S
         return CONTROL_DT_S if uses_controller else OFFBOARD_CHUNK_S
+
+    def _learn_hover_thrust(self, dt_s: float) -> None:
+        """ArduPilot's hover-throttle learner, on MPC_THR_HOVER (the belief, never the physics' truth)."""
+        if self.armed and not self.landed and self.applied.thrust > 0.0 and hover_learning_applies(self.state):
+            hover = learned_hover_thrust(self.params.get("MPC_THR_HOVER"), self.applied.thrust, dt_s)
+            self.params.set("MPC_THR_HOVER", hover)
 
     def _next_deadline(self) -> float | None:
         """Physics time of the next offboard-loss, auto-disarm or delayed-setpoint event, to end a chunk
@@ -463,5 +481,8 @@ class Autopilot:
             sp = self._flown_setpoint
             if sp is None:
                 return Actuation(self.navigator.level_attitude(), 0.0)
-            return Actuation(sp.attitude_q, sp.thrust, sp.body_rates_radps)
+            thrust = sp.thrust
+            if self.profile.angle_boost:  # ArduPilot: boosted by the actual tilt, not the commanded one
+                thrust = min(1.0, thrust * angle_boost_factor(self.state.attitude_q))
+            return Actuation(sp.attitude_q, thrust, sp.body_rates_radps)
         return self.navigator.actuation(self.nav, self.state, self.landed, self.home_ned, self.physics.gravity_mps2)

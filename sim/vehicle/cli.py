@@ -78,14 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile",
         choices=tuple(PROFILES),
         default="ideal",
-        help="response profile: ideal (instant attitude, true hover = MPC_THR_HOVER) or px4 (PX4 SIH's "
-        "identified attitude delay and lag, true hover thrust 2 %% below MPC_THR_HOVER); see docs/vehicle.md",
+        help="response profile: ideal (instant attitude, true hover = MPC_THR_HOVER), px4 (PX4 SIH's "
+        "identified attitude delay and lag, true hover thrust 2 %% below MPC_THR_HOVER) or ardupilot "
+        "(ArduCopter's delay and lag, angle boost by the actual tilt, hover-thrust learning); see docs/vehicle.md",
     )
     phy.add_argument(
         "--hover-thrust",
         type=float,
-        default=0.5,
-        help="initial MPC_THR_HOVER; F = m g u / u_hover with u_hover = MPC_THR_HOVER (ideal) or the profile's",
+        default=None,
+        help="initial MPC_THR_HOVER (unset: the profile's, 0.5 or ArduCopter's 0.39); F = m g u / u_hover with "
+        "u_hover = MPC_THR_HOVER (ideal) or the profile's true hover thrust",
     )
     phy.add_argument("--init-ned", type=_triple, default=(0.0, 0.0, 0.0), help="initial position N,E,D [m]")
     phy.add_argument("--init-vel-ned", type=_triple, default=(0.0, 0.0, 0.0), help="initial velocity N,E,D [m/s]")
@@ -139,6 +141,7 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
     if not (math.isfinite(args.noise_std) and args.noise_std >= 0.0):
         raise ValueError("--noise-std must be >= 0")
     profile = PROFILES[args.profile]
+    hover_param = profile.default_hover_thrust if args.hover_thrust is None else args.hover_thrust
     if args.attitude_lag_s is not None:
         profile = replace(profile, attitude_lag_s=args.attitude_lag_s)
     if args.attitude_delay_s is not None:
@@ -146,13 +149,13 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
     physics = PhysicsParams(
         mass_kg=args.mass_kg,
         gravity_mps2=args.gravity,
-        hover_thrust=profile.true_hover_thrust(args.hover_thrust),
+        hover_thrust=profile.true_hover_thrust(hover_param),
         attitude_lag_s=profile.attitude_lag_s,
         ground_down_m=None if args.no_ground else args.ground_down_m,
     )
     params = ParamStore(
         {
-            "MPC_THR_HOVER": args.hover_thrust,
+            "MPC_THR_HOVER": hover_param,
             "COM_OBL_RC_ACT": 5 if args.failsafe == "hold" else 4,
             "MAV_SYS_ID": sysid,
         }
@@ -165,7 +168,7 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         profile.attitude_delay_s,
         profile.attitude_lag_s,
         physics.hover_thrust,
-        args.hover_thrust,
+        hover_param,
     )
     signing_key = load_signing_key(args.signing_key) if args.signing_key is not None else None
     seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little")

@@ -11,14 +11,29 @@ autopilots flying this project's agents (``python bench/identify_vehicle.py PATH
   follows it as a first-order lag of time constant ``attitude_lag_s`` (``sim.vehicle.physics``: along the
   geodesic); the true hover thrust is ``hover_thrust_ratio`` times the initial MPC_THR_HOVER and does not
   change when the parameter is set (a parameter does not change a vehicle's mass).
+* ``ardupilot``: ArduCopter SITL (quad) in GUIDED_NOGPS with GUID_OPTIONS 8 (thrust, not climb rate), as far as
+  its response goes (the vehicle still speaks PX4's protocol): its identified delay and lag; the offboard thrust
+  boosted by the *actual* tilt (ATC_ANGLE_BOOST, ``AC_AttitudeControl_Multi::get_throttle_boosted``); the
+  true hover thrust below the parameter (MOT_THST_HOVER 0.39 against ~0.36), and hover-thrust learning
+  (MOT_HOVER_LEARN, ``Copter::update_throttle_hover``) moving MPC_THR_HOVER, which stands for MOT_THST_HOVER
+  here, toward the throttle flown in level hover.
 
-Pure values only.
+Pure values and functions only.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
+
+from sim.vehicle.physics import VehicleState, body_z_axis_ned, quat_to_euler
+
+HOVER_LEARN_TC_S = 10.0  # AP_MOTORS_THST_HOVER_TC: time constant of ArduPilot's hover-throttle learner
+HOVER_LEARN_RANGE = (0.125, 0.6875)  # AP_MOTORS_THST_HOVER_MIN / _MAX
+HOVER_LEARN_MAX_SPEED_MPS = 0.6  # learns only while the vertical speed is below 60 cm/s ...
+HOVER_LEARN_MAX_TILT_RAD = math.radians(5.0)  # ... and roll and pitch are within 5 deg
 
 
 @dataclass(frozen=True)
@@ -34,6 +49,12 @@ class ResponseProfile:
     hover_thrust_ratio: float | None
     """True hover thrust / initial MPC_THR_HOVER, fixed for the run; None: the truth is MPC_THR_HOVER at all
     times (it follows PARAM_SET)."""
+    default_hover_thrust: float = 0.5
+    """MPC_THR_HOVER at boot when ``--hover-thrust`` is not given (PX4: 0.5; ArduCopter's MOT_THST_HOVER: 0.39)."""
+    angle_boost: bool = False
+    """Offboard thrust divided by the actual cos(tilt) (ArduPilot ATC_ANGLE_BOOST)."""
+    hover_learning: bool = False
+    """MPC_THR_HOVER learns the throttle flown in level hover (ArduPilot MOT_HOVER_LEARN = 2)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.attitude_delay_s) and self.attitude_delay_s >= 0.0):
@@ -67,5 +88,40 @@ PX4 = ResponseProfile(
     hover_thrust_ratio=0.98,
 )
 
-PROFILES: dict[str, ResponseProfile] = {profile.name: profile for profile in (IDEAL, PX4)}
+ARDUPILOT = ResponseProfile(
+    "ardupilot",
+    # ArduCopter SITL's roll and pitch (bench/identify_vehicle.py, one recording, 34 s of GUIDED_NOGPS):
+    # delay 80 / 78 ms, lag 132 / 138 ms
+    attitude_delay_s=0.08,
+    attitude_lag_s=0.135,
+    # recorded: MOT_THST_HOVER 0.39 at boot against a true ~0.36
+    hover_thrust_ratio=0.36 / 0.39,
+    default_hover_thrust=0.39,
+    angle_boost=True,
+    hover_learning=True,
+)
+
+PROFILES: dict[str, ResponseProfile] = {profile.name: profile for profile in (IDEAL, PX4, ARDUPILOT)}
 """Profiles by name, as ``--profile`` selects them."""
+
+
+def angle_boost_factor(attitude_q: np.ndarray) -> float:
+    """ArduPilot's thrust boost for the actual attitude: 1 / cos(tilt), cos(tilt) limited to [0.1, 1], faded out
+    beyond ~84 deg of tilt (inverted_factor = 10 cos(tilt), limited to [0, 1])."""
+    cos_tilt = float(body_z_axis_ned(attitude_q)[2])  # body down axis . NED down = cos(roll) cos(pitch)
+    inverted_factor = min(1.0, max(0.0, 10.0 * cos_tilt))
+    return inverted_factor / min(1.0, max(0.1, cos_tilt))
+
+
+def hover_learning_applies(state: VehicleState) -> bool:
+    """ArduCopter learns only in a level, slow hover: |v_down| < 0.6 m/s, |roll| and |pitch| < 5 deg."""
+    if abs(float(state.velocity_ned_mps[2])) >= HOVER_LEARN_MAX_SPEED_MPS:
+        return False
+    roll, pitch, _ = quat_to_euler(state.attitude_q)
+    return abs(roll) < HOVER_LEARN_MAX_TILT_RAD and abs(pitch) < HOVER_LEARN_MAX_TILT_RAD
+
+
+def learned_hover_thrust(hover: float, throttle: float, dt_s: float) -> float:
+    """One step of ArduPilot's learner: hover += dt / (dt + TC) (throttle - hover), within its range."""
+    hover += dt_s / (dt_s + HOVER_LEARN_TC_S) * (throttle - hover)
+    return min(HOVER_LEARN_RANGE[1], max(HOVER_LEARN_RANGE[0], hover))
