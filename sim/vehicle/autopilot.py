@@ -227,13 +227,15 @@ class Autopilot:
     # ---------------------------------------------------------------- commands (act at self.t)
 
     def latch_offboard_setpoint(self, setpoint: OffboardSetpoint) -> None:
-        """Store a proof-of-life setpoint; it is applied only while the navigation state is OFFBOARD, from
-        profile.attitude_delay_s on (the offboard signal counts from now)."""
+        """Store a proof-of-life setpoint; it is applied only while the navigation state is OFFBOARD, armed
+        profile.attitude_delay_s after now (the offboard signal counts from now). While disarmed it is in
+        effect at once: the stream that runs before arming is what the vehicle flies when it arms."""
         self.offboard_setpoint = setpoint
         self.last_proof_t = self.t
-        if self.profile.attitude_delay_s > 0.0:
+        if self.profile.attitude_delay_s > 0.0 and self.armed:
             self._pending.append((self.t + self.profile.attitude_delay_s, setpoint))
         else:
+            self._pending.clear()
             self._flown_setpoint = setpoint
         self._update_modes()
 

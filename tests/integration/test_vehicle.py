@@ -454,6 +454,32 @@ def test_lockstep_advances_time_exactly_and_measures_offboard_loss_in_sim_time(s
     assert stats["mode_changes"][-1] == [pytest.approx(2.0), "Hold"]  # exactly at 1000 ms + COM_OF_LOSS_T
 
 
+def test_px4_profile_delays_and_lags_the_attitude_and_hovers_below_its_parameter(spawn, connect) -> None:
+    vehicle = spawn("--profile", "px4", "--lockstep", "--no-ground", "--init-ned", "0,0,-10")
+    c = connect(vehicle.api_remote)
+    c.wait("HEARTBEAT", timeout_s=10.0)
+    c.conn.mav.param_request_read_send(1, 1, b"MPC_THR_HOVER", -1)
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "MPC_THR_HOVER").param_value == pytest.approx(0.5)
+    for _ in range(8):
+        c.setpoint(0.49, t_ms=0)  # the true hover thrust of the px4 profile (0.98 x MPC_THR_HOVER)
+        time.sleep(0.05)
+    assert c.set_mode(6).result == MAV.MAV_RESULT_ACCEPTED
+    assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == MAV.MAV_RESULT_ACCEPTED
+    c.setpoint(0.49, t_ms=1000)
+    lpn = c.wait("LOCAL_POSITION_NED", lambda m: m.time_boot_ms == 1000, timeout_s=2.0)
+    assert lpn.z == pytest.approx(-10.0, abs=1e-5) and lpn.vz == pytest.approx(0.0, abs=1e-6)  # 0.49 hovers
+    roll = math.radians(20.0)
+    c.setpoint(0.49, q=quat_roll(roll), t_ms=1000)  # latched at 1.0 s, acts 80 ms later
+    c.setpoint(0.49, q=quat_roll(roll), t_ms=1080)
+    att = c.wait("ATTITUDE", lambda m: m.time_boot_ms == 1080, timeout_s=2.0)
+    assert att.roll == pytest.approx(0.0, abs=1e-6)  # still level after the delay
+    c.setpoint(0.49, q=quat_roll(roll), t_ms=1160)
+    att = c.wait("ATTITUDE", lambda m: m.time_boot_ms == 1160, timeout_s=2.0)
+    # one lag time constant (80 ms) after the delay: 1 - e^-1 of the step (float32 on the wire)
+    assert att.roll == pytest.approx(roll * (1.0 - math.exp(-1.0)), abs=1e-5)
+    assert vehicle.stop() == 0
+
+
 def test_lockstep_takeoff_hold_land_and_auto_disarm(spawn, connect) -> None:
     vehicle = spawn("--lockstep")
     c = connect(vehicle.api_remote)

@@ -30,19 +30,15 @@ G = 9.81
 
 
 def flying(profile: ResponseProfile, hover_param: float, thrust: float) -> Autopilot:
-    """Armed in OFFBOARD, level, in the air (no ground), a level setpoint at `thrust` latched at t = 0.
-
-    Until that setpoint acts (the profile's delay) the motors are at zero: the vehicle starts climbing at
-    g * delay so that it is at rest when the setpoint takes over.
-    """
+    """Armed in OFFBOARD, level, at rest in the air (no ground), flying a level setpoint at `thrust` latched
+    before arming (in effect at once: the delay applies to setpoints received while armed)."""
     physics = PhysicsParams(
         gravity_mps2=G,
         hover_thrust=profile.true_hover_thrust(hover_param),
         attitude_lag_s=profile.attitude_lag_s,
         ground_down_m=None,
     )
-    v0 = np.array([0.0, 0.0, -G * profile.attitude_delay_s])
-    state = VehicleState(np.array([0.0, 0.0, -10.0]), v0, quat_from_euler(0.0, 0.0, 0.0))
+    state = VehicleState(np.array([0.0, 0.0, -10.0]), np.zeros(3), quat_from_euler(0.0, 0.0, 0.0))
     ap = Autopilot(physics, ParamStore({"MPC_THR_HOVER": hover_param}), state, profile=profile)
     ap.latch_offboard_setpoint(OffboardSetpoint(quat_from_euler(0.0, 0.0, 0.0), thrust, None, 7))
     assert ap.change_mode(NavState.OFFBOARD, signal_ok=True)
@@ -76,11 +72,10 @@ def test_px4_hover_parameter_does_not_change_the_physics() -> None:
     ap.params.set("MPC_THR_HOVER", 0.6)
     ap.on_param_changed("MPC_THR_HOVER")
     assert ap.physics.hover_thrust == pytest.approx(0.49)
-    # at the parameter's hover thrust the vehicle climbs at g (0.5 / 0.49 - 1) = 0.2 m/s^2 once the setpoint acts
+    # at the parameter's hover thrust the vehicle climbs at g (0.5 / 0.49 - 1) = 0.2 m/s^2
     ap2 = flying(PX4, 0.5, 0.5)
     ap2.advance_to(0.9)  # within COM_OF_LOSS_T of the one setpoint
-    climb_s = 0.9 - PX4.attitude_delay_s
-    assert -ap2.state.velocity_ned_mps[2] == pytest.approx(G * (0.5 / 0.49 - 1.0) * climb_s, abs=1e-9)
+    assert -ap2.state.velocity_ned_mps[2] == pytest.approx(G * (0.5 / 0.49 - 1.0) * 0.9, abs=1e-9)
 
 
 def test_px4_setpoint_acts_after_the_delay_then_lags_with_its_time_constant() -> None:
