@@ -91,11 +91,12 @@ PX4 = ResponseProfile(
 ARDUPILOT = ResponseProfile(
     "ardupilot",
     # ArduCopter SITL's roll and pitch (bench/identify_vehicle.py, one recording, 34 s of GUIDED_NOGPS):
-    # delay 80 / 78 ms, lag 132 / 138 ms
+    # one delay and lag for both 78 ms + 136 ms (per axis 80 + 132, 78 + 138)
     attitude_delay_s=0.08,
     attitude_lag_s=0.135,
-    # recorded: MOT_THST_HOVER 0.39 at boot against a true ~0.36
-    hover_thrust_ratio=0.36 / 0.39,
+    # MOT_THST_HOVER 0.39 at boot; true hover 0.367 identified (boosted thrust, with or without a drag term
+    # 0.367-0.368), where ArduCopter's own learner was heading (0.368)
+    hover_thrust_ratio=0.367 / 0.39,
     default_hover_thrust=0.39,
     angle_boost=True,
     hover_learning=True,

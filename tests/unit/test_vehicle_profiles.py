@@ -122,10 +122,10 @@ def test_ardupilot_boost_by_actual_tilt_holds_altitude_in_a_tilted_hover(
 
 
 def test_ardupilot_hover_learning_converges_with_its_time_constant() -> None:
-    true_hover = ARDUPILOT.true_hover_thrust(0.39)  # 0.36
+    true_hover = ARDUPILOT.true_hover_thrust(0.39)  # 0.367
     ap = flying(ARDUPILOT, 0.39, true_hover)
     stream(ap, quat_from_euler(0.0, 0.0, 0.0), true_hover, 10.0)
-    # d hover / dt = (throttle - hover) / 10 s, throttle = 0.36 in level hover (boost 1): 0.03 e^-1 left at 10 s
+    # d hover / dt = (throttle - hover) / 10 s, throttle = true hover in level hover (boost 1): e^-1 left at 10 s
     # (chunks of 2.5 ms: dt / (dt + TC) per chunk differs from the continuous filter by < 1e-5 over 10 s)
     expected = true_hover + (0.39 - true_hover) * math.exp(-1.0)
     assert ap.params.get("MPC_THR_HOVER") == pytest.approx(expected, abs=1e-4)

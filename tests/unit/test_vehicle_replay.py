@@ -1,15 +1,18 @@
-"""Replay of a real PX4 SIH flight through the simulated vehicle's response profiles (sim.vehicle.profiles).
+"""Replay of real PX4 SIH and ArduCopter SITL flights through the simulated vehicle's response profiles
+(sim.vehicle.profiles).
 
-The recording (a follower's .tlog of this project flying PX4 SIH in OFFBOARD, both directions) gives the
-SET_ATTITUDE_TARGETs the agent sent and the ATTITUDE PX4 reported. The recorded commands are fed, at their
-recorded times, into the pure ``Autopilot`` with the ``px4`` profile (setpoint delay + first-order attitude
-lag), and its attitude is compared with the recorded one at the recorded sample times.
+A recording (a follower's .tlog of this project flying the autopilot in OFFBOARD / GUIDED_NOGPS, both
+directions) gives the SET_ATTITUDE_TARGETs the agent sent and the attitude the autopilot reported (ATTITUDE
+from PX4, ATTITUDE_QUATERNION from ArduCopter). The recorded commands are fed, at their recorded times, into
+the pure ``Autopilot`` with the ``px4`` / ``ardupilot`` profile (setpoint delay + first-order attitude lag),
+and its attitude is compared with the recorded one at the recorded sample times.
 
 Tolerance: RMS of the roll and pitch errors below 0.5 deg. The identification (``bench/identify_vehicle.py``)
 fits this recording to 0.30 deg with its own delay and lag (72 ms, 68 ms); the profile's pair (80 ms, 80 ms)
 is a compromise with a second recording, and replays this one to 0.38 / 0.31 deg (roll / pitch). The ``ideal``
 profile (commanded attitude applied at once: 1.28 / 1.47 deg) must be at least 2.5 times worse, so the test
-can fail.
+can fail. ArduCopter: the same bound (identified fit 0.34 deg with 78 + 136 ms; ``ardupilot`` replays it to
+0.31 / 0.37 deg, ``ideal`` to 2.30 / 3.27 deg).
 """
 
 from __future__ import annotations
@@ -25,14 +28,18 @@ from sim.vehicle.autopilot import Autopilot, OffboardSetpoint
 from sim.vehicle.modes import NavState
 from sim.vehicle.params import ParamStore
 from sim.vehicle.physics import PhysicsParams, VehicleState, quat_from_euler, quat_normalize, quat_to_euler
-from sim.vehicle.profiles import IDEAL, PX4, ResponseProfile
+from sim.vehicle.profiles import ARDUPILOT, IDEAL, PX4, ResponseProfile
 
 DATA = Path("/work/shared/data/autopilot-sitl")
 TLOG = DATA / "px4-sih-ex2_one.tlog"
+ARDUCOPTER_TLOG = DATA / "arducopter-ex2_one.tlog"
 DIRECTION_SENT = 1  # the low two bits of a .tlog stamp: 1 = sent by the agent, 0 = received from the vehicle
 PX4_OFFBOARD = 6 << 16
+ARDUCOPTER_GUIDED_NOGPS = 20
+# HEARTBEAT autopilot -> the custom_mode of flying on attitude setpoints
+FLYING_MODE = {mavlink2.MAV_AUTOPILOT_PX4: PX4_OFFBOARD, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUCOPTER_GUIDED_NOGPS}
 
-pytestmark = pytest.mark.skipif(not TLOG.exists(), reason=f"recorded PX4 SIH flight not available ({TLOG})")
+pytestmark = pytest.mark.skipif(not TLOG.exists(), reason=f"recorded autopilot flights not available ({DATA})")
 
 
 def read_tlog(path: Path) -> list[tuple[float, int, object]]:
@@ -73,11 +80,10 @@ def vehicle_to_agent_clock(arrivals_s: np.ndarray, stamps_ms: np.ndarray) -> np.
     return stamp_s + floor + float(np.min(late - floor))
 
 
-@pytest.fixture(scope="module")
-def recording() -> dict[str, np.ndarray]:
-    """Commands (time, q, thrust) and recorded attitude (time, roll, pitch) over the OFFBOARD flight."""
-    cmd_t, cmd_q, cmd_u, att, offboard = [], [], [], [], []
-    for t, direction, msg in read_tlog(TLOG):
+def read_recording(path: Path) -> dict[str, np.ndarray]:
+    """Commands (time, q, thrust) and recorded attitude (time, roll, pitch) over the armed offboard flight."""
+    cmd_t, cmd_q, cmd_u, att, att_q, offboard = [], [], [], [], [], []
+    for t, direction, msg in read_tlog(path):
         kind = msg.get_type()
         if direction == DIRECTION_SENT and kind == "SET_ATTITUDE_TARGET":
             cmd_t.append(t)
@@ -85,9 +91,13 @@ def recording() -> dict[str, np.ndarray]:
             cmd_u.append(float(msg.thrust))
         elif direction != DIRECTION_SENT and kind == "ATTITUDE":
             att.append((t, msg.time_boot_ms, msg.roll, msg.pitch))
-        elif direction != DIRECTION_SENT and kind == "HEARTBEAT" and msg.autopilot == 12:  # PX4 (not a GCS)
-            offboard += [t] if msg.custom_mode == PX4_OFFBOARD and msg.base_mode & 128 else []
-    a = np.asarray(att)
+        elif direction != DIRECTION_SENT and kind == "ATTITUDE_QUATERNION":
+            roll, pitch, _ = quat_to_euler(np.array([msg.q1, msg.q2, msg.q3, msg.q4]))
+            att_q.append((t, msg.time_boot_ms, roll, pitch))
+        elif direction != DIRECTION_SENT and kind == "HEARTBEAT" and msg.autopilot in FLYING_MODE:  # not a GCS
+            flying = msg.custom_mode == FLYING_MODE[msg.autopilot] and msg.base_mode & 128
+            offboard += [t] if flying else []
+    a = np.asarray(att or att_q)
     return {
         "cmd_t": np.asarray(cmd_t),
         "cmd_q": np.asarray(cmd_q),
@@ -105,10 +115,12 @@ def replay_rms_deg(rec: dict[str, np.ndarray], profile: ResponseProfile) -> tupl
     k0 = int(np.searchsorted(rec["att_t"], start))
     roll0, pitch0 = rec["att_rp"][k0]
     physics = PhysicsParams(
-        hover_thrust=profile.true_hover_thrust(0.5), attitude_lag_s=profile.attitude_lag_s, ground_down_m=None
+        hover_thrust=profile.true_hover_thrust(profile.default_hover_thrust),
+        attitude_lag_s=profile.attitude_lag_s,
+        ground_down_m=None,
     )
     state = VehicleState(np.zeros(3), np.zeros(3), quat_from_euler(roll0, pitch0, 0.0))
-    ap = Autopilot(physics, ParamStore(), state, profile=profile)
+    ap = Autopilot(physics, ParamStore({"MPC_THR_HOVER": profile.default_hover_thrust}), state, profile=profile)
 
     def latch(i: int) -> None:
         ap.latch_offboard_setpoint(OffboardSetpoint(rec["cmd_q"][i], rec["cmd_u"][i], None, 7))
@@ -129,15 +141,19 @@ def replay_rms_deg(rec: dict[str, np.ndarray], profile: ResponseProfile) -> tupl
             errors.append((roll - rec["att_rp"][index][0], pitch - rec["att_rp"][index][1]))
     assert ap.nav == NavState.OFFBOARD and ap.armed  # the stream kept OFFBOARD alive all along
     e = np.degrees(np.asarray(errors))
-    assert len(e) > 2000  # ~30 s of ATTITUDE at ~100 Hz
+    assert len(e) > 1000  # ~30 s of attitude at 50-100 Hz
     return float(np.sqrt(np.mean(e[:, 0] ** 2))), float(np.sqrt(np.mean(e[:, 1] ** 2)))
 
 
-def test_px4_profile_predicts_the_recorded_attitude_and_ideal_does_not(recording: dict[str, np.ndarray]) -> None:
-    px4_roll, px4_pitch = replay_rms_deg(recording, PX4)
+@pytest.mark.parametrize(("path", "profile"), [(TLOG, PX4), (ARDUCOPTER_TLOG, ARDUPILOT)], ids=["px4", "ardupilot"])
+def test_profile_predicts_the_recorded_attitude_and_ideal_does_not(path: Path, profile: ResponseProfile) -> None:
+    if not path.exists():
+        pytest.skip(f"recorded flight not available ({path})")
+    recording = read_recording(path)
+    roll, pitch = replay_rms_deg(recording, profile)
     ideal_roll, ideal_pitch = replay_rms_deg(recording, IDEAL)
-    assert px4_roll < 0.5 and px4_pitch < 0.5, (px4_roll, px4_pitch)
-    assert ideal_roll > 2.5 * px4_roll and ideal_pitch > 2.5 * px4_pitch, (ideal_roll, ideal_pitch)
+    assert roll < 0.5 and pitch < 0.5, (roll, pitch)
+    assert ideal_roll > 2.5 * roll and ideal_pitch > 2.5 * pitch, (ideal_roll, ideal_pitch)
 
 
 def test_px4_profile_true_hover_thrust_is_below_its_parameter() -> None:
