@@ -41,6 +41,8 @@ MAX_STATE_DIM = 64
 """r n, the leader's state size (the observers carry (r n)^2 matrices)."""
 VEHICLE_KINDS = ("sim", "plant", "external")
 """``[vehicles] kind`` and `swarm up --vehicles`."""
+VEHICLE_PROFILES = ("ideal", "px4", "ardupilot")
+"""``[vehicles] profile``: the simulated vehicles' response (the vehicle's own ``--profile``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,7 +224,14 @@ class Vehicles:
     (in-process truth models) or 'external' (vehicles at each agent's ``vehicle_url``: SITL or real)."""
     autopilot: str = "px4"
     hover_thrust: float = 0.5
-    attitude_lag_s: float = 0.0
+    """The autopilot's hover-thrust parameter the bridge expects (PX4 MPC_THR_HOVER, ArduPilot MOT_THST_HOVER):
+    used if the vehicle does not answer the parameter read, and given to simulated vehicles as their parameter."""
+    profile: str = "ideal"
+    """Simulated vehicles' response (`swarm vehicle --profile`): 'ideal' (attitude at once, true hover thrust =
+    the parameter: what the paper's examples assume), 'px4' or 'ardupilot' (the delays, lags and hover-thrust
+    error identified from real SITL flights; docs/vehicle.md)."""
+    attitude_lag_s: float | None = None
+    """Overrides the profile's attitude time constant (None: the profile's)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -777,7 +786,8 @@ def _parse_vehicles(v: _Table) -> Vehicles:
         kind=v.string("kind", Vehicles.kind, choices=VEHICLE_KINDS),
         autopilot=v.string("autopilot", Vehicles.autopilot, choices=("px4", "ardupilot")),
         hover_thrust=v.number("hover_thrust", Vehicles.hover_thrust, positive=True),
-        attitude_lag_s=v.number("attitude_lag_s", Vehicles.attitude_lag_s, minimum=0.0),
+        profile=v.string("profile", Vehicles.profile, choices=VEHICLE_PROFILES),
+        attitude_lag_s=v.number("attitude_lag_s", minimum=0.0) if v.has("attitude_lag_s") else None,
     )
     v.finish()
     if vehicles.hover_thrust >= 1.0:

@@ -25,7 +25,7 @@ PASSTHROUGH = {
     "status": "sim.cli.admin:status_main",
     "fault": "sim.cli.admin:fault_main",
     "acl": "sim.cli.acl:main",
-    "vehicle": "sim.vehicle:main",
+    "vehicle": "sim.vehicle.cli:main",
     "bench": "sim.cli.bench:main",
 }
 """Commands whose own module parses the rest of the command line (module:function)."""

@@ -40,7 +40,7 @@ from typing import Any
 from agents.bus import CONFIG_ENV, Bus, KeySpace, role_environment
 from agents.errors import SwarmError
 from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
-from agents.scenario import LEADER_ID, VEHICLE_KINDS
+from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
 from sim.network.acl import node_user
 from sim.results.status import StatusBoard, format_table
@@ -175,6 +175,7 @@ class Launcher:
         self.endpoint = args.router or args.listen or self.scenario.runtime.listen
         uav = self.scenario.agents[0].model_name == "uav"
         self.vehicles = (args.vehicles or self.scenario.vehicles.kind) if uav else "plant"
+        self.vehicle_profile = args.vehicle_profile or self.scenario.vehicles.profile
         self.children: dict[str, Child] = {}
         self.stop_reason = ""
         self.stop_event = threading.Event()
@@ -223,7 +224,9 @@ class Launcher:
                     "--mass-kg", repr(float(spec.model_params["mass_kg"])),
                     "--gravity", repr(float(spec.model_params["gravity_mps2"])),
                     "--hover-thrust", repr(self.scenario.vehicles.hover_thrust),
-                    "--attitude-lag-s", repr(self.scenario.vehicles.attitude_lag_s),
+                    "--profile", self.vehicle_profile,
+                    *(["--attitude-lag-s", repr(lag)] if (lag := self.scenario.vehicles.attitude_lag_s) is not None
+                      else []),
                     "--seed", str(self.seed * 100 + spec.id), "--stats-file", str(self.out / f"vehicle{spec.id}.json"),
                 ]
                 if self.mode == "lockstep":
@@ -474,6 +477,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="UAVs: 'sim' (a simulated MAVLink vehicle per follower), 'plant' (in-process plants) or "
                         "'external' (vehicles at the scenario's vehicle_url, default PX4 SITL's "
                         "udpin:0.0.0.0:14540+i); default: the scenario's [vehicles] kind")
+    p.add_argument("--vehicle-profile", choices=VEHICLE_PROFILES,
+                   help="simulated vehicles' response: ideal, px4 or ardupilot (default: the scenario's [vehicles] "
+                        "profile)")
     p.add_argument("--no-gcs", action="store_true", help="simulated vehicles open no GCS link (UDP 14550)")
     p.add_argument("--quiet", action="store_true", help="no live table")
     for action in p._actions:

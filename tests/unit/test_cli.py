@@ -155,6 +155,7 @@ def test_vehicles_kind_picks_what_swarm_up_flies(tmp_path: Path) -> None:
         if kind == "sim":
             assert len(vehicles) == 5 and _flag(argv, "--vehicle", ).startswith("udpin:127.0.0.1:")
             assert "--auto-reengage" in argv
+            assert _flag(launcher.children["vehicle2"].argv, "--profile") == "ideal"
         elif kind == "plant":
             assert not vehicles and _flag(argv, "--vehicle") is None and _flag(argv, "--checkpoint")
         else:
@@ -214,3 +215,15 @@ def test_the_dispatcher_knows_every_command_module() -> None:
         assert callable(getattr(importlib.import_module(module), function)), command
     assert isinstance(dispatch.build_parser(), argparse.ArgumentParser)
     assert sys.modules["sim.cli.dispatch"] is dispatch
+
+
+def test_vehicles_profile_is_the_simulated_vehicles_response(tmp_path: Path) -> None:
+    path = _scenario_file(tmp_path, vehicles={"profile": "px4", "attitude_lag_s": 0.05})
+    launcher = up.Launcher(up.build_parser().parse_args([str(path), "--out", str(tmp_path / "run")]))
+    launcher.build()
+    argv = launcher.children["vehicle1"].argv
+    assert _flag(argv, "--profile") == "px4" and _flag(argv, "--attitude-lag-s") == "0.05"
+    launcher = up.Launcher(up.build_parser().parse_args([str(path), "--vehicle-profile", "ardupilot",
+                                                         "--out", str(tmp_path / "run2")]))
+    launcher.build()
+    assert _flag(launcher.children["vehicle1"].argv, "--profile") == "ardupilot"
