@@ -54,6 +54,9 @@ log = logging.getLogger("swarm.follower")
 ARM_TIMEOUT_S = 30.0
 """How long arming may take (pre-arm checks are retried by the link until then)."""
 
+NO_CLOCK_WARNING_S = 20.0
+"""Lockstep: no clock this long after joining is reported (a proxy in realtime mode, or on another router)."""
+
 NEIGHBOUR_SILENCE_S = 2.0
 """Realtime: no estimate from any in-neighbour for this long is reported loudly (a wrong router, a dead proxy)."""
 
@@ -192,10 +195,18 @@ class Follower:
         (self._alive.add if alive else self._alive.discard)(key.rsplit("/", 1)[1])
 
     def _swarm_heard(self) -> bool:
-        """Whether what this follower listens to exists: the proxy (links via the proxy), else an in-neighbour."""
-        if self.settings.links == "proxy":
-            return "proxy" in self._alive
-        return any(str(j) in self._alive for j in self.core.in_sources)
+        """Whether what this follower listens to exists: the proxy (links via the proxy), else an in-neighbour.
+
+        The liveliness subscription's current tokens may not have arrived yet: ask the router before deciding.
+        """
+        def heard() -> bool:
+            if self.settings.links == "proxy":
+                return "proxy" in self._alive
+            return any(str(j) in self._alive for j in self.core.in_sources)
+
+        if not heard() and hasattr(self.bus, "alive"):
+            self._alive.update(key.rsplit("/", 1)[1] for key in self.bus.alive(self.keys.alive("*"), timeout_s=0.5))
+        return heard()
 
     def _arm_for(self, epoch: float) -> bool:
         """Arm ``ARM_LEAD_S`` before t = 0, and only once the swarm is heard; False if stopped first."""
@@ -209,7 +220,7 @@ class Follower:
                 log.error("NOT ARMING: %s is not on the router %s under %s (wrong --router, --prefix or --run? the "
                           "proxy not running?); waiting", what, getattr(self.bus, "endpoint", "?"), self.keys.root)
                 waited_since = None
-            if self.stop.sleep(0.5):
+            if self.stop.sleep(0.1):
                 return False
             if time.monotonic() - epoch > self.settings.duration_s:
                 self.stop.set("end of run (never armed: the swarm was not heard)")
@@ -231,7 +242,18 @@ class Follower:
     def _run_lockstep(self) -> str:
         driver = self._lockstep
         self.bus.subscribe(self.keys.rx(self.id, "*"), driver.callback(self._on_lockstep_sample))
-        return driver.serve(lambda: self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation)))
+        joining_since = time.monotonic()
+        warned = False
+
+        def announce() -> None:
+            nonlocal warned
+            if not warned and time.monotonic() - joining_since > NO_CLOCK_WARNING_S:
+                warned = True
+                log.error("no lockstep clock %.0f s after joining: is the proxy up on this router, and in lockstep "
+                          "(every process of a run needs the same --mode)?", NO_CLOCK_WARNING_S)
+            self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation))
+
+        return driver.serve(announce)
 
     def _on_lockstep_sample(self, key: str, payload: bytes) -> None:
         """One lockstep tick, on Zenoh's thread (``agents.runtime.ClockDriven``): the proxy's clock k with the

@@ -1,6 +1,6 @@
-"""This machine's ceilings for issue 3's targets: what the least work the design allows reaches here.
+"""This machine's ceilings for the distributed runtime's targets: what the least work the design allows reaches here.
 
-``bench/swarm.py`` measures the product against issue 3's targets (lockstep Example 2 >= 10x real time, >= 100
+``bench/swarm.py`` measures the product against the runtime's targets (lockstep Example 2 >= 10x real time, >= 100
 real-time follower processes, the proxy forwarding >= 50k messages/s). This script measures, on the same machine
 and through the same bus (``agents.bus.Bus``: the product's Zenoh configuration, one-thread client sessions,
 callbacks on Zenoh's thread, blocking congestion control), processes that do only what the design cannot avoid
@@ -650,7 +650,7 @@ def run(only: str | None, followers: int, seconds: float, ticks: int) -> dict[st
                          f"{hub['receiver_best_1s_per_s']:.0f}", f">= {TARGETS['relay_msgs_per_s']}"))
     print("")
     width = max((len(v[0]) for v in verdicts), default=10)
-    print(f"{'ceiling on this machine':<{width}}  {'measured':<10} issue 3's target")
+    print(f"{'ceiling on this machine':<{width}}  {'measured':<10} target")
     for figure, measured, target in verdicts:
         print(f"{figure:<{width}}  {measured:<10} {target}")
     out["verdicts"] = [dict(zip(("figure", "measured", "target"), v, strict=True)) for v in verdicts]

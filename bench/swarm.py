@@ -1,4 +1,4 @@
-"""Benchmark of the distributed runtime against issue 3's targets; prints its figures (and writes them as JSON).
+"""Benchmark of the distributed runtime against its targets; prints its figures (and writes them as JSON).
 
 Three measurements, each honest about what it includes. The machine has 2 cores and is shared with other
 developers: every figure is a median over repeats (``--repeats``, default 3) and is printed with the machine's
@@ -1119,7 +1119,7 @@ class ProxyUnderTest:
         PROCS.stop(self.process)
 
 
-CALM_MS = 2.0  # a plain loopback Zenoh hop above this was hit by a machine stall (DESIGN section 10: p99 ~2 ms)
+CALM_MS = 2.0  # a plain loopback Zenoh hop above this was hit by a machine stall (measured here: p99 ~2 ms)
 
 
 def _latency(proxy: ProxyUnderTest, samples: int, period_s: float) -> dict[str, Any]:

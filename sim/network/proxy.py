@@ -41,6 +41,9 @@ from sim.network.lockstep import ClockTick, LockstepClock, Output
 
 log = logging.getLogger("swarm.proxy")
 
+REALTIME_END_GRACE_S = 10.0
+"""Realtime: the proxy ends this long after the run's end (the last estimates and final counters are through)."""
+
 
 @dataclass
 class ProxyStats:
@@ -85,6 +88,7 @@ class Proxy:
         self.mode = mode
         self.seed = seed
         self.step_s = scenario.timing.observer_step_s
+        self.duration_s = duration_s
         self.total_ticks = round(duration_s / self.step_s)
         self.epoch = epoch
         self.join_timeout_s = join_timeout_s
@@ -110,6 +114,8 @@ class Proxy:
         self.decoder = estimate_decoder(Plausibility(scenario, max(duration_s, scenario.timing.duration_s)),
                                         duration_s, self.step_s)
         self.participants = set(range(0, scenario.num_followers + 1))
+        self._mode_refused: set[int] = set()
+        """Nodes refused for running in the other mode (reported once each)."""
         self.clock = LockstepClock.for_scenario(scenario, self.total_ticks, awaited)
         # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to
         # another thread per message). This lock serialises them (the router has several threads) with the
@@ -217,11 +223,21 @@ class Proxy:
                 # (incarnation, sequence) order across joins, so a replayed join cannot reopen old sequences.
                 if incarnation < self.join_incarnation.get(node, -1):
                     raise WireError("stale", f"join of an older incarnation of node {node}")
+                if self.mode != "lockstep":
+                    raise WireError("mode", f"node {node} joins as in lockstep; this run is {self.mode}")
                 self.join_incarnation[node] = incarnation
                 return "join", node, obj
-            return "est", node, self.decoder.decode(payload, node, obj=obj)
+            decoded = self.decoder.decode(payload, node, obj=obj)
+            if (decoded.tick >= 0) != (self.mode == "lockstep"):
+                raise WireError("mode", f"node {node} sends {'lockstep' if decoded.tick >= 0 else 'realtime'} "
+                                        f"estimates; this run is {self.mode}")
+            return "est", node, decoded
         except WireError as exc:
             self._reject(exc.reason)
+            if exc.reason == "mode" and node not in self._mode_refused:
+                # Refused, and said loudly once per node: a process started without the run's --mode.
+                self._mode_refused.add(node)
+                log.error("refusing node %d: %s (start every process of a run with the same --mode)", node, exc)
             return None
 
     # --------------------------------------------------------------------------------------------- loops
@@ -355,11 +371,15 @@ class Proxy:
             self._run_realtime()
 
     def _run_realtime(self) -> None:
-        """Forward delayed deliveries when due and publish the status every second (the rest is on_tx_realtime)."""
+        """Forward delayed deliveries when due and publish the status every second (the rest is on_tx_realtime),
+        until stopped or ``REALTIME_END_GRACE_S`` after the run's end (a field run has no launcher to stop it)."""
         last_stats = -math.inf
         while not self.stop_event.is_set():
             with self.lock:
                 now = self.now_s()
+                if now > self.duration_s + REALTIME_END_GRACE_S:
+                    self.stop_reason = "end of run"
+                    return
                 while self._pending and self._pending[0][0] <= now:
                     _, _, name, body = heapq.heappop(self._pending)
                     self._forward(name, body, now)

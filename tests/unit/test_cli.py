@@ -20,6 +20,8 @@ from agents.scenario import BUILTIN_SCENARIO_DIR, parse_scenario, resolve_scenar
 from sim.cli import agent, dispatch, leader, proxy, recorder, up
 from sim.cli.common import DEFAULT_RUN, resolve_run, run_command
 
+ROOT_DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "scenarios"
+
 PROCESS_PARSERS = {
     "agent": (agent.build_parser, ["--id", "1"]),
     "leader": (leader.build_parser, []),
@@ -227,3 +229,14 @@ def test_vehicles_profile_is_the_simulated_vehicles_response(tmp_path: Path) -> 
                                                          "--out", str(tmp_path / "run2")]))
     launcher.build()
     assert _flag(launcher.children["vehicle1"].argv, "--profile") == "ardupilot"
+
+
+def test_the_field_scenario_defaults_every_process_to_realtime_on_external_vehicles(tmp_path: Path) -> None:
+    # deploy/field/ starts every process with --scenario field.toml: by hand, without --mode, all are realtime.
+    for command, (build, extra) in PROCESS_PARSERS.items():
+        assert resolve_run(build().parse_args(["--scenario", "field", *extra])).mode == "realtime", command
+    assert (ROOT_DEPLOY / "field.toml").resolve() == (BUILTIN_SCENARIO_DIR / "field.toml").resolve()
+    launcher = up.Launcher(up.build_parser().parse_args(["field", "--out", str(tmp_path / "run")]))
+    argv = _follower_argv(launcher, 4)
+    assert not [n for n in launcher.children if n.startswith("vehicle")]
+    assert _flag(argv, "--vehicle") == "udpin:0.0.0.0:14544" and _flag(argv, "--mode") == "realtime"
