@@ -40,7 +40,7 @@ def _proxy(scenario: Scenario, mode: str) -> tuple[Proxy, _Bus]:
 
 
 def test_a_realtime_proxy_refuses_lockstep_participants(ex1: Scenario) -> None:
-    proxy, bus = _proxy(ex1, "realtime")
+    proxy, _ = _proxy(ex1, "realtime")
     proxy.on_tx_realtime(KEYS.tx(1), wire.encode_join(1, incarnation()))
     proxy.on_tx_realtime(KEYS.tx(2), _estimate(ex1, 2, 1, tick=5))
     assert proxy.stats.rejected == {"mode": 2} and proxy.stats.forwarded == 0
