@@ -24,10 +24,6 @@ class WireError(SwarmError, ValueError):
         self.reason = reason
 
 
-class SolverFailed(SwarmError, RuntimeError):
-    """The MPC solver did not return a usable solution."""
-
-
 class RouterUnreachable(SwarmError, ConnectionError):
     """No Zenoh router answered at the endpoint (or it refused this process's credentials)."""
 

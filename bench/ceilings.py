@@ -55,14 +55,13 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere: the project's packages come from this checkout
-sys.path.insert(0, str(ROOT / "bench"))
 
 import numpy as np  # noqa: E402
-from swarm import free_port, read_cpu_s  # noqa: E402  (bench/swarm.py: the same /proc and port helpers)
 
 from agents import wire  # noqa: E402
 from agents.bus import Bus  # noqa: E402
 from agents.estimate import Estimate  # noqa: E402
+from bench.swarm import free_port, read_cpu_s  # noqa: E402  (the same /proc and port helpers)
 
 PYTHON = sys.executable
 TARGETS = {"followers": 100, "lockstep_x_real_time": 10.0, "relay_msgs_per_s": 50_000}
@@ -436,9 +435,8 @@ def cores() -> int:
 # ------------------------------------------------------------------------------------------------ measurements
 def follower_math_ms_per_s(step_s: float, seconds: float = 15.0, followers: int = 10) -> float:
     """CPU ms per follower per simulated second of the reference simulation on the scale scenario (warm)."""
-    from swarm import generate_scenario
-
     from agents.scenario import load_scenario
+    from bench.swarm import generate_scenario
     from sim.world.reference import ClosedLoop
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -454,7 +452,7 @@ def follower_math_ms_per_s(step_s: float, seconds: float = 15.0, followers: int 
 
 def measure_followers(n: int, seconds: float, *, lean: bool, step_s: float = 0.05) -> dict[str, Any]:
     """N null (or lean) followers for ``seconds`` after a start-up allowance; CPU sampled mid-run."""
-    from swarm import generate_scenario
+    from bench.swarm import generate_scenario
 
     group = Group()
     tmp = tempfile.TemporaryDirectory()
@@ -537,7 +535,7 @@ def example2_compute_cpu_s() -> float:
 
 def measure_product_lockstep(ticks: int) -> dict[str, Any]:
     """The product in the same run: ``swarm up ex2 --mode lockstep --vehicles plant`` (bench/swarm.py's phases)."""
-    from swarm import PROCS, _phases, run_swarm_up
+    from bench.swarm import PROCS, _phases, run_swarm_up
 
     duration_s = ticks * EX2_STEP_S
     with tempfile.TemporaryDirectory() as tmp:

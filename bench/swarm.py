@@ -84,6 +84,7 @@ from agents import wire  # noqa: E402
 from agents.bus import Bus, KeySpace  # noqa: E402
 from agents.estimate import Estimate  # noqa: E402
 from agents.scenario import load_scenario  # noqa: E402
+from sim.results.json_values import json_safe  # noqa: E402
 
 PYTHON = sys.executable
 SWARM = str(Path(PYTHON).parent / "swarm") if (Path(PYTHON).parent / "swarm").exists() else None
@@ -1562,20 +1563,6 @@ def _commands(results: dict[str, Any]) -> dict[str, list[str]]:
     return out
 
 
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        return _json_safe(value.item())
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -1642,7 +1629,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = _verdicts(results)
     results["targets"] = [dict(zip(("figure", "measured", "target", "met"), r, strict=True)) for r in rows]
     path = cfg.out / "swarm.json"
-    path.write_text(json.dumps(_json_safe(results), indent=2) + "\n")
+    path.write_text(json.dumps(json_safe(results), indent=2) + "\n")
     width = max((len(r[0]) for r in rows), default=10)
     report.line("")
     report.line(f"{'figure':<{width}}  {'measured':<32} {'target':<14} met")

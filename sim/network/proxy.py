@@ -352,9 +352,8 @@ class Proxy:
         for name, body in due:
             bundle.setdefault(str(self.edge_ends[name][0]), []).append(self._delivery(name, body, forward_s))
         self.clock_sent_at[clock.node] = time.monotonic()
-        body = {"tick": clock.tick, "t": clock.tick * self.step_s, "end": clock.end, "rx": bundle,
-                "inc": self.join_incarnation.get(clock.node)}
-        self.bus.put(self.keys.rx_clock(clock.node), wire.encode_map("clock", body))
+        self.bus.put(self.keys.rx_clock(clock.node), wire.encode_clock(
+            clock.tick, clock.tick * self.step_s, self.join_incarnation.get(clock.node), bundle, end=clock.end))
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""

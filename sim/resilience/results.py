@@ -17,6 +17,7 @@ from sim.resilience.analysis import findings
 from sim.resilience.metrics import ERROR_KINDS, FLOOR_WINDOW_S, RECORD_PERIOD_S, THRESHOLDS
 from sim.resilience.plan import BIAS_EDGE, BIAS_PER_COMPONENT, TUNED_GAIN, Case, ObserverVariant, Task
 from sim.resilience.signals import FADING_KNOT_S, ONOFF_CYCLE_S
+from sim.results.json_values import json_safe
 
 
 @dataclass
@@ -29,16 +30,6 @@ class BenchResult:
     workers: int
     quick: bool = False
 
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 def _flat(record: dict[str, Any]) -> dict[str, Any]:
@@ -65,8 +56,8 @@ def write_results(result: BenchResult, out_dir: Path) -> dict[str, Any]:
         "null_means": "not settled within the run (settling times) or diverged (values)",
     }
     document = {"meta": meta, "findings": found, "records": result.records}
-    (out_dir / "results.json").write_text(json.dumps(_json_safe(document), indent=1) + "\n")
-    rows = [_flat(_json_safe(r)) for r in result.records]  # blank cells: not settled / diverged
+    (out_dir / "results.json").write_text(json.dumps(json_safe(document), indent=1) + "\n")
+    rows = [_flat(json_safe(r)) for r in result.records]  # blank cells: not settled / diverged
     columns: dict[str, None] = {}
     for row in rows:
         columns.update(dict.fromkeys(row))

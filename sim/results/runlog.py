@@ -19,6 +19,7 @@ from agents.follower_core import FollowerCore
 from agents.mpc import ControlDecision
 from agents.scenario import Scenario
 from sim.network.faults import LinkFaults
+from sim.results.json_values import json_safe
 
 # An applied input counts as outside its bounds only beyond float rounding.
 BOUND_SLACK = 1e-9
@@ -173,15 +174,4 @@ class RunLog:
 def _fmt(value: Any) -> Any:
     if isinstance(value, float):
         return repr(value)  # shortest round-trip: the log keeps every bit
-    return value
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [json_safe(v) for v in value]
     return value
