@@ -1,5 +1,5 @@
 """Scenario files that used to crash or run unbounded: each is now one clear ScenarioError naming the key and,
-for resources, the limit (the loader's limits are in agents/scenario.py)."""
+for resources, the limit (the loader's limits are in agents/scenario/limits.py)."""
 
 from __future__ import annotations
 
