@@ -81,8 +81,10 @@ def _loads(data: bytes) -> dict[str, Any]:
         raise WireError("malformed", type(exc).__name__) from None
     if not isinstance(obj, dict):
         raise WireError("malformed", "not a map")
-    if obj.get("v") != VERSION:
-        raise WireError("version", f"schema version {obj.get('v')!r}, expected {VERSION}")
+    version = obj.get("v")
+    # The integer itself: Python's True == 1.0 == 1 would let a bool or a float through as version 1.
+    if isinstance(version, bool) or not isinstance(version, int) or version != VERSION:
+        raise WireError("version", f"schema version {version!r}, expected {VERSION}")
     return obj
 
 

@@ -449,21 +449,23 @@ def fuzz_status_board(rng: random.Random, n: int, report: SurfaceReport) -> None
     m = Mutator(rng)
     board = StatusBoard(scenario)
     children = {f"follower{i}": _Child() for i in range(1, 6)}
+    rows: list[dict[str, Any]] = []
     for k in range(n):
-        if k % 5000 == 0:
+        if k % 500 == 0:
             board = StatusBoard(scenario)  # a new run: the truth starts again at t = 0
-        key, data = _results_input(rng, m, (k % 5000) * scenario.timing.duration_s / 5000)
+        key, data = _results_input(rng, m, (k % 500) * scenario.timing.duration_s / 500)
         report.inputs += 1
         before = (dict(board.last), dict(board.vehicle), board.proxy)
         try:
             board.take(key, data)
-            rows = board.rows(children)  # type: ignore[arg-type]
-            format_table(rows, "fuzz")
+            changed = (board.last, board.vehicle, board.proxy) != before
+            if changed or k % 10 == 0:  # an unchanged board gives the table it gave
+                rows = board.rows(children)  # type: ignore[arg-type]
+                format_table(rows, "fuzz")
         except Exception as exc:
             report.fail(f"StatusBoard(load_scenario('ex2')).take({key!r}, bytes.fromhex({data.hex()!r})); "
                         "then rows({}) and format_table", exc)
             continue
-        changed = (board.last, board.vehicle, board.proxy) != before
         report.accepted += changed
         if not changed:
             report.reject("ignored")

@@ -1,0 +1,64 @@
+"""A seeded slice of ``bench/fuzz.py`` on the other input surfaces: the launcher's status table, the recorder, the
+fault admin, the scenario loader, and the simulated vehicle's and the bridge's MAVLink parsers.
+
+Each surface gets 1500 inputs (valid, structurally mutated, byte-mutated, random) from a fixed seed and must refuse
+every bad one its documented way (a ``ScenarioError``, a ``{"ok": false}`` reply, a counted drop), never with
+another exception, and let no NaN or infinity into what it accepts. The surfaces where the fuzzer found a bug are
+marked xfail (strict: the mark must go once the bug is fixed), the bug named in the reason.
+"""
+
+from __future__ import annotations
+
+import random
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from tests.unit.test_fuzz_wire import INPUTS, load_fuzz
+
+KNOWN_BUGS = {
+    "recorder": "Recorder.write raises TypeError on a proxy event carrying bytes (json.dumps in events.jsonl) and "
+                "AttributeError on a proxy status whose stats is not a map (Recorder.messages)",
+    "admin": "FaultAdmin.handle raises TypeError on a clear of an unhashable edge (LinkFaults.clear_runtime), "
+             "RecursionError on deeply nested JSON and OverflowError on a 400-digit number",
+    "bridge": "bridge Telemetry.on_attitude keeps a non-finite ATTITUDE (roll, pitch, yaw) as attitude_paper_rad",
+}
+
+
+def _surface(name: str) -> Any:
+    if name in KNOWN_BUGS:
+        return pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=KNOWN_BUGS[name]))
+    return pytest.param(name)
+
+
+@pytest.mark.parametrize("surface", [_surface(name) for name in (
+    "status_board", "recorder", "admin", "scenario", "vehicle", "bridge")])
+def test_a_surface_refuses_garbage_cleanly_and_lets_no_nan_through(surface: str) -> None:
+    report = load_fuzz().run_surface(surface, INPUTS, seed=7)
+    assert report.inputs == INPUTS
+    assert report.unexpected == 0, report.text()
+    assert not report.non_finite, report.text()
+    # The slice reaches past the first check: some inputs are taken, and some refused.
+    assert report.accepted > 0 and sum(report.rejections.values()) > 0, report.text()
+
+
+def test_the_mutator_is_seeded_and_changes_what_it_mutates() -> None:
+    fuzz = load_fuzz()
+    doc = {"a": [1.0, 2.0], "b": {"c": "text"}}
+    first, again = (fuzz.Mutator(random.Random(3)).mutate(doc) for _ in range(2))
+    assert repr(first) == repr(again)  # repr: a NaN never equals itself
+    mutants = [fuzz.Mutator(random.Random(seed)).mutate(doc) for seed in range(50)]
+    assert sum(repr(m) != repr(doc) for m in mutants) >= 45
+    assert doc == {"a": [1.0, 2.0], "b": {"c": "text"}}  # the original is never changed
+
+
+def test_a_fixed_checksum_lets_a_mutated_frame_reach_the_decoder() -> None:
+    fuzz = load_fuzz()
+    maker = fuzz.FrameMaker(random.Random(1), (400,))
+    frame = bytearray(maker.frame(("HEARTBEAT",)))
+    frame[10] ^= 0xFF  # a payload byte: the CRC no longer matches
+    parser = mavlink2.MAVLink(None)
+    with pytest.raises(mavlink2.MAVError, match="CRC"):
+        parser.decode(bytearray(frame))
+    assert parser.decode(bytearray(maker.fix_crc(bytes(frame)))).get_type() == "HEARTBEAT"
