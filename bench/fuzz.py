@@ -263,8 +263,9 @@ def _estimate_map(rng: random.Random, seq: int, src: int = 2) -> dict[str, Any]:
 def fuzz_wire_estimate(rng: random.Random, n: int, report: SurfaceReport) -> None:
     """EstimateDecoder.decode on tx/2 with Example 2's shapes."""
     m = Mutator(rng)
-    decoder = wire.EstimateDecoder(RN, max_incarnation=2**62, max_sequence=2**62)
     for k in range(n):
+        if k % 200 == 0:  # a new receiver: one accepted forged sequence makes every later one stale
+            decoder = wire.EstimateDecoder(RN, max_incarnation=2**62, max_sequence=2**62)
         data = variant(m, _estimate_map(rng, k + 1))
         report.inputs += 1
         try:
@@ -285,8 +286,9 @@ def fuzz_wire_estimate(rng: random.Random, n: int, report: SurfaceReport) -> Non
 def fuzz_wire_delivery(rng: random.Random, n: int, report: SurfaceReport) -> None:
     """decode_delivery on rx/1/2 (the edge 2-1), the embedded estimate mutated too."""
     m = Mutator(rng)
-    decoder = wire.EstimateDecoder(RN, max_incarnation=2**62, max_sequence=2**62)
     for k in range(n):
+        if k % 200 == 0:  # a new receiver: one accepted forged sequence makes every later one stale
+            decoder = wire.EstimateDecoder(RN, max_incarnation=2**62, max_sequence=2**62)
         inner = msgpack.packb(_estimate_map(rng, k + 1), use_bin_type=True)
         if rng.random() < 0.3:
             inner = variant(m, _estimate_map(rng, k + 1))
@@ -374,7 +376,9 @@ def fuzz_wire_report(rng: random.Random, n: int, report: SurfaceReport) -> None:
                         f"wire.{'STATUS' if is_status else 'COUNTER'}_FIELDS, wire.ReportShape({RN}, 4), 1)", exc)
             continue
         if why is not None:
-            report.reject(why.split(" is not")[0] if why.startswith("field") else why.split(" ")[0] + " ...")
+            words = why.split()
+            report.reject(f"invalid field: {words[1]}" if words[0] == "field" else f"missing field: {words[2]}"
+                          if words[0] == "no" else "agent not the key's")
             continue
         report.accepted += 1
         typed = [obj[name] for name, kind in fields.items() if kind != wire.MAP]
@@ -489,12 +493,14 @@ def fuzz_recorder(rng: random.Random, n: int, report: SurfaceReport, batch: int 
                 key, data = _results_input(rng, m, k * scenario.timing.duration_s / batch)
                 taken.append((key, data))
                 report.inputs += 1
+                refused = sum(recorder.rejected.values())
                 try:
                     recorder.take(key, data)
                 except Exception as exc:
                     report.fail(f"Recorder(load_scenario('ex2'), 1, 'realtime').take({key!r}, "
                                 f"bytes.fromhex({data.hex()!r}))", exc)
-            report.accepted += len(recorder.statuses) + len(recorder.events)
+                    continue
+                report.accepted += sum(recorder.rejected.values()) == refused  # (health reports count as taken)
             for reason, count in recorder.rejected.items():
                 report.rejections[reason] += count
             try:
@@ -633,6 +639,7 @@ class FrameMaker:
         self.rng = rng
         self.mavlink2 = mavlink2
         self.commands = commands
+        self.boot_ms = 0
         self.tx = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
         self.autopilot = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
         if key is not None:
@@ -659,6 +666,9 @@ class FrameMaker:
             return r.choice(self.commands) if r.random() < 0.9 else r.randint(low, high)
         if name == "type_mask":
             return r.choice((7, 0, 128, 0x47, 0x80 | 7, 255))
+        if name == "time_boot_ms" and r.random() < 0.8:  # mostly the lockstep clock moving on, as a follower's
+            self.boot_ms += r.choice((0, 20, 20, 20, 200, 5000))
+            return self.boot_ms % 2**32
         if name == "custom_mode":
             return r.choice((6 << 16, 4 << 16 | 3 << 24, 4, 0, high))
         return r.choice((low, high, 0, 1, 2, 3)) if r.random() < 0.6 else r.randint(low, high)
@@ -857,10 +867,14 @@ def fuzz_bridge(rng: random.Random, n: int, report: SurfaceReport) -> None:
         try:
             messages = p.transport._ingest(data, datagram=True, address=None)
             link._io._handle(messages)
+            state = link.state()  # what the follower reads, and what the launcher shows
+            link.status()
         except Exception as exc:
             report.fail(f"(link {k % 3}: px4, ardupilot, signed) transport._ingest(bytes.fromhex({data.hex()!r}), "
-                        "datagram=True, address=None), then LinkIO._handle", exc)
+                        "datagram=True, address=None), then LinkIO._handle, state() and status()", exc)
             continue
+        if not _finite_tree(state):
+            report.non_finite["bridge state()"] += 1
         after = collections.Counter(p.transport.counters()) + collections.Counter({"malformed": p.counts["malformed"]})
         report.accepted += len(messages)
         report.rejections.update(after - before)
