@@ -1,10 +1,11 @@
 """A seeded slice of ``bench/fuzz.py`` on the other input surfaces: the launcher's status table, the recorder, the
 fault admin, the scenario loader, and the simulated vehicle's and the bridge's MAVLink parsers.
 
-Each surface gets 1500 inputs (valid, structurally mutated, byte-mutated, random) from a fixed seed and must refuse
-every bad one its documented way (a ``ScenarioError``, a ``{"ok": false}`` reply, a counted drop), never with
-another exception, and let no NaN or infinity into what it accepts. The surfaces where the fuzzer found a bug are
-marked xfail (strict: the mark must go once the bug is fixed), the bug named in the reason.
+Each surface gets 1500 inputs (the status table 1000): valid, structurally mutated, byte-mutated, random, from a
+fixed seed. It must refuse every bad one its documented way (a ``ScenarioError``, a ``{"ok": false}`` reply, a
+counted drop), never with another exception, and let no NaN or infinity into what it accepts. The surfaces where
+the fuzzer found a bug are marked xfail (strict: the mark must go once the bug is fixed), the bug named in the
+reason.
 """
 
 from __future__ import annotations
@@ -35,8 +36,9 @@ def _surface(name: str) -> Any:
 @pytest.mark.parametrize("surface", [_surface(name) for name in (
     "status_board", "recorder", "admin", "scenario", "vehicle", "bridge")])
 def test_a_surface_refuses_garbage_cleanly_and_lets_no_nan_through(surface: str) -> None:
-    report = load_fuzz().run_surface(surface, INPUTS, seed=7)
-    assert report.inputs == INPUTS
+    inputs = INPUTS * 2 // 3 if surface == "status_board" else INPUTS  # each of its inputs redraws the table
+    report = load_fuzz().run_surface(surface, inputs, seed=7)
+    assert report.inputs == inputs
     assert report.unexpected == 0, report.text()
     assert not report.non_finite, report.text()
     # The slice reaches past the first check: some inputs are taken, and some refused.
