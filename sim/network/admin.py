@@ -30,6 +30,23 @@ def _option(name: str) -> str:
     return f"--{name.replace('_', '-')}"
 
 
+MAX_DELAY_MS = 60_000.0
+"""A runtime delay or jitter beyond a minute is no link fault (delay_ms = 1e308 was accepted): use cut_s."""
+MAX_CUT_S = 86_400.0
+MAX_WEIGHT_SCALE = 1e3
+
+
+def _number(value: Any, option: str, rule: str) -> float:
+    """A finite float from a request's value, or FaultRequestError (bools, strings, 400-digit integers, NaN)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FaultRequestError(f"{option} {rule}, got {value!r}")
+    if isinstance(value, int) and abs(value) > 10**15:
+        raise FaultRequestError(f"{option} {rule}, got an integer of {len(str(abs(value)))} digits")
+    if not math.isfinite(value):
+        raise FaultRequestError(f"{option} {rule}, got {value!r}")
+    return float(value)
+
+
 def parse_fault_request(request: dict[str, Any], faults: LinkFaults) -> tuple[list[str], dict[str, Any]]:
     """Validate a `swarm fault set` request; returns the edges and the changes. Raises FaultRequestError."""
     edge = request.get("edge")
@@ -44,24 +61,23 @@ def parse_fault_request(request: dict[str, Any], faults: LinkFaults) -> tuple[li
     for name, measure in KNOBS.items():
         if request.get(name) is None:
             continue
-        value = request[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise FaultRequestError(f"{_option(name)} must be a finite number, got {value!r}")
+        value = _number(request[name], _option(name), "must be a finite number")
         if measure == "probability" and not 0.0 <= value <= 1.0:
             raise FaultRequestError(f"{_option(name)} is a probability: it must lie in [0, 1], got {value}")
-        if measure != "probability" and value < 0.0:
-            raise FaultRequestError(f"{_option(name)} must be >= 0, got {value}")
-        changes[name] = float(value)
+        if measure != "probability" and not 0.0 <= value <= MAX_DELAY_MS:
+            raise FaultRequestError(f"{_option(name)} must be >= 0 and at most {MAX_DELAY_MS:g} ms, got {value:g}")
+        changes[name] = value
     if request.get("cut_s") is not None:
-        cut = request["cut_s"]
-        if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not math.isfinite(cut) or cut <= 0.0:
-            raise FaultRequestError(f"--cut-s must be a positive duration in seconds, got {cut!r}")
-        changes["cut_s"] = float(cut)
+        cut = _number(request["cut_s"], "--cut-s", "must be a positive duration in seconds")
+        if not 0.0 < cut <= MAX_CUT_S:
+            raise FaultRequestError(f"--cut-s must be a positive duration in seconds, at most {MAX_CUT_S:g}, got "
+                                    f"{cut:g}")
+        changes["cut_s"] = cut
     if request.get("weight_scale") is not None:
-        scale = request["weight_scale"]
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
-            raise FaultRequestError(f"--weight-scale must be a number, got {scale!r}")
-        changes["weight_scale"] = float(scale)  # its range is LinkFaults.set_runtime's (Assumption 2)
+        scale = _number(request["weight_scale"], "--weight-scale", "must be a number (finite)")
+        if abs(scale) > MAX_WEIGHT_SCALE:
+            raise FaultRequestError(f"--weight-scale must lie within +-{MAX_WEIGHT_SCALE:g}, got {scale:g}")
+        changes["weight_scale"] = scale  # its range is LinkFaults.set_runtime's (Assumption 2)
     if not changes:
         options = " ".join(_option(name) for name in (*KNOBS, "weight_scale", "cut_s"))
         raise FaultRequestError(f"nothing to set: give at least one of {options}")
@@ -125,6 +141,8 @@ class FaultAdmin:
                 return json.dumps({"ok": True, **self._describe()}).encode()
         except (FaultRequestError, ValueError) as exc:
             return json.dumps({"ok": False, "error": str(exc)}).encode()
+        except RecursionError:  # e.g. b"[" * 100000: json's parser recurses
+            return json.dumps({"ok": False, "error": "the request nests too deeply"}).encode()
 
     def set(self, request: dict[str, Any]) -> None:
         """Apply a ``set`` request (under ``self.lock``); raises FaultRequestError, changing nothing."""
@@ -145,6 +163,8 @@ class FaultAdmin:
     def clear(self, request: dict[str, Any]) -> None:
         """Apply a ``clear`` request (under ``self.lock``): the edge's runtime faults are gone."""
         edge = request.get("edge")
+        if not isinstance(edge, str):
+            raise FaultRequestError(f"an edge is J-I (or all), got {edge!r}")
         edges = sorted(self.faults.edges) if edge == "all" else [edge]
         self.faults.clear_runtime(edges)  # raises on an unknown edge, changing nothing
         self._event("clear", edges, {}, self._now_s())

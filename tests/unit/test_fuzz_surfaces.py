@@ -21,8 +21,6 @@ from tests.unit.test_fuzz_wire import INPUTS, load_fuzz
 KNOWN_BUGS = {
     "recorder": "Recorder.write raises TypeError on a proxy event carrying bytes (json.dumps in events.jsonl) and "
                 "AttributeError on a proxy status whose stats is not a map (Recorder.messages)",
-    "admin": "FaultAdmin.handle raises TypeError on a clear of an unhashable edge (LinkFaults.clear_runtime), "
-             "RecursionError on deeply nested JSON and OverflowError on a 400-digit number",
     "bridge": "bridge Telemetry.on_attitude keeps a non-finite ATTITUDE (roll, pitch, yaw) as attitude_paper_rad",
 }
 

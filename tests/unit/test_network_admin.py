@@ -40,6 +40,11 @@ def _ask(admin: FaultAdmin, request: dict[str, Any]) -> dict[str, Any]:
     ({"edge": "0-1", "jitter_ms": math.inf}, "finite number"),
     ({"edge": "0-1", "cut_s": 0.0}, "positive duration"),
     ({"edge": "0-1", "weight_scale": "half"}, "must be a number"),
+    # Well-formed and absurd: accepted once (delay_ms = 1e308), or a crash (a 400-digit integer).
+    ({"edge": "0-1", "delay_ms": 1e308}, "at most 60000 ms"),
+    ({"edge": "0-1", "cut_s": 1e9}, "at most 86400"),
+    ({"edge": "0-1", "drop": 10**400}, "integer of 401 digits"),
+    ({"edge": "0-1", "weight_scale": 1e300}, r"within \+-1000"),
 ])
 def test_a_malformed_request_is_refused_with_the_option_named(request_: dict[str, Any], message: str) -> None:
     with pytest.raises(FaultRequestError, match=message):
@@ -85,3 +90,11 @@ def test_clear_list_and_bad_requests() -> None:
     assert json.loads(admin.handle(b"[1]"))["error"] == "a request is a JSON object"
     assert "unknown op" in _ask(admin, {"op": "drop"})["error"]
     assert not json.loads(admin.handle(b"{not json"))["ok"]
+
+
+def test_a_deeply_nested_or_mistyped_request_is_refused_not_a_crash() -> None:
+    # Both raised out of the handler (RecursionError, TypeError: unhashable list) before.
+    admin, events = _admin()
+    assert json.loads(admin.handle(b"[" * 100_000)) == {"ok": False, "error": "the request nests too deeply"}
+    reply = _ask(admin, {"op": "clear", "edge": ["0-1"]})
+    assert not reply["ok"] and "an edge is J-I" in reply["error"] and events == []
