@@ -132,23 +132,26 @@ SINGLE_THREAD_TX_QUEUE = 16
 """Batches in a one-thread session's data queue (Zenoh's default is 2; its maximum 16)."""
 
 
-def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False) -> zenoh.Config:
+def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False,
+                config_file: str | os.PathLike[str] | None = None) -> zenoh.Config:
     """A Zenoh config: ``mode`` 'router' listens on endpoint, 'client' connects to it; no multicast scouting.
 
-    It starts from the file named by ``SWARM_ZENOH_CONFIG`` if set (e.g. ``transport/auth/usrpwd`` credentials,
-    or a router's access control: ``deploy/zenoh/router-acl.json5``).
+    It starts from ``config_file`` if given, else from the file named by ``SWARM_ZENOH_CONFIG`` if set (e.g.
+    ``transport/auth/usrpwd`` credentials, or a router's logins and access control: the file `swarm up` writes
+    for its embedded router, or ``deploy/zenoh/router-acl.json5``).
 
     ``single_thread``: the session's callbacks run on the only thread that also writes its sockets, so a put
     made inside a callback can only be queued until the callback returns. Every express put takes a batch of
     the queue, and with Zenoh's 2 batches the third put of one callback would wait for room that cannot come
     until Zenoh gives up on it (5 s, ``congestion_control/block/wait_before_close``).
     """
-    path = os.environ.get(CONFIG_ENV)
+    path = os.fspath(config_file) if config_file is not None else os.environ.get(CONFIG_ENV)
     if path:
         try:
             conf = zenoh.Config.from_file(path)
         except Exception as exc:
-            raise RouterUnreachable(f"{CONFIG_ENV}={path}: not a usable Zenoh config: {exc}") from None
+            where = path if config_file is not None else f"{CONFIG_ENV}={path}"
+            raise RouterUnreachable(f"{where}: not a usable Zenoh config: {exc}") from None
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -167,14 +170,16 @@ class Bus:
     """A Zenoh session with the few operations the processes use; a context manager."""
 
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, *, router: bool = False, connect_timeout_s: float = 10.0,
-                 single_thread: bool | None = None):
+                 single_thread: bool | None = None, config_file: str | os.PathLike[str] | None = None):
         """``router``: open the session in router mode, listening on ``endpoint``; else a client connecting there.
         ``single_thread`` (default: clients) runs Zenoh on one thread (``CLIENT_RUNTIME``, module docstring); the
-        proxy asks for Zenoh's pools even as a client, because it sends many messages from its callbacks."""
+        proxy asks for Zenoh's pools even as a client, because it sends many messages from its callbacks.
+        ``config_file``: the Zenoh config (credentials) to start from instead of ``SWARM_ZENOH_CONFIG``'s."""
         self.endpoint = endpoint
         single_thread = not router if single_thread is None else single_thread
         _configure_runtime(single_thread)
-        conf = make_config("router" if router else "client", endpoint, listen=router, single_thread=single_thread)
+        conf = make_config("router" if router else "client", endpoint, listen=router, single_thread=single_thread,
+                           config_file=config_file)
         deadline = time.monotonic() + connect_timeout_s
         while True:
             try:
@@ -182,16 +187,17 @@ class Bus:
                 break
             except zenoh.ZError as exc:
                 if time.monotonic() > deadline:
-                    login = os.environ.get(CONFIG_ENV)
-                    hint = (f" (a router that requires a login also refuses wrong credentials: see {CONFIG_ENV}="
+                    login = os.fspath(config_file) if config_file is not None else os.environ.get(CONFIG_ENV)
+                    source = "" if config_file is not None else f"{CONFIG_ENV}="
+                    hint = (f" (a router that requires a login also refuses wrong credentials: see {source}"
                             f"{login})" if login else " (a router that requires a login needs credentials in "
-                            f"{CONFIG_ENV})")
+                            f"{CONFIG_ENV}; `swarm up` writes them under its output directory)")
                     # Zenoh's message ends with the Rust source location: of no use to an operator.
                     detail = str(exc).split("  at /")[0].split(" at /")[0].strip()
                     raise RouterUnreachable(f"cannot reach the Zenoh router at {endpoint}: {detail}{hint}") from None
                 time.sleep(0.1)
                 conf = make_config("router" if router else "client", endpoint, listen=router,
-                                   single_thread=single_thread)
+                                   single_thread=single_thread, config_file=config_file)
         self._publishers: dict[tuple[str, bool], Any] = {}
         self._declared: list[Any] = []
         self._lock = threading.Lock()

@@ -41,8 +41,9 @@ from agents.bus import CONFIG_ENV, Bus, KeySpace, role_environment
 from agents.errors import SwarmError
 from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
+from sim.cli.admin import register_run, unregister_run
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
-from sim.network.acl import node_user
+from sim.network.acl import RUN_FILE, node_user, write_run_secrets
 from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")
@@ -134,6 +135,9 @@ class Child:
     roles: tuple[str, ...] = ()
     """Its Zenoh identities, most specific first (``("node3", "agent")``, ``("proxy",)``), which pick the first
     ``SWARM_ZENOH_CONFIG_<ROLE>`` set; empty: no Zenoh."""
+    zenoh_config: Path | None = None
+    """Its Zenoh config file (this run's credentials, or the embedded router's logins and rules), which wins
+    over ``roles``."""
     process: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
@@ -143,7 +147,11 @@ class Child:
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         handle = self.log_path.open("ab")
-        env = role_environment(self.roles) if self.roles else None
+        env = role_environment(self.roles) if self.roles else dict(os.environ)
+        if self.zenoh_config is not None:
+            env[CONFIG_ENV] = str(self.zenoh_config)
+        elif not self.roles:
+            env.pop(CONFIG_ENV, None)  # no Zenoh: no credentials either (the launcher's own are not its)
         self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                         preexec_fn=_die_with_parent, env=env)
         handle.close()
@@ -189,8 +197,26 @@ class Launcher:
         return [sys.executable, "-m", module, *rest]
 
     def build(self) -> None:
+        """The children's command lines and environments; secure (the default): this run's credentials first.
+
+        Secure: every node gets its own Zenoh login and the embedded router enforces the default-deny rules of
+        ``sim.network.acl`` for this run id (an external ``--router`` keeps the credentials the user gives in
+        ``SWARM_ZENOH_CONFIG_<ID>``), and each simulated vehicle and its follower share a fresh MAVLink 2
+        signing key. Everything secret is under ``<out>/secrets/`` (mode 700, files 600).
+        """
         common = ["--scenario", str(self.scenario_path), "--run", self.run_id, "--prefix", self.prefix]
         logs = self.out / "logs"
+        self.secure = not self.args.insecure
+        self.secrets: dict[str, Path] = {}
+        if self.secure:
+            nodes = [LEADER_ID, *(a.id for a in self.scenario.agents)]
+            simulated = [a.id for a in self.scenario.agents] if self.vehicles == "sim" else []
+            self.secrets = write_run_secrets(self.out / "secrets", self.prefix, self.run_id, nodes, self.endpoint,
+                                             simulated)
+        own_login = self.secure and not self.external_router  # the embedded router enforces this run's rules
+
+        def login(user: str) -> Path | None:
+            return self.secrets[user] if own_login else None
         if self.mode == "realtime":
             epoch_arg = EPOCH_FROM_LAUNCHER  # fixed when everyone is ready (_fix_epoch)
         else:
@@ -202,11 +228,12 @@ class Launcher:
         proxy = ["--seed", str(self.seed), *timing, "--await", "recorder", "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
         self.children["proxy"] = Child("proxy", self._py("sim.cli.proxy", *common, *proxy), logs / "proxy.log",
-                                       restartable=False, essential=True, roles=("proxy",))
+                                       restartable=False, essential=True, roles=("proxy",),
+                                       zenoh_config=login("router"))
         self.children["recorder"] = Child("recorder", self._py(
             "sim.cli.recorder", *common, "--router", self.endpoint, "--mode", self.mode, "--seed", str(self.seed),
             "--duration", str(self.duration), "--out", str(self.out)), logs / "recorder.log", restartable=True,
-            roles=("ground",))
+            roles=("recorder", "ground"), zenoh_config=login("recorder"))
         for spec in self.scenario.agents:
             agent_args = [*common, "--id", str(spec.id),
                           "--router", self.endpoint, *timing, "--log-level", self.args.log_level]
@@ -234,6 +261,12 @@ class Launcher:
                     vehicle += ["--lockstep", "--ground-down-m", "1.0"]
                 if self.args.no_gcs:
                     vehicle.append("--no-gcs")
+                if self.secure:
+                    # The vehicle obeys only signed frames (its follower) and the bridge believes only signed
+                    # telemetry (its vehicle); a GCS without the key sees the telemetry but cannot command.
+                    key = str(self.secrets[f"vehicle{spec.id}"])
+                    vehicle += ["--signing-key", key]
+                    agent_args += ["--signing-key", key]
                 self.children[f"vehicle{spec.id}"] = Child(
                     f"vehicle{spec.id}", self._py("sim.vehicle", *vehicle), logs / f"vehicle{spec.id}.log",
                     restartable=True)
@@ -252,12 +285,21 @@ class Launcher:
                 agent_args += ["--mpc-phase", str(mpc_phase(spec.id, self.scenario.timing.ticks_per_mpc))]
             self.children[f"follower{spec.id}"] = Child(
                 f"follower{spec.id}", self._py("sim.cli.agent", *agent_args), logs / f"follower{spec.id}.log",
-                restartable=True, roles=(node_user(spec.id), "agent"))
+                restartable=True, roles=(node_user(spec.id), "agent"), zenoh_config=login(node_user(spec.id)))
         self.children["leader"] = Child("leader", self._py(
             "sim.cli.leader", *common, "--router", self.endpoint, *timing, "--log-level", self.args.log_level),
-            logs / "leader.log", restartable=True, roles=(node_user(LEADER_ID), "agent"))
+            logs / "leader.log", restartable=True, roles=(node_user(LEADER_ID), "agent"),
+            zenoh_config=login(node_user(LEADER_ID)))
 
     # -------------------------------------------------------------------------------------------- run
+    def _run_record(self) -> dict[str, Any]:
+        """What `swarm status` and `swarm fault` need to find this run (``sim.cli.admin.find_run``)."""
+        admin = self.secrets.get("admin") if not self.external_router else None
+        record = {"run": self.run_id, "prefix": self.prefix, "router": self.endpoint, "out": str(self.out.resolve()),
+                  "pid": os.getpid(), "secure": self.secure, "admin": str(admin.resolve()) if admin else None}
+        (self.out / RUN_FILE).write_text(json.dumps(record, indent=2) + "\n")
+        return record
+
     def _check_listen_free(self) -> None:
         """Refuse to start when something already listens on the embedded router's endpoint.
 
@@ -312,11 +354,12 @@ class Launcher:
             [n for n in self.children if n.startswith("follower")]
         self.children["proxy"].start()
         self._wait_for_router()
-        # The launcher is a ground-station process, like the recorder: its own credentials if the user gave them.
-        ground = role_environment("ground")
-        if CONFIG_ENV in ground:
-            os.environ[CONFIG_ENV] = ground[CONFIG_ENV]
-        bus = Bus(self.endpoint)
+        if self.secrets and not self.external_router:
+            credentials: str | Path | None = self.secrets["launcher"]
+        else:  # a ground-station process, like the recorder: its own credentials if the user gave them
+            credentials = role_environment(("launcher", "ground")).get(CONFIG_ENV)
+        bus = Bus(self.endpoint, config_file=credentials)
+        registered = register_run(self._run_record())
         try:
             bus.subscribe(f"{self.keys.root}/status/*", self.board.take)
             bus.watch_alive(f"{self.keys.root}/alive/*", self.board.on_alive)
@@ -328,10 +371,19 @@ class Launcher:
             what = f"{self.scenario.name}, {self.mode}, seed {self.seed}, {len(self.scenario.agents)} followers"
             print(f"swarm up: {what} ({self.vehicles} vehicles); router {self.endpoint}; keys {self.keys.root}/**;"
                   f" results -> {self.out}", flush=True)
+            if self.secure:
+                router = " (the external router's own)" if self.external_router else ""
+                signing = ", MAVLink signing" if self.vehicles == "sim" else ""
+                print(f"swarm up: secure: per-node logins, default-deny access control{router}{signing}; "
+                      f"credentials in {self.out / 'secrets'}; `swarm status|fault --run-dir {self.out}`", flush=True)
+            else:
+                print("swarm up: INSECURE (--insecure): no logins, no access control, no MAVLink signing: any "
+                      "local process can publish on the swarm's keys and command the vehicles", flush=True)
             code = self._supervise(bus)
         finally:
             self._stop_all()
             bus.close()
+            unregister_run(registered)
         self._finish()
         return code
 
@@ -482,11 +534,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "profile)")
     p.add_argument("--no-gcs", action="store_true", help="simulated vehicles open no GCS link (UDP 14550)")
     p.add_argument("--quiet", action="store_true", help="no live table")
+    p.add_argument("--insecure", action="store_true",
+                   help="debugging only: no per-node logins, no access control in the embedded router, no MAVLink "
+                        "signing (any local process can then publish on the swarm's keys and command the vehicles)")
     for action in p._actions:
         if action.dest == "router":  # the one flag whose meaning differs for the launcher
             action.help = ("use an external Zenoh router at this endpoint instead of embedding one; a router with "
-                           "logins takes each child's credentials from SWARM_ZENOH_CONFIG_<ID>: PROXY, GROUND, "
-                           "NODE<i> (0 = the leader), else AGENT (see `swarm acl`)")
+                           "logins takes each child's credentials from SWARM_ZENOH_CONFIG_<ID>: PROXY, RECORDER, "
+                           "LAUNCHER, NODE<i> (0 = the leader), else GROUND and AGENT (see `swarm acl`)")
     return p
 
 
