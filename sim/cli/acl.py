@@ -1,4 +1,5 @@
-"""`swarm acl`: the Zenoh router's access control for a swarm (the rules are ``sim.network.acl``'s)."""
+"""`swarm acl`: a stock router's logins and default-deny access control for a swarm (``sim.network.acl``'s rules,
+the same that `swarm up` loads into its embedded router)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: per role, as deploy/zenoh/router-acl.json5)")
     p.add_argument("--out", required=True, type=Path, help="directory for router-acl.json5 (and credentials)")
     p.add_argument("--prefix", default="swarm", help="the swarm's key prefix (default swarm)")
+    p.add_argument("--run", default="*", help="the run id the rules are for (default *: any run)")
     p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="the router's endpoint")
     p.add_argument("--dictionary", help="users file path written into the config (default: OUT/users.txt with "
                    f"a scenario, {SHIPPED_DICTIONARY} without)")
@@ -37,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         nodes = [LEADER_ID, *(a.id for a in scenario.agents)]
     dictionary = args.dictionary or (str((out / "users.txt").resolve()) if nodes else SHIPPED_DICTIONARY)
     shown = "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]) if a != "--force")
-    text = render(router_config(dictionary, args.prefix, nodes, args.listen), shown, scenario_name, nodes)
+    text = render(router_config(dictionary, args.prefix, nodes, args.listen, args.run), shown, scenario_name, nodes)
     if nodes is not None:
         try:
             clients = write_node_credentials(out, nodes, force=args.force)
@@ -48,9 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"router config: {out / 'router-acl.json5'} (users file {dictionary})")
     if nodes is not None:
         print(f"users file and client credentials (mode 600): {out / 'users.txt'}, {out / 'clients'}/")
-        print("for `swarm up --router ...`: SWARM_ZENOH_CONFIG_PROXY, SWARM_ZENOH_CONFIG_GROUND and "
-              "SWARM_ZENOH_CONFIG_NODE<i> name the files in clients/")
-        print(f"  e.g. SWARM_ZENOH_CONFIG_NODE1={clients[node_user(1)]}" if 1 in nodes else "")
+        print("for `swarm up --router ...`: SWARM_ZENOH_CONFIG_PROXY, _RECORDER, _LAUNCHER and _NODE<i> (0 = the "
+              "leader) name the files in clients/; a process started by hand takes its file in SWARM_ZENOH_CONFIG")
+        if 1 in nodes:
+            print(f"  e.g. SWARM_ZENOH_CONFIG_NODE1={clients[node_user(1)]}")
+        print(f"  `swarm status` and `swarm fault`: SWARM_ZENOH_CONFIG={clients['admin']} (the only login that may "
+              "query the proxy's faults)")
     return 0
 
 

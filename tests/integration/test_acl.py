@@ -1,4 +1,5 @@
-"""deploy/zenoh/router-acl.json5 enforced by a real Zenoh router: logins, and what each role may publish."""
+"""deploy/zenoh/router-acl.json5 and `swarm acl SCENARIO` enforced by a real Zenoh router: logins, and what each
+role or node may publish (default deny)."""
 
 from __future__ import annotations
 
@@ -103,7 +104,7 @@ def test_each_role_may_publish_only_its_own_keys(acl_router: str, tmp_path: Path
     proxy = _bus(acl_router, tmp_path, "proxy", PASSWORDS["proxy"], monkeypatch)
     try:
         listener.subscribe("swarm/acl/**", on_sample)
-        time.sleep(1.0)  # the first samples after declaring can be lost (DESIGN section 10)
+        time.sleep(1.0)  # the first samples after declaring can be lost
         for _ in range(3):
             agent.put("swarm/acl/tx/1", b"estimate from the agent")
             agent.put("swarm/acl/rx/2/1", b"delivery forged by the agent")
@@ -153,17 +154,18 @@ def _node_bus(endpoint: str, clients: Path, user: str, monkeypatch: pytest.Monke
 def test_a_node_may_publish_only_its_own_estimate_status_and_token(node_acl: tuple[str, Path],
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     # Per node, follower 1's credentials cannot forge follower 2's estimate, status or liveliness, nor the
-    # leader's estimate; follower 2's own arrive (so a denial is the ACL, not a dead link).
+    # leader's estimate, nor cover them with a wildcard put; follower 2's own arrive (so a denial is the ACL,
+    # not a dead link).
     endpoint, clients = node_acl
     received: dict[str, set[str]] = {}
     alive: set[str] = set()
-    listener = _node_bus(endpoint, clients, "ground", monkeypatch)
+    listener = _node_bus(endpoint, clients, "recorder", monkeypatch)
     node1 = _node_bus(endpoint, clients, "node1", monkeypatch)
     node2 = _node_bus(endpoint, clients, "node2", monkeypatch)
     try:
         listener.subscribe("swarm/acl/**", lambda k, p: received.setdefault(k.split("/", 2)[2], set()).add(p.decode()))
         listener.watch_alive("swarm/acl/alive/*", lambda k, up: alive.add(k.rsplit("/", 1)[1]) if up else None)
-        time.sleep(1.0)  # the first samples after declaring can be lost (DESIGN section 10)
+        time.sleep(1.0)  # the first samples after declaring can be lost
         node1.token("swarm/acl/alive/1")
         node1.token("swarm/acl/alive/2")
         for _ in range(3):
@@ -173,6 +175,8 @@ def test_a_node_may_publish_only_its_own_estimate_status_and_token(node_acl: tup
             node1.put("swarm/acl/status/2", b"status of 2 forged by 1")
             node1.put("swarm/acl/tx/0", b"leader estimate forged by 1")
             node1.put("swarm/acl/rx/2/1", b"delivery forged by 1")
+            for wildcard in ("swarm/acl/*/1", "swarm/acl/*/1/0", "**", "swarm/*/tx/2"):
+                node1.put(wildcard, b"wildcard put by 1")
             node2.put("swarm/acl/tx/2", b"estimate of 2")
             time.sleep(0.3)
         time.sleep(0.5)
@@ -186,8 +190,9 @@ def test_a_node_may_publish_only_its_own_estimate_status_and_token(node_acl: tup
 def test_a_swarm_runs_through_the_per_node_acl_with_one_login_per_node(node_acl: tuple[str, Path],
                                                                        tmp_path: Path,
                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    # `swarm up --router` gives follower i SWARM_ZENOH_CONFIG_NODE<i> (before _AGENT): everything each node
-    # legitimately publishes passes its rules, so the run equals the reference.
+    # `swarm up --router` gives follower i SWARM_ZENOH_CONFIG_NODE<i> (before _AGENT), the recorder _RECORDER,
+    # itself _LAUNCHER: everything each legitimately sends passes its default-deny rules, so the run equals the
+    # reference.
     endpoint, clients = node_acl
     for client in clients.glob("*.json5"):
         monkeypatch.setenv(f"{CONFIG_ENV}_{client.stem.upper()}", str(client))

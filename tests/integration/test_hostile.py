@@ -1,4 +1,9 @@
-"""Hostile traffic on a running swarm's keys: nothing crashes, everything is counted, results are unaffected."""
+"""Hostile traffic on a running swarm's keys: nothing crashes, everything is counted, results are unaffected.
+
+The second line of defence: the wire's validation, tested on a swarm without logins and access control
+(`swarm up --insecure`), where anyone may publish anything. A default swarm refuses all of this traffic at the
+router already (tests/integration/test_secure_swarm.py).
+"""
 
 from __future__ import annotations
 
@@ -73,7 +78,7 @@ def _attack(endpoint: str, root: str, stop: threading.Event, sent: dict[str, int
 
 def test_hostile_traffic_is_rejected_counted_and_harmless(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    swarm = Swarm(out, str(EX1), "--mode", "lockstep")
+    swarm = Swarm(out, str(EX1), "--mode", "lockstep", "--insecure")
     stop, sent = threading.Event(), {}
     attacker = threading.Thread(target=_attack, args=(swarm.endpoint, f"swarm/{swarm.run_id}", stop, sent))
     time.sleep(1.5)  # the proxy (the router) must be up before the attacker connects
