@@ -13,6 +13,7 @@ import contextlib
 import json
 import os
 import socket
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -21,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from agents.bus import CONFIG_ENV, Bus
-from tests.integration.swarm_helpers import ROOT, Swarm, read_log
+from tests.integration.swarm_helpers import ROOT, Swarm, read_log, swarm_cmd
 from tests.integration.test_swarm import EX1, _max_differences, _reference_rows
 
 pytestmark = pytest.mark.slow
@@ -100,8 +101,10 @@ def test_a_default_swarm_refuses_forged_traffic_and_its_results_are_unaffected(t
                 _connect(swarm.endpoint, None, timeout_s=1.0)
             record = swarm.wait_until(lambda s: s["processes"]["proxy"]["pid"], 60, "the swarm's status")
             assert record["run"] == swarm.run_id  # `swarm status` found the run's admin login by itself
-            listed = swarm.fault("list", "--json")
-            assert listed.returncode == 0, listed.stderr  # ... and `swarm fault` too
+            # `swarm fault` with nothing but the run's directory: run id, router and admin login from swarm.json.
+            listed = subprocess.run(swarm_cmd("fault", "list", "--json", "--run-dir", str(swarm.out)), cwd=ROOT,
+                                    capture_output=True, text=True, timeout=30)
+            assert listed.returncode == 0 and json.loads(listed.stdout)["ok"], listed.stderr
             swarm.wait(120)
             stop.set()
             attacker.join(timeout=10)
