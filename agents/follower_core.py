@@ -14,8 +14,9 @@ import numpy as np
 
 from agents.estimate import Estimate
 from agents.mpc import ControlDecision, FormationMpc
-from agents.observer import NeighbourEstimate, ObserverState, observer_step
+from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, observer_step
 from agents.scenario import LEADER_ID, Scenario
+from agents.tracking import DisturbanceTracker, from_options
 
 LONG_STEP_SUBSTEPS = 4
 """Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
@@ -41,6 +42,12 @@ class FollowerCore:
         self.step_s = scenario.timing.observer_step_s
         self.observer_guards = 0
         """Observer steps whose result was not finite and was discarded (the estimates held instead)."""
+        self.time_s = 0.0
+        """The observers' time: the sum of their steps (t_k at an MPC instant, in both drivers)."""
+        tracking = from_options(scenario.mpc)
+        self.tracker = DisturbanceTracker(self.spec.model(), tracking, scenario.timing.mpc_period_s) \
+            if tracking.active else None
+        """Offset-free control and setpoint delay compensation (``agents.tracking``), when the scenario asks."""
 
     def own_estimate(self, stamp_s: float) -> Estimate:
         """The message this follower sends on tx/<i>."""
@@ -77,6 +84,7 @@ class FollowerCore:
             adaptive_gains=self.scenario.observer.adaptive_gains,
             exact_leader_state=long,
         )
+        self.time_s += length
         if stepped.is_finite():
             self.observer = stepped
         else:
@@ -87,4 +95,13 @@ class FollowerCore:
     def decide(self, state: np.ndarray) -> ControlDecision:
         """The MPC decision at an MPC instant from the measured state x_i."""
         o = self.observer
-        return self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate, o.displacement_estimate)
+        if self.tracker is None:
+            return self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
+                                   o.displacement_estimate)
+        plan = self.tracker.plan(self.time_s, state)
+        leader = o.leader_state_estimate if plan.lead_s <= 0.0 else \
+            leader_prediction(o.dynamics_matrix_estimate, o.leader_state_estimate, plan.lead_s, 2)[1]  # (16d)
+        decision = self.mpc.decide(plan.state, leader, o.dynamics_matrix_estimate, o.displacement_estimate,
+                                   disturbance=plan.disturbance)
+        self.tracker.sent(self.time_s, decision.input)
+        return decision

@@ -135,6 +135,9 @@ class FormationMpc:
         self._warm_lam_x: np.ndarray | None = None
         self._warm_lam_g: np.ndarray | None = None
         self.soft = options.lyapunov == "soft"
+        self.with_disturbance = options.bias_estimation
+        """The NLP takes a known disturbance w (``decide(disturbance=...)``); built only when asked, so the
+        paper's problem stays exactly as it was otherwise."""
         self._build(tight)
 
     # ------------------------------------------------------------------------------------------------
@@ -151,8 +154,13 @@ class FormationMpc:
         drift0 = ca.SX.sym("b0", n)
         lambdas = [float(v) for v in spec.sliding_lambdas]
 
+        # Offset-free control (agents/tracking.py): a known disturbance w on the highest derivative, x_r' = a + w.
+        disturbance = ca.SX.sym("w", n) if self.with_disturbance else None
+
         def rhs(x: ca.SX, u: ca.SX) -> ca.SX:
             top = model.highest_derivative(x, u, ops)
+            if disturbance is not None:
+                top = top + disturbance
             return ca.vertcat(x[n:], top) if r > 1 else top
 
         def sliding(x: ca.SX, xi: ca.SX) -> ca.SX:
@@ -208,6 +216,8 @@ class FormationMpc:
             cost = cost_scale * (cost + LYAPUNOV_PENALTY * slack)
             params = ca.vertcat(params, inverse_sliding_norm, cost_scale)
             decision = ca.vertcat(decision, slack)
+        if disturbance is not None:
+            params = ca.vertcat(params, disturbance)
         nlp = {"x": decision, "p": params, "f": cost, "g": lyapunov}
         if self.options.solver == "ipopt" or tight:
             opts = {
@@ -237,9 +247,15 @@ class FormationMpc:
         leader_state_estimate: np.ndarray,
         dynamics_matrix_estimate: np.ndarray,
         displacement_estimate: np.ndarray,
+        disturbance: np.ndarray | None = None,
     ) -> ControlDecision:
-        """Solve (16) at t_k from x_i(t_k) and the observer's estimates; never returns an input outside the box."""
-        decision = self._decide(state, leader_state_estimate, dynamics_matrix_estimate, displacement_estimate)
+        """Solve (16) at t_k from x_i(t_k) and the observer's estimates; never returns an input outside the box.
+
+        ``disturbance`` (n,): a known w on the highest derivative, x_r' = a(x, u) + w (agents/tracking.py), used by
+        the prediction model, (16g) and Lemma 1's control; only with ``[mpc] bias_estimation`` (else ignored).
+        """
+        decision = self._decide(state, leader_state_estimate, dynamics_matrix_estimate, displacement_estimate,
+                                disturbance)
         if self.min_altitude_m is None:
             return decision
         brake = altitude_guard(self.model, state, decision.input, self.min_altitude_m, self.move_s)
@@ -254,10 +270,16 @@ class FormationMpc:
         leader_state_estimate: np.ndarray,
         dynamics_matrix_estimate: np.ndarray,
         displacement_estimate: np.ndarray,
+        disturbance: np.ndarray | None,
     ) -> ControlDecision:
         model, spec, opts = self.model, self.spec, self.options
         terms = tracking_terms(model, state, leader_state_estimate, dynamics_matrix_estimate,
                                displacement_estimate, spec.sliding_lambdas)
+        w = None
+        if self.with_disturbance:
+            w = np.zeros(model.output_dim) if disturbance is None else np.asarray(disturbance, dtype=float)
+            # s' = b + a(x, u) + w: the disturbance is part of (16g)'s input-free term, for the MPC and Lemma 1.
+            terms = TrackingTerms(sliding=terms.sliding, drift=terms.drift + w)
         fallback = feasible_control(model, state, terms, spec.control_gain, opts.fallback_switching_gain,
                                     opts.fallback_saturation_lower)
         sliding_norm = float(np.linalg.norm(terms.sliding))
@@ -275,6 +297,8 @@ class FormationMpc:
             first = x_init[: model.input_dim]
             slack0 = lyapunov_margin(model, state, first, terms, spec.control_gain) * inverse_sliding_norm
             x_init = np.append(x_init, max(0.0, slack0))  # the slack the warm start needs
+        if w is not None:
+            params = np.append(params, w)
         args = {"x0": x_init, "p": params, "lbx": self._lbx, "ubx": self._ubx, "lbg": -np.inf, "ubg": 0.0}
         if self._warm_lam_x is not None:
             args["lam_x0"] = self._warm_lam_x

@@ -201,6 +201,18 @@ class MpcOptions:
     lyapunov: str = "hard"
     """(16g) 'hard' (the paper: Lemma 1's control where it is infeasible) or 'soft' (a slack with an exact L1
     penalty: the MPC still solves where (16g) cannot hold)."""
+    # Tracking real autopilots, beyond the paper (agents/tracking.py; off for the paper's examples).
+    bias_estimation: bool = False
+    """Estimate a constant disturbance on the highest derivative from the follower's own measurements and give it
+    to the MPC's prediction model and Lemma 1's control as known (offset-free control)."""
+    bias_time_constant_s: float = 1.0
+    """Low-pass time constant of that estimate [s]."""
+    bias_limit_mps2: float = 2.0
+    """Bound of each component of the estimate (m/s^2 for the UAV)."""
+    attitude_delay_s: float = 0.0
+    """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay + lag [s]."""
+    attitude_lag_s: float = 0.0
+    """Time constant of the vehicle's attitude response, compensated as a delay of the same length [s]."""
 
 
 @dataclass(frozen=True)
@@ -761,6 +773,11 @@ def _parse_mpc(m: _Table) -> MpcOptions:
         substeps_per_move=m.integer("substeps_per_move", MpcOptions.substeps_per_move, minimum=1,
                                     maximum=MAX_SUBSTEPS),
         lyapunov=m.string("lyapunov", MpcOptions.lyapunov, choices=("hard", "soft")),
+        bias_estimation=m.boolean("bias_estimation", MpcOptions.bias_estimation),
+        bias_time_constant_s=m.number("bias_time_constant_s", MpcOptions.bias_time_constant_s, positive=True),
+        bias_limit_mps2=m.number("bias_limit_mps2", MpcOptions.bias_limit_mps2, minimum=0.0),
+        attitude_delay_s=m.number("attitude_delay_s", MpcOptions.attitude_delay_s, minimum=0.0),
+        attitude_lag_s=m.number("attitude_lag_s", MpcOptions.attitude_lag_s, minimum=0.0),
     )
     if options.fallback_saturation_lower > 1.0:
         raise ScenarioError(m.key("fallback_saturation_lower"), "eq. (17f): 0 < chi_lower <= I")

@@ -1,0 +1,168 @@
+"""Tracking a real autopilot (beyond the paper): a disturbance estimate and the setpoint delay, pure numpy.
+
+The paper's prediction model (16c) assumes the commanded attitude acts at once and the hover thrust is exact. A
+real autopilot applies a setpoint d_a late and follows it with an attitude lag tau_a, and its true hover thrust
+is off its parameter by a few per cent (a constant vertical acceleration of ~0.2-0.6 m/s^2). Two mechanisms, both
+off unless the scenario's ``[mpc]`` turns them on:
+
+* **Offset-free control** (``bias_estimation``): a constant disturbance w on the highest derivative,
+      x_r' = a(x, u) + w,
+  is estimated from the follower's own measurements. Between two MPC instants t_{k-1}, t_k the model predicts
+  x^0_k from x_{k-1} under the inputs that acted (with w = 0); w shifts the top segment by w (t_k - t_{k-1})
+  (exactly so when a does not depend on x, as for the UAV), so one sample is
+      w~_k = (x_{k,r} - x^0_{k,r}) / (t_k - t_{k-1}),
+  low-passed with time constant tau_w and clipped componentwise to [-w_max, w_max]:
+      w_k = clip(w_{k-1} + (t_k - t_{k-1}) / (tau_w + t_k - t_{k-1}) (w~_k - w_{k-1})).
+  The MPC's prediction model and Lemma 1's control treat w_k as a known disturbance (``agents.mpc``).
+* **Delay compensation** (``attitude_delay_s``, ``attitude_lag_s``): an input decided at t_k acts from t_k + d,
+  d = d_a + tau_a (the lag taken as a delay of its time constant: the same area under the step response, so
+  the same velocity and position after it). The MPC then decides for t_k + d from the state predicted there
+  under the inputs already sent (and w), and the leader estimate propagated to t_k + d (16d); the same delayed
+  schedule is what the disturbance samples are predicted with, so a delay is not mistaken for a disturbance.
+
+Time is an argument (the MPC instant t_k, in the run's seconds).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.models import FollowerModel
+from agents.scenario import MpcOptions
+
+HISTORY = 8
+"""Decided inputs kept: enough to cover the delay plus one MPC period at any plausible delay / delta ratio."""
+
+MAX_SAMPLE_GAP_PERIODS = 3.0
+"""A disturbance sample over more than this many MPC periods (a lost vehicle, a restart) is not taken."""
+
+MAX_SUBSTEP_S = 0.05
+"""Longest RK4 step of the predictions (exact anyway for the UAV, whose acceleration does not depend on x)."""
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """What the tracker compensates; built from ``MpcOptions`` (``from_options``)."""
+
+    bias_estimation: bool
+    """Estimate the constant disturbance w on the highest derivative."""
+    bias_time_constant_s: float
+    """tau_w, the low-pass time constant of the estimate [s]."""
+    bias_limit: float
+    """w_max, the bound of each component of the estimate (m/s^2 for the UAV)."""
+    delay_s: float
+    """d = d_a + tau_a, the compensated delay of the setpoints [s]; 0: none."""
+
+    @property
+    def active(self) -> bool:
+        """Whether anything is compensated at all."""
+        return self.bias_estimation or self.delay_s > 0.0
+
+
+def from_options(options: MpcOptions) -> TrackingSettings:
+    """The tracker's settings from a scenario's ``[mpc]`` options."""
+    return TrackingSettings(
+        bias_estimation=options.bias_estimation,
+        bias_time_constant_s=options.bias_time_constant_s,
+        bias_limit=options.bias_limit_mps2,
+        delay_s=options.attitude_delay_s + options.attitude_lag_s,
+    )
+
+
+def propagate(model: FollowerModel, state: np.ndarray, start_s: float, end_s: float,
+              inputs: list[tuple[float, np.ndarray]], disturbance: np.ndarray, initial_input: np.ndarray) -> np.ndarray:
+    """x(end_s) from x(start_s) = ``state`` under x_r' = a(x, u(t)) + w, by RK4 on each constant-input segment.
+
+    ``inputs``: (time it starts acting [s], input (m,)) in time order; before the first, ``initial_input`` acts.
+    Returns the state (r*n,).
+    """
+    r, n = model.order, model.output_dim
+    x = np.asarray(state, dtype=float).copy()
+    if end_s <= start_s:
+        return x
+
+    def rhs(x_now: np.ndarray, u: np.ndarray) -> np.ndarray:
+        top = np.asarray(model.highest_derivative(x_now, u), dtype=float) + disturbance  # x_r' = a(x, u) + w
+        return np.concatenate([x_now[n:], top]) if r > 1 else top
+
+    # Segment boundaries: the start, every input change inside (start, end), the end.
+    changes = [(t, u) for t, u in inputs if start_s < t < end_s]
+    acting = initial_input
+    for t, u in inputs:
+        if t <= start_s:
+            acting = u
+    edges = [start_s, *(t for t, _ in changes), end_s]
+    segment_inputs = [acting, *(u for _, u in changes)]
+    for (t0, t1), u in zip(itertools.pairwise(edges), segment_inputs, strict=True):
+        steps = max(1, int(np.ceil((t1 - t0) / MAX_SUBSTEP_S - 1e-9)))
+        tau = (t1 - t0) / steps
+        for _ in range(steps):
+            k1 = rhs(x, u)
+            k2 = rhs(x + 0.5 * tau * k1, u)
+            k3 = rhs(x + 0.5 * tau * k2, u)
+            k4 = rhs(x + tau * k3, u)
+            x = x + (tau / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+@dataclass(frozen=True)
+class TrackingPlan:
+    """What the MPC is given at t_k instead of the bare measurement."""
+
+    state: np.ndarray
+    """x at t_k + d, predicted (r*n,); the measurement itself when d = 0."""
+    lead_s: float
+    """d: how far ahead of t_k the MPC decides (the leader estimate is propagated as far)."""
+    disturbance: np.ndarray | None
+    """w_k (n,), or None without bias estimation."""
+
+
+class DisturbanceTracker:
+    """The disturbance estimate and the delayed input schedule of one follower; ``plan`` then ``sent`` at each t_k."""
+
+    def __init__(self, model: FollowerModel, settings: TrackingSettings, mpc_period_s: float) -> None:
+        self.model = model
+        self.settings = settings
+        self.mpc_period_s = mpc_period_s
+        self.disturbance = np.zeros(model.output_dim)
+        """w, the current estimate (n,)."""
+        self.samples = 0
+        """Disturbance samples taken."""
+        self._inputs: list[tuple[float, np.ndarray]] = []  # (time it acts = decided + d, input)
+        self._last: tuple[float, np.ndarray] | None = None  # the previous measurement (t_{k-1}, x_{k-1})
+        self._neutral = np.zeros(model.input_dim)  # what acts before the first decision (the bridge's level hover)
+
+    def plan(self, t_s: float, state: np.ndarray) -> TrackingPlan:
+        """Take the measurement x(t_k): update w, and predict the state at t_k + d."""
+        state = np.asarray(state, dtype=float)
+        s = self.settings
+        if s.bias_estimation:
+            self._update_disturbance(t_s, state)
+        self._last = (t_s, state.copy())
+        w = self.disturbance if s.bias_estimation else np.zeros(self.model.output_dim)
+        predicted = state if s.delay_s <= 0.0 else propagate(
+            self.model, state, t_s, t_s + s.delay_s, self._inputs, w, self._neutral)
+        return TrackingPlan(predicted, s.delay_s, self.disturbance.copy() if s.bias_estimation else None)
+
+    def sent(self, t_s: float, u: np.ndarray) -> None:
+        """The input decided at t_k (sent now): it acts from t_k + d."""
+        self._inputs.append((t_s + self.settings.delay_s, np.asarray(u, dtype=float).copy()))
+        del self._inputs[:-HISTORY]
+
+    def _update_disturbance(self, t_s: float, state: np.ndarray) -> None:
+        if self._last is None:
+            return
+        last_t, last_x = self._last
+        gap = t_s - last_t
+        if gap <= 0.0 or gap > MAX_SAMPLE_GAP_PERIODS * self.mpc_period_s:
+            return
+        r, n = self.model.order, self.model.output_dim
+        nominal = propagate(self.model, last_x, last_t, t_s, self._inputs, np.zeros(n), self._neutral)
+        sample = (state[(r - 1) * n:] - nominal[(r - 1) * n:]) / gap  # w~_k
+        alpha = gap / (self.settings.bias_time_constant_s + gap)
+        limit = self.settings.bias_limit
+        self.disturbance = np.clip(self.disturbance + alpha * (sample - self.disturbance), -limit, limit)
+        self.samples += 1
