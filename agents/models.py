@@ -73,6 +73,11 @@ class FollowerModel:
     input_upper: np.ndarray
 
     @property
+    def attitude_inputs(self) -> tuple[int, ...]:
+        """Indices of the inputs an autopilot reaches through its attitude response (a lag); none by default."""
+        return ()
+
+    @property
     def state_dim(self) -> int:
         """r*n."""
         return self.order * self.output_dim
@@ -143,6 +148,11 @@ class UavTranslationalModel(FollowerModel):
 
     mass_kg: float = 2.618
     gravity_mps2: float = 9.81
+
+    @property
+    def attitude_inputs(self) -> tuple[int, ...]:
+        """phi, theta, psi: the attitude follows its setpoint with the autopilot's lag; u_F acts directly."""
+        return (1, 2, 3)
 
     def highest_derivative(self, x: Any, u: Any, ops: Any = NUMPY_OPS) -> Any:
         thrust_n = self.mass_kg * self.gravity_mps2 + u[0]

@@ -40,7 +40,10 @@ MAX_SAMPLE_GAP_PERIODS = 3.0
 """A disturbance sample over more than this many MPC periods (a lost vehicle, a restart) is not taken."""
 
 MAX_SUBSTEP_S = 0.05
-"""Longest RK4 step of the predictions (exact anyway for the UAV, whose acceleration does not depend on x)."""
+"""Longest RK4 step of the predictions (exact anyway for the UAV at a constant attitude)."""
+
+LAG_SUBSTEPS = 0.25
+"""RK4 steps of at most this many attitude time constants under a lag (error ~1e-6 of the lag's effect)."""
 
 
 @dataclass(frozen=True)
@@ -54,12 +57,14 @@ class TrackingSettings:
     bias_limit: float
     """w_max, the bound of each component of the estimate (m/s^2 for the UAV)."""
     delay_s: float
-    """d = d_a + tau_a, the compensated delay of the setpoints [s]; 0: none."""
+    """d_a, the setpoints' delay [s]: the MPC decides for t_k + d_a; 0: none."""
+    lag_s: float
+    """tau_a, the attitude inputs' lag in the predictions [s]; 0: none."""
 
     @property
     def active(self) -> bool:
         """Whether anything is compensated at all."""
-        return self.bias_estimation or self.delay_s > 0.0
+        return self.bias_estimation or self.delay_s > 0.0 or self.lag_s > 0.0
 
 
 def from_options(options: MpcOptions) -> TrackingSettings:
@@ -68,44 +73,62 @@ def from_options(options: MpcOptions) -> TrackingSettings:
         bias_estimation=options.bias_estimation,
         bias_time_constant_s=options.bias_time_constant_s,
         bias_limit=options.bias_limit_mps2,
-        delay_s=options.attitude_delay_s + options.attitude_lag_s,
+        delay_s=options.attitude_delay_s,
+        lag_s=options.attitude_lag_s,
     )
 
 
 def propagate(model: FollowerModel, state: np.ndarray, start_s: float, end_s: float,
-              inputs: list[tuple[float, np.ndarray]], disturbance: np.ndarray, initial_input: np.ndarray) -> np.ndarray:
-    """x(end_s) from x(start_s) = ``state`` under x_r' = a(x, u(t)) + w, by RK4 on each constant-input segment.
+              inputs: list[tuple[float, np.ndarray]], disturbance: np.ndarray, initial_input: np.ndarray,
+              lag_s: float = 0.0, attitude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """x(end_s) from x(start_s) = ``state`` under x_r' = a(x, u~(t)) + w, by RK4 on each constant-setpoint segment.
 
-    ``inputs``: (time it starts acting [s], input (m,)) in time order; before the first, ``initial_input`` acts.
-    Returns the state (r*n,).
+    ``inputs``: (time it starts acting [s], setpoint (m,)) in time order; before the first, ``initial_input``
+    acts. u~ is the setpoint with its ``model.attitude_inputs`` lagged: y' = (u_y - y) / lag_s, y(start_s) =
+    ``attitude`` (default: the acting setpoint's), integrated exactly (an exponential per segment).
+    Returns (x(end_s) (r*n,), y(end_s)).
     """
     r, n = model.order, model.output_dim
+    lagged = list(model.attitude_inputs)
     x = np.asarray(state, dtype=float).copy()
+    acting = initial_input
+    for t, u in inputs:
+        if t <= start_s:
+            acting = u
+    y = acting[lagged].copy() if attitude is None or lag_s <= 0.0 else np.asarray(attitude, dtype=float).copy()
     if end_s <= start_s:
-        return x
+        return x, y
 
     def rhs(x_now: np.ndarray, u: np.ndarray) -> np.ndarray:
         top = np.asarray(model.highest_derivative(x_now, u), dtype=float) + disturbance  # x_r' = a(x, u) + w
         return np.concatenate([x_now[n:], top]) if r > 1 else top
 
-    # Segment boundaries: the start, every input change inside (start, end), the end.
+    # Segment boundaries: the start, every setpoint change inside (start, end), the end.
     changes = [(t, u) for t, u in inputs if start_s < t < end_s]
-    acting = initial_input
-    for t, u in inputs:
-        if t <= start_s:
-            acting = u
     edges = [start_s, *(t for t, _ in changes), end_s]
     segment_inputs = [acting, *(u for _, u in changes)]
+    longest = MAX_SUBSTEP_S if lag_s <= 0.0 else min(MAX_SUBSTEP_S, LAG_SUBSTEPS * lag_s)
     for (t0, t1), u in zip(itertools.pairwise(edges), segment_inputs, strict=True):
-        steps = max(1, int(np.ceil((t1 - t0) / MAX_SUBSTEP_S - 1e-9)))
+        steps = max(1, int(np.ceil((t1 - t0) / longest - 1e-9)))
         tau = (t1 - t0) / steps
-        for _ in range(steps):
-            k1 = rhs(x, u)
-            k2 = rhs(x + 0.5 * tau * k1, u)
-            k3 = rhs(x + 0.5 * tau * k2, u)
-            k4 = rhs(x + tau * k3, u)
+        target, y0 = u[lagged], y
+
+        def applied(since_s: float, u: np.ndarray = u, target: np.ndarray = target, y0: np.ndarray = y0) -> np.ndarray:
+            v = u.copy()
+            if lag_s > 0.0:
+                v[lagged] = target + (y0 - target) * np.exp(-since_s / lag_s)  # the lag's exact response
+            return v
+
+        for j in range(steps):
+            a, b = j * tau, (j + 0.5) * tau
+            k1 = rhs(x, applied(a))
+            u_mid = applied(b)
+            k2 = rhs(x + 0.5 * tau * k1, u_mid)
+            k3 = rhs(x + 0.5 * tau * k2, u_mid)
+            k4 = rhs(x + tau * k3, applied(a + tau))
             x = x + (tau / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
+        y = applied(t1 - t0)[lagged]
+    return x, y
 
 
 @dataclass(frozen=True)
@@ -132,37 +155,41 @@ class DisturbanceTracker:
         self.samples = 0
         """Disturbance samples taken."""
         self._inputs: list[tuple[float, np.ndarray]] = []  # (time it acts = decided + d, input)
-        self._last: tuple[float, np.ndarray] | None = None  # the previous measurement (t_{k-1}, x_{k-1})
+        # The previous measurement (t_{k-1}, x_{k-1}) and the lagged inputs then (None: settled on the setpoint).
+        self._last: tuple[float, np.ndarray, np.ndarray | None] | None = None
         self._neutral = np.zeros(model.input_dim)  # what acts before the first decision (the bridge's level hover)
 
     def plan(self, t_s: float, state: np.ndarray) -> TrackingPlan:
-        """Take the measurement x(t_k): update w, and predict the state at t_k + d."""
+        """Take the measurement x(t_k): update w, and predict the state at t_k + d_a."""
         state = np.asarray(state, dtype=float)
-        s = self.settings
-        if s.bias_estimation:
-            self._update_disturbance(t_s, state)
-        self._last = (t_s, state.copy())
-        w = self.disturbance if s.bias_estimation else np.zeros(self.model.output_dim)
+        s, n = self.settings, self.model.output_dim
+        attitude = self._attitude_now(t_s, state)
+        self._last = (t_s, state.copy(), attitude)
+        w = self.disturbance if s.bias_estimation else np.zeros(n)
         predicted = state if s.delay_s <= 0.0 else propagate(
-            self.model, state, t_s, t_s + s.delay_s, self._inputs, w, self._neutral)
+            self.model, state, t_s, t_s + s.delay_s, self._inputs, w, self._neutral, s.lag_s, attitude)[0]
         return TrackingPlan(predicted, s.delay_s, self.disturbance.copy() if s.bias_estimation else None)
 
     def sent(self, t_s: float, u: np.ndarray) -> None:
-        """The input decided at t_k (sent now): it acts from t_k + d."""
+        """The input decided at t_k (sent now): it acts from t_k + d_a."""
         self._inputs.append((t_s + self.settings.delay_s, np.asarray(u, dtype=float).copy()))
         del self._inputs[:-HISTORY]
 
-    def _update_disturbance(self, t_s: float, state: np.ndarray) -> None:
+    def _attitude_now(self, t_s: float, state: np.ndarray) -> np.ndarray | None:
+        """The lagged inputs at t_k, predicted from t_{k-1}; there, a disturbance sample is taken too."""
         if self._last is None:
-            return
-        last_t, last_x = self._last
+            return None  # the first instant: the neutral setpoint has been acting (settled)
+        last_t, last_x, last_attitude = self._last
         gap = t_s - last_t
         if gap <= 0.0 or gap > MAX_SAMPLE_GAP_PERIODS * self.mpc_period_s:
-            return
+            return None  # too long ago to sample (a lost vehicle, a restart): the acting setpoint has settled
         r, n = self.model.order, self.model.output_dim
-        nominal = propagate(self.model, last_x, last_t, t_s, self._inputs, np.zeros(n), self._neutral)
-        sample = (state[(r - 1) * n:] - nominal[(r - 1) * n:]) / gap  # w~_k
-        alpha = gap / (self.settings.bias_time_constant_s + gap)
-        limit = self.settings.bias_limit
-        self.disturbance = np.clip(self.disturbance + alpha * (sample - self.disturbance), -limit, limit)
-        self.samples += 1
+        nominal, attitude = propagate(self.model, last_x, last_t, t_s, self._inputs, np.zeros(n), self._neutral,
+                                      self.settings.lag_s, last_attitude)
+        if self.settings.bias_estimation:
+            sample = (state[(r - 1) * n:] - nominal[(r - 1) * n:]) / gap  # w~_k
+            alpha = gap / (self.settings.bias_time_constant_s + gap)
+            limit = self.settings.bias_limit
+            self.disturbance = np.clip(self.disturbance + alpha * (sample - self.disturbance), -limit, limit)
+            self.samples += 1
+        return attitude
