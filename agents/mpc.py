@@ -21,6 +21,10 @@ MPC also solves where (16g) is infeasible. A solver failure, a solution outside 
 time budget is set, realtime only) a slow solve all fall back to Lemma 1 too. The budget is on the calling
 thread's CPU time, checked when the solve returns: time the process spends preempted under CPU load is not
 the solver's doing, and counting it made loaded solves spuriously fall back as 'timeout'.
+
+Beyond the paper, with ``[mpc] bias_estimation``: a known disturbance w (n,) on the highest derivative,
+x^p_r' = f + G u^p + w in (16c), and s^T w added to (16g)'s left side (and to Lemma 1's control), so the
+constraint holds for the disturbed plant (``agents/tracking.py`` estimates w). Without it the NLP is the paper's.
 """
 
 from __future__ import annotations

@@ -207,8 +207,8 @@ class MpcOptions:
     to the MPC's prediction model and Lemma 1's control as known (offset-free control)."""
     bias_time_constant_s: float = 1.0
     """Low-pass time constant of that estimate [s]."""
-    bias_limit_mps2: float = 2.0
-    """Bound of each component of the estimate (m/s^2 for the UAV)."""
+    bias_limit_mps2: float = 1.0
+    """Bound of each component of the estimate; a sample beyond it is not taken (m/s^2 for the UAV)."""
     attitude_delay_s: float = 0.0
     """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay + lag [s]."""
     attitude_lag_s: float = 0.0

@@ -11,8 +11,10 @@ off unless the scenario's ``[mpc]`` turns them on:
   x^0_k from x_{k-1} under the inputs that acted (with w = 0); w shifts the top segment by w (t_k - t_{k-1})
   (exactly so when a does not depend on x, as for the UAV), so one sample is
       w~_k = (x_{k,r} - x^0_{k,r}) / (t_k - t_{k-1}),
-  low-passed with time constant tau_w and clipped componentwise to [-w_max, w_max]:
-      w_k = clip(w_{k-1} + (t_k - t_{k-1}) / (tau_w + t_k - t_{k-1}) (w~_k - w_{k-1})).
+  low-passed with time constant tau_w,
+      w_k = w_{k-1} + (t_k - t_{k-1}) / (tau_w + t_k - t_{k-1}) (w~_k - w_{k-1}),
+  and bounded: a sample with a component beyond w_max is not taken (not a constant disturbance but a failsafe,
+  a lost link or a collision), so every |w_k| component stays within w_max (a convex combination of samples).
   The MPC's prediction model and Lemma 1's control treat w_k as a known disturbance (``agents.mpc``).
 * **Delay compensation** (``attitude_delay_s``, ``attitude_lag_s``): an input decided at t_k acts from t_k + d,
   d = d_a + tau_a (the lag taken as a delay of its time constant: the same area under the step response, so
@@ -55,7 +57,7 @@ class TrackingSettings:
     bias_time_constant_s: float
     """tau_w, the low-pass time constant of the estimate [s]."""
     bias_limit: float
-    """w_max, the bound of each component of the estimate (m/s^2 for the UAV)."""
+    """w_max, the bound of each component of the estimate and of a sample taken (m/s^2 for the UAV)."""
     delay_s: float
     """d_a, the setpoints' delay [s]: the MPC decides for t_k + d_a; 0: none."""
     lag_s: float
@@ -154,6 +156,8 @@ class DisturbanceTracker:
         """w, the current estimate (n,)."""
         self.samples = 0
         """Disturbance samples taken."""
+        self.rejected_samples = 0
+        """Disturbance samples beyond the bound, not taken."""
         self._inputs: list[tuple[float, np.ndarray]] = []  # (time it acts = decided + d, input)
         # The previous measurement (t_{k-1}, x_{k-1}) and the lagged inputs then (None: settled on the setpoint).
         self._last: tuple[float, np.ndarray, np.ndarray | None] | None = None
@@ -188,8 +192,10 @@ class DisturbanceTracker:
                                       self.settings.lag_s, last_attitude)
         if self.settings.bias_estimation:
             sample = (state[(r - 1) * n:] - nominal[(r - 1) * n:]) / gap  # w~_k
-            alpha = gap / (self.settings.bias_time_constant_s + gap)
-            limit = self.settings.bias_limit
-            self.disturbance = np.clip(self.disturbance + alpha * (sample - self.disturbance), -limit, limit)
-            self.samples += 1
+            if np.all(np.abs(sample) <= self.settings.bias_limit):
+                alpha = gap / (self.settings.bias_time_constant_s + gap)
+                self.disturbance = self.disturbance + alpha * (sample - self.disturbance)
+                self.samples += 1
+            else:
+                self.rejected_samples += 1
         return attitude

@@ -85,7 +85,7 @@ def fly(scenario: Path, profile: str, duration_s: float, from_s: float, out: Pat
         result["median_formation_error_m"] = medians(out / "log.csv", from_s)
     if (out / "summary.json").exists():
         summary = json.loads((out / "summary.json").read_text())
-        result["fallbacks"] = {a["id"]: a.get("fallbacks") for a in summary.get("agents", [])}
+        result["fallbacks"] = {a["id"]: a.get("mpc_fallbacks") for a in summary.get("agents", [])}
     return result
 
 

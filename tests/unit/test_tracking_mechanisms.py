@@ -107,20 +107,33 @@ def test_disturbance_estimate_follows_its_low_pass_law_to_an_injected_constant(
     assert np.linalg.norm(tracker.disturbance - w0) < 0.03 * np.linalg.norm(w0)  # (1 - alpha)^20 = 2.6 %
 
 
-def test_disturbance_estimate_is_bounded_and_skips_gaps(ex2: Scenario) -> None:
-    """Each component stays within w_max however large the residual; a sample across a long gap is not taken."""
+def test_disturbance_samples_beyond_the_bound_or_across_a_gap_are_not_taken(ex2: Scenario) -> None:
+    """A kick beyond w_max for one period (a failsafe's thrust, a collision) leaves the estimate as it was; so does
+    a measurement 5 s after the last (a lost vehicle); a disturbance within the bound is still followed."""
     model = _uav_model(ex2)
-    settings = TrackingSettings(bias_estimation=True, bias_time_constant_s=0.01, bias_limit=0.5, delay_s=0.0,
+    settings = TrackingSettings(bias_estimation=True, bias_time_constant_s=0.2, bias_limit=0.5, delay_s=0.0,
                                 lag_s=0.0)
     tracker = DisturbanceTracker(model, settings, 0.2)
-    plant = AutopilotLikePlant(np.zeros(6), 0.0, 0.0, 1.0, disturbance=np.array([0.0, 3.0, -5.0]))
-    for k in range(5):
-        tracker.plan(0.2 * k, plant.state)
-        tracker.sent(0.2 * k, np.zeros(4))
+    w0 = np.array([0.0, 0.3, -0.4])
+    plant = AutopilotLikePlant(np.zeros(6), 0.0, 0.0, 1.0, disturbance=w0)
+    t_s, before = 0.0, np.zeros(3)
+    for k in range(30):
+        if k == 20:
+            plant.disturbance = np.array([0.0, 0.0, 3.0])  # one period of a kick
+        if k == 21:
+            plant.disturbance = w0
+        plan = tracker.plan(t_s, plant.state)
+        if k == 21:
+            assert tracker.rejected_samples == 1
+            assert np.allclose(plan.disturbance, before, atol=1e-12)
+        before = plan.disturbance
+        tracker.sent(t_s, np.zeros(4))
         plant.advance(np.zeros(4), 0.2)
-    assert np.allclose(tracker.disturbance, [0.0, 0.5, -0.5], atol=1e-6)  # clipped; x barely moves (tau 0.01 s)
+        t_s += 0.2
+    assert np.allclose(tracker.disturbance, w0, atol=1e-6)  # (1 - 0.2 / 0.4)^29 of w0 left, plus rounding
     samples = tracker.samples
-    tracker.plan(0.2 * 4 + 5.0, plant.state)  # 5 s later (a lost vehicle): no sample
+    plant.advance(np.zeros(4), 5.0)
+    tracker.plan(t_s + 5.0, plant.state)  # 5 s later: no sample
     assert tracker.samples == samples
 
 
