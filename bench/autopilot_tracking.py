@@ -70,17 +70,27 @@ def medians(log_csv: Path, from_s: float) -> dict[int, float]:
     return {agent: statistics.median(values) for agent, values in sorted(errors.items())}
 
 
+def stalls(out: Path) -> dict[int, int]:
+    """MPC instants per follower without a fresh vehicle state (a starved vehicle or link: CPU load shows here)."""
+    counts = {}
+    for log in sorted((out / "logs").glob("follower*.log")):
+        counts[int(log.stem.removeprefix("follower"))] = log.read_text(errors="replace").count("no fresh vehicle state")
+    return counts
+
+
 def fly(scenario: Path, profile: str, duration_s: float, from_s: float, out: Path) -> dict[str, object]:
     """One realtime swarm; returns its per-follower medians, fallbacks and wall time."""
     command = [*SWARM, "up", str(scenario), "--mode", "realtime", "--duration", str(duration_s),
                "--vehicle-profile", profile, "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
                "--quiet", "--no-gcs"]
-    started = time.monotonic()
+    started, load_before = time.monotonic(), os.getloadavg()[0]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env={**os.environ}, check=False)
     (out / "launcher.out").parent.mkdir(parents=True, exist_ok=True)
     (out / "launcher.out").write_text(done.stdout + done.stderr)
     result: dict[str, object] = {"command": " ".join(command), "returncode": done.returncode,
-                                 "wall_s": round(time.monotonic() - started, 1)}
+                                 "wall_s": round(time.monotonic() - started, 1),
+                                 "load_1min": [round(load_before, 1), round(os.getloadavg()[0], 1)],
+                                 "stalls": stalls(out)}
     if (out / "log.csv").exists():
         result["median_formation_error_m"] = medians(out / "log.csv", from_s)
     if (out / "summary.json").exists():
@@ -110,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                 result = fly(scenario, profile, args.duration, args.from_s, out)
                 results.setdefault(source.stem, {}).setdefault(profile, []).append(result)
                 print(f"{source.stem:8s} {profile:9s} {json.dumps(result.get('median_formation_error_m'))}"
-                      f" rc={result['returncode']} {result['wall_s']} s", flush=True)
+                      f" rc={result['returncode']} {result['wall_s']} s, stalls {json.dumps(result['stalls'])},"
+                      f" load {result['load_1min']}", flush=True)
     print(f"\nmedian formation error over t >= {args.from_s:g} s [m], per follower (runs separated by /)")
     print(f"| scenario | follower | {' | '.join(args.profiles)} |")
     print(f"| --- | --- | {' | '.join('---' for _ in args.profiles)} |")
