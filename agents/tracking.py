@@ -16,11 +16,14 @@ off unless the scenario's ``[mpc]`` turns them on:
   and bounded: a sample with a component beyond w_max is not taken (not a constant disturbance but a failsafe,
   a lost link or a collision), so every |w_k| component stays within w_max (a convex combination of samples).
   The MPC's prediction model and Lemma 1's control treat w_k as a known disturbance (``agents.mpc``).
-* **Delay compensation** (``attitude_delay_s``, ``attitude_lag_s``): an input decided at t_k acts from t_k + d,
-  d = d_a + tau_a (the lag taken as a delay of its time constant: the same area under the step response, so
-  the same velocity and position after it). The MPC then decides for t_k + d from the state predicted there
-  under the inputs already sent (and w), and the leader estimate propagated to t_k + d (16d); the same delayed
-  schedule is what the disturbance samples are predicted with, so a delay is not mistaken for a disturbance.
+* **Delay compensation** (``attitude_delay_s``, ``attitude_lag_s``): a setpoint sent at t_k acts from
+  t_k + d_a, and its attitude inputs (``model.attitude_inputs``) follow it as a first-order lag,
+      y' = (u_y - y) / tau_a.
+  The MPC decides at t_k for t_k + d_a: from the state predicted there under the setpoints already sent (the
+  lag integrated exactly, with w), and the leader estimate propagated to t_k + d_a (16d). The MPC's own model of
+  the new input stays instant (the paper's); the lag counts in the prediction of the initial state and of the
+  disturbance samples, so neither the delay nor the lag is mistaken for a disturbance. (Treating the lag as
+  extra delay, deciding for t_k + d_a + tau_a, was tried first: it destabilised a vehicle without a lag.)
 
 Time is an argument (the MPC instant t_k, in the run's seconds).
 """
