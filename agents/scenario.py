@@ -210,9 +210,9 @@ class MpcOptions:
     bias_limit_mps2: float = 1.0
     """Bound of each component of the estimate; a sample beyond it is not taken (m/s^2 for the UAV)."""
     attitude_delay_s: float = 0.0
-    """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay + lag [s]."""
+    """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay [s]."""
     attitude_lag_s: float = 0.0
-    """Time constant of the vehicle's attitude response, compensated as a delay of the same length [s]."""
+    """Time constant of the vehicle's attitude response, modelled where the state at t_k + delay is predicted [s]."""
 
 
 @dataclass(frozen=True)
