@@ -10,7 +10,7 @@ With the tracking error e = x_i - xi_hat_i - Delta_hat_i split into r segments e
 In terms of the highest derivative, (17b) asks for a_i(x, v) = -c_i s - b + v^d with
 b = sum_l lambda_{i,l} e_{l+2} - (S_hat_i xi_hat_i)_r, which is how it is computed here (``model.invert``).
 
-Lemma 1 claims u^0 always meets (16g). Under tight bounds it does not (DESIGN section 10): early in both
+Lemma 1 claims u^0 always meets (16g). Under tight bounds it does not (measured: docs/paper-notes.md): early in both
 examples no input in the box meets (16g). So the fallback reports whether (16g) is feasible at all (its
 left side minimised over the box by ``model.steepest_input``) and whether u^0 meets it; where (16g) is
 feasible but the saturation of u^0 breaks it (possible when the input map is not affine, as for the UAV),

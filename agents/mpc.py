@@ -9,7 +9,7 @@
     (16g)  s^T(t_k) ( sum_l lambda_l e_{l+2}(t_k) + a(x(t_k), u^p(t_k)) - xi^p_{0,r}'(t_k) ) <= -c |s(t_k)|^2
 
 Discretisation (docs/paper-notes.md): the input is N = T / delta moves, each held for delta (eq. 18 holds the
-applied input for delta, DESIGN section 10); x^p by RK4 with ``substeps_per_move`` steps per move; xi^p is
+applied input for delta, docs/paper-notes.md); x^p by RK4 with ``substeps_per_move`` steps per move; xi^p is
 linear, so it is computed exactly (exp(S_hat tau)) in numpy and passed as a parameter; the cost integral by
 Simpson's rule on the RK4 grid (exact for u, which is piecewise constant).
 
@@ -21,6 +21,10 @@ MPC also solves where (16g) is infeasible. A solver failure, a solution outside 
 time budget is set, realtime only) a slow solve all fall back to Lemma 1 too. The budget is on the calling
 thread's CPU time, checked when the solve returns: time the process spends preempted under CPU load is not
 the solver's doing, and counting it made loaded solves spuriously fall back as 'timeout'.
+
+Beyond the paper, with ``[mpc] bias_estimation``: a known disturbance w (n,) on the highest derivative,
+x^p_r' = f + G u^p + w in (16c), and s^T w added to (16g)'s left side (and to Lemma 1's control), so the
+constraint holds for the disturbed plant (``agents/tracking.py`` estimates w). Without it the NLP is the paper's.
 """
 
 from __future__ import annotations
@@ -135,6 +139,9 @@ class FormationMpc:
         self._warm_lam_x: np.ndarray | None = None
         self._warm_lam_g: np.ndarray | None = None
         self.soft = options.lyapunov == "soft"
+        self.with_disturbance = options.bias_estimation
+        """The NLP takes a known disturbance w (``decide(disturbance=...)``); built only when asked, so the
+        paper's problem stays exactly as it was otherwise."""
         self._build(tight)
 
     # ------------------------------------------------------------------------------------------------
@@ -151,8 +158,13 @@ class FormationMpc:
         drift0 = ca.SX.sym("b0", n)
         lambdas = [float(v) for v in spec.sliding_lambdas]
 
+        # Offset-free control (agents/tracking.py): a known disturbance w on the highest derivative, x_r' = a + w.
+        disturbance = ca.SX.sym("w", n) if self.with_disturbance else None
+
         def rhs(x: ca.SX, u: ca.SX) -> ca.SX:
             top = model.highest_derivative(x, u, ops)
+            if disturbance is not None:
+                top = top + disturbance
             return ca.vertcat(x[n:], top) if r > 1 else top
 
         def sliding(x: ca.SX, xi: ca.SX) -> ca.SX:
@@ -208,6 +220,8 @@ class FormationMpc:
             cost = cost_scale * (cost + LYAPUNOV_PENALTY * slack)
             params = ca.vertcat(params, inverse_sliding_norm, cost_scale)
             decision = ca.vertcat(decision, slack)
+        if disturbance is not None:
+            params = ca.vertcat(params, disturbance)
         nlp = {"x": decision, "p": params, "f": cost, "g": lyapunov}
         if self.options.solver == "ipopt" or tight:
             opts = {
@@ -237,9 +251,15 @@ class FormationMpc:
         leader_state_estimate: np.ndarray,
         dynamics_matrix_estimate: np.ndarray,
         displacement_estimate: np.ndarray,
+        disturbance: np.ndarray | None = None,
     ) -> ControlDecision:
-        """Solve (16) at t_k from x_i(t_k) and the observer's estimates; never returns an input outside the box."""
-        decision = self._decide(state, leader_state_estimate, dynamics_matrix_estimate, displacement_estimate)
+        """Solve (16) at t_k from x_i(t_k) and the observer's estimates; never returns an input outside the box.
+
+        ``disturbance`` (n,): a known w on the highest derivative, x_r' = a(x, u) + w (agents/tracking.py), used by
+        the prediction model, (16g) and Lemma 1's control; only with ``[mpc] bias_estimation`` (else ignored).
+        """
+        decision = self._decide(state, leader_state_estimate, dynamics_matrix_estimate, displacement_estimate,
+                                disturbance)
         if self.min_altitude_m is None:
             return decision
         brake = altitude_guard(self.model, state, decision.input, self.min_altitude_m, self.move_s)
@@ -254,10 +274,16 @@ class FormationMpc:
         leader_state_estimate: np.ndarray,
         dynamics_matrix_estimate: np.ndarray,
         displacement_estimate: np.ndarray,
+        disturbance: np.ndarray | None,
     ) -> ControlDecision:
         model, spec, opts = self.model, self.spec, self.options
         terms = tracking_terms(model, state, leader_state_estimate, dynamics_matrix_estimate,
                                displacement_estimate, spec.sliding_lambdas)
+        w = None
+        if self.with_disturbance:
+            w = np.zeros(model.output_dim) if disturbance is None else np.asarray(disturbance, dtype=float)
+            # s' = b + a(x, u) + w: the disturbance is part of (16g)'s input-free term, for the MPC and Lemma 1.
+            terms = TrackingTerms(sliding=terms.sliding, drift=terms.drift + w)
         fallback = feasible_control(model, state, terms, spec.control_gain, opts.fallback_switching_gain,
                                     opts.fallback_saturation_lower)
         sliding_norm = float(np.linalg.norm(terms.sliding))
@@ -275,6 +301,8 @@ class FormationMpc:
             first = x_init[: model.input_dim]
             slack0 = lyapunov_margin(model, state, first, terms, spec.control_gain) * inverse_sliding_norm
             x_init = np.append(x_init, max(0.0, slack0))  # the slack the warm start needs
+        if w is not None:
+            params = np.append(params, w)
         args = {"x0": x_init, "p": params, "lbx": self._lbx, "ubx": self._ubx, "lbg": -np.inf, "ubg": 0.0}
         if self._warm_lam_x is not None:
             args["lam_x0"] = self._warm_lam_x

@@ -6,6 +6,7 @@ in), under the link's lock; nothing here reads a clock or does I/O. Frame conver
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -101,8 +102,11 @@ class Telemetry:
             self.attitude_paper_rad = frames.paper_euler_from_quaternion_ned_frd(q)
 
     def on_attitude(self, msg: Any) -> None:
-        """Take an ATTITUDE (roll, pitch, yaw in NED/FRD)."""
-        self.attitude_paper_rad = frames.paper_euler_from_ned_frd(msg.roll, msg.pitch, msg.yaw)
+        """Take an ATTITUDE (roll, pitch, yaw in NED/FRD); a non-finite one is ignored (a NaN tilt would switch
+        the safety envelope's tilt limit off)."""
+        angles = (msg.roll, msg.pitch, msg.yaw)
+        if all(math.isfinite(a) for a in angles):
+            self.attitude_paper_rad = frames.paper_euler_from_ned_frd(*angles)
 
     def forget(self) -> None:
         """The vehicle was lost: no state until a new sample; what answers next may be a rebooted autopilot."""

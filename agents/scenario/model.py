@@ -180,6 +180,18 @@ class MpcOptions:
     lyapunov: str = "hard"
     """(16g) 'hard' (the paper: Lemma 1's control where it is infeasible) or 'soft' (a slack with an exact L1
     penalty: the MPC still solves where (16g) cannot hold)."""
+    # Tracking real autopilots, beyond the paper (agents/tracking.py; off for the paper's examples).
+    bias_estimation: bool = False
+    """Estimate a constant disturbance on the highest derivative from the follower's own measurements and give it
+    to the MPC's prediction model and Lemma 1's control as known (offset-free control)."""
+    bias_time_constant_s: float = 1.0
+    """Low-pass time constant of that estimate [s]."""
+    bias_limit_mps2: float = 1.0
+    """Bound of each component of the estimate; a sample beyond it is not taken (m/s^2 for the UAV)."""
+    attitude_delay_s: float = 0.0
+    """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay [s]."""
+    attitude_lag_s: float = 0.0
+    """Time constant of the vehicle's attitude response, modelled where the state at t_k + delay is predicted [s]."""
 
 
 @dataclass(frozen=True)

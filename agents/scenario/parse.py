@@ -350,6 +350,11 @@ def _parse_mpc(m: _Table) -> MpcOptions:
         substeps_per_move=m.integer("substeps_per_move", MpcOptions.substeps_per_move, minimum=1,
                                     maximum=MAX_SUBSTEPS),
         lyapunov=m.string("lyapunov", MpcOptions.lyapunov, choices=("hard", "soft")),
+        bias_estimation=m.boolean("bias_estimation", MpcOptions.bias_estimation),
+        bias_time_constant_s=m.number("bias_time_constant_s", MpcOptions.bias_time_constant_s, positive=True),
+        bias_limit_mps2=m.number("bias_limit_mps2", MpcOptions.bias_limit_mps2, minimum=0.0),
+        attitude_delay_s=m.number("attitude_delay_s", MpcOptions.attitude_delay_s, minimum=0.0),
+        attitude_lag_s=m.number("attitude_lag_s", MpcOptions.attitude_lag_s, minimum=0.0),
     )
     if options.fallback_saturation_lower > 1.0:
         raise ScenarioError(m.key("fallback_saturation_lower"), "eq. (17f): 0 < chi_lower <= I")

@@ -21,7 +21,6 @@ from tests.unit.test_fuzz_wire import INPUTS, load_fuzz
 KNOWN_BUGS = {
     "recorder": "Recorder.write raises TypeError on a proxy event carrying bytes (json.dumps in events.jsonl) and "
                 "AttributeError on a proxy status whose stats is not a map (Recorder.messages)",
-    "bridge": "bridge Telemetry.on_attitude keeps a non-finite ATTITUDE (roll, pitch, yaw) as attitude_paper_rad",
 }
 
 
