@@ -1,4 +1,11 @@
-"""`swarm recorder`: records a running swarm's statuses and fault events, and writes its results at the end."""
+"""`swarm recorder`: records a running swarm's statuses and fault events, and writes its results at the end.
+
+It persists as it goes (``<out>/recorder.journal``, flushed at least every ``FLUSH_INTERVAL_S``), so a restarted
+recorder continues the same log: after declaring its subscriptions it replays its journal and then the
+launcher's backlog (``sim.results.journal``): what the dead one had not flushed and what was published while
+no recorder listened. The first recorder of a ``swarm up`` run (the launcher says so) starts a new journal; one
+started by hand resumes a journal of the same run, scenario, seed, mode and duration.
+"""
 
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ from agents.runtime import StopFlag
 from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
 from sim.results.figures import preload as preload_figures
 from sim.results.figures import write_figures
+from sim.results.journal import JOURNAL_NAME, Journal, backlog_key, iter_backlog
 from sim.results.recorder import Recorder
 
 log = logging.getLogger("swarm.recorder")
@@ -35,9 +43,27 @@ def _run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     recorder = Recorder(options.scenario, options.seed, options.mode, options.duration_s)
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    journal = Journal(args.out / JOURNAL_NAME)
+    header = {"run": keys.root, "scenario": options.scenario.name, "seed": options.seed, "mode": options.mode,
+              "duration_s": options.duration_s}
     with Bus(options.router) as bus:
         bus.subscribe_queue(f"{keys.root}/status/*", inbox)
         bus.subscribe_queue(keys.events, inbox)
+        # Subscribed first, then the launcher's backlog: together they miss nothing (overlaps are dropped).
+        pages = iter_backlog(bus.query, backlog_key(keys))
+        first = next(pages, None)
+        starts = first[0].get("recorder_starts", 0) if first is not None else 0
+        resume = starts != 1  # the launcher's first recorder starts afresh; a restart or a hand-started one resumes
+        recorder.resume(journal.open(header, resume=resume))
+        recorder.journal = journal
+        recorder.assembly.update(incarnation=max(1, int(starts)) if first is not None else 1,
+                                 torn_bytes=journal.torn_bytes)
+        for _, records in [first, *pages] if first is not None else []:
+            recorder.resume(records, from_launcher=True)
+        journal.flush()
+        if recorder.assembly["resumed_records"] or recorder.assembly["recovered_from_launcher"]:
+            log.warning("recorder resumed: %d records from its journal, %d more from the launcher's backlog",
+                        recorder.assembly["resumed_records"], recorder.assembly["recovered_from_launcher"])
         # matplotlib's import (~0.35 s of CPU) while the swarm starts rather than after the run, and before the
         # token: the realtime epoch and the lockstep tick 0 wait for it, so the burst never competes with the
         # run (statuses already queue in the inbox).
@@ -49,11 +75,14 @@ def _run(args: argparse.Namespace) -> int:
             try:
                 key, payload = inbox.get(timeout=0.2)
             except queue.Empty:
+                journal.flush()  # idle: everything so far is on disk
                 continue
             recorder.take(key, payload)
+            journal.flush_due(time.monotonic())
         time.sleep(0.3)  # the last statuses in flight
         while not inbox.empty():
             recorder.take(*inbox.get_nowait())
+        journal.close()
     summary = recorder.write(args.out, options.duration_s)
     if summary and not args.no_figures:
         write_figures(recorder.run_log(), args.out / "figures")

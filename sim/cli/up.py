@@ -43,6 +43,7 @@ from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
 from sim.network.acl import node_user
+from sim.results.journal import backlog_key
 from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")
@@ -363,9 +364,18 @@ class Launcher:
         return None
 
     def _supervise(self, bus: Bus) -> int:
+        """Restart what dies (with backoff), end the run when every participant is done or something gave up.
+
+        It also keeps what a restarted recorder needs (``StatusBoard.backlog``: the statuses, already
+        subscribed, and the proxy's events) and serves it on ``backlog_key``.
+        """
         last_table = 0.0
         tty = sys.stdout.isatty() and not self.args.quiet
         participants = [n for n in self.children if n.startswith(("follower", "leader"))]
+        self.gave_up: list[str] = []
+        self.board.backlog.recorder_starts = 1  # run() started the first one
+        bus.subscribe(self.keys.events, self.board.take_event)
+        bus.serve(backlog_key(self.keys), self.board.backlog.page)
         while not self.stop_event.is_set():
             now = time.monotonic()
             if self.epoch is None:
@@ -376,6 +386,8 @@ class Launcher:
             for name, child in self.children.items():
                 if child.finished or child.process is None or child.running():
                     if child.process is None and now >= child.next_start and child.restarts:
+                        if name == "recorder":
+                            self.board.backlog.recorder_starts += 1  # it resumes its journal
                         child.start()
                     continue
                 code = child.process.returncode
@@ -387,6 +399,7 @@ class Launcher:
                     self.stop_reason = f"{name} exited with code {code} (see {child.log_path})"
                     return 1
                 if child.restartable and child.restarts >= MAX_RESTARTS:
+                    self.gave_up.append(name)
                     self.stop_reason = f"{name} died {child.restarts + 1} times (see {child.log_path})"
                     return 1
                 if child.restartable and not self.stop_event.is_set():
@@ -416,29 +429,59 @@ class Launcher:
             self.stop_event.wait(0.1)
         return 130
 
+    def _recorder_ready(self, timeout_s: float) -> bool:
+        """End of run: a recorder that died, or is still starting after a restart, must be up to write the
+        results (SIGTERM during its set-up would stop it with nothing written). Starts it if it is down."""
+        child = self.children.get("recorder")
+        if child is None:
+            return False
+        fresh_after = -math.inf
+        if not child.running():
+            fresh_after = time.monotonic()
+            if child.process is not None:
+                child.exit_codes.append(child.process.returncode)
+            child.restarts += 1
+            self.board.backlog.recorder_starts += 1
+            log.warning("the recorder is down at the end of the run: starting it to write the results")
+            child.start()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and child.running():
+            with self.board.lock:
+                since = self.board.alive_since.get("recorder")
+            # A token older than this start is the dead predecessor's, not yet seen to go.
+            if since is not None and since > fresh_after:
+                return True
+            time.sleep(0.05)
+        return False
+
     def _stop_all(self) -> None:
         """SIGTERM in dependency order (participants; the recorder and the vehicles, which need nothing from
         each other; the proxy, the router of all of them), then SIGKILL.
 
         Interrupted (Ctrl-C, SIGTERM, a failure): everything is down within 5 s, each child with its share of
-        the time. At the normal end of a run the recorder may take longer: it is writing the results.
+        the time. At the normal end of a run the recorder may take longer: it is writing the results, and one
+        that died, or is restarting, is (re)started and waited for first (``_recorder_ready``).
         """
         vehicles = [n for n in self.children if n.startswith("vehicle")]
+        end_of_run = self.stop_reason == "end of run"
         groups: list[dict[str, float]] = [
             {n: 1.5 for n in self.children if n.startswith(("follower", "leader"))},
             # Vehicles first: waited for (briefly) while the recorder writes the results.
-            {**{n: 0.6 for n in vehicles}, "recorder": 1.8 if self.stop_reason != "end of run" else 60.0},
+            {**{n: 0.6 for n in vehicles}, "recorder": 60.0 if end_of_run else 1.8},
             {"proxy": 0.6},
         ]
-        for group in groups:
+        for k, group in enumerate(groups):
+            if k == 1 and end_of_run and "recorder" in self.children and not self._recorder_ready(60.0):
+                log.error("the recorder did not come up to write the results (see %s)",
+                          self.children["recorder"].log_path)
             started = time.monotonic()
             for name in group:
-                child = self.children[name]
-                if child.running():
+                child = self.children.get(name)
+                if child is not None and child.running():
                     child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
             for name, share_s in group.items():
-                child = self.children[name]
-                if child.process is None:
+                child = self.children.get(name)
+                if child is None or child.process is None:
                     continue
                 try:
                     child.process.wait(timeout=max(0.05, started + share_s - time.monotonic()))
@@ -448,10 +491,17 @@ class Launcher:
                     child.process.wait()
 
     def _finish(self) -> None:
+        """Complete summary.json with what the launcher knows (restarts, exit codes, the stop reason) and the
+        verdict ``completeness.complete``; at the end of a run, incomplete results are a ``SwarmError`` (exit
+        code 2, one line): no summary, rows missing without a recorded cause beyond the tolerance, or a
+        process that was given up on."""
         summary_path = self.out / "summary.json"
         wall = time.monotonic() - self.started
+        end_of_run = self.stop_reason == "end of run"
         if not summary_path.exists():
             print(f"swarm up: stopped ({self.stop_reason}); the recorder wrote no results (see {self.out}/logs)")
+            if end_of_run:
+                raise SwarmError(f"results incomplete: the recorder wrote no summary.json (see {self.out}/logs)")
             return
         summary = json.loads(summary_path.read_text())
         summary["mode"] = self.mode
@@ -462,9 +512,23 @@ class Launcher:
         summary["restarts"] = {name: c.restarts for name, c in self.children.items()}
         for agent in summary.get("agents", []):
             agent["restarts"] = self.children[f"follower{agent['id']}"].restarts
+        gave_up = list(getattr(self, "gave_up", []))
+        completeness = summary.setdefault("completeness", {"rows_complete": False, "problems": ["no row check"]})
+        completeness["stop_reason"] = self.stop_reason
+        completeness["processes"] = {
+            name: {"restarts": c.restarts, "exit_codes": list(c.exit_codes), "gave_up": name in gave_up}
+            for name, c in self.children.items()}
+        problems = list(completeness.get("problems", []))
+        problems += [f"{name} was given up on after {self.children[name].restarts} restarts" for name in gave_up]
+        if not end_of_run:
+            problems.append(f"the run did not end normally: {self.stop_reason}")
+        completeness["problems"] = problems
+        completeness["complete"] = not problems
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
         print_summary(summary, self.out)
+        if problems and end_of_run:
+            raise SwarmError(f"results incomplete ({summary_path}: completeness): {'; '.join(problems)}")
 
 
 def build_parser() -> argparse.ArgumentParser:

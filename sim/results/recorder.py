@@ -7,10 +7,17 @@ In realtime, ``realtime`` holds each node's real-time counters (missed MPC deadl
 reported by each of its incarnations (a restarted process counts from zero), summed: a follower's final
 ``counters`` message (or its last status), the leader's ``counters`` on status/0.
 The leader's state in the log is the truth xi_0(t), computed here exactly as the reference does.
+
+Nothing it accepted is lost when it dies: with a ``Journal`` every accepted message (and every rejection) is
+appended to ``<out>/recorder.journal`` as it arrives; a restarted recorder ``resume``s from it and from the
+launcher's backlog (``sim.results.journal``), dropping what it already has by payload digest, so its results
+are those of a recorder that never died. ``summary.json: completeness`` says what is missing and why
+(``sim.results.completeness``) and ``recorder`` how the log was assembled (incarnations, records resumed).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -23,6 +30,8 @@ from agents.errors import WireError
 from agents.leader_core import VirtualLeader
 from agents.observer import expm
 from agents.scenario import Scenario
+from sim.results.completeness import run_completeness
+from sim.results.journal import KIND_MESSAGE, KIND_REJECTION, Journal, Record
 from sim.results.runlog import RunLog
 
 COUNTERS = ("missed_deadlines", "late_ticks", "superseded")
@@ -83,6 +92,16 @@ def valid_status(scenario: Scenario, key: str, obj: dict[str, Any], duration_s: 
     return 0.0 <= obj["t"] <= end and 0.0 <= obj["instant"] <= end
 
 
+def health_agent(scenario: Scenario, key: str, obj: dict[str, Any], duration_s: float) -> int | None:
+    """The follower of a ``health`` report (no fresh vehicle state), if it is well-formed and on its own key."""
+    agent, t_s = obj.get("agent"), obj.get("t")
+    if (isinstance(agent, int) and not isinstance(agent, bool) and key.endswith(f"/status/{agent}")
+            and 1 <= agent <= scenario.num_followers and isinstance(obj.get("vehicle"), dict)
+            and isinstance(t_s, (int, float)) and 0.0 <= t_s <= run_time_bound(scenario, duration_s)):
+        return agent
+    return None
+
+
 def valid_counters(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
     """Whether a decoded ``counters`` message on ``key`` is one a follower (or, on status/0, the leader) sent."""
     agent = _key_agent(scenario, key, leader=True)
@@ -109,44 +128,77 @@ class Recorder:
         # The latest counters per node (0 = the leader) and incarnation (pid): a final `counters` message wins
         # over statuses; a restarted process starts counting from zero, so incarnations are summed.
         self.counters: dict[int, dict[Any, dict[str, Any]]] = {}
+        self.health_times: dict[int, list[float]] = {}
+        """Per follower, the times it reported no fresh vehicle state (``health``): the cause of a gap."""
+        self.journal: Journal | None = None
+        self._seen: set[bytes] = set()
+        self._last_rejection = ""
+        self.assembly = {"incarnation": 1, "resumed_records": 0, "recovered_from_launcher": 0, "duplicates": 0,
+                         "torn_bytes": 0}
+        """How this log was put together (summary.json: ``recorder``)."""
 
-    def take(self, key: str, payload: bytes) -> None:
+    def take(self, key: str, payload: bytes) -> bool:
+        """Take one message as it arrived on ``key``; False if it was refused or already taken."""
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        if digest in self._seen:
+            self.assembly["duplicates"] += 1  # the launcher's backlog overlaps what this recorder has
+            return False
+        accepted = self._take(key, payload)
+        if accepted:
+            self._seen.add(digest)
+        if self.journal is not None:
+            self.journal.append(Record(KIND_MESSAGE, key, payload) if accepted else
+                                Record(KIND_REJECTION, self._last_rejection))
+        return accepted
+
+    def resume(self, records: list[Record], *, from_launcher: bool = False) -> None:
+        """Replay what an earlier recorder journaled (or the launcher kept), as if it arrived now, unjournaled
+        if it came from this recorder's own journal."""
+        journal, self.journal = self.journal, (self.journal if from_launcher else None)
+        try:
+            for record in records:
+                if record.kind == KIND_REJECTION:
+                    self.rejected[record.key] = self.rejected.get(record.key, 0) + 1
+                elif record.kind == KIND_MESSAGE and self.take(record.key, record.payload):
+                    self.assembly["recovered_from_launcher" if from_launcher else "resumed_records"] += 1
+        finally:
+            self.journal = journal
+
+    def _reject(self, reason: str) -> bool:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self._last_rejection = reason
+        return False
+
+    def _take(self, key: str, payload: bytes) -> bool:
         try:
             kind, obj = wire.peek_kind(payload)
         except WireError as exc:
-            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-            return
+            return self._reject(exc.reason)
         if key.endswith("/proxy/events") and kind == "event":
             self.events.append(obj)
         elif key.endswith("/status/proxy") and kind == "proxy":
             self.proxy = obj
         elif kind == "health":
-            pass  # a follower without a fresh vehicle state: nothing to log (the launcher shows it)
+            # No fresh vehicle state: no row, but the gap's cause (the launcher shows it live).
+            agent = health_agent(self.scenario, key, obj, self.duration_s)
+            if agent is None:
+                return self._reject("shape")
+            self.health_times.setdefault(agent, []).append(float(obj["t"]))
         elif kind == "status":
-            if not self._valid_status(key, obj):  # (counted there, once)
-                return
+            if not valid_status(self.scenario, key, obj, self.duration_s):
+                return self._reject("shape")
             self.statuses.append(obj)
             self.last_by_agent[int(obj["agent"])] = obj
             latest = self.counters.setdefault(int(obj["agent"]), {})
             if not latest.get(obj.get("pid"), {}).get("final"):
                 latest[obj.get("pid")] = obj
         elif kind == "counters":
-            if self._valid_counters(key, obj):  # (an invalid one is counted there, once)
-                self.counters.setdefault(int(obj["agent"]), {})[obj.get("pid")] = obj
+            if not valid_counters(self.scenario, key, obj):
+                return self._reject("shape")
+            self.counters.setdefault(int(obj["agent"]), {})[obj.get("pid")] = obj
         else:
-            self.rejected["kind"] = self.rejected.get("kind", 0) + 1
-
-    def _valid_status(self, key: str, obj: dict[str, Any]) -> bool:
-        ok = valid_status(self.scenario, key, obj, self.duration_s)
-        if not ok:
-            self.rejected["shape"] = self.rejected.get("shape", 0) + 1
-        return ok
-
-    def _valid_counters(self, key: str, obj: dict[str, Any]) -> bool:
-        ok = valid_counters(self.scenario, key, obj)
-        if not ok:
-            self.rejected["shape"] = self.rejected.get("shape", 0) + 1
-        return ok
+            return self._reject("kind")
+        return True
 
     def realtime_counters(self) -> dict[str, Any]:
         """Per node, the real-time counters summed over its incarnations, and the totals.
@@ -217,6 +269,9 @@ class Recorder:
         """What summary.json has beyond the reference's: messages, fault events, realtime counters (realtime)."""
         info: dict[str, Any] = {"messages": self.messages(), "fault_events": [
             {k: v for k, v in e.items() if k not in ("v", "k")} for e in self.events]}
+        info["completeness"] = run_completeness(self.scenario, self.mode, self.duration_s, self.statuses,
+                                                self.health_times)
+        info["recorder"] = dict(self.assembly)
         if self.mode == "realtime":
             info["realtime"] = self.realtime_counters()
         return info

@@ -2,13 +2,15 @@
 
 ``StatusBoard`` takes the followers' statuses, their liveliness and the proxy's status as they arrive (each
 checked as the recorder checks it: a forged or malformed report changes nothing); ``format_table`` is the table
-``swarm up`` shows and ``swarm status`` prints.
+``swarm up`` shows and ``swarm status`` prints. The launcher's board also keeps every message the recorder logs
+in its ``backlog`` for a restarted recorder (``sim.results.journal``).
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 from typing import Any, Protocol
 
 import numpy as np
@@ -16,7 +18,8 @@ import numpy as np
 from agents import wire
 from agents.errors import WireError
 from agents.scenario import Scenario
-from sim.results.recorder import LeaderTruth, run_time_bound, valid_status
+from sim.results.journal import Backlog
+from sim.results.recorder import LeaderTruth, health_agent, valid_counters, valid_status
 
 
 class Supervised(Protocol):
@@ -39,35 +42,44 @@ class StatusBoard:
         self.last: dict[int, dict[str, Any]] = {}
         self.vehicle: dict[int, dict[str, Any]] = {}
         self.alive: set[str] = set()
+        self.alive_since: dict[str, float] = {}
+        """Monotonic time each live token (last) appeared: a restarted process is ready once its new one is."""
         self.proxy: dict[str, Any] = {}
+        self.backlog = Backlog()
+        """What a restarted recorder needs (valid reports, the proxy's status and events), recent first kept."""
 
     def take(self, key: str, payload: bytes) -> None:
         try:
             kind, obj = wire.peek_kind(payload)
         except WireError:
             return
+        keep = True
         with self.lock:
             if kind == "status" and valid_status(self.scenario, key, obj, self.duration_s):
                 # (the recorder counts the invalid ones)
                 self.last[obj["agent"]] = obj
                 self.vehicle[obj["agent"]] = obj["vehicle"]
-            elif kind == "health" and self._health_agent(key, obj) is not None:
+            elif kind == "health" and health_agent(self.scenario, key, obj, self.duration_s) is not None:
                 self.vehicle[obj["agent"]] = obj["vehicle"]
             elif kind == "proxy" and key.endswith("/status/proxy") and isinstance(obj.get("stats"), dict):
                 self.proxy = obj
+            else:
+                keep = kind == "counters" and valid_counters(self.scenario, key, obj)
+        if keep:
+            self.backlog.add(key, payload, time.monotonic())
 
-    def _health_agent(self, key: str, obj: dict[str, Any]) -> int | None:
-        """The follower of a ``health`` report, if it is well-formed and on that follower's key."""
-        agent, t_s = obj.get("agent"), obj.get("t")
-        if (isinstance(agent, int) and not isinstance(agent, bool) and key.endswith(f"/status/{agent}")
-                and 1 <= agent <= self.scenario.num_followers and isinstance(obj.get("vehicle"), dict)
-                and isinstance(t_s, (int, float)) and 0.0 <= t_s <= run_time_bound(self.scenario, self.duration_s)):
-            return agent
-        return None
+    def take_event(self, key: str, payload: bytes) -> None:
+        """A fault event on proxy/events: only kept for a restarted recorder (the table does not show them)."""
+        self.backlog.add(key, payload, time.monotonic())
 
     def on_alive(self, key: str, alive: bool) -> None:
+        name = key.rsplit("/", 1)[1]
         with self.lock:
-            (self.alive.add if alive else self.alive.discard)(key.rsplit("/", 1)[1])
+            (self.alive.add if alive else self.alive.discard)(name)
+            if alive:
+                self.alive_since[name] = time.monotonic()
+            else:
+                self.alive_since.pop(name, None)
 
     def rows(self, children: dict[str, Supervised]) -> list[dict[str, Any]]:
         """One row of the table per follower: its process, liveliness and latest status."""

@@ -1,0 +1,122 @@
+"""Is a run's log complete? Rows expected and written per follower, every gap with its cause, and the verdict.
+
+A follower decides at its MPC instants t_m = m delta + phi (phi: its realtime phase, 0 in lockstep) for
+0 <= t_m <= duration, and each decision is one status, hence one row of log.csv. A missing instant is a gap,
+explained by what the statuses around it say:
+
+- ``restart``: the rows on either side come from different incarnations (pids): the follower was down.
+- ``deadline``: the same incarnation counted at least that many missed deadlines across it (a late realtime
+  loop decides only the latest due instant; agents/realtime.py).
+- ``vehicle``: the follower reported no fresh vehicle state (``health``) inside it and held its command.
+- ``start`` / ``end``: no row before / after it (a follower that came late, or stopped early or for good).
+- ``lost``: none of these: produced and not recorded, or not produced for no recorded reason.
+
+``unaccounted`` = rows in ``lost``, ``start`` and ``end`` gaps: the results are incomplete when it exceeds
+the tolerance (``tolerance_rows``: 0 in lockstep, which is deterministic; in realtime 1 % of the expected rows).
+Pure: it takes the accepted statuses and health reports as values.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from agents.scenario import Scenario
+
+UNACCOUNTED_CAUSES = ("lost", "start", "end")
+REALTIME_TOLERANCE = 0.01
+"""Realtime: the fraction of a follower's expected rows that may be missing without a recorded cause."""
+
+
+def _key(t_s: float) -> int:
+    return round(t_s * 1e6)  # microseconds: instants are multiples of h >= 1 ms
+
+
+def expected_instants(scenario: Scenario, duration_s: float, phase_s: float) -> list[float]:
+    """t_m = m delta + phase_s for every m with t_m <= duration_s (1e-9 s of rounding slack)."""
+    delta = scenario.timing.mpc_period_s
+    count = math.floor((duration_s - phase_s) / delta + 1e-9) + 1
+    return [m * delta + phase_s for m in range(max(0, count))]
+
+
+def tolerance_rows(mode: str, expected: int) -> int:
+    """How many rows of a follower may be missing without a recorded cause (module docstring)."""
+    return 0 if mode == "lockstep" else math.floor(REALTIME_TOLERANCE * expected)
+
+
+def follower_completeness(scenario: Scenario, agent: int, mode: str, duration_s: float,
+                          statuses: Iterable[Mapping[str, Any]], health_times: Iterable[float]) -> dict[str, Any]:
+    """Rows expected, written, duplicated and missing of follower ``agent``, with every gap and its cause."""
+    rows = sorted(statuses, key=lambda s: float(s["instant"]))
+    h = scenario.timing.observer_step_s
+    delta = scenario.timing.mpc_period_s
+    phase_s = 0.0
+    if rows and mode == "realtime":
+        phase_s = round((float(rows[0]["instant"]) % delta) / h) * h
+        phase_s = 0.0 if abs(phase_s - delta) < 1e-9 else phase_s
+    instants = expected_instants(scenario, duration_s, phase_s)
+    by_instant: dict[int, Mapping[str, Any]] = {}
+    duplicates = 0
+    for s in rows:
+        key = _key(float(s["instant"]))
+        duplicates += key in by_instant
+        by_instant.setdefault(key, s)
+    health = sorted(health_times)
+    gaps: list[dict[str, Any]] = []
+    previous: Mapping[str, Any] | None = None
+    run: list[float] = []
+
+    def close_gap(following: Mapping[str, Any] | None) -> None:
+        if not run:
+            return
+        gaps.append({"from_s": round(run[0], 6), "to_s": round(run[-1], 6), "rows": len(run),
+                     "cause": _cause(previous, following, len(run), run[0], run[-1], health)})
+        run.clear()
+
+    for t in instants:
+        found = by_instant.get(_key(t))
+        if found is None:
+            run.append(t)
+            continue
+        close_gap(found)
+        previous = found
+    close_gap(None)
+    written = sum(1 for t in instants if _key(t) in by_instant)
+    unaccounted = sum(g["rows"] for g in gaps if g["cause"] in UNACCOUNTED_CAUSES)
+    by_cause: dict[str, int] = {}
+    for g in gaps:
+        by_cause[g["cause"]] = by_cause.get(g["cause"], 0) + g["rows"]
+    return {
+        "expected": len(instants), "written": written, "missing": len(instants) - written,
+        "duplicates": duplicates, "unaccounted": unaccounted, "tolerance": tolerance_rows(mode, len(instants)),
+        "missing_by_cause": by_cause, "incarnations": len({s.get("pid") for s in rows}), "gaps": gaps,
+    }
+
+
+def _cause(before: Mapping[str, Any] | None, after: Mapping[str, Any] | None, rows: int, from_s: float,
+           to_s: float, health: list[float]) -> str:
+    if after is None:
+        return "end"
+    if before is None:
+        return "start"
+    if before.get("pid") != after.get("pid"):
+        return "restart"
+    if int(after.get("missed_deadlines", 0)) - int(before.get("missed_deadlines", 0)) >= rows:
+        return "deadline"
+    if any(from_s - 1e-9 <= t <= to_s + 1e-9 for t in health):
+        return "vehicle"
+    return "lost"
+
+
+def run_completeness(scenario: Scenario, mode: str, duration_s: float, statuses: Iterable[Mapping[str, Any]],
+                     health: Mapping[int, list[float]]) -> dict[str, Any]:
+    """Per follower ``follower_completeness`` and whether every follower's unaccounted rows are within tolerance."""
+    by_agent: dict[int, list[Mapping[str, Any]]] = {spec.id: [] for spec in scenario.agents}
+    for s in statuses:
+        by_agent.setdefault(int(s["agent"]), []).append(s)
+    followers = {str(a): follower_completeness(scenario, a, mode, duration_s, rows, health.get(a, []))
+                 for a, rows in sorted(by_agent.items())}
+    problems = [f"follower {a}: {f['unaccounted']} of {f['expected']} rows missing without a recorded cause "
+                f"(tolerance {f['tolerance']})" for a, f in followers.items() if f["unaccounted"] > f["tolerance"]]
+    return {"rows_complete": not problems, "problems": problems, "followers": followers}
