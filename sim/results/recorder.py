@@ -139,7 +139,7 @@ class Recorder:
 
     def take(self, key: str, payload: bytes) -> bool:
         """Take one message as it arrived on ``key``; False if it was refused or already taken."""
-        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        digest = hashlib.blake2b(key.encode() + b"\0" + payload, digest_size=16).digest()
         if digest in self._seen:
             self.assembly["duplicates"] += 1  # the launcher's backlog overlaps what this recorder has
             return False
