@@ -43,6 +43,7 @@ from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
 from sim.network.acl import node_user
+from sim.results.completeness import explain_outages
 from sim.results.journal import backlog_key
 from sim.results.status import StatusBoard, format_table
 
@@ -373,6 +374,7 @@ class Launcher:
         tty = sys.stdout.isatty() and not self.args.quiet
         participants = [n for n in self.children if n.startswith(("follower", "leader"))]
         self.gave_up: list[str] = []
+        self.router_outages: list[list[float]] = []  # run times [from, to] the router was down (realtime)
         self.board.backlog.recorder_starts = 1  # run() started the first one
         bus.subscribe(self.keys.events, self.board.take_event)
         bus.serve(backlog_key(self.keys), self.board.backlog.page)
@@ -395,14 +397,21 @@ class Launcher:
                 if code == 0 and name in participants:
                     child.finished = True  # the run ended for it
                     continue
-                if child.essential:
+                # Realtime, embedded router: the proxy may come back and the clients reconnect by themselves. In
+                # lockstep it is also the clock, whose state (who acknowledged which tick) dies with it.
+                router_restart = (name == "proxy" and self.mode == "realtime" and self.epoch is not None
+                                  and not self.external_router)
+                if child.essential and not router_restart:
                     self.stop_reason = f"{name} exited with code {code} (see {child.log_path})"
                     return 1
-                if child.restartable and child.restarts >= MAX_RESTARTS:
+                if (child.restartable or router_restart) and child.restarts >= MAX_RESTARTS:
                     self.gave_up.append(name)
                     self.stop_reason = f"{name} died {child.restarts + 1} times (see {child.log_path})"
                     return 1
-                if child.restartable and not self.stop_event.is_set():
+                if (child.restartable or router_restart) and not self.stop_event.is_set():
+                    if router_restart:
+                        # What was published until every follower is heard again is lost (1 s: in flight before).
+                        self.router_outages.append([now - self.epoch - 1.0, math.inf])  # type: ignore[operator]
                     child.restarts += 1
                     delay = min(8.0, 0.5 * 2 ** (child.restarts - 1))
                     log.warning("%s exited with code %s: restart %d in %.1f s", name, code, child.restarts, delay)
@@ -410,6 +419,8 @@ class Launcher:
                           flush=True)
                     child.process = None
                     child.next_start = now + delay
+            if self.router_outages and math.isinf(self.router_outages[-1][1]) and self.children["proxy"].running():
+                self._close_router_outage(now)
             if all(self.children[n].finished for n in participants):
                 self.stop_reason = "end of run"
                 return 0
@@ -428,6 +439,14 @@ class Launcher:
                 sys.stdout.flush()
             self.stop_event.wait(0.1)
         return 130
+
+    def _close_router_outage(self, now: float) -> None:
+        """The router is back: the outage ends once every follower has been heard from since it began."""
+        began = self.router_outages[-1][0] + 1.0
+        with self.board.lock:
+            heard = all(float(self.board.last.get(a.id, {}).get("t", -1.0)) > began for a in self.scenario.agents)
+        if heard:
+            self.router_outages[-1][1] = now - (self.epoch or now)
 
     def _recorder_ready(self, timeout_s: float) -> bool:
         """End of run: a recorder that died, or is still starting after a restart, must be up to write the
@@ -518,6 +537,10 @@ class Launcher:
         completeness["processes"] = {
             name: {"restarts": c.restarts, "exit_codes": list(c.exit_codes), "gave_up": name in gave_up}
             for name, c in self.children.items()}
+        outages = [(a, b if math.isfinite(b) else self.duration) for a, b in getattr(self, "router_outages", [])]
+        if outages:  # the recorder cannot know the router was down: the launcher explains those gaps
+            explain_outages(completeness, outages, "router")
+            completeness["router_outages_s"] = [[round(a, 3), round(b, 3)] for a, b in outages]
         problems = list(completeness.get("problems", []))
         problems += [f"{name} was given up on after {self.children[name].restarts} restarts" for name in gave_up]
         if not end_of_run:

@@ -8,7 +8,9 @@ explained by what the statuses around it say:
 - ``deadline``: the same incarnation counted at least that many missed deadlines across it (a late realtime
   loop decides only the latest due instant; agents/realtime.py).
 - ``vehicle``: the follower reported no fresh vehicle state (``health``) inside it and held its command.
-- ``start`` / ``end``: no row before / after it (a follower that came late, or stopped early or for good).
+- ``start`` / ``end``: no row before / after it (a follower that came late, or stopped early or for good), and
+  no other cause.
+- ``router``: it lies inside an outage of the router that the launcher saw and repaired (``explain_outages``).
 - ``lost``: none of these: produced and not recorded, or not produced for no recorded reason.
 
 ``unaccounted`` = rows in ``lost``, ``start`` and ``end`` gaps: the results are incomplete when it exceeds
@@ -98,15 +100,39 @@ def _cause(before: Mapping[str, Any] | None, after: Mapping[str, Any] | None, ro
            to_s: float, health: list[float]) -> str:
     if after is None:
         return "end"
+    if before is not None and before.get("pid") != after.get("pid"):
+        return "restart"
+    # An incarnation counts its missed deadlines from zero: before its first row, all of them are the gap's.
+    missed_before = int(before.get("missed_deadlines", 0)) if before is not None else 0
+    if int(after.get("missed_deadlines", 0)) - missed_before >= rows:
+        return "deadline"
     if before is None:
         return "start"
-    if before.get("pid") != after.get("pid"):
-        return "restart"
-    if int(after.get("missed_deadlines", 0)) - int(before.get("missed_deadlines", 0)) >= rows:
-        return "deadline"
     if any(from_s - 1e-9 <= t <= to_s + 1e-9 for t in health):
         return "vehicle"
     return "lost"
+
+
+def _problems(followers: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    return [f"follower {a}: {f['unaccounted']} of {f['expected']} rows missing without a recorded cause "
+            f"(tolerance {f['tolerance']})" for a, f in followers.items() if f["unaccounted"] > f["tolerance"]]
+
+
+def explain_outages(completeness: dict[str, Any], outages: Iterable[tuple[float, float]], cause: str) -> None:
+    """Give ``cause`` to every ``lost`` gap lying inside one of ``outages`` ((from_s, to_s) run times), in place,
+    and recount what is unaccounted (the launcher knows when the router was down; the recorder cannot)."""
+    spans = list(outages)
+    for f in completeness.get("followers", {}).values():
+        for gap in f["gaps"]:
+            if gap["cause"] == "lost" and any(a - 1e-9 <= gap["from_s"] and gap["to_s"] <= b + 1e-9 for a, b in spans):
+                gap["cause"] = cause
+        by_cause: dict[str, int] = {}
+        for gap in f["gaps"]:
+            by_cause[gap["cause"]] = by_cause.get(gap["cause"], 0) + gap["rows"]
+        f["missing_by_cause"] = by_cause
+        f["unaccounted"] = sum(g["rows"] for g in f["gaps"] if g["cause"] in UNACCOUNTED_CAUSES)
+    completeness["problems"] = _problems(completeness.get("followers", {}))
+    completeness["rows_complete"] = not completeness["problems"]
 
 
 def run_completeness(scenario: Scenario, mode: str, duration_s: float, statuses: Iterable[Mapping[str, Any]],
@@ -117,6 +143,5 @@ def run_completeness(scenario: Scenario, mode: str, duration_s: float, statuses:
         by_agent.setdefault(int(s["agent"]), []).append(s)
     followers = {str(a): follower_completeness(scenario, a, mode, duration_s, rows, health.get(a, []))
                  for a, rows in sorted(by_agent.items())}
-    problems = [f"follower {a}: {f['unaccounted']} of {f['expected']} rows missing without a recorded cause "
-                f"(tolerance {f['tolerance']})" for a, f in followers.items() if f["unaccounted"] > f["tolerance"]]
+    problems = _problems(followers)
     return {"rows_complete": not problems, "problems": problems, "followers": followers}
