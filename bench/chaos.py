@@ -1,0 +1,239 @@
+"""Chaos benchmark: kill -9 each kind of process, and break the links, in a running swarm; prints what it cost.
+
+Every case is one ``swarm up`` of Example 2 in realtime with its simulated MAVLink vehicles (``--no-gcs``), over
+``--duration`` simulated seconds (default 45). The swarm has converged by ~22 s (formation error ~2e-3 m); at
+``--at`` (default 24 s, read from the launcher's status table) the case does its damage:
+
+  kill-<process>  SIGKILL of follower 3, the leader, the recorder, vehicle 3 or the proxy (the embedded router),
+                  once; ``swarm up`` restarts it.
+  loss-30         30 % loss on every link (``swarm fault set --edge all --drop 0.3``) until the end.
+  delay-100       100 ms delay with 30 ms jitter on every link until the end.
+  cut-<edge>      a 5 s outage of one edge (``--cut-s 5``): every edge (``--quick``: the pinning edge 0-1 and
+                  the edge 3-5).
+
+For each case it prints the time to recover (from the damage until the largest formation error over the
+followers is back below ``THRESHOLD_M`` for good; 0 if it never left; "no" if it had not come back by the end),
+the peak error after the damage, the final formation error (the largest over the followers), the exit code of
+``swarm up``, and what was lost: rows missing from log.csv per cause (``summary.json: completeness``), and
+whether the results were complete. The undisturbed case runs first as the baseline. Writes chaos.json.
+
+    .venv/bin/python bench/chaos.py --quick            # ~8-10 min on this 2-core machine
+    .venv/bin/python bench/chaos.py --only kill-proxy,cut-0-1
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from agents.bus import Bus, KeySpace  # noqa: E402  (after the path: the script runs from anywhere)
+
+THRESHOLD_M = 0.05
+"""Recovered: the largest formation error is below this again (25x the converged realtime floor, ~2e-3 m)."""
+EDGES = ("0-1", "1-2", "1-3", "2-4", "3-4", "3-5", "4-5")
+QUICK_EDGES = ("0-1", "3-5")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One chaos case: its name and what it does once the swarm is at ``--at`` (given the status and a fault)."""
+
+    name: str
+    act: Callable[[dict[str, Any], Callable[..., int]], None]
+
+
+def _kill(process: str) -> Case:
+    def act(status: dict[str, Any], _fault: Callable[..., int]) -> None:
+        pid = status["processes"][process]["pid"]
+        if pid is None:
+            raise RuntimeError(f"{process} is not running")
+        os.kill(pid, signal.SIGKILL)
+
+    return Case(f"kill-{process}", act)
+
+
+def _fault(name: str, *args: str) -> Case:
+    def act(_status: dict[str, Any], fault: Callable[..., int]) -> None:
+        if fault("set", *args) != 0:
+            raise RuntimeError(f"swarm fault set {' '.join(args)} was refused")
+
+    return Case(name, act)
+
+
+def cases(quick: bool) -> list[Case]:
+    """Every case in order, the baseline first."""
+    out = [Case("baseline", lambda _s, _f: None)]
+    out += [_kill(p) for p in ("follower3", "leader", "recorder", "vehicle3", "proxy")]
+    out += [_fault("loss-30", "--edge", "all", "--drop", "0.3"),
+            _fault("delay-100", "--edge", "all", "--delay-ms", "100", "--jitter-ms", "30")]
+    out += [_fault(f"cut-{e}", "--edge", e, "--cut-s", "5") for e in (QUICK_EDGES if quick else EDGES)]
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """One ``swarm up`` with ``case`` applied at ``cfg.at``; the figures of the result."""
+    port = _free_port()
+    endpoint, run_id = f"tcp/127.0.0.1:{port}", f"chaos-{case.name}-{os.getpid()}"
+    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(cfg.duration),
+            "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs"]
+    started = time.monotonic()
+    with (out.parent / f"{case.name}.out").open("w") as log:
+        up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        acted_at: float | None = None
+        try:
+            acted_at = _act_when_due(case, cfg, endpoint, run_id, up)
+            code = up.wait(timeout=cfg.duration + 180)
+        finally:
+            if up.poll() is None:
+                up.send_signal(signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    up.wait(timeout=20)
+                if up.poll() is None:
+                    up.kill()
+    result: dict[str, Any] = {"case": case.name, "exit_code": code, "acted_at_s": acted_at,
+                              "wall_s": round(time.monotonic() - started, 1)}
+    result.update(_judge(out, acted_at if acted_at is not None else cfg.at))
+    return result
+
+
+def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: str,
+                  up: subprocess.Popen[bytes]) -> float | None:
+    """Wait (querying the launcher's status) until every follower is at ``cfg.at``, then act; the run time."""
+    keys = KeySpace("swarm", run_id)
+
+    def fault(*args: str) -> int:
+        done = subprocess.run([sys.executable, "-m", "sim.cli", "fault", *args, "--router", endpoint, "--run",
+                               run_id], cwd=ROOT, capture_output=True, text=True, timeout=30)
+        return done.returncode
+
+    deadline = time.monotonic() + 120 + cfg.at * 2
+    bus: Bus | None = None
+    try:
+        while time.monotonic() < deadline and up.poll() is None:
+            if bus is None:
+                with contextlib.suppress(Exception):
+                    bus = Bus(endpoint, connect_timeout_s=2.0)
+                if bus is None:
+                    time.sleep(0.5)
+                    continue
+            replies = bus.query(keys.launcher, timeout_s=2.0)
+            if replies:
+                status = json.loads(replies[0][1])
+                times = [a.get("t_s", 0.0) for a in status["agents"]]
+                if times and min(times) >= cfg.at:
+                    case.act(status, fault)
+                    return float(min(times))
+            time.sleep(0.25)
+    finally:
+        if bus is not None:
+            bus.close()
+    return None
+
+
+def _judge(out: Path, acted_at: float) -> dict[str, Any]:
+    """Recovery, errors and losses from the case's log.csv and summary.json."""
+    summary_path, log_path = out / "summary.json", out / "log.csv"
+    if not summary_path.exists() or not log_path.exists():
+        return {"recovered_s": None, "final_error_m": None, "peak_error_m": None, "lost": "no results"}
+    summary = json.loads(summary_path.read_text())
+    worst: dict[int, float] = {}  # per MPC period (realtime instants are phased within it): the largest error
+    with log_path.open() as handle:
+        for row in csv.DictReader(handle):
+            period = round(float(row["t_s"]) / 0.2 - 0.49)
+            worst[period] = max(worst.get(period, 0.0), float(row["formation_error"]))
+    after = sorted((p * 0.2, e) for p, e in worst.items() if p * 0.2 >= acted_at - 1e-9)
+    above = [t for t, e in after if e > THRESHOLD_M]
+    recovered: float | str
+    if not above:
+        recovered = 0.0
+    elif after and above[-1] == after[-1][0]:
+        recovered = "no"
+    else:
+        recovered = round(above[-1] + 0.2 - acted_at, 1)
+    completeness = summary.get("completeness", {})
+    missing: dict[str, int] = {}
+    gap_s = 0.0  # the longest run of a follower's missing rows after the damage: how long it was not heard
+    for f in completeness.get("followers", {}).values():
+        for cause, rows in f.get("missing_by_cause", {}).items():
+            missing[cause] = missing.get(cause, 0) + rows
+        for gap in f.get("gaps", []):
+            if gap["to_s"] >= acted_at - 1e-9:
+                gap_s = max(gap_s, gap["to_s"] - gap["from_s"] + 0.2)
+    finals = [a.get("formation_error_final") for a in summary.get("agents", [])]
+    return {
+        "recovered_s": recovered, "longest_gap_s": round(gap_s, 1), "peak_error_m": max((e for _, e in after), default=None),
+        "final_error_m": max((f for f in finals if f is not None), default=None),
+        "missing_rows": missing, "complete": completeness.get("complete"), "problems": completeness.get("problems"),
+        "restarts": {k: v for k, v in summary.get("restarts", {}).items() if v},
+        "recorder": summary.get("recorder"),
+    }
+
+
+def _fmt(value: Any, fmt: str) -> str:
+    return format(value, fmt) if isinstance(value, (int, float)) else str(value)
+
+
+def table(results: list[dict[str, Any]]) -> str:
+    """The results as a Markdown table."""
+    lines = ["| case | at t [s] | recovered after [s] | longest row gap [s] | peak error [m] | final error [m] | "
+             "exit | rows missing (cause: rows) | complete |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        missing = ", ".join(f"{c}: {n}" for c, n in sorted(r.get("missing_rows", {}).items())) or "none"
+        lines.append(f"| {r['case']} | {_fmt(r.get('acted_at_s'), '.1f')} | {_fmt(r.get('recovered_s'), '')} | "
+                     f"{_fmt(r.get('longest_gap_s'), '.1f')} | {_fmt(r.get('peak_error_m'), '.2g')} | {_fmt(r.get('final_error_m'), '.2g')} | "
+                     f"{r['exit_code']} | {missing} | {r.get('complete')} |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The bench's command line."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="two edge outages instead of all seven (~8-10 min)")
+    p.add_argument("--only", help="comma-separated case names (baseline, kill-proxy, cut-0-1, ...)")
+    p.add_argument("--duration", type=float, default=45.0, help="simulated seconds of each run (default 45)")
+    p.add_argument("--at", type=float, default=24.0, help="run time of the damage (default 24 s: converged)")
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "chaos", help="runs and chaos.json")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the cases in turn; print one line per case, then the table."""
+    cfg = build_parser().parse_args(argv)
+    chosen = cases(cfg.quick)
+    if cfg.only:
+        names = set(cfg.only.split(","))
+        chosen = [c for c in cases(False) if c.name in names]
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for case in chosen:
+        result = run_case(case, cfg, cfg.out / case.name)
+        results.append(result)
+        print(json.dumps({k: v for k, v in result.items() if k != "recorder"}), flush=True)
+        (cfg.out / "chaos.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
