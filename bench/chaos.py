@@ -182,7 +182,8 @@ def _judge(out: Path, acted_at: float) -> dict[str, Any]:
                 gap_s = max(gap_s, gap["to_s"] - gap["from_s"] + 0.2)
     finals = [a.get("formation_error_final") for a in summary.get("agents", [])]
     return {
-        "recovered_s": recovered, "longest_gap_s": round(gap_s, 1), "peak_error_m": max((e for _, e in after), default=None),
+        "recovered_s": recovered, "longest_gap_s": round(gap_s, 1),
+        "peak_error_m": max((e for _, e in after), default=None),
         "final_error_m": max((f for f in finals if f is not None), default=None),
         "missing_rows": missing, "complete": completeness.get("complete"), "problems": completeness.get("problems"),
         "restarts": {k: v for k, v in summary.get("restarts", {}).items() if v},
@@ -197,11 +198,12 @@ def _fmt(value: Any, fmt: str) -> str:
 def table(results: list[dict[str, Any]]) -> str:
     """The results as a Markdown table."""
     lines = ["| case | at t [s] | recovered after [s] | longest row gap [s] | peak error [m] | final error [m] | "
-             "exit | rows missing (cause: rows) | complete |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "exit | rows missing (cause: rows) | complete |", "| --- " * 9 + "|"]
     for r in results:
         missing = ", ".join(f"{c}: {n}" for c, n in sorted(r.get("missing_rows", {}).items())) or "none"
         lines.append(f"| {r['case']} | {_fmt(r.get('acted_at_s'), '.1f')} | {_fmt(r.get('recovered_s'), '')} | "
-                     f"{_fmt(r.get('longest_gap_s'), '.1f')} | {_fmt(r.get('peak_error_m'), '.2g')} | {_fmt(r.get('final_error_m'), '.2g')} | "
+                     f"{_fmt(r.get('longest_gap_s'), '.1f')} | {_fmt(r.get('peak_error_m'), '.2g')} | "
+                     f"{_fmt(r.get('final_error_m'), '.2g')} | "
                      f"{r['exit_code']} | {missing} | {r.get('complete')} |")
     return "\n".join(lines)
 
