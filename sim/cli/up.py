@@ -2,11 +2,13 @@
 
 Processes (started by module name, each with its own log under <out>/logs/): the proxy (which embeds the Zenoh
 router unless --router names an external one), the recorder, one simulated MAVLink vehicle per UAV follower
-(`swarm vehicle`; Example 2 by default), the leader, and one follower per agent. A follower, leader or vehicle
-that dies is restarted with exponential backoff and counted; the proxy is the router and the clock, so its
-death ends the run. On Ctrl-C, SIGTERM or the end of the run every child is stopped within 5 s (SIGTERM, then
-SIGKILL); children also get SIGKILL from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so none
-is left behind.
+(`swarm vehicle`; Example 2 by default), the leader, and one follower per agent. A follower, leader, vehicle or
+recorder that dies is restarted with exponential backoff and counted (a restarted recorder resumes its journal and
+the launcher's backlog: ``sim.results.journal``); in realtime so is the proxy, the embedded router, whose clients
+reconnect by themselves; in lockstep it is also the clock, so its death ends the run. summary.json's
+``completeness`` says what is missing and why; incomplete results at the end of a run are an error (exit 2).
+On Ctrl-C, SIGTERM or the end of the run every child is stopped within 5 s (SIGTERM, then SIGKILL); children
+also get SIGKILL from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so none is left behind.
 
 Realtime start: the run's epoch (t = 0 on the monotonic clock) is fixed only when every follower, the leader
 and the recorder are ready (their liveliness tokens ``alive/<node>``; a follower declares its token once its

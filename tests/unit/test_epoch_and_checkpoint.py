@@ -381,3 +381,52 @@ def test_the_summary_has_the_counters_in_realtime_only(ex1: Scenario) -> None:
         for agent in (1, 2, 3):
             recorder.take(KEYS.status(agent), _status(agent, 0.0, 0, 0))
         assert ("realtime" in recorder.summary_extra()) is expected
+
+
+# ------------------------------------------------------------------------------------- the run's verdict
+def _summary_with(tmp_path: Path, completeness: dict[str, Any]) -> None:
+    (tmp_path / "summary.json").write_text(json.dumps({
+        "scenario": "ex1", "seed": 1, "duration_s": 30.0, "mode": "lockstep", "completeness": completeness,
+        "agents": [{"id": a} for a in (1, 2, 3)]}))
+
+
+def test_incomplete_results_at_the_end_of_a_run_are_an_error_with_the_reason(tmp_path: Path) -> None:
+    launcher = _launcher("lockstep", tmp_path)
+    launcher.stop_reason = "end of run"
+    with pytest.raises(SwarmError, match=r"no summary\.json"):
+        launcher._finish()
+    _summary_with(tmp_path, {"rows_complete": False, "problems": ["follower 2: 4 of 151 rows missing"],
+                             "followers": {}})
+    with pytest.raises(SwarmError, match="follower 2: 4 of 151"):
+        launcher._finish()
+    written = json.loads((tmp_path / "summary.json").read_text())["completeness"]
+    assert not written["complete"] and written["stop_reason"] == "end of run"
+    assert written["processes"]["recorder"] == {"restarts": 0, "exit_codes": [], "gave_up": False}
+    _summary_with(tmp_path, {"rows_complete": True, "problems": [], "followers": {}})
+    launcher._finish()  # complete: no error
+    assert json.loads((tmp_path / "summary.json").read_text())["completeness"]["complete"]
+
+
+def test_a_process_given_up_on_or_an_unhealthy_end_is_recorded_and_left_to_the_exit_code(tmp_path: Path) -> None:
+    launcher = _launcher("lockstep", tmp_path)
+    launcher.gave_up = ["follower2"]
+    launcher.stop_reason = "follower2 died 9 times (see x)"
+    _summary_with(tmp_path, {"rows_complete": True, "problems": [], "followers": {}})
+    launcher._finish()  # not the end of the run: _supervise's code (1) already says it failed
+    written = json.loads((tmp_path / "summary.json").read_text())["completeness"]
+    assert not written["complete"] and written["processes"]["follower2"]["gave_up"]
+    assert any("given up" in p for p in written["problems"]) and any("did not end" in p for p in written["problems"])
+
+
+def test_a_router_outage_explains_the_rows_lost_meanwhile(tmp_path: Path) -> None:
+    launcher = _launcher("realtime", tmp_path)
+    launcher.stop_reason = "end of run"
+    launcher.router_outages = [[4.0, 6.0]]
+    gap = {"from_s": 4.6, "to_s": 5.4, "rows": 5, "cause": "lost"}
+    follower = {"expected": 100, "gaps": [gap], "unaccounted": 5, "tolerance": 1, "missing_by_cause": {"lost": 5}}
+    _summary_with(tmp_path, {"rows_complete": False, "problems": ["follower 1: 5 of 100"],
+                             "followers": {"1": follower}})
+    launcher._finish()
+    written = json.loads((tmp_path / "summary.json").read_text())["completeness"]
+    assert written["complete"] and written["followers"]["1"]["missing_by_cause"] == {"router": 5}
+    assert written["router_outages_s"] == [[4.0, 6.0]]
