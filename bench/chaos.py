@@ -222,6 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the cases in turn; print one line per case, then the table."""
     cfg = build_parser().parse_args(argv)
+
+    def interrupted(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # so the running case's `swarm up` is stopped (run_case's finally)
+
+    signal.signal(signal.SIGTERM, interrupted)
     chosen = cases(cfg.quick)
     if cfg.only:
         names = set(cfg.only.split(","))
