@@ -1,8 +1,9 @@
 """Chaos benchmark: kill -9 each kind of process, and break the links, in a running swarm; prints what it cost.
 
 Every case is one ``swarm up`` of Example 2 in realtime with its simulated MAVLink vehicles (``--no-gcs``), over
-``--duration`` simulated seconds (default 45). The swarm has converged by ~22 s (formation error ~2e-3 m); at
-``--at`` (default 24 s, read from the launcher's status table) the case does its damage:
+``--duration`` simulated seconds (default 45, ``--quick`` 40). The swarm has converged by ~22 s (formation error
+~2e-3 m); at ``--at`` (default 24 s, ``--quick`` 23 s; read from the launcher's status table) the case does its
+damage:
 
   kill-<process>  SIGKILL of follower 3, the leader, the recorder, vehicle 3 or the proxy (the embedded router),
                   once; ``swarm up`` restarts it.
@@ -17,7 +18,7 @@ the peak error after the damage, the final formation error (the largest over the
 ``swarm up``, and what was lost: rows missing from log.csv per cause (``summary.json: completeness``), and
 whether the results were complete. The undisturbed case runs first as the baseline. Writes chaos.json.
 
-    .venv/bin/python bench/chaos.py --quick            # ~8-10 min on this 2-core machine
+    .venv/bin/python bench/chaos.py --quick            # ~9-10 min on this 2-core machine (full: ~15 min)
     .venv/bin/python bench/chaos.py --only kill-proxy,cut-0-1
 """
 
@@ -213,8 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="two edge outages instead of all seven (~8-10 min)")
     p.add_argument("--only", help="comma-separated case names (baseline, kill-proxy, cut-0-1, ...)")
-    p.add_argument("--duration", type=float, default=45.0, help="simulated seconds of each run (default 45)")
-    p.add_argument("--at", type=float, default=24.0, help="run time of the damage (default 24 s: converged)")
+    p.add_argument("--duration", type=float, help="simulated seconds of each run (default 45; --quick 40)")
+    p.add_argument("--at", type=float, help="run time of the damage (default 24 s, --quick 23: converged)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "chaos", help="runs and chaos.json")
     return p
 
@@ -222,6 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the cases in turn; print one line per case, then the table."""
     cfg = build_parser().parse_args(argv)
+    cfg.duration = cfg.duration if cfg.duration is not None else (40.0 if cfg.quick else 45.0)
+    cfg.at = cfg.at if cfg.at is not None else (23.0 if cfg.quick else 24.0)
 
     def interrupted(_signum: int, _frame: object) -> None:
         raise KeyboardInterrupt  # so the running case's `swarm up` is stopped (run_case's finally)
