@@ -14,7 +14,8 @@ explained by what the statuses around it say:
 - ``lost``: none of these: produced and not recorded, or not produced for no recorded reason.
 
 ``unaccounted`` = rows in ``lost``, ``start`` and ``end`` gaps: the results are incomplete when it exceeds
-the tolerance (``tolerance_rows``: 0 in lockstep, which is deterministic; in realtime 1 % of the expected rows).
+the tolerance (``tolerance_rows``: 0 in lockstep, which is deterministic; in realtime 1 % of the expected rows,
+rounded up: a loaded machine can make a follower hear the realtime epoch late and miss its first instant).
 Pure: it takes the accepted statuses and health reports as values.
 """
 
@@ -44,7 +45,7 @@ def expected_instants(scenario: Scenario, duration_s: float, phase_s: float) -> 
 
 def tolerance_rows(mode: str, expected: int) -> int:
     """How many rows of a follower may be missing without a recorded cause (module docstring)."""
-    return 0 if mode == "lockstep" else math.floor(REALTIME_TOLERANCE * expected)
+    return 0 if mode == "lockstep" else math.ceil(REALTIME_TOLERANCE * expected - 1e-9)
 
 
 def follower_completeness(scenario: Scenario, agent: int, mode: str, duration_s: float,

@@ -1,0 +1,67 @@
+"""A run survives kill -9 of its router (realtime) and of a simulated vehicle, and says what it lost."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from tests.integration.swarm_helpers import ROOT, Swarm, read_log
+
+pytestmark = pytest.mark.slow
+
+EX1 = ROOT / "deploy" / "scenarios" / "ex1.toml"
+EX2 = ROOT / "deploy" / "scenarios" / "ex2.toml"
+
+
+def test_realtime_the_router_is_restarted_the_clients_reconnect_and_the_outage_is_recorded(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    swarm = Swarm(out, str(EX1), "--mode", "realtime", "--duration", "16")
+    try:
+        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 4.0 for a in s["agents"]), 60, "the run")
+        os.kill(status["processes"]["proxy"]["pid"], signal.SIGKILL)
+        output = swarm.wait(90)  # exit 0: the results are complete, the lost rows explained by the outage
+    finally:
+        swarm.kill()
+    assert "stopped (end of run)" in output
+    summary = json.loads((out / "summary.json").read_text())
+    completeness = summary["completeness"]
+    assert summary["restarts"]["proxy"] == 1 and completeness["complete"]
+    ((began, ended),) = completeness["router_outages_s"]
+    assert 3.0 < began < ended < 12.0  # seen and closed once every follower was heard again
+    for f in completeness["followers"].values():
+        assert f["missing_by_cause"].get("router", 0) > 0 and f["unaccounted"] <= f["tolerance"]
+    # The followers heard each other again through the new router: the leader-state estimates, which drift
+    # without neighbours, are back at the realtime floor (measured 6e-6 to 3e-5; 1e-3 leaves margin for load).
+    assert all(a["leader_state_error_final"] < 1e-3 for a in summary["agents"])
+    rows = read_log(out / "log.csv")
+    assert max(float(r["t_s"]) for r in rows) == pytest.approx(16.0, abs=0.25)
+
+
+def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    swarm = Swarm(out, str(EX2), "--mode", "lockstep")  # 60 s simulated
+    try:
+        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 5.0 for a in s["agents"]), 90, "the run")
+        os.kill(status["processes"]["vehicle3"]["pid"], signal.SIGKILL)
+        swarm.wait(180)
+    finally:
+        swarm.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["restarts"]["vehicle3"] == 1 and summary["restarts"]["follower3"] == 0
+    assert summary["completeness"]["complete"]
+    assert "re-engaging on the next command (auto_reengage)" in (out / "logs" / "follower3.log").read_text()
+    # The new vehicle starts disarmed at the scenario's start pose, on the ground (z = -1 m in lockstep). The
+    # follower re-engages it and flies it back into formation. (The re-engage waits on wall-clock timeouts
+    # while the lockstep run goes on at several times real time: measured 10-24 simulated seconds on the
+    # ground, which the bridge could avoid by re-engaging within the tick in lockstep.)
+    rows = [r for r in read_log(out / "log.csv") if r["agent"] == "3"]
+    grounded = [float(r["t_s"]) for r in rows if abs(float(r["x_2"]) + 1.0) < 1e-3 and float(r["t_s"]) > 5.0]
+    assert grounded, "the restarted vehicle was never seen on the ground at its start pose"
+    on_ground = [r for r in rows if float(r["t_s"]) in grounded]
+    assert max(float(r["formation_error"]) for r in on_ground) > 5.0  # far from its place in the formation
+    # Back in formation (the reference: ~1e-3 from 30 s on); 0.05 m leaves room for its late start.
+    assert summary["agents"][2]["formation_error_final"] < 0.05
