@@ -74,7 +74,7 @@ def follower_completeness(scenario: Scenario, agent: int, mode: str, duration_s:
         if not run:
             return
         gaps.append({"from_s": round(run[0], 6), "to_s": round(run[-1], 6), "rows": len(run),
-                     "cause": _cause(previous, following, len(run), run[0], run[-1], health)})
+                     "cause": _cause(previous, following, len(run), run[0], run[-1], health, delta)})
         run.clear()
 
     for t in instants:
@@ -98,7 +98,7 @@ def follower_completeness(scenario: Scenario, agent: int, mode: str, duration_s:
 
 
 def _cause(before: Mapping[str, Any] | None, after: Mapping[str, Any] | None, rows: int, from_s: float,
-           to_s: float, health: list[float]) -> str:
+           to_s: float, health: list[float], period_s: float) -> str:
     if after is None:
         return "end"
     if before is not None and before.get("pid") != after.get("pid"):
@@ -109,7 +109,8 @@ def _cause(before: Mapping[str, Any] | None, after: Mapping[str, Any] | None, ro
         return "deadline"
     if before is None:
         return "start"
-    if any(from_s - 1e-9 <= t <= to_s + 1e-9 for t in health):
+    # A health report carries the tick it was made at, up to one MPC period after the instant it was due for.
+    if any(from_s - 1e-9 <= t < to_s + period_s - 1e-9 for t in health):
         return "vehicle"
     return "lost"
 

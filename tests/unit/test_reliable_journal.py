@@ -126,7 +126,10 @@ def test_every_gap_has_its_cause_and_only_unexplained_ones_make_a_run_incomplete
     rows.append(_decoded(_status(1, 2.0, pid=2, missed=1)))
     f = follower_completeness(ex1, 1, "lockstep", 2.0, rows, health_times=[1.8])
     assert f["gaps"][-1] == {"from_s": 1.8, "to_s": 1.8, "rows": 1, "cause": "vehicle"} and f["unaccounted"] == 0
-    lost = follower_completeness(ex1, 1, "lockstep", 2.0, rows, health_times=[])
+    # Realtime: a late loop reports the health of instant 1.8 at its tick, up to one period later (1.96).
+    late = follower_completeness(ex1, 1, "lockstep", 2.0, rows, health_times=[1.96])
+    assert late["gaps"][-1]["cause"] == "vehicle"
+    lost = follower_completeness(ex1, 1, "lockstep", 2.0, rows, health_times=[2.0, 1.7])  # neither is its own
     assert lost["gaps"][-1]["cause"] == "lost" and lost["unaccounted"] == 1
     whole = [_decoded(_status(a, round(0.2 * k, 9))) for a in (1, 2, 3) for k in range(11)]
     assert run_completeness(ex1, "lockstep", 2.0, whole, {})["rows_complete"]
