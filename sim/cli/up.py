@@ -45,7 +45,7 @@ from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
 from sim.network.acl import node_user
-from sim.results.completeness import explain_outages
+from sim.results.completeness import launcher_verdict
 from sim.results.journal import backlog_key
 from sim.results.status import StatusBoard, format_table
 
@@ -533,22 +533,10 @@ class Launcher:
         summary["restarts"] = {name: c.restarts for name, c in self.children.items()}
         for agent in summary.get("agents", []):
             agent["restarts"] = self.children[f"follower{agent['id']}"].restarts
-        gave_up = list(getattr(self, "gave_up", []))
-        completeness = summary.setdefault("completeness", {"rows_complete": False, "problems": ["no row check"]})
-        completeness["stop_reason"] = self.stop_reason
-        completeness["processes"] = {
-            name: {"restarts": c.restarts, "exit_codes": list(c.exit_codes), "gave_up": name in gave_up}
-            for name, c in self.children.items()}
+        processes = {name: {"restarts": c.restarts, "exit_codes": list(c.exit_codes),
+                            "gave_up": name in getattr(self, "gave_up", [])} for name, c in self.children.items()}
         outages = [(a, b if math.isfinite(b) else self.duration) for a, b in getattr(self, "router_outages", [])]
-        if outages:  # the recorder cannot know the router was down: the launcher explains those gaps
-            explain_outages(completeness, outages, "router")
-            completeness["router_outages_s"] = [[round(a, 3), round(b, 3)] for a, b in outages]
-        problems = list(completeness.get("problems", []))
-        problems += [f"{name} was given up on after {self.children[name].restarts} restarts" for name in gave_up]
-        if not end_of_run:
-            problems.append(f"the run did not end normally: {self.stop_reason}")
-        completeness["problems"] = problems
-        completeness["complete"] = not problems
+        problems = launcher_verdict(summary, processes, self.stop_reason, outages)
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
         print_summary(summary, self.out)

@@ -147,3 +147,27 @@ def run_completeness(scenario: Scenario, mode: str, duration_s: float, statuses:
                  for a, rows in sorted(by_agent.items())}
     problems = _problems(followers)
     return {"rows_complete": not problems, "problems": problems, "followers": followers}
+
+
+def launcher_verdict(summary: dict[str, Any], processes: dict[str, dict[str, Any]], stop_reason: str,
+                     router_outages: list[tuple[float, float]]) -> list[str]:
+    """Complete ``summary["completeness"]`` (in place) with what the launcher knows and return its problems.
+
+    ``processes``: per child, ``restarts``, ``exit_codes`` and ``gave_up``; ``router_outages``: run times
+    (from_s, to_s) the router was down, which explain the rows lost meanwhile (the recorder cannot know). The
+    results are ``complete`` with no problem: rows within tolerance, no process given up on, a normal end.
+    """
+    completeness = summary.setdefault("completeness", {"rows_complete": False, "problems": ["no row check"]})
+    completeness["stop_reason"] = stop_reason
+    completeness["processes"] = processes
+    if router_outages:
+        explain_outages(completeness, router_outages, "router")
+        completeness["router_outages_s"] = [[round(a, 3), round(b, 3)] for a, b in router_outages]
+    problems = list(completeness.get("problems", []))
+    problems += [f"{name} was given up on after {p['restarts']} restarts" for name, p in processes.items()
+                 if p.get("gave_up")]
+    if stop_reason != "end of run":
+        problems.append(f"the run did not end normally: {stop_reason}")
+    completeness["problems"] = problems
+    completeness["complete"] = not problems
+    return problems
