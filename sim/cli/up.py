@@ -2,11 +2,13 @@
 
 Processes (started by module name, each with its own log under <out>/logs/): the proxy (which embeds the Zenoh
 router unless --router names an external one), the recorder, one simulated MAVLink vehicle per UAV follower
-(`swarm vehicle`; Example 2 by default), the leader, and one follower per agent. A follower, leader or vehicle
-that dies is restarted with exponential backoff and counted; the proxy is the router and the clock, so its
-death ends the run. On Ctrl-C, SIGTERM or the end of the run every child is stopped within 5 s (SIGTERM, then
-SIGKILL); children also get SIGKILL from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so none
-is left behind.
+(`swarm vehicle`; Example 2 by default), the leader, and one follower per agent. A follower, leader, vehicle or
+recorder that dies is restarted with exponential backoff and counted (a restarted recorder resumes its journal and
+the launcher's backlog: ``sim.results.journal``); in realtime so is the proxy, the embedded router, whose clients
+reconnect by themselves; in lockstep it is also the clock, so its death ends the run. summary.json's
+``completeness`` says what is missing and why; incomplete results at the end of a run are an error (exit 2).
+On Ctrl-C, SIGTERM or the end of the run every child is stopped within 5 s (SIGTERM, then SIGKILL); children
+also get SIGKILL from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so none is left behind.
 
 Realtime start: the run's epoch (t = 0 on the monotonic clock) is fixed only when every follower, the leader
 and the recorder are ready (their liveliness tokens ``alive/<node>``; a follower declares its token once its
@@ -19,21 +21,17 @@ gets ``--epoch SECONDS``. (Lockstep needs no epoch: the proxy's tick is the cloc
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import datetime as dt
 import json
 import logging
 import math
 import os
-import re
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +41,19 @@ from agents.runtime import ARM_LEAD_S, EPOCH_FROM_LAUNCHER, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.admin import register_run, unregister_run
 from sim.cli.common import add_run_arguments, print_summary, resolve_run
+from sim.cli.process import (
+    T0_LINE,
+    Child,
+    external_vehicle_url,
+    free_port,
+    mpc_phase,
+    ready_timeout_s,
+    safe_output_dir,
+    with_epoch,
+)
 from sim.network.acl import RUN_FILE, node_user, write_run_secrets
+from sim.results.completeness import launcher_verdict
+from sim.results.journal import backlog_key
 from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")
@@ -53,115 +63,6 @@ EPOCH_MARGIN_S = 0.3  # realtime: the epoch is this far after the last participa
 ARMING_MARGIN_S = ARM_LEAD_S + 1.0
 """Realtime with MAVLink vehicles: the epoch this far ahead, so that the followers (arming ``ARM_LEAD_S`` before
 t = 0) are armed when it comes."""
-
-
-def ready_timeout_s(followers: int) -> float:
-    """How long a realtime swarm may take to become ready (imports, MPC builds, vehicle handshakes; 2 cores)."""
-    return 60.0 + 2.0 * followers
-
-
-T0_LINE = "t = 0 at "
-"""What precedes the wall-clock time of the realtime t = 0 (ISO 8601, UTC, ``Z``) in ``swarm up``'s output."""
-
-
-def t0_from_output(text: str) -> float:
-    """The Unix time of t = 0 from what ``swarm up`` printed (its ``t = 0 at 2026-12-13T22:08:59.359Z``)."""
-    found = re.search(re.escape(T0_LINE) + r"(\S+)Z", text)
-    if not found:
-        raise ValueError(f"no '{T0_LINE}...Z' line: a realtime `swarm up` prints one once every process is ready")
-    return dt.datetime.fromisoformat(found.group(1)).replace(tzinfo=dt.UTC).timestamp()
-
-
-def with_epoch(argv: list[str], epoch: float) -> list[str]:
-    """argv with ``--epoch launcher`` replaced by the fixed epoch (what a restarted child is given)."""
-    out = list(argv)
-    for k in range(len(out) - 1):
-        if out[k] == "--epoch" and out[k + 1] == EPOCH_FROM_LAUNCHER:
-            out[k + 1] = repr(epoch)
-    return out
-
-
-PX4_SITL_API_PORT = 14540
-"""PX4 SITL instance i sends its offboard/API link to UDP 14540 + i: the default URL of external vehicle i."""
-
-
-def external_vehicle_url(url: str | None, agent_id: int) -> str:
-    """Follower i's vehicle in ``--vehicles external``: the scenario's ``vehicle_url``, else PX4 SITL's convention."""
-    return url or f"udpin:0.0.0.0:{PX4_SITL_API_PORT + agent_id}"
-
-
-def safe_output_dir(given: str | None, default: Path) -> Path:
-    """The results directory: as given (the user's choice), or the default, which must stay under runs/.
-
-    The default is built from the scenario's name, which a scenario file sets: ``name = "../../.."`` must not
-    write outside runs/.
-    """
-    if given:
-        return Path(given)
-    runs = Path("runs").resolve()
-    if runs not in default.resolve().parents:
-        raise SwarmError(f"scenario name gives results directory {default}, outside runs/: rename the scenario "
-                         f"or give --out")
-    return default
-
-
-def mpc_phase(agent_id: int, ticks_per_mpc: int) -> int:
-    """The realtime MPC phase (in ticks within delta) `swarm up` gives follower ``agent_id``: round robin."""
-    return (agent_id - 1) % ticks_per_mpc
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port nothing listens on right now (loopback)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _die_with_parent() -> None:
-    # Linux: the child gets SIGKILL if the launcher dies, even by SIGKILL (no orphans).
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
-
-
-@dataclass
-class Child:
-    """One supervised process."""
-
-    name: str
-    argv: list[str]
-    log_path: Path
-    restartable: bool
-    essential: bool = False
-    roles: tuple[str, ...] = ()
-    """Its Zenoh identities, most specific first (``("node3", "agent")``, ``("proxy",)``), which pick the first
-    ``SWARM_ZENOH_CONFIG_<ROLE>`` set; empty: no Zenoh."""
-    zenoh_config: Path | None = None
-    """Its Zenoh config file (this run's credentials, or the embedded router's logins and rules), which wins
-    over ``roles``."""
-    process: subprocess.Popen[bytes] | None = None
-    restarts: int = 0
-    next_start: float = 0.0
-    finished: bool = False
-    exit_codes: list[int] = field(default_factory=list)
-
-    def start(self) -> None:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        handle = self.log_path.open("ab")
-        env = role_environment(self.roles) if self.roles else dict(os.environ)
-        if self.zenoh_config is not None:
-            env[CONFIG_ENV] = str(self.zenoh_config)
-        elif not self.roles:
-            env.pop(CONFIG_ENV, None)  # no Zenoh: no credentials either (the launcher's own are not its)
-        self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                        preexec_fn=_die_with_parent, env=env)
-        handle.close()
-
-    @property
-    def pid(self) -> int | None:
-        return self.process.pid if self.process is not None and self.process.poll() is None else None
-
-    def running(self) -> bool:
-        return self.process is not None and self.process.poll() is None
 
 
 class Launcher:
@@ -415,9 +316,19 @@ class Launcher:
         return None
 
     def _supervise(self, bus: Bus) -> int:
+        """Restart what dies (with backoff), end the run when every participant is done or something gave up.
+
+        It also keeps what a restarted recorder needs (``StatusBoard.backlog``: the statuses, already
+        subscribed, and the proxy's events) and serves it on ``backlog_key``.
+        """
         last_table = 0.0
         tty = sys.stdout.isatty() and not self.args.quiet
         participants = [n for n in self.children if n.startswith(("follower", "leader"))]
+        self.gave_up: list[str] = []
+        self.router_outages: list[list[float]] = []  # run times [from, to] the router was down (realtime)
+        self.board.backlog.recorder_starts = 1  # run() started the first one
+        bus.subscribe(self.keys.events, self.board.take_event)
+        bus.serve(backlog_key(self.keys), self.board.backlog.page)
         while not self.stop_event.is_set():
             now = time.monotonic()
             if self.epoch is None:
@@ -428,6 +339,8 @@ class Launcher:
             for name, child in self.children.items():
                 if child.finished or child.process is None or child.running():
                     if child.process is None and now >= child.next_start and child.restarts:
+                        if name == "recorder":
+                            self.board.backlog.recorder_starts += 1  # it resumes its journal
                         child.start()
                     continue
                 code = child.process.returncode
@@ -435,13 +348,21 @@ class Launcher:
                 if code == 0 and name in participants:
                     child.finished = True  # the run ended for it
                     continue
-                if child.essential:
+                # Realtime, embedded router: the proxy may come back and the clients reconnect by themselves. In
+                # lockstep it is also the clock, whose state (who acknowledged which tick) dies with it.
+                router_restart = (name == "proxy" and self.mode == "realtime" and self.epoch is not None
+                                  and not self.external_router)
+                if child.essential and not router_restart:
                     self.stop_reason = f"{name} exited with code {code} (see {child.log_path})"
                     return 1
-                if child.restartable and child.restarts >= MAX_RESTARTS:
+                if (child.restartable or router_restart) and child.restarts >= MAX_RESTARTS:
+                    self.gave_up.append(name)
                     self.stop_reason = f"{name} died {child.restarts + 1} times (see {child.log_path})"
                     return 1
-                if child.restartable and not self.stop_event.is_set():
+                if (child.restartable or router_restart) and not self.stop_event.is_set():
+                    if router_restart:
+                        # What was published until every follower is heard again is lost (1 s: in flight before).
+                        self.router_outages.append([now - self.epoch - 1.0, math.inf])  # type: ignore[operator]
                     child.restarts += 1
                     delay = min(8.0, 0.5 * 2 ** (child.restarts - 1))
                     log.warning("%s exited with code %s: restart %d in %.1f s", name, code, child.restarts, delay)
@@ -449,6 +370,8 @@ class Launcher:
                           flush=True)
                     child.process = None
                     child.next_start = now + delay
+            if self.router_outages and math.isinf(self.router_outages[-1][1]) and self.children["proxy"].running():
+                self._close_router_outage(now)
             if all(self.children[n].finished for n in participants):
                 self.stop_reason = "end of run"
                 return 0
@@ -468,29 +391,67 @@ class Launcher:
             self.stop_event.wait(0.1)
         return 130
 
+    def _close_router_outage(self, now: float) -> None:
+        """The router is back: the outage ends once every follower has been heard from since it began."""
+        began = self.router_outages[-1][0] + 1.0
+        with self.board.lock:
+            heard = all(float(self.board.last.get(a.id, {}).get("t", -1.0)) > began for a in self.scenario.agents)
+        if heard:
+            self.router_outages[-1][1] = now - (self.epoch or now)
+
+    def _recorder_ready(self, timeout_s: float) -> bool:
+        """End of run: a recorder that died, or is still starting after a restart, must be up to write the
+        results (SIGTERM during its set-up would stop it with nothing written). Starts it if it is down."""
+        child = self.children.get("recorder")
+        if child is None:
+            return False
+        fresh_after = -math.inf
+        if not child.running():
+            fresh_after = time.monotonic()
+            if child.process is not None:
+                child.exit_codes.append(child.process.returncode)
+            child.restarts += 1
+            self.board.backlog.recorder_starts += 1
+            log.warning("the recorder is down at the end of the run: starting it to write the results")
+            child.start()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and child.running():
+            with self.board.lock:
+                since = self.board.alive_since.get("recorder")
+            # A token older than this start is the dead predecessor's, not yet seen to go.
+            if since is not None and since > fresh_after:
+                return True
+            time.sleep(0.05)
+        return False
+
     def _stop_all(self) -> None:
         """SIGTERM in dependency order (participants; the recorder and the vehicles, which need nothing from
         each other; the proxy, the router of all of them), then SIGKILL.
 
         Interrupted (Ctrl-C, SIGTERM, a failure): everything is down within 5 s, each child with its share of
-        the time. At the normal end of a run the recorder may take longer: it is writing the results.
+        the time. At the normal end of a run the recorder may take longer: it is writing the results, and one
+        that died, or is restarting, is (re)started and waited for first (``_recorder_ready``).
         """
         vehicles = [n for n in self.children if n.startswith("vehicle")]
+        end_of_run = self.stop_reason == "end of run"
         groups: list[dict[str, float]] = [
             {n: 1.5 for n in self.children if n.startswith(("follower", "leader"))},
             # Vehicles first: waited for (briefly) while the recorder writes the results.
-            {**{n: 0.6 for n in vehicles}, "recorder": 1.8 if self.stop_reason != "end of run" else 60.0},
+            {**{n: 0.6 for n in vehicles}, "recorder": 60.0 if end_of_run else 1.8},
             {"proxy": 0.6},
         ]
-        for group in groups:
+        for k, group in enumerate(groups):
+            if k == 1 and end_of_run and "recorder" in self.children and not self._recorder_ready(60.0):
+                log.error("the recorder did not come up to write the results (see %s)",
+                          self.children["recorder"].log_path)
             started = time.monotonic()
             for name in group:
-                child = self.children[name]
-                if child.running():
+                child = self.children.get(name)
+                if child is not None and child.running():
                     child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
             for name, share_s in group.items():
-                child = self.children[name]
-                if child.process is None:
+                child = self.children.get(name)
+                if child is None or child.process is None:
                     continue
                 try:
                     child.process.wait(timeout=max(0.05, started + share_s - time.monotonic()))
@@ -500,10 +461,17 @@ class Launcher:
                     child.process.wait()
 
     def _finish(self) -> None:
+        """Complete summary.json with what the launcher knows (restarts, exit codes, the stop reason) and the
+        verdict ``completeness.complete``; at the end of a run, incomplete results are a ``SwarmError`` (exit
+        code 2, one line): no summary, rows missing without a recorded cause beyond the tolerance, or a
+        process that was given up on."""
         summary_path = self.out / "summary.json"
         wall = time.monotonic() - self.started
+        end_of_run = self.stop_reason == "end of run"
         if not summary_path.exists():
             print(f"swarm up: stopped ({self.stop_reason}); the recorder wrote no results (see {self.out}/logs)")
+            if end_of_run:
+                raise SwarmError(f"results incomplete: the recorder wrote no summary.json (see {self.out}/logs)")
             return
         summary = json.loads(summary_path.read_text())
         summary["mode"] = self.mode
@@ -514,9 +482,15 @@ class Launcher:
         summary["restarts"] = {name: c.restarts for name, c in self.children.items()}
         for agent in summary.get("agents", []):
             agent["restarts"] = self.children[f"follower{agent['id']}"].restarts
+        processes = {name: {"restarts": c.restarts, "exit_codes": list(c.exit_codes),
+                            "gave_up": name in getattr(self, "gave_up", [])} for name, c in self.children.items()}
+        outages = [(a, b if math.isfinite(b) else self.duration) for a, b in getattr(self, "router_outages", [])]
+        problems = launcher_verdict(summary, processes, self.stop_reason, outages)
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
         print_summary(summary, self.out)
+        if problems and end_of_run:
+            raise SwarmError(f"results incomplete ({summary_path}: completeness): {'; '.join(problems)}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -15,8 +15,8 @@ What each identity may send (``ROOT`` is ``<prefix>/<run>``, or ``<prefix>/*`` f
   liveliness token ``alive/<i>``, query the launcher's epoch;
 - ``proxy``: put deliveries and clocks (``rx/**``), ``status/proxy`` and ``proxy/events``; serve ``proxy/faults``;
   token ``alive/proxy``; query the epoch;
-- ``recorder``: token ``alive/recorder``;
-- ``launcher`` (`swarm up`): put and serve ``launcher/epoch``, serve ``launcher/status``;
+- ``recorder``: token ``alive/recorder``, query the launcher's backlog (what a restarted recorder missed);
+- ``launcher`` (`swarm up`): put and serve ``launcher/epoch``, serve ``launcher/status`` and ``launcher/backlog``;
 - ``admin`` (`swarm status`, `swarm fault`): query ``proxy/faults`` and ``launcher/status``, the only one that may.
 
 The per-role form (no scenario; ``deploy/zenoh/router-acl.json5``) has three users: ``proxy``, ``agent`` (every
@@ -84,7 +84,7 @@ NODE_IDENTITIES = """\
 //            estimate tx/<i> and status status/<i>, and declare its liveliness token alive/<i>;
 //   proxy    the fault-injecting proxy: the only one that may publish deliveries and clocks (rx/**), its
 //            status and events, and serve the fault queryable (proxy/faults);
-//   recorder the run's recorder (liveliness token alive/recorder);
+//   recorder the run's recorder (liveliness token alive/recorder; queries launcher/backlog after a restart);
 //   launcher `swarm up`: the only one that may publish and serve the launcher's keys (launcher/epoch, /status);
 //   admin    `swarm status` and `swarm fault`: the only one that may query proxy/faults and launcher/status."""
 
@@ -113,9 +113,11 @@ def _service_rules(root: str) -> dict[str, list[dict[str, Any]]]:
                   _allow("proxy-serve", SERVE, ["proxy/faults"], root),
                   _allow("proxy-token", TOKEN, ["alive/proxy"], root),
                   _allow("proxy-epoch", QUERY, ["launcher/epoch"], root)],
-        "recorder": [_allow("recorder-token", TOKEN, ["alive/recorder"], root)],
+        "recorder": [_allow("recorder-token", TOKEN, ["alive/recorder"], root),
+                     _allow("recorder-backlog", QUERY, ["launcher/backlog"], root)],
         "launcher": [_allow("launcher", PUT, ["launcher/epoch"], root),
-                     _allow("launcher-serve", SERVE, ["launcher/epoch", "launcher/status"], root)],
+                     _allow("launcher-serve", SERVE, ["launcher/epoch", "launcher/status", "launcher/backlog"],
+                            root)],
         "admin": [_allow("admin", QUERY, ["proxy/faults", "launcher/status"], root)],
     }
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim.cli.up import free_port
+from sim.cli.process import free_port
 from tests.integration.swarm_helpers import ROOT
 
 pytestmark = pytest.mark.slow

@@ -14,7 +14,7 @@ import pytest
 
 from agents.scenario import load_scenario
 from bridge.tlog import read_follower_states, states_at
-from sim.cli.up import t0_from_output
+from sim.cli.process import t0_from_output
 from sim.world.reference import run_reference
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log, run_ids_alive
 
@@ -158,7 +158,7 @@ def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
     assert four["restarts"] == 1
     # The epoch was fixed once every follower was ready: each made its first decision at its first MPC instant,
     # its phase (realtime MPC instants are phased over delta, sim/launch.py: mpc_phase), so none started late.
-    from sim.cli.up import mpc_phase
+    from sim.cli.process import mpc_phase
 
     timing = load_scenario(EX2).timing
     rows = read_log(tmp_path / "run" / "log.csv")

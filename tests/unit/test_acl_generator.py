@@ -61,8 +61,8 @@ def test_the_per_node_rules_are_default_deny_and_linear_in_the_nodes() -> None:
     nodes = list(range(11))  # the leader and 10 followers
     acl = access_control("swarm", nodes, run="r1")
     assert acl["default_permission"] == "deny" and {r["permission"] for r in acl["rules"]} == {"allow"}
-    # 2 shared rules, 3 per node, 8 for the services: O(N), where a default allow needed O(N^2) denies.
-    assert len(acl["rules"]) == 2 + 3 * len(nodes) + 8
+    # 2 shared rules, 3 per node, 9 for the services: O(N), where a default allow needed O(N^2) denies.
+    assert len(acl["rules"]) == 2 + 3 * len(nodes) + 9
     assert _ingress(acl, "node3", "put") == ["swarm/r1/tx/3", "swarm/r1/status/3"]
     assert _ingress(acl, "node3", "liveliness_token") == ["swarm/r1/alive/3"]
     assert _ingress(acl, "admin", "query") == ["swarm/r1/proxy/faults", "swarm/r1/launcher/status"]

@@ -1,0 +1,130 @@
+"""The launcher's processes: a supervised child, and the helpers that build and rewrite the children's argv.
+
+``swarm up`` (``sim.cli.up``) composes these; they are apart so that the launcher's module is about the run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import datetime as dt
+import os
+import re
+import signal
+import socket
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agents.bus import CONFIG_ENV, role_environment
+from agents.errors import SwarmError
+from agents.runtime import EPOCH_FROM_LAUNCHER
+
+
+def ready_timeout_s(followers: int) -> float:
+    """How long a realtime swarm may take to become ready (imports, MPC builds, vehicle handshakes; 2 cores)."""
+    return 60.0 + 2.0 * followers
+
+
+T0_LINE = "t = 0 at "
+"""What precedes the wall-clock time of the realtime t = 0 (ISO 8601, UTC, ``Z``) in ``swarm up``'s output."""
+
+
+def t0_from_output(text: str) -> float:
+    """The Unix time of t = 0 from what ``swarm up`` printed (its ``t = 0 at 2026-12-13T22:08:59.359Z``)."""
+    found = re.search(re.escape(T0_LINE) + r"(\S+)Z", text)
+    if not found:
+        raise ValueError(f"no '{T0_LINE}...Z' line: a realtime `swarm up` prints one once every process is ready")
+    return dt.datetime.fromisoformat(found.group(1)).replace(tzinfo=dt.UTC).timestamp()
+
+
+def with_epoch(argv: list[str], epoch: float) -> list[str]:
+    """argv with ``--epoch launcher`` replaced by the fixed epoch (what a restarted child is given)."""
+    out = list(argv)
+    for k in range(len(out) - 1):
+        if out[k] == "--epoch" and out[k + 1] == EPOCH_FROM_LAUNCHER:
+            out[k + 1] = repr(epoch)
+    return out
+
+
+PX4_SITL_API_PORT = 14540
+"""PX4 SITL instance i sends its offboard/API link to UDP 14540 + i: the default URL of external vehicle i."""
+
+
+def external_vehicle_url(url: str | None, agent_id: int) -> str:
+    """Follower i's vehicle in ``--vehicles external``: the scenario's ``vehicle_url``, else PX4 SITL's convention."""
+    return url or f"udpin:0.0.0.0:{PX4_SITL_API_PORT + agent_id}"
+
+
+def safe_output_dir(given: str | None, default: Path) -> Path:
+    """The results directory: as given (the user's choice), or the default, which must stay under runs/.
+
+    The default is built from the scenario's name, which a scenario file sets: ``name = "../../.."`` must not
+    write outside runs/.
+    """
+    if given:
+        return Path(given)
+    runs = Path("runs").resolve()
+    if runs not in default.resolve().parents:
+        raise SwarmError(f"scenario name gives results directory {default}, outside runs/: rename the scenario "
+                         f"or give --out")
+    return default
+
+
+def mpc_phase(agent_id: int, ticks_per_mpc: int) -> int:
+    """The realtime MPC phase (in ticks within delta) `swarm up` gives follower ``agent_id``: round robin."""
+    return (agent_id - 1) % ticks_per_mpc
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port nothing listens on right now (loopback)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:
+    # Linux: the child gets SIGKILL if the launcher dies, even by SIGKILL (no orphans).
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    restartable: bool
+    essential: bool = False
+    roles: tuple[str, ...] = ()
+    """Its Zenoh identities, most specific first (``("node3", "agent")``, ``("proxy",)``), which pick the first
+    ``SWARM_ZENOH_CONFIG_<ROLE>`` set; empty: no Zenoh."""
+    zenoh_config: Path | None = None
+    """Its Zenoh config file (this run's credentials, or the embedded router's logins and rules), which wins
+    over ``roles``."""
+    process: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    finished: bool = False
+    exit_codes: list[int] = field(default_factory=list)
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        handle = self.log_path.open("ab")
+        env = role_environment(self.roles) if self.roles else dict(os.environ)
+        if self.zenoh_config is not None:
+            env[CONFIG_ENV] = str(self.zenoh_config)
+        elif not self.roles:
+            env.pop(CONFIG_ENV, None)  # no Zenoh: no credentials either (the launcher's own are not its)
+        self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                        preexec_fn=_die_with_parent, env=env)
+        handle.close()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None and self.process.poll() is None else None
+
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
