@@ -112,6 +112,22 @@ def valid_counters(scenario: Scenario, key: str, obj: dict[str, Any]) -> bool:
     return wire.check_report(obj, fields, shape, agent) is None
 
 
+def _plain(value: Any, depth: int = 0) -> bool:
+    """Whether ``value`` is plain, finite JSON (maps with text keys, lists, text, finite numbers, bools, null),
+    nested at most 16 deep: what events.jsonl and summary.json can hold as it is (bytes, NaN could not)."""
+    if depth > 16:
+        return False
+    if value is None or isinstance(value, (bool, str)):
+        return True
+    if isinstance(value, (int, float)):
+        return math.isfinite(value) and abs(value) < 1e300 if isinstance(value, float) else abs(value) < 2**63
+    if isinstance(value, list):
+        return all(_plain(v, depth + 1) for v in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain(v, depth + 1) for k, v in value.items())
+    return False
+
+
 class Recorder:
     """Collects statuses; ``write`` produces the run's results."""
 
@@ -175,8 +191,12 @@ class Recorder:
         except WireError as exc:
             return self._reject(exc.reason)
         if key.endswith("/proxy/events") and kind == "event":
+            if not _plain(obj):  # it goes to events.jsonl and summary.json as it is
+                return self._reject("shape")
             self.events.append(obj)
         elif key.endswith("/status/proxy") and kind == "proxy":
+            if not (_plain(obj) and isinstance(obj.get("stats"), dict)):
+                return self._reject("shape")
             self.proxy = obj
         elif kind == "health":
             # No fresh vehicle state: no row, but the gap's cause (the launcher shows it live).

@@ -18,10 +18,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from tests.unit.test_fuzz_wire import INPUTS, load_fuzz
 
-KNOWN_BUGS = {
-    "recorder": "Recorder.write raises TypeError on a proxy event carrying bytes (json.dumps in events.jsonl) and "
-                "AttributeError on a proxy status whose stats is not a map (Recorder.messages)",
-}
+KNOWN_BUGS: dict[str, str] = {}
+"""Surface -> the bug the fuzzer found there, while one is open (none now)."""
 
 
 def _surface(name: str) -> Any:
