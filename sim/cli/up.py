@@ -348,6 +348,9 @@ class Launcher:
                 if code == 0 and name in participants:
                     child.finished = True  # the run ended for it
                     continue
+                if code == 0 and name == "proxy" and self.epoch is not None and now > self.epoch + self.duration:
+                    child.finished = True  # a realtime proxy ends by itself after the run: not an outage
+                    continue
                 # Realtime, embedded router: the proxy may come back and the clients reconnect by themselves. In
                 # lockstep it is also the clock, whose state (who acknowledged which tick) dies with it.
                 router_restart = (name == "proxy" and self.mode == "realtime" and self.epoch is not None

@@ -3,6 +3,7 @@ started in the other one, instead of forwarding nothing while the follower flies
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -53,3 +54,23 @@ def test_a_lockstep_proxy_refuses_realtime_estimates(ex1: Scenario) -> None:
     proxy.on_tx_lockstep(KEYS.tx(1), _estimate(ex1, 1, 1, tick=-1))
     assert proxy.stats.rejected == {"mode": 1}
     assert proxy._mode_refused == {1}
+
+
+def test_a_realtime_proxy_ends_by_itself_after_the_run(ex1: Scenario) -> None:
+    # A field run has no launcher to stop it: it ends REALTIME_END_GRACE_S after the run, not never.
+    import time
+
+    from sim.network.proxy import REALTIME_END_GRACE_S
+
+    bus = _Bus()
+    proxy: Any = Proxy(ex1, bus, KEYS, mode="realtime", seed=1, duration_s=2.0,  # type: ignore[arg-type]
+                       epoch=time.monotonic() - 2.0 - REALTIME_END_GRACE_S - 0.5)
+    started = time.monotonic()
+    proxy._run_realtime()
+    assert proxy.stop_reason == "end of run" and time.monotonic() - started < 1.0
+    running: Any = Proxy(ex1, _Bus(), KEYS, mode="realtime", seed=1, duration_s=2.0,  # type: ignore[arg-type]
+                         epoch=time.monotonic())
+    threading.Timer(0.3, running.stop_event.set).start()
+    started = time.monotonic()
+    running._run_realtime()  # still in the run: only the stop ends it
+    assert time.monotonic() - started >= 0.25
