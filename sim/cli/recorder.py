@@ -19,6 +19,7 @@ from pathlib import Path
 from agents.bus import Bus, KeySpace
 from agents.runtime import StopFlag
 from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
+from sim.network.proxy import REALTIME_END_GRACE_S
 from sim.results.figures import preload as preload_figures
 from sim.results.figures import write_figures
 from sim.results.journal import JOURNAL_NAME, Journal, backlog_key, iter_backlog
@@ -26,11 +27,15 @@ from sim.results.recorder import Recorder
 
 log = logging.getLogger("swarm.recorder")
 
+RECORDER_END_GRACE_S = REALTIME_END_GRACE_S + 2.0
+"""Realtime with a given epoch: the recorder ends this long after the run (after the proxy, whose last status
+it records)."""
+
 
 def build_parser() -> argparse.ArgumentParser:
     """`swarm recorder`'s command line (the run flags are ``sim.cli.common``'s)."""
     p = argparse.ArgumentParser(prog="swarm recorder", description="Record a running swarm's log.")
-    add_run_arguments(p, epoch=False)
+    add_run_arguments(p)
     p.add_argument("--out", required=True, type=Path, help="results directory (log.csv, summary.json, figures/)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     return p
@@ -71,7 +76,14 @@ def _run(args: argparse.Namespace) -> int:
             preload_figures()
         bus.token(keys.alive("recorder"))
         stop.in_setup = False
+        # A realtime run with a known t = 0 (a field run, every process given --epoch): end by itself after it,
+        # once the proxy has ended too, and write the results (under `swarm up` the launcher stops it instead).
+        end_at = (args.epoch + options.duration_s + RECORDER_END_GRACE_S
+                  if options.mode == "realtime" and isinstance(args.epoch, float) else None)
         while not stop.stopped:
+            if end_at is not None and time.monotonic() > end_at:
+                stop.set("end of run")
+                break
             try:
                 key, payload = inbox.get(timeout=0.2)
             except queue.Empty:
