@@ -38,7 +38,8 @@ class FollowerCore:
         self.observer = ObserverState.initial(
             self.state_dim, self.spec.initial_dynamics_gain, self.spec.initial_displacement_gain
         )
-        self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc)
+        self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc,
+                                                            min_altitude_m=scenario.mpc.min_altitude_m)
         self.step_s = scenario.timing.observer_step_s
         self.observer_guards = 0
         """Observer steps whose result was not finite and was discarded (the estimates held instead)."""

@@ -192,6 +192,9 @@ class MpcOptions:
     """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay [s]."""
     attitude_lag_s: float = 0.0
     """Time constant of the vehicle's attitude response, modelled where the state at t_k + delay is predicted [s]."""
+    min_altitude_m: float | None = None
+    """UAVs, beyond the paper: an altitude floor in the paper's frame (z up; e.g. the take-off height 0) that every
+    decision keeps, MPC or fallback (``agents.control.altitude_guard``); None: off (the paper's examples)."""
 
 
 @dataclass(frozen=True)
@@ -223,6 +226,13 @@ class Vehicles:
     error identified from real SITL flights; docs/vehicle.md)."""
     attitude_lag_s: float | None = None
     """Overrides the profile's attitude time constant (None: the profile's)."""
+    max_altitude_m: float | None = None
+    """The bridge's safety envelope: the highest a vehicle may fly above where it armed before the link hands it
+    to the autopilot's own hold (None: the link's default, 30 m)."""
+    max_distance_m: float | None = None
+    """... the farthest from where it armed, horizontally (None: the link's default, 100 m)."""
+    max_tilt_deg: float | None = None
+    """... the largest tilt (None: the link's default, 60 deg)."""
 
 
 @dataclass(frozen=True, eq=False)

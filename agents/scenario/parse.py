@@ -355,6 +355,7 @@ def _parse_mpc(m: _Table) -> MpcOptions:
         bias_limit_mps2=m.number("bias_limit_mps2", MpcOptions.bias_limit_mps2, minimum=0.0),
         attitude_delay_s=m.number("attitude_delay_s", MpcOptions.attitude_delay_s, minimum=0.0),
         attitude_lag_s=m.number("attitude_lag_s", MpcOptions.attitude_lag_s, minimum=0.0),
+        min_altitude_m=m.number("min_altitude_m") if m.has("min_altitude_m") else None,
     )
     if options.fallback_saturation_lower > 1.0:
         raise ScenarioError(m.key("fallback_saturation_lower"), "eq. (17f): 0 < chi_lower <= I")
@@ -382,8 +383,13 @@ def _parse_vehicles(v: _Table) -> Vehicles:
         hover_thrust=v.number("hover_thrust", Vehicles.hover_thrust, positive=True),
         profile=v.string("profile", Vehicles.profile, choices=VEHICLE_PROFILES),
         attitude_lag_s=v.number("attitude_lag_s", minimum=0.0) if v.has("attitude_lag_s") else None,
+        max_altitude_m=v.number("max_altitude_m", positive=True) if v.has("max_altitude_m") else None,
+        max_distance_m=v.number("max_distance_m", positive=True) if v.has("max_distance_m") else None,
+        max_tilt_deg=v.number("max_tilt_deg", positive=True) if v.has("max_tilt_deg") else None,
     )
     v.finish()
+    if vehicles.max_tilt_deg is not None and vehicles.max_tilt_deg > 90.0:
+        raise ScenarioError(v.key("max_tilt_deg"), f"a tilt limit lies in (0, 90] deg, got {vehicles.max_tilt_deg}")
     if vehicles.hover_thrust >= 1.0:
         raise ScenarioError(v.key("hover_thrust"), "normalized hover thrust must lie in (0, 1)")
     return vehicles

@@ -240,3 +240,29 @@ def test_the_field_scenario_defaults_every_process_to_realtime_on_external_vehic
     argv = _follower_argv(launcher, 4)
     assert not [n for n in launcher.children if n.startswith("vehicle")]
     assert _flag(argv, "--vehicle") == "udpin:0.0.0.0:14544" and _flag(argv, "--mode") == "realtime"
+
+
+def test_the_safety_envelope_and_the_altitude_floor_come_from_the_scenario(tmp_path: Path) -> None:
+    from agents.follower_core import FollowerCore
+
+    data = tomllib.loads((BUILTIN_SCENARIO_DIR / "ex2.toml").read_text())
+    data["agents"][0]["vehicle_url"] = "udpin:0.0.0.0:24001"
+    data["vehicles"].update(max_altitude_m=12.0, max_tilt_deg=40.0)
+    data.setdefault("mpc", {})["min_altitude_m"] = -0.5
+    path = tmp_path / "envelope.toml"
+    path.write_text(_to_toml(data))
+    args = agent.build_parser().parse_args(["--id", "1", "--scenario", str(path)])
+    scenario = resolve_run(args).scenario
+    link = agent.vehicle_link(args, scenario, scenario.agent(1), "realtime")
+    try:
+        settings = link.settings  # type: ignore[attr-defined]
+        assert (settings.max_altitude_m, settings.max_tilt_deg, settings.max_distance_m) == (12.0, 40.0, 100.0)
+    finally:
+        link.close()
+    assert FollowerCore(scenario, 1).mpc.min_altitude_m == -0.5
+    default = resolve_run(agent.build_parser().parse_args(["--id", "1", "--scenario", "ex2"])).scenario
+    assert FollowerCore(default, 1).mpc.min_altitude_m is None  # the paper's example: no floor
+    data["vehicles"]["max_tilt_deg"] = 120.0
+    path.write_text(_to_toml(data))
+    with pytest.raises(ScenarioError, match=r"max_tilt_deg.*\(0, 90\]"):
+        resolve_run(agent.build_parser().parse_args(["--id", "1", "--scenario", str(path)]))

@@ -11,9 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import agents.follower_core as follower_core
 from agents.control import altitude_guard
-from agents.mpc import FormationMpc
 from agents.scenario import Scenario
 from sim.world.dynamics import Plant
 from sim.world.reference import run_reference
@@ -64,18 +62,12 @@ def test_the_guard_lets_safe_inputs_through_and_needs_the_uav_model(ex1: Scenari
         altitude_guard(ex1.agent(1).model(), np.zeros(3), np.zeros(1), 0.0, 0.2)
 
 
-def test_far_above_and_aside_the_closed_loop_stays_above_its_take_off_height(
-    ex2: Scenario, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_far_above_and_aside_the_closed_loop_stays_above_its_take_off_height(ex2: Scenario) -> None:
     import dataclasses
 
-    class Floored(FormationMpc):
-        def __init__(self, spec, timing, options, **kwargs) -> None:  # type: ignore[no-untyped-def]
-            super().__init__(spec, timing, options, min_altitude_m=0.0, **kwargs)  # take-off height 0 m
-
-    monkeypatch.setattr(follower_core, "FormationMpc", Floored)
     far = dataclasses.replace(ex2.agent(1), initial_state=np.array([50.0, 0.0, 60.0, 0.0, 0.0, 0.0]))
-    scenario = dataclasses.replace(ex2, agents=(far, *ex2.agents[1:]))
+    floored = dataclasses.replace(ex2.mpc, min_altitude_m=0.0)  # [mpc] min_altitude_m: the take-off height 0 m
+    scenario = dataclasses.replace(ex2, agents=(far, *ex2.agents[1:]), mpc=floored)
     duration_s = 40.0  # measured: error < 0.1 at 31.6 s (without the floor: 27.6 s, and 28.6 m below 0 at worst)
     result = run_reference(scenario, duration_s=duration_s)
     rows = [r for r in result.log.rows if r["agent"] == 1]
