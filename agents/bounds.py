@@ -57,7 +57,7 @@ class Plausibility:
         for name, values, bound in (("xi", message.leader_state_estimate, self.state_bound),
                                     ("S", message.dynamics_matrix_estimate, self.matrix_bound),
                                     ("D", message.displacement_estimate, self.state_bound)):
-            largest = float(np.max(np.abs(values)))
+            largest = float(np.abs(values).max())  # the method: np.max's dispatch doubles this per-message cost
             if largest > bound:
                 return f"{name} entry {largest:.3g} beyond {bound:.3g}"
         return None
