@@ -167,7 +167,8 @@ class Follower:
             "instant": t_s if instant_s is None else instant_s,  # the MPC instant t_m this decision is for
             "x": state.tolist(), "xi": o.leader_state_estimate.tolist(),
             "S": o.dynamics_matrix_estimate.reshape(-1).tolist(), "D": o.displacement_estimate.tolist(),
-            "u": decision.input.tolist(), "source": decision.source, "solve_ms": decision.solve_s * 1000.0,
+            "u": decision.input.tolist(), "source": decision.source,
+            "lift_off": decision.lift_off, "solve_ms": decision.solve_s * 1000.0,
             "solve_cpu_ms": decision.solve_cpu_s * 1000.0,
             "sliding": decision.sliding_norm, "feasible": decision.lyapunov_feasible,
             "cS": o.dynamics_gain, "cD": o.displacement_gain,

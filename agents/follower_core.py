@@ -8,11 +8,14 @@ own displacement Delta_i; otherwise the relative displacements Delta_ij to its i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
 from agents.estimate import Estimate
+from agents.ground import Ground, lift_off_input
+from agents.models import UavTranslationalModel
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, observer_step
 from agents.scenario import LEADER_ID, Scenario
@@ -22,9 +25,16 @@ LONG_STEP_SUBSTEPS = 4
 """Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
 
 class FollowerCore:
-    """Observers (eqs. 9-15) and MPC (problem 16) of follower i."""
+    """Observers (eqs. 9-15) and MPC (problem 16) of follower i.
 
-    def __init__(self, scenario: Scenario, agent_id: int, *, mpc: FormationMpc | None = None) -> None:
+    ``ground``: the ground the follower starts on (``agents.ground``); None is the paper's world, which has none.
+    With a ground, a decided input that would leave the vehicle resting on it while asking to climb is shaped
+    to lift off (``lift_off_input``), and the disturbance estimate learns nothing from instants at the ground
+    (the contact force is not a disturbance of the flight model).
+    """
+
+    def __init__(self, scenario: Scenario, agent_id: int, *, mpc: FormationMpc | None = None,
+                 ground: Ground | None = None) -> None:
         self.scenario = scenario
         self.id = agent_id
         self.spec = scenario.agent(agent_id)
@@ -49,6 +59,12 @@ class FollowerCore:
         self.tracker = DisturbanceTracker(self.spec.model(), tracking, scenario.timing.mpc_period_s) \
             if tracking.active else None
         """Offset-free control and setpoint delay compensation (``agents.tracking``), when the scenario asks."""
+        model = self.spec.model()
+        self.ground = ground if isinstance(model, UavTranslationalModel) else None
+        self._uav_model = model if isinstance(model, UavTranslationalModel) else None
+        self.lift_offs = 0
+        self._was_at_ground = False
+        """MPC instants whose input was shaped to lift off the ground."""
 
     def own_estimate(self, stamp_s: float) -> Estimate:
         """The message this follower sends on tx/<i>."""
@@ -96,13 +112,26 @@ class FollowerCore:
     def decide(self, state: np.ndarray) -> ControlDecision:
         """The MPC decision at an MPC instant from the measured state x_i."""
         o = self.observer
+        at_ground = self.ground is not None and self.ground.near(state)
         if self.tracker is None:
-            return self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
-                                   o.displacement_estimate)
-        plan = self.tracker.plan(self.time_s, state)
+            return self._lift_off(state, self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
+                                                         o.displacement_estimate))
+        # The sample spans the last period: contact at either end of it explains the motion, not a disturbance.
+        plan = self.tracker.plan(self.time_s, state, sample_disturbance=not (at_ground or self._was_at_ground))
+        self._was_at_ground = at_ground
         leader = o.leader_state_estimate if plan.lead_s <= 0.0 else \
             leader_prediction(o.dynamics_matrix_estimate, o.leader_state_estimate, plan.lead_s, 2)[1]  # (16d)
-        decision = self.mpc.decide(plan.state, leader, o.dynamics_matrix_estimate, o.displacement_estimate,
-                                   disturbance=plan.disturbance)
+        decision = self._lift_off(state, self.mpc.decide(plan.state, leader, o.dynamics_matrix_estimate,
+                                                         o.displacement_estimate, disturbance=plan.disturbance))
         self.tracker.sent(self.time_s, decision.input)
         return decision
+
+    def _lift_off(self, state: np.ndarray, decision: ControlDecision) -> ControlDecision:
+        """The decision, its tilt scaled to lift off when it would leave the vehicle on the ground."""
+        if self.ground is None or self._uav_model is None:
+            return decision
+        shaped = lift_off_input(self._uav_model, self.ground, state, decision.input)
+        if shaped is None:
+            return decision
+        self.lift_offs += 1
+        return dataclasses.replace(decision, input=shaped, lift_off=True)

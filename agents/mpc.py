@@ -108,6 +108,8 @@ class ControlDecision:
     solve_cpu_s: float = 0.0
     """This thread's CPU time in the solver (``time.thread_time``): the wall time minus preemption, what the
     realtime budget bounds; on a loaded machine the two differ several-fold."""
+    lift_off: bool = False
+    """The decided input's tilt was scaled down so the vehicle lifts off the ground (``agents.ground``)."""
 
     @property
     def fallback(self) -> bool:

@@ -166,11 +166,12 @@ class DisturbanceTracker:
         self._last: tuple[float, np.ndarray, np.ndarray | None] | None = None
         self._neutral = np.zeros(model.input_dim)  # what acts before the first decision (the bridge's level hover)
 
-    def plan(self, t_s: float, state: np.ndarray) -> TrackingPlan:
-        """Take the measurement x(t_k): update w, and predict the state at t_k + d_a."""
+    def plan(self, t_s: float, state: np.ndarray, *, sample_disturbance: bool = True) -> TrackingPlan:
+        """Take the measurement x(t_k): update w (unless ``sample_disturbance`` is False: e.g. at the ground,
+        where the contact force, not a disturbance, explains the motion), and predict the state at t_k + d_a."""
         state = np.asarray(state, dtype=float)
         s, n = self.settings, self.model.output_dim
-        attitude = self._attitude_now(t_s, state)
+        attitude = self._attitude_now(t_s, state, sample_disturbance)
         self._last = (t_s, state.copy(), attitude)
         w = self.disturbance if s.bias_estimation else np.zeros(n)
         predicted = state if s.delay_s <= 0.0 else propagate(
@@ -182,7 +183,7 @@ class DisturbanceTracker:
         self._inputs.append((t_s + self.settings.delay_s, np.asarray(u, dtype=float).copy()))
         del self._inputs[:-HISTORY]
 
-    def _attitude_now(self, t_s: float, state: np.ndarray) -> np.ndarray | None:
+    def _attitude_now(self, t_s: float, state: np.ndarray, sample_disturbance: bool) -> np.ndarray | None:
         """The lagged inputs at t_k, predicted from t_{k-1}; there, a disturbance sample is taken too."""
         if self._last is None:
             return None  # the first instant: the neutral setpoint has been acting (settled)
@@ -193,7 +194,7 @@ class DisturbanceTracker:
         r, n = self.model.order, self.model.output_dim
         nominal, attitude = propagate(self.model, last_x, last_t, t_s, self._inputs, np.zeros(n), self._neutral,
                                       self.settings.lag_s, last_attitude)
-        if self.settings.bias_estimation:
+        if self.settings.bias_estimation and sample_disturbance:
             sample = (state[(r - 1) * n:] - nominal[(r - 1) * n:]) / gap  # w~_k
             if np.all(np.abs(sample) <= self.settings.bias_limit):
                 alpha = gap / (self.settings.bias_time_constant_s + gap)

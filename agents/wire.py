@@ -184,7 +184,8 @@ STATUS_FIELDS: dict[str, str] = {
     "agent": COUNT, "t": NUMBER, "tick": INTEGER, "pid": COUNT,
     "instant": NUMBER,  # the MPC instant t_m this decision is for
     "x": STATE, "xi": LEADER, "S": MATRIX, "D": LEADER, "u": INPUT,  # x_i, xi_hat_i, S_hat_i (flat), Delta_hat_i
-    "source": TEXT, "solve_ms": NUMBER, "solve_cpu_ms": NUMBER, "sliding": NUMBER, "feasible": FLAG,
+    "source": TEXT, "lift_off": FLAG,  # lift_off: the input's tilt was scaled to lift off the ground
+    "solve_ms": NUMBER, "solve_cpu_ms": NUMBER, "sliding": NUMBER, "feasible": FLAG,
     "cS": NUMBER, "cD": NUMBER,  # the adaptive gains c_S, c_Delta (eqs. 12, 14)
     "weights": WEIGHTS, "received": COUNT, "rejected": COUNTS, "fallbacks": COUNT,
     "missed_deadlines": COUNT, "late_ticks": COUNT, "superseded": COUNT,

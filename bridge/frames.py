@@ -235,6 +235,18 @@ def setpoint_from_paper_input(
     )
 
 
+def ground_idle_setpoint(weight_n: float, yaw_paper_rad: float = 0.0) -> AttitudeThrustSetpoint:
+    """Level attitude at the given paper yaw with zero thrust (the motors at the autopilot's idle): the vehicle
+    stays on the ground. u = [-m g, 0, 0, psi], F = 0."""
+    q = attitude_quaternion_ned_frd_from_paper(0.0, 0.0, yaw_paper_rad)
+    return AttitudeThrustSetpoint(
+        q_ned_frd=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+        thrust_normalized=0.0,
+        thrust_clipped=False,
+        input_paper=(-weight_n, 0.0, 0.0, yaw_paper_rad),
+    )
+
+
 def level_hover_setpoint(
     hover_thrust_normalized: float, yaw_paper_rad: float = 0.0
 ) -> AttitudeThrustSetpoint:

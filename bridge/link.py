@@ -218,6 +218,10 @@ class MavlinkVehicleLink:
         deadline = time.monotonic() + timeout_s
         try:
             self._refuse_armed_elsewhere("arm")
+            with self._lock:
+                # Disarmed, it is on the ground: from arming to the first command it idles there, not hovers.
+                if not p.vehicle.armed and p.stream.held_is_neutral:
+                    p.stream.idle_on_ground = True
             self._setup.set_mode(mode, deadline, step=f"arm: set mode {mode.name}")
             self._setup.arm(deadline)
             with self._lock:
@@ -435,7 +439,11 @@ class MavlinkVehicleLink:
             raise HandshakeTimeout("stream setpoints", f"start timeout before {s.pre_stream_s} s of stream")
 
     def _neutral_setpoint_locked(self) -> frames.AttitudeThrustSetpoint:
-        return neutral_setpoint(self._hover_thrust, self._telemetry.attitude_paper_rad)
+        # A disarmed vehicle is on the ground, and what it is sent there is what it flies at arming (the
+        # autopilots take off at once if a hover thrust is being streamed then): the ground idle.
+        on_ground = self._stream.idle_on_ground or not self._vehicle.armed
+        weight_n = self.settings.mass_kg * self.settings.gravity_mps2 if on_ground else None
+        return neutral_setpoint(self._hover_thrust, self._telemetry.attitude_paper_rad, on_ground_weight_n=weight_n)
 
     def _reengage_worker(self) -> None:
         try:

@@ -3,7 +3,8 @@
 Realtime: the I/O thread streams the held setpoint at ``stream_rate_hz`` on a fixed schedule (no drift through a
 short stall; after a longer one the schedule restarts rather than sending a burst). Lockstep: there is no
 background stream except during a handshake; each tick sends the held setpoint stamped with the tick's time.
-Before the first command the held setpoint is a level hover at the vehicle's current yaw (``neutral``).
+Before the first command the held setpoint is level at the vehicle's current yaw (``neutral``): a hover, or the
+ground idle once the link has armed the vehicle on the ground.
 
 The ``*_locked`` methods run under the link's lock; `send` takes it only to count.
 """
@@ -33,6 +34,9 @@ class SetpointStream:
         """The paper-frame u behind ``held`` (None: the neutral setpoint, or nothing)."""
         self.held_is_neutral = False
         """Level hover at the vehicle's current yaw, re-made at every send until the first command()."""
+        self.idle_on_ground = False
+        """The link armed the vehicle on the ground and has not commanded it since: the neutral setpoint is the
+        ground idle, not a hover (``bridge.telemetry.neutral_setpoint``), as it is for a disarmed vehicle."""
         self.active = False
         """Realtime: the I/O thread streams ``held``."""
         self.handshake = False
@@ -67,6 +71,7 @@ class SetpointStream:
         self.held = setpoint
         self.held_input = np.array(u, dtype=float)
         self.held_is_neutral = False
+        self.idle_on_ground = False
         if stream:
             self.active = True
             self.next_s = now_s + 1.0 / self._settings.stream_rate_hz

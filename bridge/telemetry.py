@@ -157,11 +157,18 @@ def moved_state(
 
 
 def neutral_setpoint(
-    hover_thrust: float | None, attitude_paper_rad: tuple[float, float, float] | None
+    hover_thrust: float | None, attitude_paper_rad: tuple[float, float, float] | None, *,
+    on_ground_weight_n: float | None = None,
 ) -> frames.AttitudeThrustSetpoint:
-    """Level hover at the vehicle's current yaw (a fixed yaw would turn a vehicle on the ground or in flight)."""
-    hover = hover_thrust if hover_thrust is not None else 0.5
+    """Level at the vehicle's current yaw (a fixed yaw would turn a vehicle on the ground or in flight): hover,
+    or, for a vehicle this link armed on the ground and has not commanded yet (``on_ground_weight_n``, its
+    weight m g), zero thrust. A hover setpoint there would fly it open loop until closed-loop control starts:
+    the autopilots' hover thrust parameters are not their true hover thrusts (PX4 SIH 0.5 against ~0.49,
+    ArduCopter 0.39 against ~0.37), so it would climb (0.6 m in the 2.5 s arming lead on the px4 profile)."""
     yaw_paper_rad = attitude_paper_rad[2] if attitude_paper_rad is not None else 0.0
+    if on_ground_weight_n is not None:
+        return frames.ground_idle_setpoint(on_ground_weight_n, yaw_paper_rad)
+    hover = hover_thrust if hover_thrust is not None else 0.5
     return frames.level_hover_setpoint(hover, yaw_paper_rad)
 
 

@@ -157,9 +157,10 @@ class Launcher:
                       else []),
                     "--seed", str(self.seed * 100 + spec.id), "--stats-file", str(self.out / f"vehicle{spec.id}.json"),
                 ]
+                # Every vehicle starts on the ground, in every mode; its follower lifts off (agents.ground).
+                vehicle += ["--ground-down-m", repr(float(ned[2]))]
                 if self.mode == "lockstep":
-                    # The paper's UAVs start at z = 0 and dip a few cm below early on: keep the ground 1 m under.
-                    vehicle += ["--lockstep", "--ground-down-m", "1.0"]
+                    vehicle.append("--lockstep")
                 if self.args.no_gcs:
                     vehicle.append("--no-gcs")
                 if self.secure:

@@ -257,6 +257,7 @@ class Recorder:
                 np.asarray(s["u"], dtype=float), str(s["source"]), float(s["solve_ms"]) / 1000.0,
                 float(s["sliding"]), bool(s["feasible"]), float(s["cS"]), float(s["cD"]), weights_at[round(t, 9)],
                 solve_cpu_s=float(s.get("solve_cpu_ms", math.nan)) / 1000.0,  # absent from older followers
+                lift_off=bool(s.get("lift_off", False)),
             )
         return run
 

@@ -54,7 +54,8 @@ class RunLog:
         self.columns = (
             ["t_s", "agent", "formation_error", "leader_state_error", "dynamics_error", "displacement_error"]
             + [f"u_{j}" for j in range(m)]
-            + ["fallback", "source", "solve_ms", "solve_cpu_ms", "sliding_norm", "lyapunov_feasible", "c_S", "c_Delta"]
+            + ["fallback", "lift_off", "source", "solve_ms", "solve_cpu_ms", "sliding_norm", "lyapunov_feasible",
+               "c_S", "c_Delta"]
             + [f"x_{j}" for j in range(rn)] + [f"xi0_{j}" for j in range(rn)] + [f"xi_hat_{j}" for j in range(rn)]
             + [f"w_{name}" for name in self.edge_names]
         )
@@ -69,7 +70,7 @@ class RunLog:
         self.add_row(t_s, follower.id, state, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
                      o.displacement_estimate, decision.input, decision.source, decision.solve_s,
                      decision.sliding_norm, decision.lyapunov_feasible, o.dynamics_gain, o.displacement_gain, weights,
-                     solve_cpu_s=decision.solve_cpu_s)
+                     solve_cpu_s=decision.solve_cpu_s, lift_off=decision.lift_off)
 
     def record_observers(self, t_s: float, followers: Iterable[FollowerCore], leader_state: np.ndarray,
                          faults: LinkFaults) -> None:
@@ -84,7 +85,7 @@ class RunLog:
     def add_row(self, t_s: float, agent_id: int, state: np.ndarray | None, leader_state: np.ndarray,
                 xi_hat: np.ndarray, s_hat: np.ndarray, delta_hat: np.ndarray, u: np.ndarray | None, source: str,
                 solve_s: float, sliding_norm: float, feasible: bool, c_s: float, c_delta: float,
-                weights: Mapping[str, float], *, solve_cpu_s: float = 0.0) -> None:
+                weights: Mapping[str, float], *, solve_cpu_s: float = 0.0, lift_off: bool = False) -> None:
         """Append one row from raw values (the recorder of `swarm up` builds rows from messages)."""
         m = self.scenario.agents[0].input_lower.shape[0]
         rn = leader_state.shape[0]
@@ -93,6 +94,7 @@ class RunLog:
         for j in range(m):
             row[f"u_{j}"] = float(u[j]) if u is not None else math.nan
         row["fallback"] = int(source not in ("mpc", ""))
+        row["lift_off"] = int(lift_off)
         row["source"] = source
         row["solve_ms"] = solve_s * 1000.0
         row["solve_cpu_ms"] = solve_cpu_s * 1000.0
@@ -142,6 +144,7 @@ class RunLog:
                 "mpc_fallbacks": sum(r["fallback"] for r in rows),
                 "fallbacks_by_reason": {k: v for k, v in sources.items() if k != "mpc"},
                 "lyapunov_infeasible_instants": sources.get("infeasible", 0),
+                "lift_off_instants": sum(r.get("lift_off", 0) for r in rows),
                 "mpc_solve_ms_p50": float(np.percentile(solve_ms, 50)) if solve_ms else math.nan,
                 "mpc_solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms else math.nan,
                 # CPU time: what a solve costs, without the preemption its wall time includes under load.

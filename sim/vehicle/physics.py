@@ -297,10 +297,14 @@ def _first_ground_crossing(p_d: float, v_d: float, a_d: float, ground: float, dt
     return min(candidates) if candidates else None
 
 
-def _advance_constant_acceleration(
+def constant_acceleration_motion(
     p: np.ndarray, v: np.ndarray, a: np.ndarray, dt: float, ground: float | None
 ) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Exact motion under a constant acceleration for dt with the ground rule -> (p, v, on_ground)."""
+    """Exact motion under a constant acceleration for dt with the ground rule -> (p, v, on_ground).
+
+    NED (``ground`` is the ground's down coordinate, None for no ground). The reference simulation's truth plant
+    uses it too (``sim.world.dynamics``), so the two worlds have one ground.
+    """
     if ground is None:
         return p + v * dt + a * (0.5 * dt * dt), v + a * dt, False
     if p[2] >= ground - _GROUND_EPS_M and v[2] >= -_GROUND_EPS_M:
@@ -324,7 +328,7 @@ def _advance_constant_acceleration(
     p_hit = p + v * t_hit + a * (0.5 * t_hit * t_hit)
     p_hit[2] = ground
     # fully inelastic impact, then the remaining time starts at rest on the ground
-    return _advance_constant_acceleration(p_hit, np.zeros(3), a, dt - t_hit, ground)
+    return constant_acceleration_motion(p_hit, np.zeros(3), a, dt - t_hit, ground)
 
 
 def advance(
@@ -346,7 +350,7 @@ def advance(
     if rates is None and (lag == 0.0 or np.array_equal(state.attitude_q, q_cmd)):
         # attitude and thrust constant over the step: the acceleration is constant, integrate exactly
         a = acceleration_ned(q_cmd, actuation.thrust, params)
-        p, v, on_ground = _advance_constant_acceleration(
+        p, v, on_ground = constant_acceleration_motion(
             state.position_ned_m, state.velocity_ned_mps, a, dt_s, ground
         )
         return VehicleState(p, v, q_cmd, on_ground), actuation
@@ -360,7 +364,7 @@ def advance(
         q_cmd_mid = q_cmd if half_rotation is None else quat_multiply(q_cmd, half_rotation)
         q_mid = lagged_attitude(q, q_cmd_mid, h / 2.0, lag)  # closed-form attitude at the substep midpoint
         a = acceleration_ned(q_mid, actuation.thrust, params)
-        p, v, on_ground = _advance_constant_acceleration(p, v, a, h, ground)
+        p, v, on_ground = constant_acceleration_motion(p, v, a, h, ground)
         q = lagged_attitude(q, q_cmd_mid, h, lag)
         if step_rotation is not None:
             q_cmd = quat_normalize(quat_multiply(q_cmd, step_rotation))

@@ -5,6 +5,11 @@ checks it), but a mismatch between the two stays visible instead of cancelling o
 
 Integration: Example 1's followers by classical RK4 with steps of at most ``max_step_s`` under the held input;
 the UAV exactly, since with a held attitude and thrust its acceleration is constant between input changes.
+
+Ground: a UAV plant may have a flat ground at its take-off height (``ground_altitude_m``), with the simulated
+vehicle's contact rule (``sim.vehicle.physics.constant_acceleration_motion``: it rests while its net vertical
+acceleration points down, stops at an impact, lifts off when the net acceleration points up). The paper's
+Example 2 has none (``swarm reproduce``); every vehicle of ``swarm up`` has one, in every mode.
 """
 
 from __future__ import annotations
@@ -15,6 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.scenario import AgentSpec
+from sim.vehicle.physics import constant_acceleration_motion
+
+_NWU_NED_SIGNS = np.array([1.0, -1.0, -1.0])
+"""NWU -> NED (its own inverse): the contact rule is written in NED."""
 
 
 def _ex1_follower1(x: np.ndarray, u: float) -> np.ndarray:
@@ -41,13 +50,17 @@ class Plant:
     mass_kg: float = 2.618
     gravity_mps2: float = 9.81
     max_step_s: float = 0.01
+    ground_altitude_m: float | None = None
+    """World z (up) of a flat ground under a UAV; None: no ground (the paper's world)."""
 
     @staticmethod
-    def for_agent(spec: AgentSpec) -> Plant:
-        """The truth plant of follower i at its initial state."""
+    def for_agent(spec: AgentSpec, *, ground: bool = False) -> Plant:
+        """The truth plant of follower i at its initial state; ``ground``: a UAV starts on the ground there."""
         # The scenario gives a UAV its mass and gravity (Example 2's unless set); other models have none.
+        ground_altitude_m = float(spec.initial_state[2]) if ground and spec.model_name == "uav" else None
         return Plant(spec.model_name, spec.initial_state.astype(float).copy(),
-                     **{k: float(v) for k, v in spec.model_params.items() if k in ("mass_kg", "gravity_mps2")})
+                     **{k: float(v) for k, v in spec.model_params.items() if k in ("mass_kg", "gravity_mps2")},
+                     ground_altitude_m=ground_altitude_m)
 
     def advance(self, u: np.ndarray, duration_s: float) -> None:
         """Integrate over duration_s with u held."""
@@ -56,10 +69,16 @@ class Plant:
         if self.model_name == "uav":
             acceleration = self.uav_acceleration(u)
             position, velocity = self.state[:3], self.state[3:]
-            self.state = np.concatenate([
-                position + velocity * duration_s + 0.5 * acceleration * duration_s**2,  # exact for constant a
-                velocity + acceleration * duration_s,
-            ])
+            if self.ground_altitude_m is None:
+                self.state = np.concatenate([
+                    position + velocity * duration_s + 0.5 * acceleration * duration_s**2,  # exact for constant a
+                    velocity + acceleration * duration_s,
+                ])
+                return
+            position_ned, velocity_ned, _ = constant_acceleration_motion(
+                position * _NWU_NED_SIGNS, velocity * _NWU_NED_SIGNS, acceleration * _NWU_NED_SIGNS, duration_s,
+                -self.ground_altitude_m)
+            self.state = np.concatenate([position_ned * _NWU_NED_SIGNS, velocity_ned * _NWU_NED_SIGNS])
             return
         rhs = _EX1[self.model_name]
         steps = max(1, math.ceil(duration_s / self.max_step_s - 1e-9))

@@ -36,9 +36,11 @@ CHECKPOINT_RECORD_BYTES = 1024
 class PlantLink:
     """``agents.vehicle_link.VehicleLink`` over ``sim.world.dynamics.Plant``."""
 
-    def __init__(self, spec: AgentSpec, checkpoint: Path | None = None, *, min_interval_s: float = 0.0) -> None:
-        """``min_interval_s``: the least wall time between two checkpoint writes at commands (0: every one)."""
-        self.plant = Plant.for_agent(spec)
+    def __init__(self, spec: AgentSpec, checkpoint: Path | None = None, *, min_interval_s: float = 0.0,
+                 ground: bool = True) -> None:
+        """``min_interval_s``: the least wall time between two checkpoint writes at commands (0: every one);
+        ``ground``: a UAV starts on the ground (``Plant.for_agent``), as a real vehicle does."""
+        self.plant = Plant.for_agent(spec, ground=ground)
         self.time_s = 0.0
         self.held = np.zeros(spec.input_lower.shape)
         self.checkpoint = checkpoint

@@ -21,6 +21,7 @@ import numpy as np
 
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
+from agents.ground import take_off_ground
 from agents.leader_core import VirtualLeader
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
@@ -55,20 +56,23 @@ class ClosedLoop:
         edge_faults: per-edge faults to use instead of the scenario's (benchmarks sweep them).
         transmit: ``transmit(edge_name, message) -> message`` changes what goes onto an edge (e.g. a bias attack).
         observer_step: replaces ``FollowerCore.step_observer`` (a counterfactual integration scheme).
+        ground: every UAV starts on a ground at its take-off height, and its follower lifts off from it
+            (``agents.ground``), as in ``swarm up``; False is the paper's world, which has no ground.
     """
 
     def __init__(self, scenario: Scenario, *, seed: int, closed_loop: bool = True,
                  edge_faults: Mapping[str, EdgeFaults] | None = None,
                  transmit: Callable[[str, Estimate], Estimate] | None = None,
-                 observer_step: ObserverStepper | None = None) -> None:
+                 observer_step: ObserverStepper | None = None, ground: bool = False) -> None:
         self.scenario = scenario
         self.step_s = scenario.timing.observer_step_s
         self.closed_loop = closed_loop
         self.faults = LinkFaults(scenario, seed)
         self.leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, self.step_s)
-        self.followers = [FollowerCore(scenario, a.id, mpc=None if closed_loop else _NoMpc())  # type: ignore[arg-type]
+        self.followers = [FollowerCore(scenario, a.id, mpc=None if closed_loop else _NoMpc(),  # type: ignore[arg-type]
+                                       ground=take_off_ground(a) if ground else None)
                           for a in scenario.agents]
-        self.plants = [Plant.for_agent(a) for a in scenario.agents] if closed_loop else []
+        self.plants = [Plant.for_agent(a, ground=ground) for a in scenario.agents] if closed_loop else []
         self.channels = {name: LinkChannel(f, seed, self.step_s)
                          for name, f in (edge_faults if edge_faults is not None else self.faults.edges).items()}
         self.in_edges = {f.id: [e.name for e in scenario.in_edges(f.id)] for f in self.followers}
@@ -140,6 +144,7 @@ def run_reference(
     duration_s: float | None = None,
     progress: Callable[[float], None] | None = None,
     closed_loop: bool = True,
+    ground: bool = False,
 ) -> ReferenceResult:
     """Run the whole multi-agent system in one process and log it.
 
@@ -149,11 +154,12 @@ def run_reference(
         duration_s: overrides the scenario's duration.
         progress: called with the fraction done, now and then.
         closed_loop: False runs the observers alone (no MPC, no plants): Theorem 1 on its own.
+        ground: the UAVs start on the ground, as in ``swarm up`` (``ClosedLoop``); the paper's world has none.
     """
     seed = scenario.seed if seed is None else seed
     h = scenario.timing.observer_step_s
     ticks = round((duration_s if duration_s is not None else scenario.timing.duration_s) / h)
-    loop = ClosedLoop(scenario, seed=seed, closed_loop=closed_loop)
+    loop = ClosedLoop(scenario, seed=seed, closed_loop=closed_loop, ground=ground)
     log = RunLog(scenario, seed, mode="reference")
 
     def record() -> None:

@@ -821,18 +821,13 @@ def test_the_envelope_does_not_override_the_autopilots_own_failsafe(closer: cont
     assert link.status()["envelope_breach"] is None and len(fake.commands(MAV.MAV_CMD_DO_SET_MODE)) == 1
 
 
-def test_the_simulated_px4_stays_in_its_failsafe_when_the_follower_restarts(
-    closer: contextlib.ExitStack, tmp_path: Path
-) -> None:
-    # The field incident, against the project's PX4-like vehicle (its own offboard-loss failsafe, COM_OF_LOSS_T
-    # 1 s, COM_OBL_RC_ACT hold = AUTO.LOITER): start() leaves it disarmed on the ground; arm() arms; the follower
-    # dies mid-flight (its stream stops, as after kill -9); the restarted follower's link must leave it in LOITER.
+def _start_simulated_vehicle(closer: contextlib.ExitStack, log_path: Path, *args: str) -> int:
+    """`python -m sim.vehicle` with ``args``, stopped at the end of the test; the port its follower talks to."""
     api_remote, api_local = free_udp_port(), free_udp_port()
-    log_path = tmp_path / "vehicle.log"
     log_file = closer.enter_context(log_path.open("wb"))
     root = Path(__file__).resolve().parents[2]
     vehicle = subprocess.Popen(
-        [sys.executable, "-m", "sim.vehicle", "--no-gcs", "--failsafe", "hold", "--api-remote-port",
+        [sys.executable, "-m", "sim.vehicle", "--no-gcs", *args, "--api-remote-port",
          str(api_remote), "--api-local-port", str(api_local)],
         cwd=root, stdout=log_file, stderr=subprocess.STDOUT,
     )
@@ -846,6 +841,37 @@ def test_the_simulated_px4_stays_in_its_failsafe_when_the_follower_restarts(
             vehicle.wait(5.0)
 
     closer.callback(stop_vehicle)
+    return api_remote
+
+
+def test_an_armed_vehicle_idles_on_the_ground_until_the_first_command(
+    closer: contextlib.ExitStack, tmp_path: Path
+) -> None:
+    # The px4 profile's true hover thrust is 0.98 of MPC_THR_HOVER, as PX4 SIH's: a level hover setpoint from
+    # arming to t = 0 flew it open loop (measured: 0.62 m up after the 2.5 s arming lead of `swarm up`). From
+    # arming to the first command the link streams the ground idle: it stays down, armed.
+    log_path = tmp_path / "vehicle.log"
+    port = _start_simulated_vehicle(closer, log_path, "--profile", "px4")
+    link = MavlinkVehicleLink(url=f"udpin:127.0.0.1:{port}", autopilot="px4", mass_kg=MASS_KG, pre_stream_s=0.5)
+    closer.callback(link.close)
+    link.start(timeout_s=20.0)
+    link.arm(timeout_s=10.0)
+    time.sleep(3.0)
+    idle = link.state()
+    assert idle is not None and abs(idle[2]) < 0.01 and abs(idle[5]) < 0.01, (idle, log_path.read_text())
+    assert link.status()["armed"]
+    link.command(np.array([2.0, 0.0, 0.0, 0.0]))  # the first command lifts it at once
+    assert wait_for(lambda: (s := link.state()) is not None and s[2] > 0.2, 5.0), log_path.read_text()
+
+
+def test_the_simulated_px4_stays_in_its_failsafe_when_the_follower_restarts(
+    closer: contextlib.ExitStack, tmp_path: Path
+) -> None:
+    # The field incident, against the project's PX4-like vehicle (its own offboard-loss failsafe, COM_OF_LOSS_T
+    # 1 s, COM_OBL_RC_ACT hold = AUTO.LOITER): start() leaves it disarmed on the ground; arm() arms; the follower
+    # dies mid-flight (its stream stops, as after kill -9); the restarted follower's link must leave it in LOITER.
+    log_path = tmp_path / "vehicle.log"
+    api_remote = _start_simulated_vehicle(closer, log_path, "--failsafe", "hold")
     settings = {"url": f"udpin:127.0.0.1:{api_remote}", "autopilot": "px4", "mass_kg": MASS_KG, "pre_stream_s": 0.5}
     link = MavlinkVehicleLink(**settings)
     closer.callback(link.close)

@@ -26,9 +26,10 @@ TIMINGS = {"solve_ms", "solve_cpu_ms"}  # measured, not computed: they differ be
 SKIP = TIMINGS | {"source"}  # 'source' is compared separately
 
 
-def _reference_rows(path: Path, duration: float, tmp: Path) -> list[dict[str, str]]:
+def _reference_rows(path: Path, duration: float, tmp: Path, *, ground: bool = True) -> list[dict[str, str]]:
+    # `swarm up`'s vehicles start on the ground (and ex1's followers have none): its reference has it too.
     scenario = load_scenario(path)
-    result = run_reference(scenario, duration_s=duration)
+    result = run_reference(scenario, duration_s=duration, ground=ground)
     result.log.write(tmp, duration)
     return read_log(tmp / "log.csv")
 
@@ -98,6 +99,12 @@ def test_ex2_lockstep_through_mavlink_vehicles_matches_the_reference(tmp_path: P
         assert agent["formation_error_final"] < 2e-2
         assert agent["input_bound_violations"] == 0
     assert all((out / f"follower{i}.tlog").stat().st_size > 1000 for i in range(1, 6))
+    # Every vehicle starts on its ground, at its take-off height, and never goes below it; follower 1, whose first
+    # commands tilt too far to lift, is lifted off at once (it sat there ~9 s without the lift-off rule).
+    assert min(float(r["x_2"]) for r in distributed) >= -1e-6  # float32 telemetry
+    assert summary["agents"][0]["lift_off_instants"] >= 1
+    one_at_10 = next(r for r in distributed if r["agent"] == "1" and float(r["t_s"]) >= 10.0)
+    assert float(one_at_10["formation_error"]) < 0.1
 
 
 def test_runtime_faults_change_weights_and_an_outage_delays_convergence(tmp_path: Path) -> None:

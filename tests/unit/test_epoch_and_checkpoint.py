@@ -310,6 +310,7 @@ def _status(agent: int, t: float, missed: int, late: int, pid: int = 100) -> byt
             "u": [0.0], "source": "mpc", "solve_ms": 1.0, "sliding": 0.0, "feasible": True, "cS": 1.0, "cD": 1.0,
             "missed_deadlines": missed, "late_ticks": late, "superseded": 0, "received": 0, "rejected": {},
             "tick": round(t / 0.01), "instant": t, "solve_cpu_ms": 1.0, "weights": {}, "fallbacks": 0, "silent_s": 0.0,
+            "lift_off": False,
             "vehicle": {}}
     return wire.encode_map("status", body)
 
