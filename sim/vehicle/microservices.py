@@ -9,13 +9,12 @@ message has target fields, to the node's ``TARGETED_MSG_TYPES``).
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim.vehicle.params import int_from_float_bits
+from sim.vehicle.params import ParamRefused
 
 if TYPE_CHECKING:
     from sim.vehicle.links import Address, Link
@@ -67,25 +66,19 @@ def _on_param_request_read(node: VehicleNode, link: Link, msg: Any, addr: Addres
 def _on_param_set(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
     store = node.autopilot.params
     name = _param_name(msg.param_id)
-    if name not in store:
-        node.counters["param_unknown"] += 1
-        node.statustext(MAV.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+    try:
+        value = store.decode_set(name, float(msg.param_value), int(msg.param_type))
+    except ParamRefused as refused:
+        node.counters[refused.reason] += 1
+        node.statustext(MAV.MAV_SEVERITY_WARNING, refused.text)
+        logger.warning("PARAM_SET %s = %r (type %d) refused: %s", name, msg.param_value, msg.param_type, refused)
+        if name in store:  # the unchanged value: how a refused set shows in MAVLink (the client's did not take)
+            _send_param(node, link, addr, name)
         return
-    expected = MAV.MAV_PARAM_TYPE_INT32 if store.is_int(name) else MAV.MAV_PARAM_TYPE_REAL32
-    if int(msg.param_type) != expected:
-        node.counters["param_type_mismatch"] += 1
-        node.statustext(MAV.MAV_SEVERITY_INFO, f"[pm] param types mismatch param: {name}")
-        return
-    value = float(int_from_float_bits(msg.param_value)) if store.is_int(name) else float(msg.param_value)
-    if not math.isfinite(value) or (name == "MPC_THR_HOVER" and not 0.01 <= value <= 1.0):
-        # the physics needs 0 < hover <= 1; answer with the unchanged value so the client sees the refusal
-        node.counters["param_rejected"] += 1
-        node.statustext(MAV.MAV_SEVERITY_WARNING, f"[pm] value rejected for {name}")
-    else:
-        node.catch_up()  # the old value applied until now
-        store.set(name, value)
-        node.autopilot.on_param_changed(name)
-        logger.info("param %s set to %g", name, store.get(name))
+    node.catch_up()  # the old value applied until now
+    store.set(name, value)
+    node.autopilot.on_param_changed(name)
+    logger.info("param %s set to %g", name, store.get(name))
     _send_param(node, link, addr, name)
 
 

@@ -1,6 +1,12 @@
-"""The emulated PX4 parameters: their table (name, default, type, effect), the store, and PX4's wire encoding
-of INT32 values (bytewise in PARAM_VALUE's float field). Pure; the PARAM_* protocol is in
-``sim.vehicle.microservices``.
+"""The emulated PX4 parameters: their table (name, default, type, valid range, effect), the store, the rules a
+PARAM_SET must pass, and PX4's wire encoding of INT32 values (bytewise in PARAM_VALUE's float field). Pure; the
+PARAM_* protocol is in ``sim.vehicle.microservices``.
+
+A PARAM_SET is refused (``ParamRefused``) for an unknown name, the wrong MAV_PARAM_TYPE, a value that is not
+finite, or one outside the parameter's range. Real PX4 checks only the first two (``mavlink_parameters.cpp``
+stores any value of the right type, NaN and 1e30 included; its metadata ranges are enforced by ground stations,
+not by the firmware), and so does ArduPilot for most parameters: the simulated vehicle is stricter on purpose,
+so that a forged or mistyped set cannot, say, turn the offboard-loss failsafe off with COM_OF_LOSS_T = 1e30.
 
 To add a parameter: add a ``ParamSpec`` to ``PARAM_SPECS`` (and the row to docs/vehicle.md), and read it with
 ``ParamStore.get`` where it acts.
@@ -8,12 +14,24 @@ To add a parameter: add a ``ParamSpec`` to ``PARAM_SPECS`` (and the row to docs/
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from agents.errors import SwarmError
+
 MAV = mavlink2  # enum and message constants of the common dialect
+
+def as_float32(value: float) -> float:
+    """``value`` rounded to float32, as it travels in PARAM_SET / PARAM_VALUE."""
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+def _number_text(value: float) -> str:
+    """A bound as people write it: 9999999, not 1e+07; 0.05, not 0.050000."""
+    return str(int(value)) if value.is_integer() else f"{value:g}"
 
 
 @dataclass(frozen=True)
@@ -26,42 +44,111 @@ class ParamSpec:
     """Default value (PX4's, unless the description says otherwise)."""
     is_int: bool
     """True for MAV_PARAM_TYPE_INT32 (sent bytewise, as PX4 does), False for MAV_PARAM_TYPE_REAL32."""
+    minimum: float
+    """Smallest value a PARAM_SET may set (inclusive)."""
+    maximum: float
+    """Largest value a PARAM_SET may set (inclusive)."""
+    source: str
+    """Where the range comes from: the PX4 parameter metadata (``@min`` / ``@max`` in a ``*_params.c`` file or
+    ``min`` / ``max`` in a ``*_params.yaml`` one, as in PX4's parameter reference), or the simulator's own bound
+    where PX4 gives none."""
     description: str
     """What the simulator does with it."""
 
+    def __post_init__(self) -> None:
+        if len(self.name) > 16:
+            raise ValueError(f"parameter name {self.name!r} is longer than 16 characters")
+        if not (math.isfinite(self.minimum) and math.isfinite(self.maximum) and self.minimum <= self.maximum):
+            raise ValueError(f"{self.name}: range [{self.minimum}, {self.maximum}] is not a finite interval")
+        if self.is_int and not (self.minimum.is_integer() and self.maximum.is_integer()):
+            raise ValueError(f"{self.name}: an INT32 parameter needs integer bounds")
+        if not self.minimum <= self.default <= self.maximum:
+            raise ValueError(f"{self.name}: default {self.default} outside [{self.minimum}, {self.maximum}]")
+
+    @property
+    def range_text(self) -> str:
+        """The range as written in refusals and docs, e.g. ``[0, 60]``."""
+        return f"[{_number_text(self.minimum)}, {_number_text(self.maximum)}]"
+
+    def violation(self, value: float) -> str | None:
+        """Why ``value`` (already decoded) may not be set, or None. REAL32 bounds are compared in float32: the
+        float32 nearest 0.8 is 0.800000012, and a client that sends 0.8 means the bound."""
+        if not math.isfinite(value):
+            return "not finite"
+        low, high = self.minimum, self.maximum
+        if not self.is_int:
+            low, high = as_float32(low), as_float32(high)
+        if not low <= value <= high:
+            return f"not in {self.range_text}"
+        return None
+
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("COM_DISARM_LAND", 2.0, False, "auto-disarm delay after landing [s]; <= 0 disables"),
-    ParamSpec("COM_DISARM_PRFLT", 10.0, False, "auto-disarm delay when armed but not taking off [s]; <= 0 disables"),
-    ParamSpec(
-        "COM_OBL_RC_ACT",
-        5.0,
-        True,
-        "offboard-loss action: 0-2,5 Hold, 3 Return, 4 Land, 6 Terminate, 7 Disarm",
-    ),
-    ParamSpec("COM_OF_LOSS_T", 1.0, False, "offboard signal timeout [s]"),
-    ParamSpec("LNDMC_TRIG_TIME", 1.0, False, "land detector: time the landed conditions must hold [s]"),
-    ParamSpec("LNDMC_XY_VEL_MAX", 1.5, False, "land detector: horizontal speed limit [m/s]"),
-    ParamSpec("LNDMC_Z_VEL_MAX", 0.5, False, "land detector: vertical speed limit [m/s]"),
-    ParamSpec("MAV_SYS_ID", 1.0, True, "system id (read at start; a change needs a restart, as on PX4)"),
-    ParamSpec("MAV_TYPE", 2.0, True, "MAV_TYPE_QUADROTOR"),
-    ParamSpec("MIS_TAKEOFF_ALT", 2.5, False, "default takeoff altitude above the current one [m]"),
-    ParamSpec("MPC_ACC_HOR", 3.0, False, "horizontal acceleration limit of the internal controller [m/s^2]"),
-    ParamSpec("MPC_LAND_ALT1", 10.0, False, "above this height, descend at MPC_Z_V_AUTO_DN [m]"),
-    ParamSpec("MPC_LAND_ALT2", 5.0, False, "below this height, descend at MPC_LAND_SPEED [m]"),
-    ParamSpec("MPC_LAND_SPEED", 0.7, False, "final landing descent speed [m/s]"),
-    ParamSpec("MPC_MANTHR_MIN", 0.08, False, "land detector: minimal thrust outside climb-rate modes"),
-    ParamSpec("MPC_THR_HOVER", 0.5, False, "hover thrust: the physics map F = m g u / MPC_THR_HOVER"),
-    ParamSpec("MPC_THR_MIN", 0.12, False, "land detector: minimal thrust of climb-rate modes (with hover)"),
-    ParamSpec("MPC_TILTMAX_AIR", 45.0, False, "tilt limit of the internal controller [deg]"),
-    ParamSpec("MPC_TKO_SPEED", 1.5, False, "takeoff climb speed [m/s]"),
-    ParamSpec("MPC_XY_CRUISE", 5.0, False, "horizontal speed limit in auto modes [m/s]"),
-    ParamSpec("MPC_Z_VEL_MAX_DN", 1.5, False, "descent speed limit of hold [m/s]"),
-    ParamSpec("MPC_Z_VEL_MAX_UP", 3.0, False, "climb speed limit of hold [m/s]"),
-    ParamSpec("MPC_Z_V_AUTO_DN", 1.5, False, "landing descent speed above MPC_LAND_ALT1 [m/s]"),
-    ParamSpec("NAV_MC_ALT_RAD", 0.8, False, "takeoff altitude acceptance radius [m]"),
-    ParamSpec("SYS_AUTOSTART", 4001.0, True, "airframe id (4001: x500 quadrotor in PX4 SITL)"),
+    # commander_params.yaml gives COM_DISARM_* no range (<= 0 disables): the bounds are the simulator's, which
+    # only refuse absurd values (a negative value disables already)
+    ParamSpec("COM_DISARM_LAND", 2.0, False, -1.0, 3600.0, "PX4: none; [-1, 3600] here",
+              "auto-disarm delay after landing [s]; <= 0 disables"),
+    ParamSpec("COM_DISARM_PRFLT", 10.0, False, -1.0, 3600.0, "PX4: none; [-1, 3600] here",
+              "auto-disarm delay when armed but not taking off [s]; <= 0 disables"),
+    ParamSpec("COM_OBL_RC_ACT", 5.0, True, 0.0, 7.0, "PX4 commander_params.yaml (enum 0-7)",
+              "offboard-loss action: 0-2,5 Hold, 3 Return, 4 Land, 6 Terminate, 7 Disarm"),
+    ParamSpec("COM_OF_LOSS_T", 1.0, False, 0.0, 60.0, "PX4 commander_params.yaml",
+              "offboard signal timeout [s]"),
+    ParamSpec("LNDMC_TRIG_TIME", 1.0, False, 0.1, 10.0, "PX4 land_detector_params_mc.c",
+              "land detector: time the landed conditions must hold [s]"),
+    # land_detector_params_mc.yaml: LNDMC_XY_VEL_MAX has no range, LNDMC_Z_VEL_MAX min 0 and no max
+    ParamSpec("LNDMC_XY_VEL_MAX", 1.5, False, 0.0, 10.0, "PX4: none; [0, 10] here",
+              "land detector: horizontal speed limit [m/s]"),
+    ParamSpec("LNDMC_Z_VEL_MAX", 0.5, False, 0.0, 10.0, "PX4: min 0; max 10 here",
+              "land detector: vertical speed limit [m/s]"),
+    ParamSpec("MAV_SYS_ID", 1.0, True, 1.0, 250.0, "PX4 mavlink_params.c",
+              "system id (read at start; a change needs a restart, as on PX4)"),
+    ParamSpec("MAV_TYPE", 2.0, True, 0.0, 22.0, "PX4 mavlink_params.c", "MAV_TYPE_QUADROTOR"),
+    ParamSpec("MIS_TAKEOFF_ALT", 2.5, False, 0.0, 80.0, "PX4 mission_params.c",
+              "default takeoff altitude above the current one [m]"),
+    ParamSpec("MPC_ACC_HOR", 3.0, False, 2.0, 15.0, "PX4 multicopter_autonomous_params.yaml",
+              "horizontal acceleration limit of the internal controller [m/s^2]"),
+    ParamSpec("MPC_LAND_ALT1", 10.0, False, 0.0, 122.0, "PX4 multicopter_takeoff_land_params.yaml",
+              "above this height, descend at MPC_Z_V_AUTO_DN [m]"),
+    ParamSpec("MPC_LAND_ALT2", 5.0, False, 0.0, 122.0, "PX4 multicopter_takeoff_land_params.yaml",
+              "below this height, descend at MPC_LAND_SPEED [m]"),
+    # multicopter_takeoff_land_params.yaml: min 0.6 and no max; 4 is MPC_Z_V_AUTO_DN's maximum
+    ParamSpec("MPC_LAND_SPEED", 0.7, False, 0.6, 4.0, "PX4: min 0.6; max 4 here",
+              "final landing descent speed [m/s]"),
+    ParamSpec("MPC_MANTHR_MIN", 0.08, False, 0.0, 1.0, "PX4 multicopter_stabilized_mode_params.yaml",
+              "land detector: minimal thrust outside climb-rate modes"),
+    # PX4's range; with --profile ardupilot this stands for MOT_THST_HOVER, whose learner keeps it in
+    # [0.125, 0.6875] (AP_MOTORS_THST_HOVER_MIN / _MAX), inside this range
+    ParamSpec("MPC_THR_HOVER", 0.5, False, 0.1, 0.8, "PX4 multicopter_position_control_params.yaml",
+              "hover thrust: the physics map F = m g u / MPC_THR_HOVER"),
+    ParamSpec("MPC_THR_MIN", 0.12, False, 0.05, 0.5, "PX4 multicopter_position_control_limits_params.yaml",
+              "land detector: minimal thrust of climb-rate modes (with hover)"),
+    ParamSpec("MPC_TILTMAX_AIR", 45.0, False, 20.0, 89.0, "PX4 multicopter_position_control_limits_params.yaml",
+              "tilt limit of the internal controller [deg]"),
+    ParamSpec("MPC_TKO_SPEED", 1.5, False, 1.0, 5.0, "PX4 multicopter_takeoff_land_params.yaml",
+              "takeoff climb speed [m/s]"),
+    ParamSpec("MPC_XY_CRUISE", 5.0, False, 3.0, 20.0, "PX4 multicopter_autonomous_params.yaml",
+              "horizontal speed limit in auto modes [m/s]"),
+    ParamSpec("MPC_Z_VEL_MAX_DN", 1.5, False, 0.5, 4.0, "PX4 multicopter_position_control_limits_params.yaml",
+              "descent speed limit of hold [m/s]"),
+    ParamSpec("MPC_Z_VEL_MAX_UP", 3.0, False, 0.5, 8.0, "PX4 multicopter_position_control_limits_params.yaml",
+              "climb speed limit of hold [m/s]"),
+    ParamSpec("MPC_Z_V_AUTO_DN", 1.5, False, 0.5, 4.0, "PX4 multicopter_autonomous_params.yaml",
+              "landing descent speed above MPC_LAND_ALT1 [m/s]"),
+    ParamSpec("NAV_MC_ALT_RAD", 0.8, False, 0.05, 200.0, "PX4 navigator_params.c",
+              "takeoff altitude acceptance radius [m]"),
+    ParamSpec("SYS_AUTOSTART", 4001.0, True, 0.0, 9999999.0, "PX4 system_params.c",
+              "airframe id (4001: x500 quadrotor in PX4 SITL)"),
 )
+
+
+class ParamRefused(SwarmError, ValueError):
+    """A PARAM_SET the vehicle refuses; ``reason`` is the counter it is filed under, ``text`` the STATUSTEXT."""
+
+    def __init__(self, reason: str, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+        self.text = text
 
 
 def float_bits_from_int(value: int) -> float:
@@ -107,6 +194,26 @@ class ParamStore:
     def set(self, name: str, value: float) -> None:
         """Store a value (callers validate); ints are truncated."""
         self._values[name] = float(int(value)) if self._specs[name].is_int else float(value)
+
+    def spec(self, name: str) -> ParamSpec:
+        """The table row of a parameter."""
+        return self._specs[name]
+
+    def decode_set(self, name: str, param_value: float, param_type: int) -> float:
+        """The value a PARAM_SET asks for, decoded (INT32 bytewise) and checked; raises ``ParamRefused`` for an
+        unknown name, the wrong type, a value that is not finite or outside the range. Stores nothing."""
+        spec = self._specs.get(name)
+        if spec is None:
+            raise ParamRefused("param_unknown", f"[pm] unknown param: {name}")
+        expected = MAV.MAV_PARAM_TYPE_INT32 if spec.is_int else MAV.MAV_PARAM_TYPE_REAL32
+        if param_type != expected:
+            raise ParamRefused("param_type_mismatch", f"[pm] param types mismatch param: {name}")
+        # the range is checked after decoding: an INT32 travels as its bytes, so 4 sent as a float reads 1082130432
+        value = float(int_from_float_bits(param_value)) if spec.is_int else float(param_value)
+        why = spec.violation(value)
+        if why is not None:
+            raise ParamRefused("param_rejected", f"[pm] {name} refused: {why}")
+        return value
 
     def wire_value(self, name: str) -> tuple[float, int]:
         """(param_value, param_type) as PX4 puts them in PARAM_VALUE (INT32 bytewise)."""
