@@ -7,6 +7,8 @@ Surfaces (each fed seeded inputs: valid ones, structured mutations of valid ones
   admin          ``sim.network.admin.FaultAdmin.handle`` (JSON requests)
   scenario       ``agents.scenario.parse_scenario`` / ``load_scenario`` on mutated built-in scenarios
   vehicle        ``sim.vehicle.node.VehicleNode.handle_datagram`` (MAVLink 2 datagrams, plain and signed)
+  vehicle.param_set   the vehicle's PARAM_SET handler: adversarial values, names and types; every stored value
+                 must stay finite and in its range, a refusal change nothing and show the current value
   bridge         ``bridge.transport.MavlinkTransport``'s parser, then the link's message handling
 
 Structured mutation flips types, puts huge, NaN, infinite or negative numbers, changes shapes, drops keys and
@@ -735,6 +737,17 @@ class _NullSocket:
         pass
 
 
+class _RecordingSocket(_NullSocket):
+    """A socket that keeps the datagrams sent (the harness reads the vehicle's replies)."""
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def sendto(self, data: bytes, addr: Any) -> int:
+        self.sent.append(bytes(data))
+        return len(data)
+
+
 class _SteppingClock:
     """A monotonic clock that moves 1 ms each time it is read."""
 
@@ -758,8 +771,8 @@ class _Captured(logging.Handler):
             self.exc = record.exc_info[1]
 
 
-def _vehicle_node(lockstep: bool, key: bytes | None) -> Any:
-    """A simulated vehicle (sysid 1) whose links have no sockets, as ``VehicleNode.open`` would set them up."""
+def _vehicle_node(lockstep: bool, key: bytes | None, socket_type: type[_NullSocket] = _NullSocket) -> Any:
+    """A simulated vehicle (sysid 1) whose links have no real sockets, as ``VehicleNode.open`` would set them up."""
     from sim.vehicle.autopilot import Autopilot
     from sim.vehicle.links import Link, LinkConfig
     from sim.vehicle.node import NodeConfig, VehicleNode
@@ -775,7 +788,7 @@ def _vehicle_node(lockstep: bool, key: bytes | None) -> Any:
     node = VehicleNode(NodeConfig(sysid=1, links=configs, origin=GeoOrigin(), lockstep=lockstep, signing_key=key),
                        autopilot, clock=_SteppingClock(), wall_clock=lambda: 1.7e9)
     for config in configs:
-        link = Link(config, _NullSocket(), 1)  # type: ignore[arg-type]
+        link = Link(config, socket_type(), 1)  # type: ignore[arg-type]
         if key is not None:
             node._links._setup_signing(link, key)
         node._links.links.append(link)
@@ -826,6 +839,123 @@ def fuzz_vehicle(rng: random.Random, n: int, report: SurfaceReport) -> None:
             if not _finite_tree([s.position_ned_m, s.velocity_ned_mps, s.attitude_q, float(node.autopilot.t)]):
                 report.non_finite["vehicle state"] += 1
                 nodes[k % 3] = (_vehicle_node(k % 3 == 1, key if k % 3 == 2 else None), maker)
+    finally:
+        vehicle_log.removeHandler(captured)
+
+
+PARAM_TYPES = tuple(range(1, 11))
+"""MAV_PARAM_TYPE UINT8 (1) .. REAL64 (10)."""
+
+
+def _param_set_input(rng: random.Random, specs: tuple[Any, ...]) -> tuple[bytes, float, int]:
+    """(param_id, param_value, param_type) of a PARAM_SET: a known name mostly, its type mostly, an adversarial
+    value: the bounds and their neighbours, specials, huge, tiny, an INT32's bytes or a real-valued float."""
+    from sim.vehicle.params import as_float32, float_bits_from_int
+
+    r = rng
+    spec = r.choice(specs)
+    roll = r.random()
+    if roll < 0.85:
+        name = spec.name.encode()
+    elif roll < 0.9:
+        name = spec.name.lower().encode()
+    elif roll < 0.95:
+        name = (spec.name + "\x00" + r.choice(("X", "\xff", "_HASH_CHECK")))[:16].encode("latin-1")
+    else:
+        name = r.choice((b"", b"_HASH_CHECK", b"X" * 16, b"\xff\xfe", b"MOT_THST_HOVER", b"GUID_OPTIONS"))
+    wanted = 6 if spec.is_int else 9  # MAV_PARAM_TYPE_INT32, _REAL32
+    ptype = wanted if r.random() < 0.85 else r.choice(PARAM_TYPES)
+    low, high = spec.minimum, spec.maximum
+    if ptype == 6 and r.random() < 0.8:  # PX4's bytewise INT32
+        number = r.choice((int(low), int(high), int(low) - 1, int(high) + 1, 0, -1, 2**31 - 1, -2**31,
+                           int(spec.default), r.randint(int(low), int(high)), r.randint(-2**31, 2**31 - 1)))
+        return name, float_bits_from_int(number), ptype
+    specials = (math.nan, math.inf, -math.inf, 1e30, -1e30, 3.4e38, -3.4e38, 1e-45, -0.0, 0.0, -1.0,
+                low, high, math.nextafter(low, -math.inf), math.nextafter(high, math.inf),
+                as_float32(low), as_float32(high), spec.default)
+    value = r.choice(specials) if r.random() < 0.6 else r.uniform(low - (high - low), high + (high - low))
+    return name, as_float32(value) if math.isfinite(value) and abs(value) < 3.4e38 else value, ptype
+
+
+def fuzz_vehicle_param_set(rng: random.Random, n: int, report: SurfaceReport) -> None:
+    """The vehicle's PARAM_SET handler: whatever arrives, every stored value stays finite and in its range; a
+    refused set changes nothing and is answered with the current value (unknown names: a warning only)."""
+    from sim.vehicle.params import PARAM_SPECS, as_float32, int_from_float_bits
+
+    m = Mutator(rng)
+    maker = FrameMaker(rng, ())
+    node = _vehicle_node(False, None, _RecordingSocket)
+    store = node.autopilot.params
+    link = node._links.links[0]
+    parser = maker.mavlink2.MAVLink(None)
+    captured = _Captured()
+    vehicle_log = logging.getLogger("sim.vehicle")
+    vehicle_log.addHandler(captured)
+    refusals = ("param_unknown", "param_type_mismatch", "param_rejected")
+    warning = maker.mavlink2.MAV_SEVERITY_WARNING
+    try:
+        for k in range(n):
+            name, value, ptype = _param_set_input(rng, PARAM_SPECS)
+            # mostly for us (system 1 or broadcast, component 1 or all), sometimes for another one
+            target = (rng.choice((1, 1, 1, 0)), rng.choice((1, 1, 1, 0))) if rng.random() < 0.9 else (2, 190)
+            msg = maker.mavlink2.MAVLink_param_set_message(*target, name, value, ptype)
+            frame = bytes(msg.pack(maker.tx))
+            if rng.random() < 0.1:  # a damaged frame, its checksum fixed half the time
+                frame = m.mutate_bytes(frame)
+                frame = maker.fix_crc(frame) if rng.random() < 0.5 else frame
+            repro = f"node.handle_datagram(link, bytes.fromhex({frame.hex()!r}), addr)  # PARAM_SET #{k}"
+            before_values = {spec.name: store.get(spec.name) for spec in PARAM_SPECS}
+            before = collections.Counter(node.counters)
+            link.sock.sent.clear()
+            captured.exc = None
+            report.inputs += 1
+            try:
+                node.handle_datagram(link, frame, ("127.0.0.1", 14540))
+                node._links.flush()
+                replies = [r for d in link.sock.sent for r in parser.parse_buffer(d) or []]
+            except Exception as exc:
+                report.fail(repro, exc)
+                continue
+            delta = node.counters - before
+            if delta["handler_error"] and captured.exc is not None:
+                report.fail(repro, captured.exc)
+                continue
+            changed = {key for key, old in before_values.items() if repr(store.get(key)) != repr(old)}
+            values = [r for r in replies if r.get_type() == "PARAM_VALUE"]
+            refused = [reason for reason in refusals if delta[reason]]
+            try:
+                for spec in PARAM_SPECS:  # the invariant: every value finite and in its range, whatever came
+                    if spec.violation(store.get(spec.name)) is not None:
+                        raise AssertionError(f"{spec.name} = {store.get(spec.name)!r} stored")
+                if refused:
+                    if changed:
+                        raise AssertionError(f"refused ({refused}) but {sorted(changed)} changed")
+                    if not any(r.get_type() == "STATUSTEXT" and r.severity == warning for r in replies):
+                        raise AssertionError("refused without a STATUSTEXT warning")
+                    if refused != ["param_unknown"]:
+                        pv = values[-1] if values else None
+                        if pv is None or pv.param_id not in before_values:
+                            raise AssertionError("refused without a PARAM_VALUE of the current value")
+                        spec = store.spec(pv.param_id)
+                        shown = int_from_float_bits(pv.param_value) if spec.is_int else pv.param_value
+                        if repr(float(shown)) != repr(as_float32(store.get(pv.param_id))):  # float32 on the wire
+                            raise AssertionError(f"refusal answered {shown!r}, current {store.get(pv.param_id)!r}")
+                elif len(changed) > 1:
+                    raise AssertionError(f"one PARAM_SET changed {sorted(changed)}")
+            except AssertionError as exc:
+                report.fail(repro, exc)
+                continue
+            for reason in refused:
+                report.reject(reason)
+            dropped = [reason for reason in delta if reason not in refusals and any(w in reason for w in DROP_WORDS)]
+            for reason in dropped:
+                report.reject(reason)
+            if not refused and values:
+                report.accepted += 1
+            elif not refused and not dropped:
+                report.notes["decoded as another message"] += 1
+            if not _finite_tree([store.get(spec.name) for spec in PARAM_SPECS]):
+                report.non_finite["parameter"] += 1
     finally:
         vehicle_log.removeHandler(captured)
 
@@ -891,7 +1021,7 @@ SURFACES: dict[str, Callable[[random.Random, int, SurfaceReport], None]] = {
     "wire.estimate": fuzz_wire_estimate, "wire.delivery": fuzz_wire_delivery, "wire.clock": fuzz_wire_clock,
     "wire.report": fuzz_wire_report, "wire.peek_kind": fuzz_wire_peek, "status_board": fuzz_status_board,
     "recorder": fuzz_recorder, "admin": fuzz_admin, "scenario": fuzz_scenario, "vehicle": fuzz_vehicle,
-    "bridge": fuzz_bridge,
+    "vehicle.param_set": fuzz_vehicle_param_set, "bridge": fuzz_bridge,
 }
 
 

@@ -1,5 +1,6 @@
 """A seeded slice of ``bench/fuzz.py`` on the other input surfaces: the launcher's status table, the recorder, the
-fault admin, the scenario loader, and the simulated vehicle's and the bridge's MAVLink parsers.
+fault admin, the scenario loader, the simulated vehicle's and the bridge's MAVLink parsers, and the vehicle's
+PARAM_SET handler.
 
 Each surface gets 1500 inputs (the status table 1000): valid, structurally mutated, byte-mutated, random, from a
 fixed seed. It must refuse every bad one its documented way (a ``ScenarioError``, a ``{"ok": false}`` reply, a
@@ -29,7 +30,7 @@ def _surface(name: str) -> Any:
 
 
 @pytest.mark.parametrize("surface", [_surface(name) for name in (
-    "status_board", "recorder", "admin", "scenario", "vehicle", "bridge")])
+    "status_board", "recorder", "admin", "scenario", "vehicle", "vehicle.param_set", "bridge")])
 def test_a_surface_refuses_garbage_cleanly_and_lets_no_nan_through(surface: str) -> None:
     inputs = INPUTS * 2 // 3 if surface == "status_board" else INPUTS  # each of its inputs redraws the table
     report = load_fuzz().run_surface(surface, inputs, seed=7)
@@ -59,3 +60,18 @@ def test_a_fixed_checksum_lets_a_mutated_frame_reach_the_decoder() -> None:
     with pytest.raises(mavlink2.MAVError, match="CRC"):
         parser.decode(bytearray(frame))
     assert parser.decode(bytearray(maker.fix_crc(bytes(frame)))).get_type() == "HEARTBEAT"
+
+
+def test_the_param_set_surface_catches_a_vehicle_that_stores_what_it_is_sent(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the harness must be able to fail: a store that takes any value of the right type (real PX4's behaviour,
+    # COM_OF_LOSS_T = 1e30 included) lets out-of-range and non-finite values in, and the surface says so
+    from sim.vehicle.params import ParamStore, int_from_float_bits
+
+    def take_anything(self: ParamStore, name: str, param_value: float, param_type: int) -> float:
+        spec = self.spec(name)  # an unknown name still raises KeyError: the handler's bug to report
+        return float(int_from_float_bits(param_value)) if spec.is_int else float(param_value)
+
+    monkeypatch.setattr(ParamStore, "decode_set", take_anything)
+    report = load_fuzz().run_surface("vehicle.param_set", 300, seed=7)
+    assert report.unexpected > 0
+    assert any(" stored" in text for texts in report.failures.values() for text in texts), report.text()
