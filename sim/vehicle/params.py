@@ -20,8 +20,6 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from agents.errors import SwarmError
-
 MAV = mavlink2  # enum and message constants of the common dialect
 
 def as_float32(value: float) -> float:
@@ -142,8 +140,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 )
 
 
-class ParamRefused(SwarmError, ValueError):
-    """A PARAM_SET the vehicle refuses; ``reason`` is the counter it is filed under, ``text`` the STATUSTEXT."""
+class ParamRefused(ValueError):
+    """A PARAM_SET the vehicle refuses; ``reason`` is the counter it is filed under, ``text`` the STATUSTEXT.
+    (A ``ValueError`` only: the vehicle imports nothing from ``agents``, the project's error base included.)"""
 
     def __init__(self, reason: str, text: str) -> None:
         super().__init__(text)
