@@ -927,19 +927,20 @@ def fuzz_vehicle_param_set(rng: random.Random, n: int, report: SurfaceReport) ->
                 for spec in PARAM_SPECS:  # the invariant: every value finite and in its range, whatever came
                     if spec.violation(store.get(spec.name)) is not None:
                         raise AssertionError(f"{spec.name} = {store.get(spec.name)!r} stored")
+                for pv in values:  # an answer, refusal or not, shows the value now held (float32 on the wire)
+                    if pv.param_id not in before_values:
+                        raise AssertionError(f"PARAM_VALUE of an unknown parameter {pv.param_id!r}")
+                    spec = store.spec(pv.param_id)
+                    shown = float(int_from_float_bits(pv.param_value) if spec.is_int else pv.param_value)
+                    if repr(shown) != repr(as_float32(store.get(pv.param_id))):
+                        raise AssertionError(f"answered {shown!r}, holds {store.get(pv.param_id)!r}")
                 if refused:
                     if changed:
                         raise AssertionError(f"refused ({refused}) but {sorted(changed)} changed")
                     if not any(r.get_type() == "STATUSTEXT" and r.severity == warning for r in replies):
                         raise AssertionError("refused without a STATUSTEXT warning")
-                    if refused != ["param_unknown"]:
-                        pv = values[-1] if values else None
-                        if pv is None or pv.param_id not in before_values:
-                            raise AssertionError("refused without a PARAM_VALUE of the current value")
-                        spec = store.spec(pv.param_id)
-                        shown = int_from_float_bits(pv.param_value) if spec.is_int else pv.param_value
-                        if repr(float(shown)) != repr(as_float32(store.get(pv.param_id))):  # float32 on the wire
-                            raise AssertionError(f"refusal answered {shown!r}, current {store.get(pv.param_id)!r}")
+                    if refused != ["param_unknown"] and not values:
+                        raise AssertionError("refused without a PARAM_VALUE of the current value")
                 elif len(changed) > 1:
                     raise AssertionError(f"one PARAM_SET changed {sorted(changed)}")
             except AssertionError as exc:
