@@ -20,6 +20,12 @@ not stall the routing of everyone else, and it sends many messages from its call
 a callback must never wait on Zenoh (no query, no put that waits for room in a full queue): it holds the only
 thread that could unblock it. Its puts are only queued until it returns, so such sessions get a deeper send
 queue (``make_config``): a lockstep tick puts two or three messages.
+
+Sample times (docs/multihost.md): a Zenoh router stamps every sample that reaches it without a timestamp with its
+hybrid logical clock (client sessions do not stamp theirs; router sessions stamp their own puts), so what a
+client receives carries the time at which the router took it in (direct links) or the proxy, the router, sent it
+(proxied links), on the router's clock. ``subscribe_timed`` hands that up, made into an age on the receiver's
+monotonic clock against the stamping clock's time (``StampClocks``), so that no other host's clock enters it.
 """
 
 from __future__ import annotations
@@ -27,12 +33,13 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -158,12 +165,66 @@ def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = Fa
     if single_thread:
         conf.insert_json5("transport/link/tx/queue/size/data", str(SINGLE_THREAD_TX_QUEUE))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "router":
+        # Zenoh's default, made explicit: a config file must not turn off the stamps the ages are measured by.
+        conf.insert_json5("timestamping/enabled", "true")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     else:
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
         conf.insert_json5("listen/endpoints", "[]")
     return conf
+
+
+STAMP_WINDOW_S = 10.0
+"""How long a minimum of ``StampClocks`` lasts: long enough to see some undelayed samples, short enough that
+two hosts' clocks (tens of ppm apart without synchronisation) drift by well under a millisecond meanwhile."""
+
+
+@dataclass
+class StampClocks:
+    """How far this host's wall clock is ahead of each clock that stamps samples (one per Zenoh timestamp id: in
+    practice the router's), estimated one way, from samples alone: pure, times are arguments.
+
+    ``lag = received_wall_s - stamp_s`` is that offset plus the sample's transit; its minimum over recent samples
+    is the offset plus the least transit. ``age_s`` subtracts it, so it is the time since the stamp as the
+    stamping clock counts it, short of the least transit (a fraction of a millisecond on a LAN): it never counts
+    the receiver's own clock error, and never exceeds the true age by more than the minimum's staleness.
+    Two windows of ``window_s`` (the current and the last) bound how long an old minimum stays after a clock
+    step or drift.
+    """
+
+    window_s: float = STAMP_WINDOW_S
+    _windows: dict[bytes, list[float]] = field(default_factory=dict)
+    """Per stamping clock: [start of the current window (wall s), its minimum lag, the last window's]."""
+
+    def age_s(self, clock_id: bytes, stamp_s: float, received_wall_s: float) -> float:
+        """The sample's age at receipt (s, >= 0) on the clock that stamped it; updates that clock's minimum."""
+        lag = received_wall_s - stamp_s
+        window = self._windows.get(clock_id)
+        if window is None:
+            window = self._windows[clock_id] = [received_wall_s, lag, math.inf]
+        elif not 0.0 <= received_wall_s - window[0] < self.window_s:  # (a clock step back starts one too)
+            window[:] = [received_wall_s, lag, window[1]]
+        elif lag < window[1]:
+            window[1] = lag
+        return max(0.0, lag - min(window[1], window[2]))
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """When a sample arrived, for ``subscribe_timed``'s callbacks."""
+
+    monotonic_s: float
+    """This host's monotonic clock at receipt."""
+    stamp_age_s: float | None
+    """How old the sample's Zenoh timestamp was at receipt, on the stamping clock (``StampClocks``); None if the
+    sample had no timestamp (a router with ``timestamping`` off)."""
+
+    @property
+    def stamped_monotonic_s(self) -> float | None:
+        """The instant of the sample's timestamp on this host's monotonic clock (None without one)."""
+        return None if self.stamp_age_s is None else self.monotonic_s - self.stamp_age_s
 
 
 class Bus:
@@ -202,6 +263,9 @@ class Bus:
         self._declared: list[Any] = []
         self._lock = threading.Lock()
         self._closed = False
+        self._stamp_clocks = StampClocks()
+        """Offsets to the clocks that stamp what this session receives (``subscribe_timed``)."""
+        self._stamp_lock = threading.Lock()
 
     def __enter__(self) -> Bus:
         return self
@@ -233,6 +297,27 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # a callback must never take Zenoh's thread down
+                log.exception("subscriber callback failed on %s", sample.key_expr)
+
+        self._declared.append(self.session.declare_subscriber(key_expr, direct(on_sample)))
+
+    def subscribe_timed(self, key_expr: str, callback: Callable[[str, bytes, Arrival], None]) -> None:
+        """Like ``subscribe``, with each sample's ``Arrival``: its Zenoh timestamp (the router's, module docstring)
+        as an age against the clock that made it, and this host's monotonic time of receipt."""
+        clocks, lock = self._stamp_clocks, self._stamp_lock
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            received_wall_s, received_s = time.time(), time.monotonic()
+            try:
+                stamp = sample.timestamp
+                if stamp is None:
+                    age_s = None
+                else:
+                    with lock:  # a router session's callbacks may run on several of Zenoh's threads
+                        age_s = clocks.age_s(bytes(stamp.get_id()), stamp.get_time_as_ntp64().as_secs_f64(),
+                                             received_wall_s)
+                callback(str(sample.key_expr), sample.payload.to_bytes(), Arrival(received_s, age_s))
             except Exception:  # a callback must never take Zenoh's thread down
                 log.exception("subscriber callback failed on %s", sample.key_expr)
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from agents import wire
 from agents.bounds import Plausibility, estimate_decoder
-from agents.bus import Bus
+from agents.bus import Arrival, Bus
 from agents.errors import SwarmError, WireError
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
@@ -78,7 +78,11 @@ class Follower:
         self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
         """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
         self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.step_s)
-        self.held: dict[int, tuple[Estimate, float]] = {}
+        self._max_lead_s = (self.step_s + core.scenario.mpc.time_budget_s) if settings.links == "direct" else math.inf
+        """How long before the router's timestamp a neighbour's stamp may be (``message_age_s``): direct links,
+        its loop's step and MPC budget between stamping and publishing; through the proxy, unbounded."""
+        self.held: dict[int, tuple[Estimate, float, float | None]] = {}
+        """Per in-neighbour: its last message, the edge weight, the instant of its router timestamp (or None)."""
         self.incarnation = incarnation()
         self.sequence = 0
         self.received = 0
@@ -93,7 +97,7 @@ class Follower:
         if settings.mode == "realtime" and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
         self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
-        self._latest: dict[int, bytes] = {}
+        self._latest: dict[int, tuple[bytes, Arrival]] = {}
         self._latest_lock = threading.Lock()
         self._alive: set[str] = set()
         self._last_heard: float | None = None
@@ -104,8 +108,9 @@ class Follower:
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def _take(self, source: int, payload: bytes) -> None:
-        """Validate a delivery from ``source`` and hold it for the observer."""
+    def _take(self, source: int, payload: bytes, arrival: Arrival | None = None) -> None:
+        """Validate a delivery from ``source`` and hold it for the observer (realtime: with the instant of its
+        router timestamp on this run's clock, ``agents.observer.message_age_s``)."""
         self.received += 1
         try:
             if self.settings.links == "direct":
@@ -118,7 +123,9 @@ class Follower:
         except WireError as exc:
             self._reject(exc.reason)
             return
-        self.held[source] = (message.estimate, weight)
+        stamped = None if arrival is None or arrival.stamped_monotonic_s is None else \
+            arrival.stamped_monotonic_s - self.settings.epoch
+        self.held[source] = (message.estimate, weight, stamped)
         self._last_heard = time.monotonic()
         if self._silent:
             self._silent = False
@@ -134,8 +141,8 @@ class Follower:
     # --------------------------------------------------------------------------------------------- step
     def _neighbours(self, now_s: float) -> list[NeighbourEstimate]:
         """The held value of every in-edge that has delivered at least once, in the scenario's edge order."""
-        return [self.core.neighbour(*self.held[source], now_s) for source in self.core.in_sources
-                if source in self.held]
+        return [self.core.neighbour(*self.held[source][:2], now_s, self.held[source][2], max_lead_s=self._max_lead_s)
+                for source in self.core.in_sources if source in self.held]
 
     def _publish(self, tick: int, t_s: float) -> None:
         self.sequence += 1
@@ -171,7 +178,7 @@ class Follower:
             "solve_cpu_ms": decision.solve_cpu_s * 1000.0,
             "sliding": decision.sliding_norm, "feasible": decision.lyapunov_feasible,
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
-            "weights": {f"{source}-{self.id}": w for source, (_, w) in self.held.items()},
+            "weights": {f"{source}-{self.id}": held[1] for source, held in self.held.items()},
             "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
             "missed_deadlines": self.missed_deadlines, "late_ticks": self.late_ticks, "superseded": self.superseded,
             "silent_s": self._silent_s(self.settings.epoch) if realtime else 0.0,
@@ -301,16 +308,16 @@ class Follower:
         self._publish(tick, t_s)
 
     def _run_realtime(self) -> str:
-        def on_delivery(key: str, payload: bytes) -> None:
+        def on_delivery(key: str, payload: bytes, arrival: Arrival) -> None:
             tail = key.rsplit("/", 1)[1]
             if tail.isdigit():
                 with self._latest_lock:
                     if int(tail) in self._latest:
                         self.superseded += 1  # a newer message came before the loop read this one: not an error
-                    self._latest[int(tail)] = payload
+                    self._latest[int(tail)] = (payload, arrival)
 
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
-        self.bus.subscribe(pattern, on_delivery)
+        self.bus.subscribe_timed(pattern, on_delivery)
         epoch = realtime_epoch(self.settings, self.bus, self.stop)  # alive (ready): the launcher may now fix it
         if epoch is None or not self._arm_for(epoch):
             return self.stop.reason
@@ -334,9 +341,9 @@ class Follower:
                 break
             with self._latest_lock:
                 fresh, self._latest = self._latest, {}
-            for source, payload in fresh.items():
+            for source, (payload, arrival) in fresh.items():
                 if source in self.core.in_sources:
-                    self._take(source, payload)
+                    self._take(source, payload, arrival)
                 elif source != self.id:
                     self._reject("source")
             if last_stepped is not None:

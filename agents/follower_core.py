@@ -14,7 +14,7 @@ import numpy as np
 
 from agents.estimate import Estimate
 from agents.mpc import ControlDecision, FormationMpc
-from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, observer_step
+from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, message_age_s, observer_step
 from agents.scenario import LEADER_ID, Scenario
 from agents.tracking import DisturbanceTracker, from_options
 
@@ -55,14 +55,17 @@ class FollowerCore:
         o = self.observer
         return Estimate(self.id, stamp_s, o.leader_state_estimate, o.dynamics_matrix_estimate, o.displacement_estimate)
 
-    def neighbour(self, message: Estimate, weight: float, now_s: float) -> NeighbourEstimate:
-        """Turn a received message and its edge weight into the observer's held neighbour value."""
+    def neighbour(self, message: Estimate, weight: float, now_s: float, stamped_s: float | None = None, *,
+                  max_lead_s: float = math.inf) -> NeighbourEstimate:
+        """Turn a received message and its edge weight into the observer's held neighbour value (its age from
+        ``stamped_s``, the router's timestamp when there is one: ``agents.observer.message_age_s``)."""
         if message.source == LEADER_ID:
             target = self._relative_displacement[LEADER_ID]  # b_i (Delta_hat_i - Delta_i)
         else:
             target = message.displacement_estimate + self._relative_displacement[message.source]
+        age_s = message_age_s(now_s, message.stamp_s, stamped_s, max_lead_s=max_lead_s)
         return NeighbourEstimate(weight, message.leader_state_estimate, message.dynamics_matrix_estimate, target,
-                                 age_s=max(0.0, now_s - message.stamp_s))
+                                 age_s=age_s)
 
     def step_observer(self, neighbours: list[NeighbourEstimate], step_s: float | None = None) -> None:
         """Advance the observers by h (or by ``step_s``) with the given held neighbour values.

@@ -78,6 +78,29 @@ class NeighbourEstimate:
     """How old the leader-state estimate is at the start of the step (used by delay compensation)."""
 
 
+def message_age_s(now_s: float, stamp_s: float, stamped_s: float | None = None, *,
+                  max_lead_s: float = math.inf) -> float:
+    """How old a neighbour's message is at ``now_s`` (s, >= 0), the age its leader-state estimate is carried over.
+
+    ``stamp_s`` is the sender's own time stamp and ``now_s`` the receiver's time, each on its host's run clock:
+    across hosts their difference carries the two clocks' offset. ``stamped_s`` is the instant of the Zenoh
+    router's timestamp on the delivery, brought to the receiver's run clock (``agents.bus.Arrival``), or None
+    (lockstep and the reference simulation, whose times are ticks: the age is the stamp's, as it always was).
+
+    The message is at least as old as the router's timestamp says, and older by what happened before the router
+    stamped it, which only the sender's stamp tells: that lead is taken, but never below zero (a stamp from the
+    sender's future: its clock is ahead) and never above ``max_lead_s``. With direct links the router stamped the
+    sender's own put, so the lead is the sender's stamp-to-publish time, bounded (``agents.follower``); through
+    the proxy it includes the proxy's emulated delay, which only the proxy knows: unbounded, so a sender whose
+    clock is behind still makes its messages look older by its offset (docs/multihost.md).
+    """
+    by_stamp = now_s - stamp_s
+    if stamped_s is None:
+        return max(0.0, by_stamp)
+    by_router = max(0.0, now_s - stamped_s)
+    return by_router + min(max(0.0, by_stamp - by_router), max_lead_s)
+
+
 def _infinity_norm(matrix: np.ndarray) -> float:
     """The largest absolute row sum (0 for an empty matrix): what decides how the exponential is computed."""
     return float(np.max(np.sum(np.abs(matrix), axis=1))) if matrix.size else 0.0
