@@ -135,9 +135,10 @@ HELD_S = 0.5
 by 0.3 s would otherwise only clip the age to zero."""
 LEAD_S = 0.07
 """``max_lead_s`` of direct links for Example 2 (``agents.follower``: h + the MPC budget, 20 + 50 ms)."""
-HOP_S = 0.003
+HOP_S = 0.01
 """Tolerance for what no clock sees: the sender's hop to the router, and for the proxied path the router's
-forwarding (loopback here: 0.3 ms median, 2 ms p99 per hop on this machine)."""
+forwarding (loopback here: 0.2-0.4 ms median, up to 3.5 ms with the machine busy with other runs), 30x below
+the offset."""
 
 
 def _ages(offset_s: float, proxied: bool) -> list[tuple[float, float, float]]:

@@ -162,6 +162,9 @@ class FakeBus:
     def subscribe(self, key: str, callback: Any) -> None:
         pass
 
+    def subscribe_timed(self, key: str, callback: Any) -> None:
+        pass
+
     def token(self, key: str) -> None:
         pass
 
