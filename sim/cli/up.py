@@ -52,12 +52,15 @@ from sim.cli.process import (
     with_epoch,
 )
 from sim.network.acl import RUN_FILE, node_user, write_run_secrets
+from sim.network.proxy import FAULT_STATE_ENV
 from sim.results.completeness import launcher_verdict
 from sim.results.journal import backlog_key
 from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")
 
+FAULT_STATE_FILE = "proxy-faults.json"
+"""In the run's directory: the runtime faults, which a restarted proxy takes back."""
 MAX_RESTARTS = 8  # a child that keeps dying is broken, not unlucky: give up on the run
 EPOCH_MARGIN_S = 0.3  # realtime: the epoch is this far after the last participant is ready (time to hear it)
 ARMING_MARGIN_S = ARM_LEAD_S + 1.0
@@ -128,7 +131,11 @@ class Launcher:
         # Lockstep: no tick before the recorder listens (it would miss the first statuses of a fast run).
         proxy = ["--seed", str(self.seed), *timing, "--await", "recorder", "--log-level", self.args.log_level]
         proxy += ["--router", self.external_router] if self.external_router else ["--listen", self.endpoint]
-        self.children["proxy"] = Child("proxy", self._py("sim.cli.proxy", *common, *proxy), logs / "proxy.log",
+        # The proxy saves the faults set at runtime (`swarm fault`) here, and a restarted one takes them back
+        # (``sim.network.proxy``): given in its environment only, by ``env``, which execs it (same pid).
+        fault_state = ["env", f"{FAULT_STATE_ENV}={self.out.resolve() / FAULT_STATE_FILE}"]
+        self.children["proxy"] = Child("proxy", [*fault_state, *self._py("sim.cli.proxy", *common, *proxy)],
+                                       logs / "proxy.log",
                                        restartable=False, essential=True, roles=("proxy",),
                                        zenoh_config=login("router"))
         self.children["recorder"] = Child("recorder", self._py(
@@ -248,6 +255,7 @@ class Launcher:
             (self.out / name).unlink(missing_ok=True)
         for stale in self.out.glob("plant*.json"):
             stale.unlink()  # a previous run's plants: a new run starts from the scenario's initial states
+        (self.out / FAULT_STATE_FILE).unlink(missing_ok=True)  # a previous run's runtime faults are not this one's
         if not self.external_router:
             self._check_listen_free()
         self.build()

@@ -30,6 +30,9 @@ def _option(name: str) -> str:
     return f"--{name.replace('_', '-')}"
 
 
+STATE_VERSION = 1
+"""The version of ``FaultAdmin.state()`` (a restarted proxy refuses another)."""
+
 MAX_DELAY_MS = 60_000.0
 """A runtime delay or jitter beyond a minute is no link fault (delay_ms = 1e308 was accepted): use cut_s."""
 MAX_CUT_S = 86_400.0
@@ -111,16 +114,40 @@ class FaultAdmin:
         now_s: the run's time, called as ``now_s() -> float`` (a runtime fault starts then).
         describe: the proxy's description, called as ``describe() -> dict``, sent back with every reply.
         publish_event: called as ``publish_event(event)`` with every change, once recorded.
+        persist: called as ``persist(state)`` (under ``lock``) with ``state()`` after every change, before the
+            reply: a request answered ok survives the proxy (``restore``).
     """
 
     def __init__(self, faults: LinkFaults, lock: threading.Lock, *, now_s: Callable[[], float],
-                 describe: Callable[[], dict[str, Any]], publish_event: Callable[[dict[str, Any]], None]) -> None:
+                 describe: Callable[[], dict[str, Any]], publish_event: Callable[[dict[str, Any]], None],
+                 persist: Callable[[dict[str, Any]], None] | None = None) -> None:
         self.faults = faults
         self.lock = lock
         self.events: list[dict[str, Any]] = []
         self._now_s = now_s
         self._describe = describe
         self._publish_event = publish_event
+        self._persist = persist
+
+    def state(self) -> dict[str, Any]:
+        """What a restarted proxy needs (plain JSON): the runtime faults and the recent events."""
+        return {"version": STATE_VERSION, "faults": self.faults.runtime_state(), "events": self.events[-50:]}
+
+    def restore(self, state: dict[str, Any]) -> dict[str, Any]:
+        """Take back a ``state()`` (a previous incarnation's, under ``lock``); returns the ``restore`` event,
+        recorded but not published (the caller publishes it once someone listens). Raises FaultRequestError
+        on a state this run cannot take, changing nothing."""
+        if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+            raise FaultRequestError(f"runtime fault state: not version {STATE_VERSION}")
+        events = state.get("events", [])
+        if not isinstance(events, list) or not all(isinstance(e, dict) for e in events):
+            raise FaultRequestError("runtime fault state: events are not a list of objects")
+        edges = self.faults.restore_runtime(state.get("faults", {}))
+        now = self._now_s()
+        self.events = [*events, {"t_s": round(now, 6), "op": "restore", "edges": edges,
+                                 "changes": self.faults.runtime_state()}]
+        log.warning("runtime faults restored at t=%.3f s on %s", now, ",".join(edges) or "no edge")
+        return self.events[-1]
 
     def handle(self, payload: bytes) -> bytes:
         """One request (JSON bytes) -> its reply (JSON bytes); a refused request changes nothing."""
@@ -173,4 +200,6 @@ class FaultAdmin:
         event = {"t_s": round(now, 6), "op": op, "edges": edges, "changes": changes}
         self.events.append(event)
         log.warning("fault %s at t=%.3f s on %s: %s", op, now, ",".join(edges), changes or "-")
+        if self._persist is not None:
+            self._persist(self.state())
         self._publish_event(event)

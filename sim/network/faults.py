@@ -11,7 +11,8 @@ runtime changes are refused (``FaultRequestError``) when a weight could reach ze
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -136,3 +137,51 @@ class LinkFaults:
         for name in edge_names:
             self.edges[name].runtime_scale = 1.0
             self.edges[name].runtime_network = None
+
+    def runtime_state(self) -> dict[str, Any]:
+        """What ``swarm fault`` set, as plain JSON values: per edge with a runtime fault, its weight scale and its
+        network fault (times in run seconds, ``stop_s`` None for never). ``restore_runtime`` takes it back."""
+        state: dict[str, Any] = {}
+        for name, f in sorted(self.edges.items()):
+            if f.runtime_scale == 1.0 and f.runtime_network is None:
+                continue
+            network = None
+            if f.runtime_network is not None:
+                network = {k: v for k, v in asdict(f.runtime_network).items() if k != "edge"}
+                if math.isinf(network["stop_s"]):
+                    network["stop_s"] = None  # JSON has no infinity
+            state[name] = {"weight_scale": f.runtime_scale, "network": network}
+        return state
+
+    def restore_runtime(self, state: dict[str, Any]) -> list[str]:
+        """Put back a ``runtime_state`` (a restarted proxy's): validated whole first, then applied; returns the
+        edges restored. Raises FaultRequestError on an unknown edge, field or value, changing nothing."""
+        if not isinstance(state, dict):
+            raise FaultRequestError("runtime fault state: not an object")
+        known = {f.name: f.type for f in fields(NetworkFault) if f.name != "edge"}
+        parsed: dict[str, tuple[float, NetworkFault | None]] = {}
+        for name, entry in state.items():
+            if name not in self.edges or not isinstance(entry, dict):
+                raise FaultRequestError(f"runtime fault state: unknown edge {name!r}")
+            scale = entry.get("weight_scale", 1.0)
+            if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 < scale <= 1.0 \
+                    or self.lowest_weight(name, float(scale)) <= 0.0:
+                raise FaultRequestError(f"runtime fault state: edge {name}: weight scale {scale!r} (Assumption 2)")
+            network = entry.get("network")
+            if network is not None:
+                if not isinstance(network, dict) or set(network) - set(known):
+                    raise FaultRequestError(f"runtime fault state: edge {name}: bad network fault {network!r}")
+                values = dict(network)
+                if values.get("stop_s") is None:
+                    values["stop_s"] = math.inf
+                for key, value in values.items():
+                    ok = isinstance(value, bool) if key == "cut" else (
+                        not isinstance(value, bool) and isinstance(value, (int, float)) and not math.isnan(value))
+                    if not ok:
+                        raise FaultRequestError(f"runtime fault state: edge {name}: {key} = {value!r}")
+                network = NetworkFault(edge=name, **values)
+            parsed[name] = (float(scale), network)
+        for name, (scale, network) in parsed.items():
+            self.edges[name].runtime_scale = scale
+            self.edges[name].runtime_network = network
+        return sorted(parsed)

@@ -22,11 +22,14 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import json
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from agents import wire
@@ -36,13 +39,40 @@ from agents.errors import WireError
 from agents.scenario import Scenario
 from sim.network.admin import FaultAdmin, describe_edges
 from sim.network.fate import CORRUPTION_STREAM, IDEAL_FATE, corrupt_bytes, due_tick, edge_rng, fate
-from sim.network.faults import LinkFaults
+from sim.network.faults import FaultRequestError, LinkFaults
 from sim.network.lockstep import ClockTick, LockstepClock, Output
 
 log = logging.getLogger("swarm.proxy")
 
 REALTIME_END_GRACE_S = 10.0
 """Realtime: the proxy ends this long after the run's end (the last estimates and final counters are through)."""
+
+FAULT_STATE_ENV = "SWARM_PROXY_FAULT_STATE"
+"""The file where the proxy keeps the faults set at runtime (`swarm up` names one in the run's directory): a
+restarted proxy takes them back from it, so a cut set with `swarm fault` outlives a crash of the router."""
+
+
+def save_fault_state(path: Path, state: dict[str, Any]) -> None:
+    """Write ``state`` (JSON) to ``path`` atomically, mode 0600: a temporary file renamed over the old one, so a
+    proxy killed mid-write leaves the previous state whole. (Rare: only at a `swarm fault` change.)"""
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # also when an older temporary file had other permissions
+        os.write(fd, json.dumps(state).encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+def load_fault_state(path: Path) -> dict[str, Any] | None:
+    """The state ``save_fault_state`` wrote, or None when there is none yet (a first start)."""
+    try:
+        state = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    return state if isinstance(state, dict) else {}
 
 
 @dataclass
@@ -81,7 +111,7 @@ class Proxy:
 
     def __init__(self, scenario: Scenario, bus: Bus, keys: KeySpace, *, mode: str, seed: int,
                  duration_s: float, epoch: float, join_timeout_s: float = 120.0, tick_timeout_s: float = 10.0,
-                 awaited: frozenset[str] = frozenset()):
+                 awaited: frozenset[str] = frozenset(), fault_state: str | os.PathLike[str] | None = None):
         self.scenario = scenario
         self.bus = bus
         self.keys = keys
@@ -95,9 +125,15 @@ class Proxy:
         self.tick_timeout_s = tick_timeout_s
         self.faults = LinkFaults(scenario, seed)
         self.fault_lock = threading.Lock()
+        if fault_state is None:
+            fault_state = os.environ.get(FAULT_STATE_ENV) or None
+        self.fault_state_path = None if fault_state is None else Path(fault_state)
         self.admin = FaultAdmin(self.faults, self.fault_lock, now_s=self.now_s, describe=self.describe,
-                                publish_event=lambda event: self.bus.put(self.keys.events,
-                                                                         wire.encode_map("event", event)))
+                                publish_event=self._publish_event,
+                                persist=None if self.fault_state_path is None else self._persist_faults)
+        self.restored: dict[str, Any] | None = None
+        """The ``restore`` event when this proxy took back a previous one's runtime faults."""
+        self._restore_unpublished = False
         self.stats = ProxyStats()
         self.out_edges: dict[int, list[str]] = {}
         self.edge_ends: dict[str, tuple[int, int]] = {}  # edge name -> (source, target), not parsed per message
@@ -131,6 +167,7 @@ class Proxy:
         self.clock_sent_at: dict[int, float] = {}  # lockstep: when each participant's last clock went (watchdog)
         self.ticking_since: float | None = None  # lockstep: when tick 0 went (the run's real-time factor)
         self.join_incarnation: dict[int, int] = {}
+        self._restore_faults()
 
     @property
     def tick(self) -> int:
@@ -144,6 +181,37 @@ class Proxy:
             return max(0, self.tick) * self.step_s
         return time.monotonic() - self.epoch
 
+    def _publish_event(self, event: dict[str, Any]) -> None:
+        self.bus.put(self.keys.events, wire.encode_map("event", event))
+
+    def _persist_faults(self, state: dict[str, Any]) -> None:
+        """After every runtime fault change (under the fault lock, before the reply)."""
+        assert self.fault_state_path is not None
+        try:
+            save_fault_state(self.fault_state_path, {**state, "run": self.keys.root})
+        except OSError as exc:  # the fault is in force; only a restart would lose it
+            log.error("could not save the runtime faults to %s: %s", self.fault_state_path, exc)
+
+    def _restore_faults(self) -> None:
+        """A restarted proxy takes back the runtime faults its predecessor saved, before it routes anything."""
+        if self.fault_state_path is None:
+            return
+        try:
+            state = load_fault_state(self.fault_state_path)
+            if state is None:
+                return
+            if state.get("run") != self.keys.root:  # another run's file: not ours to take
+                raise FaultRequestError(f"saved for run {state.get('run')!r}, not {self.keys.root!r}")
+            with self.fault_lock:
+                self.restored = self.admin.restore(state)
+        except (OSError, ValueError, FaultRequestError) as exc:
+            log.error("runtime faults in %s not restored: %s", self.fault_state_path, exc)
+            return
+        # Published when the recorder is back on this router (on_alive): now nobody would hear it.
+        self._restore_unpublished = True
+        log.warning("restored the runtime faults of a previous proxy from %s: %s", self.fault_state_path,
+                    json.dumps(self.restored["changes"]))
+
     def handle_admin(self, payload: bytes) -> bytes:
         """The ``proxy/faults`` queryable: JSON requests {op: list|set|clear, ...} (``sim.network.admin``)."""
         return self.admin.handle(payload)
@@ -154,7 +222,8 @@ class Proxy:
         tick = self.tick if tick is None else tick
         now = max(0, tick) * self.step_s if self.mode == "lockstep" else self.now_s()
         return {"t_s": now, "mode": self.mode, "tick": tick, "edges": describe_edges(self.faults, now),
-                "events": self.admin.events[-50:], "stats": self.stats.as_dict()}
+                "events": self.admin.events[-50:], "stats": self.stats.as_dict(),
+                "restored_faults": self.restored is not None}
 
     # ---------------------------------------------------------------------------------------- forwarding
     def _reject(self, reason: str) -> None:
@@ -244,6 +313,9 @@ class Proxy:
     def on_alive(self, key: str, alive: bool) -> None:
         """A liveliness token came or went: an awaited one before tick 0, or a participant that is gone."""
         name = key.rsplit("/", 1)[1]
+        if alive and name == "recorder" and self._restore_unpublished and self.restored is not None:
+            self._restore_unpublished = False
+            self._publish_event(self.restored)  # into the run's events.jsonl and summary.json fault_events
         if not name.isdigit():
             if alive and self.mode == "lockstep" and name in self.clock.awaited:
                 with self.lock:

@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
+import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -39,6 +42,44 @@ def test_realtime_the_router_is_restarted_the_clients_reconnect_and_the_outage_i
     assert all(a["leader_state_error_final"] < 1e-3 for a in summary["agents"])
     rows = read_log(out / "log.csv")
     assert max(float(r["t_s"]) for r in rows) == pytest.approx(16.0, abs=0.25)
+
+
+def test_realtime_faults_set_at_runtime_hold_after_the_router_is_killed(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    swarm = Swarm(out, str(EX2), "--mode", "realtime", "--duration", "20", "--vehicles", "plant")
+    try:
+        swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 2.0 for a in s["agents"]), 60, "the run")
+        # An hour-long outage of 1 -> 3 (follower 3's only in-edge) and a fading of 1 -> 2.
+        assert swarm.fault("set", "--edge", "1-3", "--cut-s", "3600").returncode == 0
+        assert swarm.fault("set", "--edge", "1-2", "--weight-scale", "0.5").returncode == 0
+        status = swarm.status()
+        os.kill(status["processes"]["proxy"]["pid"], signal.SIGKILL)
+        swarm.wait_until(lambda s: s["processes"]["proxy"]["restarts"] == 1 and s["processes"]["proxy"]["running"]
+                         and s["elapsed_s"] > status["elapsed_s"] + 3.0, 30, "the router back")
+
+        def listed() -> dict[str, Any]:
+            reply = swarm.fault("list", "--json")
+            assert reply.returncode == 0, reply.stderr
+            return dict(json.loads(reply.stdout))
+
+        # The new proxy (its counters start at zero) drops 1 -> 3 again: the cut holds.
+        deadline = time.monotonic() + 15.0
+        while (now := listed())["stats"]["dropped_by_edge"].get("1-3", 0) == 0 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert now["stats"]["dropped_by_edge"].get("1-3", 0) > 0 and now["stats"]["forwarded"] > 0, now["stats"]
+        edges = {e["edge"]: e for e in now["edges"]}
+        assert edges["1-3"]["network_now"]["cut"] and edges["1-3"]["network_now"]["until_s"] > 3000.0
+        assert edges["1-2"]["runtime_weight_scale"] == 0.5 and edges["2-4"]["network_now"] is None
+        swarm.wait(90)
+    finally:
+        swarm.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["restarts"]["proxy"] == 1
+    ops = [e["op"] for e in summary["fault_events"]]
+    assert ops[-1] == "restore" and ops.count("set") == 2, summary["fault_events"]
+    assert summary["fault_events"][-1]["edges"] == ["1-2", "1-3"]
+    assert "restored the runtime faults" in (out / "logs" / "proxy.log").read_text()
+    assert stat.S_IMODE((out / "proxy-faults.json").stat().st_mode) == 0o600
 
 
 def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: Path) -> None:
