@@ -171,11 +171,16 @@ class MavlinkVehicleLink:
                 with self._lock:
                     self._hover_thrust, self._hover_thrust_source = hover
             if s.lockstep:
-                self._setup.set_message_intervals(_LOCKSTEP_QUIET_STREAMS, -1.0, deadline)
+                # A restarted follower finds this link's streams stopped by its predecessor, and the vehicle ahead
+                # of the handshake's stamp 0 (no stamped reply): ask for the position until it has one.
+                self._setup.set_message_intervals(
+                    (_MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED,), 1e6 / s.telemetry_rate_hz, deadline)
             self._tilt_compensation = self._setup.tilt_compensation(deadline)
             with self._lock:
                 p.stream.begin_locked(time.monotonic(), self._neutral_setpoint_locked())
             self._wait_stream_and_telemetry(deadline)
+            if s.lockstep:
+                self._setup.set_message_intervals(_LOCKSTEP_QUIET_STREAMS, -1.0, deadline)
             self._refuse_armed_elsewhere("start")  # it may have been armed meanwhile
             self._setup.set_mode(mode, deadline, step=f"set mode {mode.name}")
             with self._lock:

@@ -6,7 +6,9 @@ receives, hence the run's log, does not depend on the order in which the others 
 most ``window_ticks`` ahead of the slowest one (that bounds the leader, which has no in-neighbour, and the
 queues). Tick 0 waits for every participant's join and every awaited liveliness token; a participant that leaves
 (its token goes, or it stops answering) is no longer waited for; a (re)starting one joins again at the slowest
-participant's tick.
+participant's tick. While none but sources (participants without in-neighbours: the virtual leader) is in the
+tick set and some other has not ended, the sources wait: alone, the leader would run to the end of the run in a
+fraction of a second, and a restarted follower would rejoin a finished run.
 
 ``LockstepClock`` is pure: no bus, no threads, no clock reads. Its methods return the clocks to send
 (``ClockTick``), in order, with the deliveries due in each; the proxy sends them and decides the fates.
@@ -75,6 +77,8 @@ class LockstepClock:
         for source, target in links:
             self.out_nodes.setdefault(source, []).append(target)
             self.in_nodes.setdefault(target, []).append(source)
+        self.sources = frozenset(n for n in self.participants if not self.in_nodes.get(n))
+        """Participants without in-neighbours (the leader): they wait while nobody else is in the tick set."""
         self.tick = -1
         """The slowest participant's tick (-1 until tick 0 starts; ``total_ticks`` once finished)."""
         self.joined: set[int] = set()
@@ -122,13 +126,14 @@ class LockstepClock:
         if not self.started:
             self.joined.add(node)
             return self._maybe_start()
-        if node in self.ended:
+        if self.finished or node in self.ended:
             return [self._clock(node, self.total_ticks, end=True)]
         if node not in self.active:
             self.active.add(node)
             self.node_tick[node] = self.tick
             self.done_tick[node] = self.tick - 1
-        return [self._clock(node, self.node_tick[node])]
+        # The sources may have waited for someone to come back (``_ready``).
+        return [self._clock(node, self.node_tick[node]), *self.advance(set(self.sources - {node}))]
 
     def token_up(self, name: str) -> list[Output]:
         """An awaited liveliness token came up; tick 0 may start."""
@@ -220,7 +225,14 @@ class LockstepClock:
         tick = self.node_tick[node]
         if self.done_tick[node] < tick or tick + 1 > self.tick + self.window_ticks:
             return False
+        if node in self.sources and self._sources_alone():
+            return False
         return all(self.done_tick[j] >= tick for j in self.in_nodes.get(node, ()) if j in self.active)
+
+    def _sources_alone(self) -> bool:
+        """Nobody but sources is in the tick set, while some other participant has not ended (it may rejoin)."""
+        others = self.participants - self.sources
+        return not (self.active - self.ended) & others and bool(others - self.ended)
 
     def _clock(self, node: int, tick: int, end: bool = False) -> ClockTick:
         """``node``'s clock of ``tick``, with what is due to it by then (none at tick 0, a rejoin, or the end)."""

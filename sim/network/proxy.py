@@ -348,7 +348,10 @@ class Proxy:
         wake-up costs 0.1-0.4 ms of CPU, and a tick brings one message per participant (docs/performance.md).
         """
         with self.lock:
-            if self.finished.is_set() or self.stop_event.is_set():
+            if self.stop_event.is_set():
+                return
+            if self.finished.is_set():
+                self._join_after_the_end(key, payload)
                 return
             accepted = self._accept(key, payload)
             if accepted is None:
@@ -372,6 +375,17 @@ class Proxy:
                 return  # a duplicate of this tick's estimate
             self._route(node, payload, decoded.tick * self.step_s, decoded.tick)
             self._send(self.clock.advance_from(node))
+
+    def _join_after_the_end(self, key: str, payload: bytes) -> None:
+        """A participant (re)started after the run's end gets the end clock, so it stops as the others did (it
+        waited for a clock that would never come, and `swarm up` for it, 600 s). Estimates are not counted."""
+        try:
+            kind, _ = wire.peek_kind(payload)
+        except WireError:
+            return
+        if kind == "join" and self.clock.finished and (accepted := self._accept(key, payload)) is not None:
+            log.warning("participant %d joined after the end of the run: sending it the end", accepted[1])
+            self._send(self.clock.join(accepted[1]))
 
     def _leave_out(self, nodes: set[int]) -> None:
         """Take ``nodes`` out of the tick set: nobody waits for them any more (under ``self.lock``)."""

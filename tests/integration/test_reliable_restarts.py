@@ -18,6 +18,7 @@ pytestmark = pytest.mark.slow
 
 EX1 = ROOT / "deploy" / "scenarios" / "ex1.toml"
 EX2 = ROOT / "deploy" / "scenarios" / "ex2.toml"
+EX2_ONE = ROOT / "deploy" / "scenarios" / "ex2_one.toml"
 
 
 def test_realtime_the_router_is_restarted_the_clients_reconnect_and_the_outage_is_recorded(tmp_path: Path) -> None:
@@ -106,3 +107,29 @@ def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: 
     assert max(float(r["formation_error"]) for r in on_ground) > 5.0  # far from its place in the formation
     # Back in formation (the reference: ~1e-3 from 30 s on); 0.05 m leaves room for its late start.
     assert summary["agents"][2]["formation_error_final"] < 0.05
+
+
+def test_lockstep_with_one_follower_a_killed_follower_rejoins_and_the_run_ends(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    started = time.monotonic()
+    swarm = Swarm(out, str(EX2_ONE), "--mode", "lockstep", "--duration", "30")
+    try:
+        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 5.0 for a in s["agents"]), 90, "the run")
+        os.kill(status["processes"]["follower1"]["pid"], signal.SIGKILL)
+        # Before: the leader, alone in the tick set, ran to the end in half a second; the restarted follower
+        # (which also found its vehicle's position stream stopped) waited for a clock that never came, and
+        # `swarm up` for its 600 s timeout. Measured now: 10 s wall for the whole 30 s run.
+        swarm.wait(60)
+    finally:
+        swarm.kill()
+    assert time.monotonic() - started < 60.0
+    summary = json.loads((out / "summary.json").read_text())
+    completeness = summary["completeness"]
+    assert summary["restarts"]["follower1"] == 1 and completeness["complete"]
+    (follower,) = completeness["followers"].values()
+    assert follower["incarnations"] == 2 and set(follower["missing_by_cause"]) == {"restart"}
+    assert follower["missing"] <= 5  # the ticks between the kill and the rejoin (measured: 2 MPC instants)
+    proxy_log = (out / "logs" / "proxy.log").read_text()
+    assert "participant 1 is gone" in proxy_log and "participant 1 (re)joined" in proxy_log
+    # Flown on from where its vehicle was: back in formation (undisturbed: ~1e-3 at 30 s).
+    assert summary["agents"][0]["formation_error_final"] < 0.05
