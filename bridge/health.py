@@ -9,7 +9,8 @@ Rules (pure: time is an argument; everything runs under the link's lock):
 - A vehicle we flew that is out of the control mode (it came back out of it, or left it while the link was up:
   PX4 shows its failsafes only by the HEARTBEAT's mode on the API link) is reported (``failsafe_mode``, one
   WARNING with the mode's name) and needs re-engage: by ``reengage()``, or with ``auto_reengage`` on the next
-  accepted command. Nothing else takes it back.
+  accepted command (realtime: in a background worker; lockstep: within that command's tick, which the
+  simulated world waits for, so it costs no simulated time). Nothing else takes it back.
 - A breach of the safety envelope is final for the link: no command, no re-engage.
 """
 

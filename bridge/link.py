@@ -319,7 +319,13 @@ class MavlinkVehicleLink:
                 want_reengage = self._health.want_auto_reengage(now_s, self._workers.running("re-engage"))
             self._stream.send(setpoint, stamp_ms, target)
         if want_reengage:
-            self._workers.start("re-engage", self._reengage_worker)
+            if s.lockstep:
+                # Lockstep: the world waits for this tick, so re-engage within it, costing wall time but no
+                # simulated time. In a worker it waited in wall time while the run went on at several times
+                # real time: a restarted vehicle stayed on the ground 10-24 simulated seconds.
+                self._reengage_worker()
+            else:
+                self._workers.start("re-engage", self._reengage_worker)
 
     def reengage(self, timeout_s: float) -> None:
         """Put the vehicle back under control (mode + arm) after a lost link or a failsafe, streaming the held

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pymavlink import mavutil
 
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log
 
@@ -43,6 +44,35 @@ def test_realtime_the_router_is_restarted_the_clients_reconnect_and_the_outage_i
     assert all(a["leader_state_error_final"] < 1e-3 for a in summary["agents"])
     rows = read_log(out / "log.csv")
     assert max(float(r["t_s"]) for r in rows) == pytest.approx(16.0, abs=0.25)
+
+
+def _restarted_vehicle_times(tlog: Path, system: int) -> tuple[int, int]:
+    """From a follower's .tlog (the vehicle's stamps are the lockstep sim time): the sim time (ms) at which a
+    restarted vehicle was first back (its first position stamped past the last one of the vehicle it replaced)
+    and the sim time of the last position before its first armed heartbeat."""
+    log = mavutil.mavlink_connection(str(tlog))
+    last_ms, before_ms, back_ms, armed_ms = 0, None, None, None
+    flown = False
+    try:
+        while (msg := log.recv_msg()) is not None and armed_ms is None:
+            if msg.get_srcSystem() != system or msg._link != 0:  # received from the vehicle
+                continue
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                last_ms = msg.time_boot_ms
+                if before_ms is not None and back_ms is None and last_ms > before_ms:
+                    back_ms = last_ms
+            elif msg.get_type() == "HEARTBEAT" and msg.type != mavutil.mavlink.MAV_TYPE_GCS:
+                armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                if armed and before_ms is None:
+                    flown = True
+                elif not armed and flown and before_ms is None:
+                    before_ms = last_ms  # the new vehicle's first heartbeat
+                elif armed and back_ms is not None:
+                    armed_ms = last_ms
+    finally:
+        log.close()
+    assert back_ms is not None and armed_ms is not None, (before_ms, back_ms)
+    return back_ms, armed_ms
 
 
 def test_realtime_faults_set_at_runtime_hold_after_the_router_is_killed(tmp_path: Path) -> None:
@@ -96,16 +126,18 @@ def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: 
     assert summary["restarts"]["vehicle3"] == 1 and summary["restarts"]["follower3"] == 0
     assert summary["completeness"]["complete"]
     assert "re-engaging on the next command (auto_reengage)" in (out / "logs" / "follower3.log").read_text()
-    # The new vehicle starts disarmed at the scenario's start pose, on the ground (z = -1 m in lockstep). The
-    # follower re-engages it and flies it back into formation. (The re-engage waits on wall-clock timeouts
-    # while the lockstep run goes on at several times real time: measured 10-24 simulated seconds on the
-    # ground, which the bridge could avoid by re-engaging within the tick in lockstep.)
+    assert "vehicle 3 re-engaged" in (out / "logs" / "follower3.log").read_text()
+    # The new vehicle starts disarmed at the scenario's start pose, on the ground (z = -1 m in lockstep).
     rows = [r for r in read_log(out / "log.csv") if r["agent"] == "3"]
     grounded = [float(r["t_s"]) for r in rows if abs(float(r["x_2"]) + 1.0) < 1e-3 and float(r["t_s"]) > 5.0]
     assert grounded, "the restarted vehicle was never seen on the ground at its start pose"
-    on_ground = [r for r in rows if float(r["t_s"]) in grounded]
-    assert max(float(r["formation_error"]) for r in on_ground) > 5.0  # far from its place in the formation
-    # Back in formation (the reference: ~1e-3 from 30 s on); 0.05 m leaves room for its late start.
+    assert max(float(r["formation_error"]) for r in rows if float(r["t_s"]) in grounded) > 5.0
+    # In lockstep the follower re-engages it within the tick that first sees it back (the world waits for that
+    # tick): armed at the simulated instant it is back. Before, the re-engage ran in a worker waiting in wall
+    # time while the run went on at several times real time: 10-24 simulated seconds on the ground. (It may
+    # still sit on the ground a little while armed: a tilted thrust of m g + 4 N does not lift it.)
+    back_ms, armed_ms = _restarted_vehicle_times(out / "follower3.tlog", system=3)
+    assert 5000 <= back_ms <= armed_ms <= back_ms + 200, (back_ms, armed_ms)  # within one MPC period (measured 0)
     assert summary["agents"][2]["formation_error_final"] < 0.05
 
 
