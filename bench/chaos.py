@@ -11,6 +11,12 @@ damage:
   delay-100       100 ms delay with 30 ms jitter on every link until the end.
   cut-<edge>      a 5 s outage of one edge (``--cut-s 5``): every edge (``--quick``: the pinning edge 0-1 and
                   the edge 3-5).
+  attack-<name>   5 s of one forged-message attack (``bench/attacks.py``: forged estimates and statuses, a
+                  proxy-kind status, a far-future status time, epoch and clock forgeries, wildcard puts, a fault
+                  query without the admin login, MAVLink from an unknown system, spoofed LOCAL_POSITION_NED),
+                  against the default (secure) swarm; ``attack-<name>-insecure`` the same against
+                  ``swarm up --insecure`` where the logins, the access control or MAVLink signing are what
+                  refuses it (what the defence buys).
 
 For each case it prints the time to recover (from the damage until the largest formation error over the
 followers is back below ``THRESHOLD_M`` for good; 0 if it never left; "no" if it had not come back by the end),
@@ -18,8 +24,9 @@ the peak error after the damage, the final formation error (the largest over the
 ``swarm up``, and what was lost: rows missing from log.csv per cause (``summary.json: completeness``), and
 whether the results were complete. The undisturbed case runs first as the baseline. Writes chaos.json.
 
-    .venv/bin/python bench/chaos.py --quick            # ~9-10 min on this 2-core machine (full: ~15 min)
+    .venv/bin/python bench/chaos.py --quick            # ~25 min on this 2-core machine (full: ~30 min)
     .venv/bin/python bench/chaos.py --only kill-proxy,cut-0-1
+    .venv/bin/python bench/chaos.py --only attacks     # the attack rows (and the baseline)
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,6 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agents.bus import Bus, KeySpace  # noqa: E402  (after the path: the script runs from anywhere)
+from bench.attacks import ATTACKS, Sender, Target  # noqa: E402
 
 THRESHOLD_M = 0.05
 """Recovered: the largest formation error is below this again (25x the converged realtime floor, ~2e-3 m)."""
@@ -51,16 +60,29 @@ QUICK_EDGES = ("0-1", "3-5")
 
 
 @dataclass(frozen=True)
+class Damage:
+    """What a case may use when it acts: the swarm's status, `swarm fault`, and the target of an attack."""
+
+    status: dict[str, Any]
+    fault: Callable[..., int]
+    target: Target
+    reports: dict[str, Any]
+    """An attack's report, filled in by its thread (``attack``)."""
+    threads: list[threading.Thread]
+
+
+@dataclass(frozen=True)
 class Case:
-    """One chaos case: its name and what it does once the swarm is at ``--at`` (given the status and a fault)."""
+    """One chaos case: its name, what it does once the swarm is at ``--at``, and whether the swarm is insecure."""
 
     name: str
-    act: Callable[[dict[str, Any], Callable[..., int]], None]
+    act: Callable[[Damage], None]
+    insecure: bool = False
 
 
 def _kill(process: str) -> Case:
-    def act(status: dict[str, Any], _fault: Callable[..., int]) -> None:
-        pid = status["processes"][process]["pid"]
+    def act(damage: Damage) -> None:
+        pid = damage.status["processes"][process]["pid"]
         if pid is None:
             raise RuntimeError(f"{process} is not running")
         os.kill(pid, signal.SIGKILL)
@@ -69,21 +91,43 @@ def _kill(process: str) -> Case:
 
 
 def _fault(name: str, *args: str) -> Case:
-    def act(_status: dict[str, Any], fault: Callable[..., int]) -> None:
-        if fault("set", *args) != 0:
+    def act(damage: Damage) -> None:
+        if damage.fault("set", *args) != 0:
             raise RuntimeError(f"swarm fault set {' '.join(args)} was refused")
 
     return Case(name, act)
 
 
+def _attack(name: str, sender: Sender, insecure: bool) -> Case:
+    """The attack ``sender`` on its own thread from the damage time (``bench.attacks.ATTACK_S``)."""
+    def act(damage: Damage) -> None:
+        def attack() -> None:
+            try:
+                damage.reports.update(sender(damage.target, threading.Event()))
+            except Exception as exc:  # the row says so; the run goes on
+                damage.reports["error"] = f"{type(exc).__name__}: {exc}"
+
+        thread = threading.Thread(target=attack, name=f"attack-{name}", daemon=True)
+        damage.threads.append(thread)
+        thread.start()
+
+    return Case(f"attack-{name}" + ("-insecure" if insecure else ""), act, insecure)
+
+
+def attack_cases() -> list[Case]:
+    """One case per attack in a secure swarm, then the insecure ones where the run's security is the defence."""
+    secure = [_attack(name, sender, False) for name, (sender, _) in ATTACKS.items()]
+    return secure + [_attack(name, sender, True) for name, (sender, both) in ATTACKS.items() if both]
+
+
 def cases(quick: bool) -> list[Case]:
     """Every case in order, the baseline first."""
-    out = [Case("baseline", lambda _s, _f: None)]
+    out = [Case("baseline", lambda _damage: None)]
     out += [_kill(p) for p in ("follower3", "leader", "recorder", "vehicle3", "proxy")]
     out += [_fault("loss-30", "--edge", "all", "--drop", "0.3"),
             _fault("delay-100", "--edge", "all", "--delay-ms", "100", "--jitter-ms", "30")]
     out += [_fault(f"cut-{e}", "--edge", e, "--cut-s", "5") for e in (QUICK_EDGES if quick else EDGES)]
-    return out
+    return out + attack_cases()
 
 
 def _free_port() -> int:
@@ -97,14 +141,19 @@ def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     port = _free_port()
     endpoint, run_id = f"tcp/127.0.0.1:{port}", f"chaos-{case.name}-{os.getpid()}"
     argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(cfg.duration),
-            "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs"]
+            "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs",
+            *(["--insecure"] if case.insecure else [])]
     started = time.monotonic()
+    reports: dict[str, Any] = {}
+    threads: list[threading.Thread] = []
     with (out.parent / f"{case.name}.out").open("w") as log:
         up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         acted_at: float | None = None
         try:
-            acted_at = _act_when_due(case, cfg, endpoint, run_id, up)
+            acted_at = _act_when_due(case, cfg, endpoint, run_id, up, out, reports, threads)
             code = up.wait(timeout=cfg.duration + 180)
+            for thread in threads:
+                thread.join(timeout=30)
         finally:
             if up.poll() is None:
                 up.send_signal(signal.SIGTERM)
@@ -114,12 +163,26 @@ def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
                     up.kill()
     result: dict[str, Any] = {"case": case.name, "exit_code": code, "acted_at_s": acted_at,
                               "wall_s": round(time.monotonic() - started, 1)}
+    if reports:
+        result["attack"] = dict(reports)
     result.update(_judge(out, acted_at if acted_at is not None else cfg.at))
     return result
 
 
-def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: str,
-                  up: subprocess.Popen[bytes]) -> float | None:
+def _admin_login(out: Path, deadline: float) -> Path | None:
+    """A secure run's admin credentials (only ``admin`` may query the launcher's status), from its swarm.json;
+    None for an insecure run."""
+    record_path = out / "swarm.json"
+    while not record_path.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    with contextlib.suppress(OSError, ValueError):
+        admin = json.loads(record_path.read_text()).get("admin")
+        return Path(admin) if admin else None
+    return None
+
+
+def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: str, up: subprocess.Popen[bytes],
+                  out: Path, reports: dict[str, Any], threads: list[threading.Thread]) -> float | None:
     """Wait (querying the launcher's status) until every follower is at ``cfg.at``, then act; the run time."""
     keys = KeySpace("swarm", run_id)
 
@@ -129,12 +192,13 @@ def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: st
         return done.returncode
 
     deadline = time.monotonic() + 120 + cfg.at * 2
+    admin = None if case.insecure else _admin_login(out, deadline)
     bus: Bus | None = None
     try:
         while time.monotonic() < deadline and up.poll() is None:
             if bus is None:
                 with contextlib.suppress(Exception):
-                    bus = Bus(endpoint, connect_timeout_s=2.0)
+                    bus = Bus(endpoint, connect_timeout_s=2.0, config_file=admin)
                 if bus is None:
                     time.sleep(0.5)
                     continue
@@ -143,7 +207,8 @@ def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: st
                 status = json.loads(replies[0][1])
                 times = [a.get("t_s", 0.0) for a in status["agents"]]
                 if times and min(times) >= cfg.at:
-                    case.act(status, fault)
+                    target = Target(endpoint, keys.root, out, not case.insecure, status)
+                    case.act(Damage(status, fault, target, reports, threads))
                     return float(min(times))
             time.sleep(0.25)
     finally:
@@ -182,7 +247,13 @@ def _judge(out: Path, acted_at: float) -> dict[str, Any]:
             if gap["to_s"] >= acted_at - 1e-9:
                 gap_s = max(gap_s, gap["to_s"] - gap["from_s"] + 0.2)
     finals = [a.get("formation_error_final") for a in summary.get("agents", [])]
+    messages = summary.get("messages", {})
+    refused = {where: dict(messages.get(f"rejected_by_{where}", {})) for where in ("proxy", "followers", "recorder")}
+    with contextlib.suppress(OSError, ValueError):
+        counters = json.loads((out / "vehicle3.json").read_text()).get("counters", {})
+        refused["vehicle3"] = {k: v for k, v in counters.items() if k.startswith("unsigned") and v}
     return {
+        "refused": {where: reasons for where, reasons in refused.items() if reasons},
         "recovered_s": recovered, "longest_gap_s": round(gap_s, 1),
         "peak_error_m": max((e for _, e in after), default=None),
         "final_error_m": max((f for f in finals if f is not None), default=None),
@@ -199,21 +270,29 @@ def _fmt(value: Any, fmt: str) -> str:
 def table(results: list[dict[str, Any]]) -> str:
     """The results as a Markdown table."""
     lines = ["| case | at t [s] | recovered after [s] | longest row gap [s] | peak error [m] | final error [m] | "
-             "exit | rows missing (cause: rows) | complete |", "| --- " * 9 + "|"]
+             "exit | rows missing (cause: rows) | complete | refused (where: reason n) |", "| --- " * 10 + "|"]
     for r in results:
         missing = ", ".join(f"{c}: {n}" for c, n in sorted(r.get("missing_rows", {}).items())) or "none"
+        refused = "; ".join(f"{where}: " + ", ".join(f"{k} {n}" for k, n in sorted(reasons.items()))
+                            for where, reasons in sorted(r.get("refused", {}).items())) or "-"
+        attack = r.get("attack", {})
+        if "accepted" in attack:  # the fault query: did the proxy take it?
+            refused += f"; fault sets accepted: {attack['accepted']}"
+        if attack.get("error"):
+            refused += f"; attack failed: {attack['error']}"
         lines.append(f"| {r['case']} | {_fmt(r.get('acted_at_s'), '.1f')} | {_fmt(r.get('recovered_s'), '')} | "
                      f"{_fmt(r.get('longest_gap_s'), '.1f')} | {_fmt(r.get('peak_error_m'), '.2g')} | "
                      f"{_fmt(r.get('final_error_m'), '.2g')} | "
-                     f"{r['exit_code']} | {missing} | {r.get('complete')} |")
+                     f"{r['exit_code']} | {missing} | {r.get('complete')} | {refused} |")
     return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The bench's command line."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="two edge outages instead of all seven (~8-10 min)")
-    p.add_argument("--only", help="comma-separated case names (baseline, kill-proxy, cut-0-1, ...)")
+    p.add_argument("--quick", action="store_true", help="two edge outages instead of all seven (~25 min)")
+    p.add_argument("--only", help="comma-separated case names (baseline, kill-proxy, cut-0-1, attack-fault-query,"
+                                  " ...; attacks: the baseline and every attack row)")
     p.add_argument("--duration", type=float, help="simulated seconds of each run (default 45; --quick 40)")
     p.add_argument("--at", type=float, help="run time of the damage (default 24 s, --quick 23: converged)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "chaos", help="runs and chaos.json")
@@ -233,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     chosen = cases(cfg.quick)
     if cfg.only:
         names = set(cfg.only.split(","))
+        if "attacks" in names:
+            names |= {"baseline", *(c.name for c in attack_cases())}
         chosen = [c for c in cases(False) if c.name in names]
     cfg.out.mkdir(parents=True, exist_ok=True)
     results = []
