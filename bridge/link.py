@@ -171,11 +171,16 @@ class MavlinkVehicleLink:
                 with self._lock:
                     self._hover_thrust, self._hover_thrust_source = hover
             if s.lockstep:
-                self._setup.set_message_intervals(_LOCKSTEP_QUIET_STREAMS, -1.0, deadline)
+                # A restarted follower finds this link's streams stopped by its predecessor, and the vehicle ahead
+                # of the handshake's stamp 0 (no stamped reply): ask for the position until it has one.
+                self._setup.set_message_intervals(
+                    (_MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED,), 1e6 / s.telemetry_rate_hz, deadline)
             self._tilt_compensation = self._setup.tilt_compensation(deadline)
             with self._lock:
                 p.stream.begin_locked(time.monotonic(), self._neutral_setpoint_locked())
             self._wait_stream_and_telemetry(deadline)
+            if s.lockstep:
+                self._setup.set_message_intervals(_LOCKSTEP_QUIET_STREAMS, -1.0, deadline)
             self._refuse_armed_elsewhere("start")  # it may have been armed meanwhile
             self._setup.set_mode(mode, deadline, step=f"set mode {mode.name}")
             with self._lock:
@@ -318,7 +323,13 @@ class MavlinkVehicleLink:
                 want_reengage = self._health.want_auto_reengage(now_s, self._workers.running("re-engage"))
             self._stream.send(setpoint, stamp_ms, target)
         if want_reengage:
-            self._workers.start("re-engage", self._reengage_worker)
+            if s.lockstep:
+                # Lockstep: the world waits for this tick, so re-engage within it, costing wall time but no
+                # simulated time. In a worker it waited in wall time while the run went on at several times
+                # real time: a restarted vehicle stayed on the ground 10-24 simulated seconds.
+                self._reengage_worker()
+            else:
+                self._workers.start("re-engage", self._reengage_worker)
 
     def reengage(self, timeout_s: float) -> None:
         """Put the vehicle back under control (mode + arm) after a lost link or a failsafe, streaming the held
