@@ -342,7 +342,7 @@ def _status_map(rng: random.Random, agent: int, t_s: float) -> dict[str, Any]:
     body = {
         "agent": agent, "t": t_s, "tick": round(t_s / 0.02), "pid": 4242, "instant": t_s, "x": vec(RN),
         "xi": vec(RN), "S": vec(RN * RN), "D": vec(RN), "u": vec(4), "source": rng.choice(("mpc", "fallback")),
-        "solve_ms": 1.2, "solve_cpu_ms": 1.1, "sliding": 0.3, "feasible": True, "cS": 1.5, "cD": 1.2,
+        "lift_off": False, "solve_ms": 1.2, "solve_cpu_ms": 1.1, "sliding": 0.3, "feasible": True, "cS": 1.5, "cD": 1.2,
         "weights": {"0-1": 1.0}, "received": 10, "rejected": {"stale": 1}, "fallbacks": 0, "missed_deadlines": 0,
         "late_ticks": 0, "superseded": 0, "silent_s": 0.0,
         "vehicle": {"kind": "sim", "mode": "OFFBOARD", "armed": True, "lost": False},
