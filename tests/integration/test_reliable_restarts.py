@@ -127,15 +127,14 @@ def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: 
     assert summary["completeness"]["complete"]
     assert "re-engaging on the next command (auto_reengage)" in (out / "logs" / "follower3.log").read_text()
     assert "vehicle 3 re-engaged" in (out / "logs" / "follower3.log").read_text()
-    # The new vehicle starts disarmed at the scenario's start pose, on the ground (z = -1 m in lockstep).
+    # The new vehicle starts disarmed at the scenario's start pose, on the ground (its take-off height, z = 0).
     rows = [r for r in read_log(out / "log.csv") if r["agent"] == "3"]
-    grounded = [float(r["t_s"]) for r in rows if abs(float(r["x_2"]) + 1.0) < 1e-3 and float(r["t_s"]) > 5.0]
+    grounded = [float(r["t_s"]) for r in rows if abs(float(r["x_2"])) < 1e-3 and float(r["t_s"]) > 5.0]
     assert grounded, "the restarted vehicle was never seen on the ground at its start pose"
     assert max(float(r["formation_error"]) for r in rows if float(r["t_s"]) in grounded) > 5.0
     # In lockstep the follower re-engages it within the tick that first sees it back (the world waits for that
     # tick): armed at the simulated instant it is back. Before, the re-engage ran in a worker waiting in wall
-    # time while the run went on at several times real time: 10-24 simulated seconds on the ground. (It may
-    # still sit on the ground a little while armed: a tilted thrust of m g + 4 N does not lift it.)
+    # time while the run went on at several times real time: 10-24 simulated seconds on the ground.
     back_ms, armed_ms = _restarted_vehicle_times(out / "follower3.tlog", system=3)
     assert 5000 <= back_ms <= armed_ms <= back_ms + 200, (back_ms, armed_ms)  # within one MPC period (measured 0)
     assert summary["agents"][2]["formation_error_final"] < 0.05
