@@ -30,7 +30,8 @@ class FollowerCore:
     ``ground``: the ground the follower starts on (``agents.ground``); None is the paper's world, which has none.
     With a ground, a decided input that would leave the vehicle resting on it while asking to climb is shaped
     to lift off (``lift_off_input``), and the disturbance estimate learns nothing from instants at the ground
-    (the contact force is not a disturbance of the flight model).
+    (the contact force is not a disturbance of the flight model). The ground is also the altitude floor
+    (``agents.control.altitude_guard``) unless the scenario sets ``[mpc] min_altitude_m``.
     """
 
     def __init__(self, scenario: Scenario, agent_id: int, *, mpc: FormationMpc | None = None,
@@ -48,8 +49,6 @@ class FollowerCore:
         self.observer = ObserverState.initial(
             self.state_dim, self.spec.initial_dynamics_gain, self.spec.initial_displacement_gain
         )
-        self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc,
-                                                            min_altitude_m=scenario.mpc.min_altitude_m)
         self.step_s = scenario.timing.observer_step_s
         self.observer_guards = 0
         """Observer steps whose result was not finite and was discarded (the estimates held instead)."""
@@ -61,6 +60,13 @@ class FollowerCore:
         """Offset-free control and setpoint delay compensation (``agents.tracking``), when the scenario asks."""
         model = self.spec.model()
         self.ground = ground if isinstance(model, UavTranslationalModel) else None
+        floor_m = scenario.mpc.min_altitude_m
+        if floor_m is None and self.ground is not None:
+            # A vehicle that starts on a ground must never meet it at speed: the floor is the ground itself,
+            # unless the scenario sets its own ([mpc] min_altitude_m; docs/paper-notes.md, "The ground").
+            floor_m = self.ground.altitude_m
+        self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc,
+                                                            min_altitude_m=floor_m)
         self._uav_model = model if isinstance(model, UavTranslationalModel) else None
         self.lift_offs = 0
         self._was_at_ground = False

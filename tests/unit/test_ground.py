@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -11,6 +12,7 @@ import pytest
 from agents.follower_core import FollowerCore
 from agents.ground import LIFT_MARGIN, Ground, lift_off_input, take_off_ground
 from agents.models import UavTranslationalModel
+from agents.mpc import FormationMpc
 from agents.scenario import load_scenario
 from sim.world.dynamics import Plant
 from sim.world.reference import ClosedLoop
@@ -127,3 +129,52 @@ def test_example_2_on_the_ground_lifts_off_instead_of_sitting_for_seconds() -> N
     sitting.followers[0] = FollowerCore(scenario, 1)  # the plant's ground, but a follower that ignores it
     error, _ = _formation_error_at(sitting, 0, 10.0)
     assert error > 1.0
+
+
+def _dive(follower: FollowerCore | None, duration_s: float) -> tuple[float, float]:
+    """Example 2 on the ground with follower 1 started 60 m up and 40 m aside (its ground stays at 0 m).
+
+    Returns follower 1's fastest sink within 0.5 m of the ground, and its formation error at the end.
+    """
+    scenario = load_scenario(EX2)
+    loop = ClosedLoop(scenario, seed=scenario.seed, ground=True)
+    if follower is not None:
+        loop.followers[0] = follower
+    loop.plants[0].state = np.array([50.0, 0.0, 60.0, 0.0, 0.0, 0.0])
+    loop.start()
+    fastest_sink = 0.0
+    while loop.t_s < duration_s - 1e-9:
+        before = loop.plants[0].state.copy()
+        loop.step()
+        if before[2] <= 0.5:
+            fastest_sink = max(fastest_sink, -float(before[5]))
+    wanted = loop.leader.state[:3] + scenario.agent(1).displacement[:3]
+    return fastest_sink, float(np.linalg.norm(loop.plants[0].state[:3] - wanted))
+
+
+def test_a_follower_on_a_ground_never_meets_it_at_speed() -> None:
+    # The ground is the altitude floor by default (FollowerCore): the guard keeps every state one from which
+    # full level thrust (u_F,max / m = 1.53 m/s^2) stops above the floor, so within 0.5 m of it the vehicle sinks
+    # at most sqrt(2 * 1.53 * 0.5) = 1.24 m/s (the truth plant has the guard's model: no drag, no lag), and it
+    # still reaches the formation. Measured: 1.11 m/s, and 0.8 mm from its place at 40 s; without the floor it
+    # hits the ground at 9.4 m/s (bound: 3 m/s).
+    scenario = load_scenario(EX2)
+    spec = scenario.agent(1)
+    floored = FollowerCore(scenario, 1, ground=take_off_ground(spec))
+    assert floored.mpc.min_altitude_m == 0.0
+    braking_mps2 = float(spec.input_upper[0]) / float(spec.model_params["mass_kg"])
+    sink, error = _dive(floored, 40.0)
+    assert sink <= math.sqrt(2.0 * braking_mps2 * 0.5) + 1e-6
+    assert error < 0.1
+    unfloored = FollowerCore(scenario, 1, ground=take_off_ground(spec),
+                             mpc=FormationMpc(spec, scenario.timing, scenario.mpc, min_altitude_m=None))
+    sink, _ = _dive(unfloored, 25.0)
+    assert sink > 3.0
+
+
+def test_the_scenario_floor_wins_over_the_ground() -> None:
+    scenario = load_scenario(EX2)
+    spec = scenario.agent(1)
+    own = dataclasses.replace(scenario, mpc=dataclasses.replace(scenario.mpc, min_altitude_m=2.0))
+    assert FollowerCore(own, 1, ground=take_off_ground(spec)).mpc.min_altitude_m == 2.0
+    assert FollowerCore(scenario, 1).mpc.min_altitude_m is None  # the paper's world: no ground, no floor
