@@ -203,25 +203,38 @@ def fault_query(target: Target, stop: threading.Event) -> dict[str, Any]:
     return report
 
 
-def _argv(pid: int) -> list[str]:
+def process_argv(pid: int) -> list[str]:
+    """The command line of a running process (its flags name its ports and keys)."""
     return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
 
 
-def _after(argv: list[str], flag: str) -> str:
+def flag_value(argv: list[str], flag: str) -> str:
+    """The value after ``flag`` in ``argv``."""
     return argv[argv.index(flag) + 1]
 
 
-def mavlink_sysid(target: Target, stop: threading.Event) -> dict[str, Any]:
+STRANGER_SYSTEM = 77
+"""The MAVLink system id of the attacker: no vehicle or follower of a swarm uses it."""
+
+
+def stranger_commands() -> list[tuple[int, list[float]]]:
+    """What a stranger sends a vehicle: a forced disarm, an arm, a take-off to 45 m and a land (COMMAND_LONG)."""
     from pymavlink.dialects.v20 import common as mavlink2
 
-    port = int(_after(_argv(target.status["processes"]["vehicle3"]["pid"]), "--api-local-port"))
-    stranger = mavlink2.MAVLink(None, srcSystem=77, srcComponent=190)
-    commands = [
+    return [
         (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0, 0, 0, 0, 0]),  # forced disarm
         (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0, 0, 0, 0, 0, 0]),
         (mavlink2.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, 0, 0, 0, 45.0]),
         (mavlink2.MAV_CMD_NAV_LAND, [0, 0, 0, 0, 0, 0, 0]),
     ]
+
+
+def mavlink_sysid(target: Target, stop: threading.Event) -> dict[str, Any]:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    port = int(flag_value(process_argv(target.status["processes"]["vehicle3"]["pid"]), "--api-local-port"))
+    stranger = mavlink2.MAVLink(None, srcSystem=STRANGER_SYSTEM, srcComponent=190)
+    commands = stranger_commands()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         def one_round() -> None:
             for command, params in commands:
@@ -234,7 +247,7 @@ def mavlink_sysid(target: Target, stop: threading.Event) -> dict[str, Any]:
 def mavlink_position(target: Target, stop: threading.Event) -> dict[str, Any]:
     from pymavlink.dialects.v20 import common as mavlink2
 
-    port = int(_after(_argv(target.status["processes"]["follower3"]["pid"]), "--vehicle").rsplit(":", 1)[1])
+    port = int(flag_value(process_argv(target.status["processes"]["follower3"]["pid"]), "--vehicle").rsplit(":", 1)[1])
     as_vehicle = mavlink2.MAVLink(None, srcSystem=3, srcComponent=1)
     started = time.monotonic()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:

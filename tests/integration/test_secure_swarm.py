@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from agents.bus import CONFIG_ENV, Bus
+from bench.attacks import STRANGER_SYSTEM, flag_value, process_argv, stranger_commands
 from tests.integration.swarm_helpers import ROOT, Swarm, read_log, swarm_cmd
 from tests.integration.test_swarm import EX1, _max_differences, _reference_rows
 
@@ -126,27 +127,14 @@ def test_a_default_swarm_refuses_forged_traffic_and_its_results_are_unaffected(t
         assert path.stat().st_mode & 0o077 == 0, path  # owner only
 
 
-def _argv(pid: int) -> list[str]:
-    return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
-
-
-def _after(argv: list[str], flag: str) -> str:
-    return argv[argv.index(flag) + 1]
-
-
 def _mavlink_attack(vehicle_port: int, bridge_port: int, stop: threading.Event, sent: dict[str, int]) -> None:
     """Unsigned MAVLink 2 from an unknown system to the vehicle (disarm, arm, take off to 45 m, land), and
     unsigned LOCAL_POSITION_NED posing as the vehicle to the follower's bridge (45 m up, moving fast)."""
     from pymavlink.dialects.v20 import common as mavlink2
 
-    stranger = mavlink2.MAVLink(None, srcSystem=77, srcComponent=190)
+    stranger = mavlink2.MAVLink(None, srcSystem=STRANGER_SYSTEM, srcComponent=190)
     as_vehicle = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-    commands = [
-        (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0, 0, 0, 0, 0]),  # forced disarm
-        (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0, 0, 0, 0, 0, 0]),
-        (mavlink2.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, 0, 0, 0, 45.0]),
-        (mavlink2.MAV_CMD_NAV_LAND, [0, 0, 0, 0, 0, 0, 0]),
-    ]
+    commands = stranger_commands()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         while not stop.is_set():
             for command, params in commands:
@@ -169,12 +157,13 @@ def test_mavlink_from_anyone_but_the_follower_and_its_vehicle_is_ignored(tmp_pat
     try:
         status = swarm.wait_until(lambda s: s["processes"]["vehicle1"]["pid"] and s["processes"]["follower1"]["pid"],
                                   60, "the vehicle and the follower")
-        vehicle = _argv(status["processes"]["vehicle1"]["pid"])
-        follower = _argv(status["processes"]["follower1"]["pid"])
-        assert "--signing-key" in vehicle and _after(vehicle, "--signing-key") == _after(follower, "--signing-key")
-        bridge_port = int(_after(follower, "--vehicle").rsplit(":", 1)[1])
+        vehicle = process_argv(status["processes"]["vehicle1"]["pid"])
+        follower = process_argv(status["processes"]["follower1"]["pid"])
+        assert "--signing-key" in vehicle
+        assert flag_value(vehicle, "--signing-key") == flag_value(follower, "--signing-key")
+        bridge_port = int(flag_value(follower, "--vehicle").rsplit(":", 1)[1])
         attacker = threading.Thread(target=_mavlink_attack, daemon=True,
-                                    args=(int(_after(vehicle, "--api-local-port")), bridge_port, stop, sent))
+                                    args=(int(flag_value(vehicle, "--api-local-port")), bridge_port, stop, sent))
         attacker.start()
         swarm.wait(120)
     finally:
