@@ -69,8 +69,8 @@ class FollowerCore:
                                                             min_altitude_m=floor_m)
         self._uav_model = model if isinstance(model, UavTranslationalModel) else None
         self.lift_offs = 0
-        self._was_at_ground = False
         """MPC instants whose input was shaped to lift off the ground."""
+        self._was_at_ground = False  # at the previous MPC instant: its disturbance sample spans a contact
 
     def own_estimate(self, stamp_s: float) -> Estimate:
         """The message this follower sends on tx/<i>."""
