@@ -115,7 +115,7 @@ def test_realtime_faults_set_at_runtime_hold_after_the_router_is_killed(tmp_path
 
 def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    swarm = Swarm(out, str(EX2), "--mode", "lockstep")  # 60 s simulated
+    swarm = Swarm(out, str(EX2), "--mode", "lockstep", "--duration", "40")  # measured: vehicle 3 at 1e-3 m at 40 s
     try:
         status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 5.0 for a in s["agents"]), 90, "the run")
         os.kill(status["processes"]["vehicle3"]["pid"], signal.SIGKILL)
