@@ -112,22 +112,26 @@ class LinkFaults:
             if name not in self.edges:
                 raise FaultRequestError(f"unknown edge {name!r}; edges: {', '.join(sorted(self.edges))}")
         if weight_scale is not None:
-            if not math.isfinite(weight_scale) or weight_scale <= 0.0:
-                raise FaultRequestError(
-                    f"weight scale {weight_scale} would make weights zero or negative: Assumption 2 keeps every"
-                    " faulty weight's sign (use --drop or --cut-s for an outage)"
-                )
-            if weight_scale > 1.0:
-                raise FaultRequestError(f"a fading scale lies in (0, 1], got {weight_scale}")
-            for name in edge_names:
-                if self.lowest_weight(name, weight_scale) <= 0.0:
-                    raise FaultRequestError(f"edge {name}: its weight could reach zero (Assumption 2)")
+            self._check_runtime_scale(edge_names, weight_scale)
         for name in edge_names:
             faults = self.edges[name]
             if weight_scale is not None:
                 faults.runtime_scale = weight_scale
             if network is not None:
                 faults.runtime_network = replace(network, edge=name)
+
+    def _check_runtime_scale(self, edge_names: list[str], weight_scale: float) -> None:
+        """Raise FaultRequestError unless ``weight_scale`` is a fading scale that keeps every edge's weight positive."""
+        if not math.isfinite(weight_scale) or weight_scale <= 0.0:
+            raise FaultRequestError(
+                f"weight scale {weight_scale} would make weights zero or negative: Assumption 2 keeps every"
+                " faulty weight's sign (use --drop or --cut-s for an outage)"
+            )
+        if weight_scale > 1.0:
+            raise FaultRequestError(f"a fading scale lies in (0, 1], got {weight_scale}")
+        for name in edge_names:
+            if self.lowest_weight(name, weight_scale) <= 0.0:
+                raise FaultRequestError(f"edge {name}: its weight could reach zero (Assumption 2)")
 
     def clear_runtime(self, edge_names: list[str]) -> None:
         """Remove the runtime faults of edges atomically (or raise on an unknown edge, changing nothing)."""
@@ -164,9 +168,13 @@ class LinkFaults:
             if name not in self.edges or not isinstance(entry, dict):
                 raise FaultRequestError(f"runtime fault state: unknown edge {name!r}")
             scale = entry.get("weight_scale", 1.0)
-            if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 < scale <= 1.0 \
-                    or self.lowest_weight(name, float(scale)) <= 0.0:
-                raise FaultRequestError(f"runtime fault state: edge {name}: weight scale {scale!r} (Assumption 2)")
+            try:
+                if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+                    raise TypeError
+                scale = float(scale)
+            except (TypeError, OverflowError):  # a flag, a string, an integer beyond any float
+                raise FaultRequestError(f"runtime fault state: edge {name}: weight scale {scale!r}") from None
+            self._check_runtime_scale([name], scale)
             network = entry.get("network")
             if network is not None:
                 if not isinstance(network, dict) or set(network) - set(known):
@@ -180,7 +188,7 @@ class LinkFaults:
                     if not ok:
                         raise FaultRequestError(f"runtime fault state: edge {name}: {key} = {value!r}")
                 network = NetworkFault(edge=name, **values)
-            parsed[name] = (float(scale), network)
+            parsed[name] = (scale, network)
         for name, (scale, network) in parsed.items():
             self.edges[name].runtime_scale = scale
             self.edges[name].runtime_network = network
