@@ -72,6 +72,13 @@ class Swarm:
             time.sleep(0.3)
         raise AssertionError(f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}")
 
+    def kill_at(self, process: str, t_s: float, timeout_s: float) -> dict[str, Any]:
+        """SIGKILL the child ``process`` once every follower is at ``t_s``; the status it was found in."""
+        status = self.wait_until(lambda s: all(a.get("t_s", 0) >= t_s for a in s["agents"]), timeout_s,
+                                 f"every follower at t = {t_s} s")
+        os.kill(status["processes"][process]["pid"], signal.SIGKILL)
+        return status
+
     def kill(self) -> None:
         if self.process.poll() is None:
             self.process.kill()

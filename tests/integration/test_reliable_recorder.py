@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 from pathlib import Path
 
@@ -28,8 +27,7 @@ def test_a_recorder_killed_mid_run_resumes_and_the_log_equals_an_undisturbed_run
     out = tmp_path / "killed"
     swarm = Swarm(out, str(EX1), "--mode", "lockstep", "--duration", DURATION)
     try:
-        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 4.0 for a in s["agents"]), 60, "the run")
-        os.kill(status["processes"]["recorder"]["pid"], signal.SIGKILL)
+        swarm.kill_at("recorder", 4.0, 60)
         output = swarm.wait(120)
     finally:
         swarm.kill()

@@ -26,8 +26,7 @@ def test_realtime_the_router_is_restarted_the_clients_reconnect_and_the_outage_i
     out = tmp_path / "run"
     swarm = Swarm(out, str(EX1), "--mode", "realtime", "--duration", "16")
     try:
-        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 4.0 for a in s["agents"]), 60, "the run")
-        os.kill(status["processes"]["proxy"]["pid"], signal.SIGKILL)
+        swarm.kill_at("proxy", 4.0, 60)
         output = swarm.wait(90)  # exit 0: the results are complete, the lost rows explained by the outage
     finally:
         swarm.kill()
@@ -117,8 +116,7 @@ def test_a_restarted_simulated_vehicle_is_flown_again_by_its_follower(tmp_path: 
     out = tmp_path / "run"
     swarm = Swarm(out, str(EX2), "--mode", "lockstep", "--duration", "40")  # measured: vehicle 3 at 1e-3 m at 40 s
     try:
-        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 5.0 for a in s["agents"]), 90, "the run")
-        os.kill(status["processes"]["vehicle3"]["pid"], signal.SIGKILL)
+        swarm.kill_at("vehicle3", 5.0, 90)
         swarm.wait(180)
     finally:
         swarm.kill()
@@ -145,8 +143,7 @@ def test_lockstep_with_one_follower_a_killed_follower_rejoins_and_the_run_ends(t
     started = time.monotonic()
     swarm = Swarm(out, str(EX2_ONE), "--mode", "lockstep", "--duration", "30")
     try:
-        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 5.0 for a in s["agents"]), 90, "the run")
-        os.kill(status["processes"]["follower1"]["pid"], signal.SIGKILL)
+        swarm.kill_at("follower1", 5.0, 90)
         # Before: the leader, alone in the tick set, ran to the end in half a second; the restarted follower
         # (which also found its vehicle's position stream stopped) waited for a clock that never came, and
         # `swarm up` for its 600 s timeout. Measured now: 10 s wall for the whole 30 s run.

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import time
 from pathlib import Path
@@ -145,9 +144,8 @@ def test_runtime_faults_change_weights_and_an_outage_delays_convergence(tmp_path
 def test_a_killed_follower_is_restarted_and_reconverges(tmp_path: Path) -> None:
     swarm = Swarm(tmp_path / "run", str(EX2), "--mode", "realtime", "--duration", "24", "--vehicles", "plant")
     try:
-        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 2.0 for a in s["agents"]), 30, "the run")
+        status = swarm.kill_at("follower4", 2.0, 30)
         pid = status["processes"]["follower4"]["pid"]
-        os.kill(pid, signal.SIGKILL)
         restarted = swarm.wait_until(lambda s: s["processes"]["follower4"]["restarts"] == 1
                                      and s["processes"]["follower4"]["pid"] not in (None, pid), 20, "the restart")
         # The first start waited for the launcher's epoch; the restart is given it on its command line.
@@ -189,8 +187,7 @@ def test_lockstep_a_killed_follower_rejoins_at_the_slowest_tick_and_reconverges(
     # rejoins at the slowest participant's tick with fresh estimates, and the run ends normally.
     swarm = Swarm(tmp_path / "run", str(EX2), "--mode", "lockstep", "--duration", "60", "--vehicles", "plant")
     try:
-        status = swarm.wait_until(lambda s: all(a.get("t_s", 0) >= 4.0 for a in s["agents"]), 60, "the run")
-        os.kill(status["processes"]["follower4"]["pid"], signal.SIGKILL)
+        swarm.kill_at("follower4", 4.0, 60)
         assert "stopped (end of run)" in swarm.wait(120)
     finally:
         swarm.kill()
