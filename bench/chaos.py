@@ -52,6 +52,7 @@ sys.path.insert(0, str(ROOT))
 
 from agents.bus import Bus, KeySpace  # noqa: E402  (after the path: the script runs from anywhere)
 from bench.attacks import ATTACKS, Sender, Target  # noqa: E402
+from sim.network.acl import RUN_FILE  # noqa: E402
 
 THRESHOLD_M = 0.05
 """Recovered: the largest formation error is below this again (25x the converged realtime floor, ~2e-3 m)."""
@@ -172,7 +173,7 @@ def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
 def _admin_login(out: Path, deadline: float) -> Path | None:
     """A secure run's admin credentials (only ``admin`` may query the launcher's status), from its swarm.json;
     None for an insecure run."""
-    record_path = out / "swarm.json"
+    record_path = out / RUN_FILE
     while not record_path.exists() and time.monotonic() < deadline:
         time.sleep(0.2)
     with contextlib.suppress(OSError, ValueError):
