@@ -27,10 +27,11 @@ PASSTHROUGH = {
     "acl": "sim.cli.acl:main",
     "vehicle": "sim.vehicle.cli:main",
     "bench": "sim.cli.bench:main",
+    "sitl": "sim.cli.sitl:main",
 }
 """Commands whose own module parses the rest of the command line (module:function)."""
 
-TAKES_LOG_LEVEL = frozenset({"up", "agent", "leader", "proxy", "recorder", "vehicle"})
+TAKES_LOG_LEVEL = frozenset({"up", "agent", "leader", "proxy", "recorder", "vehicle", "sitl"})
 """Pass-through commands that accept ``--log-level`` (the global one is handed on to them)."""
 
 

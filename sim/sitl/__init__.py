@@ -1,0 +1,1 @@
+"""Real autopilot SITL instances (PX4 SIH, ArduCopter) started from a build the user names: ``swarm sitl``."""
