@@ -33,6 +33,7 @@ from agents.bus import Arrival, Bus
 from agents.errors import SwarmError, WireError
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
+from agents.ground import ground_at
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.realtime import (
@@ -194,6 +195,7 @@ class Follower:
         self.bus.watch_alive(self.keys.alive("*"), self._on_alive)
         if self.settings.mode == "lockstep":
             self.link.arm(ARM_TIMEOUT_S)  # the vehicle's time only moves with the ticks: nothing flies before them
+            self._ground_from_vehicle()
             self.bus.token(self.keys.alive(self.id))
             return self._run_lockstep()
         self.bus.token(self.keys.alive(self.id))
@@ -234,7 +236,20 @@ class Follower:
                 self.stop.set("end of run (never armed: the swarm was not heard)")
                 return False
         self.link.arm(ARM_TIMEOUT_S)
+        self._ground_from_vehicle()
         return True
+
+    def _ground_from_vehicle(self) -> None:
+        """The ground is where the vehicle says it is when armed on it, not the scenario's initial state
+        (``agents.ground``); a vehicle found flying has none: no lift-off."""
+        altitude = self.link.take_off_altitude()
+        self.core.set_ground(ground_at(self.core.spec, altitude))
+        if self.core.ground is not None:
+            log.info("take-off point at z = %.3f m (the vehicle's altitude when armed): lifting off to %.2f m above "
+                     "it before the formation's commands apply", self.core.ground.altitude_m,
+                     self.core.ground.clearance_m)
+        elif altitude is None and self.core.spec.model_name == "uav":
+            log.warning("the vehicle was not armed from the ground (found flying): no lift-off")
 
     def _silent_s(self, epoch: float) -> float:
         """Realtime: seconds since the last accepted in-neighbour estimate (since t = 0 if none yet)."""

@@ -28,14 +28,17 @@ class FollowerCore:
     """Observers (eqs. 9-15) and MPC (problem 16) of follower i.
 
     ``ground``: the ground the follower starts on (``agents.ground``); None is the paper's world, which has none.
-    With a ground, a decided input that would leave the vehicle resting on it while asking to climb is shaped
-    to lift off (``lift_off_input``), and the disturbance estimate learns nothing from instants at the ground
-    (the contact force is not a disturbance of the flight model). The ground is also the altitude floor
-    (``agents.control.altitude_guard``) unless the scenario sets ``[mpc] min_altitude_m``.
+    A follower process learns its ground only when its vehicle is armed (``set_ground``: where the vehicle says
+    it is). With a ground, the follower first lifts off vertically to ``Ground.clearance_m`` above it
+    (``lift_off_input``: level, climbing) before the formation's commands apply, and the disturbance estimate
+    learns nothing meanwhile (the contact force is not a disturbance of the flight model). The ground is also the
+    altitude floor (``agents.control.altitude_guard``) unless the scenario sets ``[mpc] min_altitude_m``.
     """
 
     def __init__(self, scenario: Scenario, agent_id: int, *, mpc: FormationMpc | None = None,
-                 ground: Ground | None = None) -> None:
+                 ground: Ground | None = None, observers_only: bool = False) -> None:
+        """``mpc``: a prebuilt MPC (default: built from the scenario); ``observers_only``: no MPC at all (the
+        observers alone, e.g. the observer-only reference run): ``decide`` is then an error."""
         self.scenario = scenario
         self.id = agent_id
         self.spec = scenario.agent(agent_id)
@@ -59,18 +62,37 @@ class FollowerCore:
             if tracking.active else None
         """Offset-free control and setpoint delay compensation (``agents.tracking``), when the scenario asks."""
         model = self.spec.model()
-        self.ground = ground if isinstance(model, UavTranslationalModel) else None
-        floor_m = scenario.mpc.min_altitude_m
+        self._uav_model = model if isinstance(model, UavTranslationalModel) else None
+        self._mpc = mpc if mpc is not None or observers_only else FormationMpc(
+            self.spec, scenario.timing, scenario.mpc, min_altitude_m=scenario.mpc.min_altitude_m)
+        self.ground: Ground | None = None
+        self.lifting = False
+        """Lifting off: from a ground until ``Ground.clearance_m`` above it (then never again)."""
+        self.lift_offs = 0
+        """MPC instants whose input was the lift-off's."""
+        self._was_lifting = False  # at the previous MPC instant: its disturbance sample spans the lift-off
+        self.set_ground(ground)
+
+    def set_ground(self, ground: Ground | None) -> None:
+        """The ground the follower starts on (before its first decision): it lifts off from there, and it is the
+        altitude floor unless the scenario sets one. None: no ground (the paper's world, or a vehicle found
+        flying), so no lift-off, and no floor but the scenario's."""
+        self.ground = ground if self._uav_model is not None else None
+        self.lifting = self.ground is not None
+        floor_m = self.scenario.mpc.min_altitude_m
         if floor_m is None and self.ground is not None:
             # A vehicle that starts on a ground must never meet it at speed: the floor is the ground itself,
             # unless the scenario sets its own ([mpc] min_altitude_m; docs/paper-notes.md, "The ground").
             floor_m = self.ground.altitude_m
-        self.mpc = mpc if mpc is not None else FormationMpc(self.spec, scenario.timing, scenario.mpc,
-                                                            min_altitude_m=floor_m)
-        self._uav_model = model if isinstance(model, UavTranslationalModel) else None
-        self.lift_offs = 0
-        """MPC instants whose input was shaped to lift off the ground."""
-        self._was_at_ground = False  # at the previous MPC instant: its disturbance sample spans a contact
+        if self._mpc is not None:
+            self._mpc.min_altitude_m = floor_m
+
+    @property
+    def mpc(self) -> FormationMpc:
+        """Problem (16) of this follower; RuntimeError for an observers-only core."""
+        if self._mpc is None:
+            raise RuntimeError(f"follower {self.id} runs its observers only: it has no MPC")
+        return self._mpc
 
     def own_estimate(self, stamp_s: float) -> Estimate:
         """The message this follower sends on tx/<i>."""
@@ -119,28 +141,31 @@ class FollowerCore:
             self.observer_guards += 1
 
     def decide(self, state: np.ndarray) -> ControlDecision:
-        """The MPC decision at an MPC instant from the measured state x_i."""
+        """The MPC decision at an MPC instant from the measured state x_i (the lift-off's input while lifting)."""
         o = self.observer
-        at_ground = self.ground is not None and self.ground.near(state)
+        if self.lifting and self.ground is not None and self.ground.cleared(state):
+            self.lifting = False  # the formation's commands from now on
+        lifting = self.lifting
         if self.tracker is None:
-            return self._lift_off(state, self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
-                                                         o.displacement_estimate))
-        # The sample spans the last period: contact at either end of it explains the motion, not a disturbance.
-        plan = self.tracker.plan(self.time_s, state, sample_disturbance=not (at_ground or self._was_at_ground))
-        self._was_at_ground = at_ground
+            decision = self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
+                                       o.displacement_estimate)
+            return self._lift_off(state, decision, None) if lifting else decision
+        # The sample spans the last period: a lift-off at either end of it (ground contact) explains the motion.
+        plan = self.tracker.plan(self.time_s, state, sample_disturbance=not (lifting or self._was_lifting))
+        self._was_lifting = lifting
         leader = o.leader_state_estimate if plan.lead_s <= 0.0 else \
             leader_prediction(o.dynamics_matrix_estimate, o.leader_state_estimate, plan.lead_s, 2)[1]  # (16d)
-        decision = self._lift_off(state, self.mpc.decide(plan.state, leader, o.dynamics_matrix_estimate,
-                                                         o.displacement_estimate, disturbance=plan.disturbance))
-        self.tracker.sent(self.time_s, decision.input)
+        decision = self.mpc.decide(plan.state, leader, o.dynamics_matrix_estimate, o.displacement_estimate,
+                                   disturbance=plan.disturbance)
+        if lifting:
+            decision = self._lift_off(state, decision, plan.disturbance)
+        self.tracker.sent(self.time_s, decision.input)  # what is sent, lift-off included, is what will act
         return decision
 
-    def _lift_off(self, state: np.ndarray, decision: ControlDecision) -> ControlDecision:
-        """The decision, its tilt scaled to lift off when it would leave the vehicle on the ground."""
-        if self.ground is None or self._uav_model is None:
-            return decision
-        shaped = lift_off_input(self._uav_model, self.ground, state, decision.input)
-        if shaped is None:
-            return decision
+    def _lift_off(self, state: np.ndarray, decision: ControlDecision,
+                  disturbance: np.ndarray | None) -> ControlDecision:
+        """The decision with the lift-off's level, climbing input in place of the formation's."""
+        assert self.ground is not None and self._uav_model is not None
         self.lift_offs += 1
-        return dataclasses.replace(decision, input=shaped, lift_off=True)
+        return dataclasses.replace(decision, input=lift_off_input(self._uav_model, self.ground, state, disturbance),
+                                   lift_off=True)

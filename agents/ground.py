@@ -1,24 +1,29 @@
-"""The ground under a UAV follower: lift-off from it (pure math, no I/O).
+"""The ground under a UAV follower and the vertical lift-off from it (pure math, no I/O).
 
 The paper's Example 2 has no ground: its followers start at z = 0 and follower 1 dips ~2 cm below it early on.
-Real multirotors start on the ground, and a vehicle resting there cannot follow a command whose vertical
-thrust is below its weight: it stays where it is, whatever the command's tilt asks. Lemma 1's control (and the
-MPC far from the formation) asks for full tilt, e.g. u_F = +4 N at roll and pitch 0.5 rad: vertical thrust
-(m g + u_F) cos(phi) cos(theta) = 22.9 N, below Example 2's weight 25.7 N, so the vehicle sat on the ground
-for ~9 s (formation error 17 m at t = 10 s) until the tilt eased.
+Real multirotors start on the ground, and the formation's first commands (Lemma 1's control, the MPC far from
+the formation) ask for full tilt, e.g. u_F = +4 N at roll and pitch 0.5 rad. A vehicle on the ground cannot fly
+that: on PX4 SIH it freezes tilted (its ground zeroes the body rates while the vertical thrust is below the
+weight) and never lifts off; ArduCopter tips on its legs and breaks free late and violently (61 deg at lift-off,
+seen); a real airframe tips over.
 
-The lift-off rule (docs/paper-notes.md, "The ground"): near the ground (at most ``contact_tolerance_m`` above
-the take-off height), a command that asks for more thrust than the weight (F = m g + u_F > m g, i.e. it wants
-to climb) but tilts so far that its vertical part would not lift the vehicle gets its roll and pitch scaled
-down by one common factor, so that the vertical thrust is ``(1 + lift_margin) m g`` (or F, when F is smaller).
-The thrust and the yaw are kept; the scaled angles lie between the command's and zero, so inside the input box
-whenever the box contains zero attitude (it does in every scenario: the hover must be an admissible input).
-A command that does not ask to climb (F <= m g) is kept: the vehicle rests, as asked.
+So a follower that starts on the ground first **lifts off vertically** (docs/paper-notes.md, "The ground"):
+level (roll = pitch = yaw = 0), its thrust from a climb-rate loop, until it is ``clearance_m`` above the
+take-off point; only then do the formation's commands apply, and never again the lift-off (a vehicle that later
+comes near the ground is kept off it by the altitude floor, ``agents.control.altitude_guard``). The climb-rate
+loop asks for the vertical acceleration k_v (v_climb - v_z); the thrust that gives it level is
+    F = m (g + k_v (v_climb - v_z) + k_d v_z - w_z)
+(k_d the model's linear drag, w_z the disturbance estimate when there is one), clipped to the input box, so the
+lift-off command is always admissible. At rest the wish is k_v v_climb = 2 m/s^2, more than the box's 4 N on
+2.618 kg gives (1.53 m/s^2): the vehicle lifts at full thrust, level.
+
+The take-off point is where the *vehicle* says it is when it is armed on the ground, not the scenario's initial
+state: a real autopilot's altitude at rest is off by -0.68 to +0.85 m (PX4 SIH's EKF) or +0.05 to +0.12 m
+(ArduCopter, as its thrust unloads the legs), far beyond any contact tolerance.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,63 +31,57 @@ import numpy as np
 from agents.models import UavTranslationalModel
 from agents.scenario import AgentSpec
 
-CONTACT_TOLERANCE_M = 0.05
-"""Height above the take-off height within which a follower counts as on (or at) the ground: larger than a
-real autopilot's position noise on the ground (a few cm), small against any formation displacement."""
+CLEARANCE_M = 0.8
+"""Height above the take-off point at which the formation's commands take over: above the 0.5 m within which a
+tilt would catch a leg, with margin for the attitude lag (0.2 s at 1 m/s)."""
 
-LIFT_MARGIN = 0.05
-"""Vertical thrust of a lifting command, as a fraction above the weight: 5 % lifts at 0.49 m/s^2."""
+CLIMB_RATE_MPS = 1.0
+"""v_climb, the lift-off's vertical speed: reached 0.8 m up in ~1 s, slow enough to stop within the box."""
 
-_BISECTION_STEPS = 50
-"""Halvings of the tilt scale: 2^-50 of the command's tilt, far below any attitude loop's resolution."""
+CLIMB_GAIN_PER_S = 2.0
+"""k_v, the climb-rate loop's gain [1/s]: a 0.5 s time constant, slower than any autopilot's thrust response."""
 
 
 @dataclass(frozen=True)
 class Ground:
-    """A flat ground at the follower's take-off height (world z, up; the paper's frame)."""
+    """A flat ground at the follower's take-off point (world z, up; the paper's frame), and how to leave it."""
 
     altitude_m: float
-    contact_tolerance_m: float = CONTACT_TOLERANCE_M
-    lift_margin: float = LIFT_MARGIN
+    """The take-off point's altitude."""
+    clearance_m: float = CLEARANCE_M
+    climb_rate_mps: float = CLIMB_RATE_MPS
+    climb_gain_per_s: float = CLIMB_GAIN_PER_S
 
-    def near(self, state: np.ndarray) -> bool:
-        """Whether the follower is on the ground or within ``contact_tolerance_m`` of it (state [p; v], NWU)."""
-        return float(state[2]) <= self.altitude_m + self.contact_tolerance_m
+    def cleared(self, state: np.ndarray) -> bool:
+        """Whether the follower (state [p; v], NWU) is ``clearance_m`` or more above the take-off point."""
+        return float(state[2]) >= self.altitude_m + self.clearance_m
 
 
 def take_off_ground(spec: AgentSpec) -> Ground | None:
-    """The ground under follower i: at its initial altitude (it starts on the ground); None for non-UAV models."""
-    return Ground(float(spec.initial_state[2])) if spec.model_name == "uav" else None
+    """The ground under follower i at its scenario's initial altitude (a simulated world, where the vehicle
+    starts exactly there); None for non-UAV models. A real vehicle's ground is its own: ``ground_at``."""
+    return ground_at(spec, float(spec.initial_state[2]))
+
+
+def ground_at(spec: AgentSpec, altitude_m: float | None) -> Ground | None:
+    """The ground at the altitude the vehicle reported when armed on it; None (no lift-off) for non-UAV models
+    or when the vehicle was not on the ground (``altitude_m`` None: it was found flying)."""
+    if spec.model_name != "uav" or altitude_m is None or not np.isfinite(altitude_m):
+        return None
+    return Ground(float(altitude_m))
 
 
 def lift_off_input(model: UavTranslationalModel, ground: Ground, state: np.ndarray,
-                   u: np.ndarray) -> np.ndarray | None:
-    """The command with its tilt scaled so it lifts off (module docstring), or None when ``u`` needs no change.
+                   disturbance: np.ndarray | None = None) -> np.ndarray:
+    """The level, climbing command of the lift-off (module docstring), inside the input box.
 
-    ``u`` = [u_F, phi, theta, psi]; only phi and theta are changed, by one common factor in [0, 1).
+    ``state`` = [p; v] (NWU); ``disturbance``: w (3,) of the offset-free control, or None.
     """
-    if not ground.near(state):
-        return None
-    weight_n = model.mass_kg * model.gravity_mps2
-    thrust_n = weight_n + float(u[0])
-    if thrust_n <= weight_n:
-        return None  # it does not ask to climb: resting is what it asks for
-
-    def vertical_thrust(scale: float) -> float:
-        return thrust_n * math.cos(scale * float(u[1])) * math.cos(scale * float(u[2]))
-
-    wanted_n = min((1.0 + ground.lift_margin) * weight_n, thrust_n)
-    if vertical_thrust(1.0) >= wanted_n:
-        return None
-    # The vertical thrust falls monotonically as the tilt grows (|angles| <= pi/2): bisect for the largest scale.
-    lifting, too_far = 0.0, 1.0
-    for _ in range(_BISECTION_STEPS):
-        middle = 0.5 * (lifting + too_far)
-        if vertical_thrust(middle) >= wanted_n:
-            lifting = middle
-        else:
-            too_far = middle
-    shaped = np.array(u, dtype=float)
-    shaped[1] *= lifting
-    shaped[2] *= lifting
-    return shaped
+    vertical_speed = float(state[5])
+    wanted_mps2 = ground.climb_gain_per_s * (ground.climb_rate_mps - vertical_speed)
+    wanted_mps2 += model.linear_drag_per_s * vertical_speed  # the drag the thrust must beat (climbing: downward)
+    if disturbance is not None:
+        wanted_mps2 -= float(disturbance[2])
+    u = np.zeros(model.input_dim)
+    u[0] = model.mass_kg * wanted_mps2  # F - m g, level: u_F = m (k_v (v_climb - v_z) + k_d v_z - w_z)
+    return model.saturate(u)

@@ -28,6 +28,11 @@ class VehicleLink(Protocol):
         """Arm: called only when closed-loop control starts (just before the run's t = 0), so nothing flies open
         loop while the swarm gets ready. Returns once armed; a no-op for a vehicle that needs no arming."""
 
+    def take_off_altitude(self) -> float | None:
+        """The vehicle's altitude (the paper's z) when ``arm`` armed it on the ground: where it says its ground
+        is (a real autopilot's altitude at rest is not the scenario's). None if it was not armed from the ground
+        (found flying) or has no altitude (a model that is not a vehicle)."""
+
     def tick(self, t_s: float) -> None:
         """Advance to simulated time t_s (lockstep) under the held command; a no-op bookkeeping call otherwise."""
 

@@ -108,7 +108,8 @@ class MavlinkVehicleLink:
         tilt = settings.max_tilt_deg
         self._p = LinkParts(
             settings=settings, profile=profile, log=log, sync=sync, transport=transport, vehicle=vehicle,
-            telemetry=Telemetry(), stream=SetpointStream(settings, transport, sync.lock),
+            telemetry=Telemetry(None if settings.lockstep else settings.velocity_consistency_rad_s),
+            stream=SetpointStream(settings, transport, sync.lock),
             health=LinkHealth(log, profile.control_mode.name, settings.auto_reengage),
             commands=CommandClient(transport, sync, settings, target),
             params=ParameterClient(transport, sync, settings, profile, target),
@@ -132,6 +133,7 @@ class MavlinkVehicleLink:
         self._hover_thrust_source = "configuration" if settings.hover_thrust is not None else "unknown"
         self._tilt_compensation = bool(settings.angle_boost_compensation)
         self._acceleration = acceleration
+        self._take_off_altitude: float | None = None
 
     # ------------------------------------------------------------------------------------------------ public
 
@@ -225,16 +227,27 @@ class MavlinkVehicleLink:
             self._refuse_armed_elsewhere("arm")
             with self._lock:
                 # Disarmed, it is on the ground: from arming to the first command it idles there, not hovers.
-                if not p.vehicle.armed and p.stream.held_is_neutral:
+                on_ground = not p.vehicle.armed
+                if on_ground and p.stream.held_is_neutral:
                     p.stream.idle_on_ground = True
             self._setup.set_mode(mode, deadline, step=f"arm: set mode {mode.name}")
             self._setup.arm(deadline)
             with self._lock:
                 p.health.engage(p.telemetry.state_nwu)
+                state = p.telemetry.state_nwu
+                if on_ground and state is not None:
+                    # Where the vehicle says its ground is, idling there at arming (bridge: ground idle).
+                    self._take_off_altitude = float(state[2])
         finally:
             with self._lock:
                 p.stream.handshake = False
         self._log.info("vehicle %s engaged: armed in %s, the link flies it", p.vehicle.system_id, mode.name)
+
+    def take_off_altitude(self) -> float | None:
+        """The vehicle's altitude (NWU z) when arm() armed it from disarmed (on the ground); None if it was found
+        armed (flying) or not armed yet."""
+        with self._lock:
+            return self._take_off_altitude
 
     def tick(self, t_s: float) -> None:
         """Realtime: bookkeeping only. Lockstep: send the held setpoint stamped round(t_s * 1000) ms and wait
@@ -387,6 +400,7 @@ class MavlinkVehicleLink:
                 "heartbeat_age_s": None if v.last_heartbeat_s is None else now_s - v.last_heartbeat_s,
                 "state_age_s": None if telemetry.received_s is None else now_s - telemetry.received_s,
                 "attitude_paper_rad": telemetry.attitude_paper_rad,
+                "velocity_bias_mps": None if telemetry.consistency is None else telemetry.consistency.bias.tolist(),
                 "streaming": self._stream.streaming,
                 "signing": self.settings.signing_key_path is not None,
                 **self._p.counters_locked(),

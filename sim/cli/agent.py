@@ -11,7 +11,6 @@ from agents.bus import Bus, KeySpace
 from agents.errors import SwarmError
 from agents.follower import run_follower
 from agents.follower_core import FollowerCore
-from agents.ground import take_off_ground
 from agents.runtime import RunSettings, StopFlag, initial_epoch
 from agents.scenario import AgentSpec, Scenario
 from agents.vehicle_link import VehicleLink
@@ -100,8 +99,9 @@ def _run(args: argparse.Namespace) -> int:
         KeySpace(options.prefix, options.run or "default"), options.mode, options.duration_s,
         initial_epoch(args.epoch), args.links or scenario.runtime.links, mpc_phase_ticks=args.mpc_phase,
     )
-    # Real vehicles start on the ground, and so do the simulated ones and the plants of `swarm up`.
-    core = FollowerCore(scenario, args.id, ground=take_off_ground(spec))
+    # Real vehicles start on the ground, and so do the simulated ones and the plants of `swarm up`: the follower
+    # takes its ground from the vehicle when it arms it (Follower._ground_from_vehicle).
+    core = FollowerCore(scenario, args.id)
     with Bus(options.router) as bus:
         reason = run_follower(core, bus, link, settings, stop, start_timeout_s=args.start_timeout)
     log.info("follower %d stopping: %s", args.id, reason)

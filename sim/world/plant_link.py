@@ -90,6 +90,13 @@ class PlantLink:
     def arm(self, timeout_s: float) -> None:
         """An in-process plant needs no arming."""
 
+    def take_off_altitude(self) -> float | None:
+        """The plant's altitude at the start (it starts on its ground); None for a plant resumed mid-flight from
+        its checkpoint, or one that is not a UAV (no altitude)."""
+        if self.resumed or self.plant.state.shape[0] != 6:
+            return None
+        return float(self.plant.state[2])
+
     def close(self) -> None:
         # The newest state for whoever runs this plant next (only if it ran: never overwrite with a fresh plant).
         if self.checkpoint is not None and self._started:

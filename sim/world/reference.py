@@ -69,7 +69,7 @@ class ClosedLoop:
         self.closed_loop = closed_loop
         self.faults = LinkFaults(scenario, seed)
         self.leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, self.step_s)
-        self.followers = [FollowerCore(scenario, a.id, mpc=None if closed_loop else _NoMpc(),  # type: ignore[arg-type]
+        self.followers = [FollowerCore(scenario, a.id, observers_only=not closed_loop,
                                        ground=take_off_ground(a) if ground else None)
                           for a in scenario.agents]
         self.plants = [Plant.for_agent(a, ground=ground) for a in scenario.agents] if closed_loop else []
@@ -181,7 +181,3 @@ def run_reference(
     if progress is not None:
         progress(1.0)
     return ReferenceResult(log, loop.followers)
-
-
-class _NoMpc:
-    """Stands in for the MPC when only the observers run (nothing is ever asked of it)."""

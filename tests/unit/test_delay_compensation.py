@@ -127,7 +127,7 @@ def test_the_reference_channel_gives_the_message_its_delay_as_age(ex2: Scenario)
     due = sent_tick + 1 + 10
     assert channel.deliver_due(due - 1) == []
     [(delivered, weight)] = channel.deliver_due(due)
-    follower = FollowerCore(ex2, 1, mpc=object())  # type: ignore[arg-type]
+    follower = FollowerCore(ex2, 1, observers_only=True)
     nb = follower.neighbour(delivered, weight, now_s=(due - 1) * h)
     assert nb.age_s == pytest.approx(0.2, abs=1e-12)
 

@@ -1,16 +1,15 @@
-"""The ground under a UAV follower: the truth plant's contact and the follower's lift-off rule (agents/ground.py)."""
+"""The ground under a UAV follower: the plant's contact and the follower's vertical lift-off (agents/ground.py)."""
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 
 import numpy as np
 import pytest
 
 from agents.follower_core import FollowerCore
-from agents.ground import LIFT_MARGIN, Ground, lift_off_input, take_off_ground
+from agents.ground import Ground, ground_at, lift_off_input, take_off_ground
 from agents.models import UavTranslationalModel
 from agents.mpc import FormationMpc
 from agents.scenario import load_scenario
@@ -30,47 +29,63 @@ def _vertical_thrust(u: np.ndarray) -> float:
     return (WEIGHT_N + u[0]) * math.cos(u[1]) * math.cos(u[2])
 
 
-def test_the_full_tilt_of_lemma_1_is_scaled_to_lift_at_the_margin() -> None:
-    # Example 2's first fallback command: +4 N at roll and pitch 0.5 rad lifts only 22.9 N of the 25.7 N weight.
-    u = np.array([4.0, 0.5, 0.5, 0.1])
-    assert _vertical_thrust(u) < WEIGHT_N
-    shaped = lift_off_input(MODEL, GROUND, AT_REST, u)
-    assert shaped is not None
-    # Bisection to 2^-50 of the tilt: the vertical thrust meets the margin within 1e-9 N.
-    assert _vertical_thrust(shaped) == pytest.approx((1.0 + LIFT_MARGIN) * WEIGHT_N, abs=1e-9)
-    assert shaped[0] == u[0] and shaped[3] == u[3]  # thrust and yaw kept
-    assert shaped[1] / u[1] == pytest.approx(shaped[2] / u[2], rel=1e-12)  # one factor: the tilt keeps its direction
-    assert 0.0 < shaped[1] < u[1]
-
-
-def test_no_change_in_flight_when_not_climbing_or_already_lifting() -> None:
-    tilted = np.array([4.0, 0.5, 0.5, 0.0])
-    above = AT_REST.copy()
-    above[2] = GROUND.contact_tolerance_m + 1e-3
-    assert lift_off_input(MODEL, GROUND, above, tilted) is None  # flying: the MPC's command stands
-    assert lift_off_input(MODEL, GROUND, AT_REST, np.array([-1.0, 0.5, 0.5, 0.0])) is None  # asks to stay down
-    assert lift_off_input(MODEL, GROUND, AT_REST, np.array([0.0, 0.3, 0.0, 0.0])) is None  # F = m g: no climb
-    assert lift_off_input(MODEL, GROUND, AT_REST, np.array([4.0, 0.1, 0.1, 0.0])) is None  # lifts as it is
-
-
-def test_a_small_climb_wish_is_levelled_so_that_it_lifts() -> None:
-    # F = m g + 0.5 N is less than (1 + margin) m g: only a level attitude puts all of it upward.
-    shaped = lift_off_input(MODEL, GROUND, AT_REST, np.array([0.5, 0.4, -0.3, 0.05]))
-    assert shaped is not None and _vertical_thrust(shaped) > WEIGHT_N
-    assert abs(shaped[1]) < 1e-6 and abs(shaped[2]) < 1e-6
-
-
-def test_over_the_whole_input_box_every_climb_wish_lifts_and_stays_in_the_box() -> None:
-    grid = [np.linspace(lo, hi, 9) for lo, hi in zip(MODEL.input_lower, MODEL.input_upper, strict=True)]
-    for values in itertools.product(*grid):
-        u = np.array(values)
-        shaped = lift_off_input(MODEL, GROUND, AT_REST, u)
-        applied = u if shaped is None else shaped
+def test_the_lift_off_is_level_climbing_and_inside_the_box() -> None:
+    # At rest the climb-rate loop asks for k_v v_climb = 2 m/s^2, more than the box's 4 N gives: full thrust, level.
+    u = lift_off_input(MODEL, GROUND, AT_REST)
+    np.testing.assert_array_equal(u, [MODEL.input_upper[0], 0.0, 0.0, 0.0])
+    climbing = AT_REST.copy()
+    climbing[5] = GROUND.climb_rate_mps
+    assert lift_off_input(MODEL, GROUND, climbing)[0] == pytest.approx(0.0, abs=1e-12)  # at the climb rate: hover
+    too_fast = AT_REST.copy()
+    too_fast[5] = 3.0 * GROUND.climb_rate_mps
+    np.testing.assert_array_equal(lift_off_input(MODEL, GROUND, too_fast), [MODEL.input_lower[0], 0.0, 0.0, 0.0])
+    for vz in np.linspace(-5.0, 5.0, 41):
+        state = AT_REST.copy()
+        state[5] = vz
+        applied = lift_off_input(MODEL, GROUND, state, np.array([0.0, 0.0, float(vz)]))
         assert np.all(applied >= MODEL.input_lower) and np.all(applied <= MODEL.input_upper)
-        if WEIGHT_N + u[0] > WEIGHT_N:  # it asks to climb: the applied command lifts off
-            assert _vertical_thrust(applied) > WEIGHT_N - 1e-9
-        else:
-            assert shaped is None
+        assert np.all(applied[1:] == 0.0)  # level, whatever the speed and the disturbance
+
+
+def test_the_lift_off_beats_the_drag_and_the_known_disturbance() -> None:
+    dragged = dataclasses.replace(MODEL, linear_drag_per_s=1.0)
+    state = AT_REST.copy()
+    state[5] = GROUND.climb_rate_mps  # at the climb rate the loop asks only for what holds it: k_d v_z - w_z
+    assert lift_off_input(dragged, GROUND, state)[0] == pytest.approx(MODEL.mass_kg * 1.0, rel=1e-12)
+    w = np.array([0.0, 0.0, 0.4])
+    assert lift_off_input(dragged, GROUND, state, w)[0] == pytest.approx(MODEL.mass_kg * 0.6, rel=1e-12)
+
+
+def _core_on(ground: Ground) -> FollowerCore:
+    scenario = load_scenario(EX2)
+    return FollowerCore(scenario, 1, ground=ground)
+
+
+def test_a_follower_lifts_off_until_the_clearance_then_flies_the_formation_for_good() -> None:
+    # A real autopilot's ground is where it says (+0.85 m seen on PX4 SIH): the lift-off starts from there.
+    ground = Ground(0.85)
+    core = _core_on(ground)
+    state = np.array([10.0, 0.0, 0.85, 0.0, 0.0, 0.0])
+    first = core.decide(state)
+    assert first.lift_off and np.all(first.input[1:] == 0.0) and first.input[0] > 0.0
+    state[2] = ground.altitude_m + ground.clearance_m - 1e-6
+    assert core.decide(state).lift_off
+    state[2] = ground.altitude_m + ground.clearance_m
+    cleared = core.decide(state)
+    assert not cleared.lift_off and not core.lifting
+    assert np.max(np.abs(cleared.input[1:3])) > 0.1  # 10 m from its slot: the formation's tilt
+    state[2] = ground.altitude_m  # back near the ground: the floor's business now, never the lift-off again
+    assert not core.decide(state).lift_off
+    assert core.lift_offs == 2
+
+
+def test_no_lift_off_for_a_vehicle_found_flying_or_the_paper_world() -> None:
+    core = _core_on(Ground(0.0))
+    core.set_ground(None)  # the vehicle was armed already: no ground known
+    assert not core.decide(np.array([10.0, 0.0, 0.0, 0.0, 0.0, 0.0])).lift_off
+    assert core.mpc.min_altitude_m is None
+    assert ground_at(load_scenario(EX2).agent(1), None) is None
+    assert ground_at(load_scenario(SCENARIOS / "ex1.toml").agent(1), 0.0) is None
 
 
 def test_the_plant_rests_lifts_and_lands_on_its_ground() -> None:
@@ -117,9 +132,9 @@ def _formation_error_at(loop: ClosedLoop, agent_index: int, t_s: float) -> tuple
 
 
 def test_example_2_on_the_ground_lifts_off_instead_of_sitting_for_seconds() -> None:
-    # Follower 1's first commands tilt 0.5 rad: with the ground and no lift-off rule it sits on the ground for ~9 s
-    # (measured: 17 m from its place at t = 10 s); with the rule it is within centimetres by t = 10 s (measured
-    # 5e-3 m; the paper's world without a ground: 4e-3 m). Bounds: 0.1 m and 1 m, far from both.
+    # Follower 1's first commands tilt 0.5 rad: with the ground and no lift-off it sits on the ground for ~9 s
+    # (measured: 17 m from its place at t = 10 s); lifting off first it is within centimetres by t = 10 s
+    # (measured 3.9e-3 m; the paper's world without a ground: 4e-3 m). Bounds: 0.1 m and 1 m, far from both.
     scenario = load_scenario(EX2)
     lifted = ClosedLoop(scenario, seed=scenario.seed, ground=True)
     error, lowest = _formation_error_at(lifted, 0, 10.0)
@@ -167,7 +182,8 @@ def test_a_follower_on_a_ground_never_meets_it_at_speed() -> None:
     assert sink <= math.sqrt(2.0 * braking_mps2 * 0.5) + 1e-6
     assert error < 0.1
     unfloored = FollowerCore(scenario, 1, ground=take_off_ground(spec),
-                             mpc=FormationMpc(spec, scenario.timing, scenario.mpc, min_altitude_m=None))
+                             mpc=FormationMpc(spec, scenario.timing, scenario.mpc))
+    unfloored.mpc.min_altitude_m = None  # the ground without its floor
     sink, _ = _dive(unfloored, 25.0)
     assert sink > 3.0
 

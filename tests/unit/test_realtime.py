@@ -192,6 +192,9 @@ class FakeLink:
     def arm(self, timeout_s: float) -> None:
         self.armed_at = self.clock.now
 
+    def take_off_altitude(self) -> float | None:
+        return None  # Example 1's scalar followers have no ground
+
     def state(self, at_s: float | None = None) -> np.ndarray:
         return np.zeros(self.state_dim)
 
@@ -220,6 +223,11 @@ class FakeCore:
         self.mpc = FakeMpc()
         self.steps: list[float | None] = []
         self.decisions = 0
+        self.spec = scenario.agent(1)
+        self.ground: Any = None
+
+    def set_ground(self, ground: Any) -> None:
+        self.ground = ground
 
     def own_estimate(self, stamp_s: float) -> Estimate:
         o = self.observer
