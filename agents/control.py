@@ -125,12 +125,15 @@ def altitude_guard(model: FollowerModel, state: np.ndarray, u: np.ndarray, floor
     held move (z, z' under ``u``, constant acceleration) must keep that above the floor; along the move the
     stopping altitude only falls while sinking, so the end is the worst point. If it would not, brake now:
     a state from which braking stops above the floor stays so under braking, so by induction the vehicle
-    never goes below the floor (the paper's model: no drag, no attitude lag). Returns None when ``u`` is safe.
+    never goes below the floor (no attitude lag; a linear drag, which only shortens a sinking vehicle's stop, is
+    left out of the braking). Returns None when ``u`` is safe.
     """
     if not isinstance(model, UavTranslationalModel):
         raise ValueError(f"an altitude floor needs the UAV model, not {model.name!r}")
     brake = np.array([float(model.input_upper[0]), 0.0, 0.0, 0.0])
-    braking_mps2 = float(model.highest_derivative(state, brake)[2])  # u_F_max / m, level
+    at_rest = np.array(state, dtype=float)
+    at_rest[3:6] = 0.0  # a drag only helps a sinking vehicle brake: leave it out of the braking (conservative)
+    braking_mps2 = float(model.highest_derivative(at_rest, brake)[2])  # u_F_max / m, level
     if braking_mps2 <= 0.0:
         raise ValueError("an altitude floor needs an upper thrust bound above hover")
     z, w = float(state[2]), float(state[5])

@@ -148,6 +148,10 @@ class UavTranslationalModel(FollowerModel):
 
     mass_kg: float = 2.618
     gravity_mps2: float = 9.81
+    linear_drag_per_s: float = 0.0
+    """k_d: a linear drag -k_d v on the acceleration (beyond the paper, whose model has none: 0 there). Real
+    airframes and PX4 SIH (``SIH_KDV`` / ``SIH_MASS``, 1 1/s by default) have one; unmodelled, it is a
+    velocity-dependent disturbance that a constant bias estimate only follows on average (docs/vehicle.md)."""
 
     @property
     def attitude_inputs(self) -> tuple[int, ...]:
@@ -158,7 +162,10 @@ class UavTranslationalModel(FollowerModel):
         thrust_n = self.mass_kg * self.gravity_mps2 + u[0]
         direction = thrust_direction(u[1], u[2], u[3], ops)
         gravity = ops.stack([0.0, 0.0, -self.gravity_mps2])
-        return gravity + direction * (thrust_n / self.mass_kg)
+        acceleration = gravity + direction * (thrust_n / self.mass_kg)
+        if self.linear_drag_per_s == 0.0:
+            return acceleration  # the paper's model, bit for bit
+        return acceleration - self.linear_drag_per_s * ops.stack([x[3], x[4], x[5]])
 
     def invert(self, x: np.ndarray, desired_highest_derivative: np.ndarray) -> np.ndarray:
         """Thrust and attitude (yaw 0) that realise ``desired`` when they can, and come closest when they cannot.
@@ -173,7 +180,10 @@ class UavTranslationalModel(FollowerModel):
         """
         # Thrust vector m (a + g e3); its norm is the total thrust, its direction fixes roll and pitch at
         # yaw psi = 0 (the middle of the yaw box: yaw does not enter the translational error).
-        thrust_vector = self.mass_kg * (desired_highest_derivative + np.array([0.0, 0.0, self.gravity_mps2]))
+        wanted = desired_highest_derivative + np.array([0.0, 0.0, self.gravity_mps2])
+        if self.linear_drag_per_s != 0.0:
+            wanted = wanted + self.linear_drag_per_s * np.asarray(x[3:6], dtype=float)  # thrust also beats the drag
+        thrust_vector = self.mass_kg * wanted
         thrust_n = float(np.linalg.norm(thrust_vector))
         if thrust_n < 1e-9:
             return np.array([-self.mass_kg * self.gravity_mps2, 0.0, 0.0, 0.0])
@@ -224,7 +234,8 @@ MODEL_NAMES = (*EX1_DRIFTS, "uav")
 
 
 def build_model(name: str, input_lower: np.ndarray, input_upper: np.ndarray, params: dict[str, float]) -> FollowerModel:
-    """Construct a model by scenario name; ``params`` are model parameters (UAV: mass_kg, gravity_mps2)."""
+    """Construct a model by scenario name; ``params`` are model parameters (UAV: mass_kg, gravity_mps2,
+    linear_drag_per_s)."""
     lower = np.asarray(input_lower, dtype=float)
     upper = np.asarray(input_upper, dtype=float)
     if name in EX1_DRIFTS:
@@ -233,6 +244,7 @@ def build_model(name: str, input_lower: np.ndarray, input_upper: np.ndarray, par
         return UavTranslationalModel(
             name, 2, 3, 4, lower, upper,
             mass_kg=float(params.get("mass_kg", 2.618)), gravity_mps2=float(params.get("gravity_mps2", 9.81)),
+            linear_drag_per_s=float(params.get("linear_drag_per_s", 0.0)),
         )
     raise ValueError(f"unknown model {name!r}; known: {', '.join(MODEL_NAMES)}")
 

@@ -44,6 +44,11 @@ AGENT_KEYS = (
     "c", "Q", "R", "c_S0", "c_Delta0", "vehicle_url",
 )
 
+UAV_MODEL_PARAMS = ("mass_kg", "gravity_mps2", "linear_drag_per_s")
+"""The UAV model's ``model_params`` keys."""
+MAX_LINEAR_DRAG_PER_S = 10.0
+"""Largest linear drag coefficient accepted [1/s] (PX4 SIH's default is 1)."""
+
 
 def parse_scenario(data: dict[str, Any], source_path: str = "") -> Scenario:
     """Validate an already-parsed TOML document (see ``load_scenario``)."""
@@ -148,16 +153,27 @@ def _parse_agent(raw: Any, index: int, defaults: _Table, state_dim: int) -> Agen
             f"wrong dimension: model {model_name} has r*n = {r * n} states but leader.initial_state has {state_dim}",
         )
     params_table = a.table("model_params", {})
-    params = {k: params_table.number(k, positive=True) for k in list(params_table.data)}
     if model_name == "uav":
-        for k in params:
-            if k not in ("mass_kg", "gravity_mps2"):
-                raise ScenarioError(params_table.key(k), "unknown key; the UAV model takes mass_kg, gravity_mps2")
+        for k in params_table.data:
+            if k not in UAV_MODEL_PARAMS:
+                raise ScenarioError(params_table.key(k),
+                                    f"unknown key; the UAV model takes {', '.join(UAV_MODEL_PARAMS)}")
+        params = {k: params_table.number(k, positive=True)
+                  for k in ("mass_kg", "gravity_mps2") if k in params_table.data}
+        if "linear_drag_per_s" in params_table.data:
+            drag = params_table.number("linear_drag_per_s", minimum=0.0)
+            if drag > MAX_LINEAR_DRAG_PER_S:
+                raise ScenarioError(params_table.key("linear_drag_per_s"),
+                                    f"must be <= {MAX_LINEAR_DRAG_PER_S:g} 1/s (a drag time constant under "
+                                    f"{1 / MAX_LINEAR_DRAG_PER_S:g} s is not a multirotor), got {drag}")
+            params["linear_drag_per_s"] = drag
         # Example 2's values unless given: one place (the model's defaults) for every reader of the spec.
         params = {"mass_kg": UavTranslationalModel.mass_kg, "gravity_mps2": UavTranslationalModel.gravity_mps2,
                   **params}
-    elif params:
-        raise ScenarioError(params_table.key(next(iter(params))), f"model {model_name} takes no parameters")
+    elif params_table.data:
+        raise ScenarioError(params_table.key(next(iter(params_table.data))), f"model {model_name} takes no parameters")
+    else:
+        params = {}
     lower = a.vector("input_lower", m)
     upper = a.vector("input_upper", m)
     for j in range(m):
@@ -355,6 +371,7 @@ def _parse_mpc(m: _Table) -> MpcOptions:
         bias_limit_mps2=m.number("bias_limit_mps2", MpcOptions.bias_limit_mps2, minimum=0.0),
         attitude_delay_s=m.number("attitude_delay_s", MpcOptions.attitude_delay_s, minimum=0.0),
         attitude_lag_s=m.number("attitude_lag_s", MpcOptions.attitude_lag_s, minimum=0.0),
+        input_reference=m.boolean("input_reference", MpcOptions.input_reference),
         min_altitude_m=m.number("min_altitude_m") if m.has("min_altitude_m") else None,
     )
     if options.fallback_saturation_lower > 1.0:
