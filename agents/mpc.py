@@ -142,6 +142,8 @@ class FormationMpc:
         self._warm_lam_g: np.ndarray | None = None
         self.soft = options.lyapunov == "soft"
         self.with_disturbance = options.bias_estimation
+        self.input_reference = options.input_reference
+        """(16a)'s input cost about the reference trajectory's input (``reference_inputs``), not zero."""
         """The NLP takes a known disturbance w (``decide(disturbance=...)``); built only when asked, so the
         paper's problem stays exactly as it was otherwise."""
         self._build(tight)
@@ -200,7 +202,11 @@ class FormationMpc:
         root_q = ca.DM(_matrix_root(spec.state_weight))
         root_r = ca.DM(_matrix_root(spec.input_weight))
         residuals = [math.sqrt(w) * ca.mtimes(root_q, s_j) for w, s_j in zip(weights, slidings, strict=True)]
-        residuals += [math.sqrt(self.move_s) * ca.mtimes(root_r, u_moves[:, k]) for k in range(self.moves)]
+        # The input cost about u_ref (zero: the paper's |u|_R^2; with [mpc] input_reference the input that holds
+        # the reference trajectory, passed in per move: ``reference_inputs``).
+        input_reference = ca.SX.sym("u_ref", m, self.moves) if self.input_reference else ca.SX.zeros(m, self.moves)
+        residuals += [math.sqrt(self.move_s) * ca.mtimes(root_r, u_moves[:, k] - input_reference[:, k])
+                      for k in range(self.moves)]
         residual = ca.vertcat(*residuals)
         cost = ca.dot(residual, residual)
         # (16g) on the first move only.
@@ -224,6 +230,8 @@ class FormationMpc:
             decision = ca.vertcat(decision, slack)
         if disturbance is not None:
             params = ca.vertcat(params, disturbance)
+        if self.input_reference:
+            params = ca.vertcat(params, ca.vec(input_reference))
         nlp = {"x": decision, "p": params, "f": cost, "g": lyapunov}
         if self.options.solver == "ipopt" or tight:
             opts = {
@@ -305,6 +313,9 @@ class FormationMpc:
             x_init = np.append(x_init, max(0.0, slack0))  # the slack the warm start needs
         if w is not None:
             params = np.append(params, w)
+        if self.input_reference:
+            params = np.append(params, self.reference_inputs(leader, dynamics_matrix_estimate, displacement_estimate,
+                                                             w).reshape(-1, order="F"))
         args = {"x0": x_init, "p": params, "lbx": self._lbx, "ubx": self._ubx, "lbg": -np.inf, "ubg": 0.0}
         if self._warm_lam_x is not None:
             args["lam_x0"] = self._warm_lam_x
@@ -349,6 +360,27 @@ class FormationMpc:
         self._warm_lam_g = np.asarray(solution["lam_g"]).reshape(-1)
         return ControlDecision(applied, "mpc", elapsed, iterations, fallback.lyapunov_feasible, meets, sliding_norm,
                                elapsed_cpu)
+
+    def reference_inputs(self, leader: np.ndarray, dynamics_matrix_estimate: np.ndarray,
+                         displacement_estimate: np.ndarray, disturbance: np.ndarray | None) -> np.ndarray:
+        """u_ref (m, moves): per move, the input that gives the reference xi^p + Delta_hat its own highest
+        derivative at the move's midpoint (``model.invert``, the known disturbance taken off), inside the box.
+
+        ``leader``: xi^p on the RK4 grid (16d, f). The reference's highest derivative is the top segment of
+        S_hat xi^p (Delta_hat is constant).
+        """
+        model = self.model
+        n, rn = model.output_dim, model.state_dim
+        out = np.empty((model.input_dim, self.moves))
+        for k in range(self.moves):
+            point = leader[min(k * self.substeps + self.substeps // 2, leader.shape[0] - 1)]
+            reference = point + displacement_estimate
+            wanted = (dynamics_matrix_estimate @ point)[rn - n:]
+            if disturbance is not None:
+                wanted = wanted - disturbance
+            u = model.invert(reference, wanted)
+            out[:, k] = model.saturate(u) if np.all(np.isfinite(u)) else 0.0
+        return out
 
     def _warm_start(self, fallback_input: np.ndarray) -> np.ndarray:
         """The last solution's inputs shifted by one move (its last move repeated), or the fallback held."""

@@ -192,6 +192,11 @@ class MpcOptions:
     """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay [s]."""
     attitude_lag_s: float = 0.0
     """Time constant of the vehicle's attitude response, modelled where the state at t_k + delay is predicted [s]."""
+    input_reference: bool = False
+    """Beyond the paper: the input cost of (16a) about the input that holds the reference trajectory,
+    |u - u_ref|_R^2, instead of |u|_R^2 (``agents.mpc``). The paper's cost pulls every input toward zero, so a
+    follower that needs a steady tilt to follow (against a drag, or the leader's acceleration) lags behind by
+    what that pull is worth against Q: a steady offset that grows with the drag."""
     min_altitude_m: float | None = None
     """UAVs, beyond the paper: an altitude floor in the paper's frame (z up; e.g. the take-off height 0) that every
     decision keeps, MPC or fallback (``agents.control.altitude_guard``); None: off (the paper's examples)."""
