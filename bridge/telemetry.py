@@ -15,6 +15,7 @@ import numpy as np
 
 from bridge import frames
 from bridge._mavlink import mavutil
+from bridge.consistency import VelocityConsistency
 from bridge.profiles import FlightMode
 from bridge.sample_time import SampleClock, state_at
 
@@ -71,7 +72,9 @@ class VehicleView:
 class Telemetry:
     """The follower state from LOCAL_POSITION_NED (NWU) and the attitude, with when they were taken."""
 
-    def __init__(self) -> None:
+    def __init__(self, velocity_consistency_rad_s: float | None = None) -> None:
+        """``velocity_consistency_rad_s``: correct the reported velocity to integrate to the reported position
+        (``bridge.consistency``) with this bandwidth; None: the velocity as reported."""
         self.state_nwu: np.ndarray | None = None
         """(6,) [position (m); velocity (m/s)] in NWU, the last finite LOCAL_POSITION_NED; None once forgotten."""
         self.received_s: float | None = None
@@ -82,15 +85,21 @@ class Telemetry:
         self.attitude_paper_rad: tuple[float, float, float] | None = None
         """(phi, theta, psi) of the paper from ATTITUDE_QUATERNION / ATTITUDE."""
         self._sample_clock = SampleClock()  # the vehicle's time_boot_ms on our monotonic clock
+        self.consistency = None if velocity_consistency_rad_s is None else \
+            VelocityConsistency(velocity_consistency_rad_s)
+        """The velocity's bias estimate, or None when the velocity is handed over as reported."""
 
     def on_local_position(self, msg: Any, now_s: float) -> bool:
         """Take a LOCAL_POSITION_NED received at ``now_s``; False if it is not finite (dropped)."""
         state = frames.follower_state_nwu_from_local_position_ned(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
         if not np.all(np.isfinite(state)):
             return False
+        stamp_ms = int(msg.time_boot_ms)
+        if self.consistency is not None:
+            state[3:] = self.consistency.update(stamp_ms / 1000.0, state[:3], state[3:])
         self.state_nwu = state
         self.received_s = now_s
-        self.stamp_ms = int(msg.time_boot_ms)
+        self.stamp_ms = stamp_ms
         self._sample_clock.add(self.stamp_ms / 1000.0, now_s)
         self.local_position_count += 1
         return True
@@ -112,6 +121,8 @@ class Telemetry:
         """The vehicle was lost: no state until a new sample; what answers next may be a rebooted autopilot."""
         self.state_nwu = None
         self._sample_clock.reset()
+        if self.consistency is not None:
+            self.consistency.reset()
 
     def fresh_since(self, since_s: float | None) -> bool:
         """True if a sample arrived after ``since_s``."""
