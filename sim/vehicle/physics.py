@@ -14,6 +14,8 @@ Equations::
                                                          u_hover = MPC_THR_HOVER
     =>  v' = [0, 0, g] - (g u / u_hover) * R(q_actual)[:, 2]     (the mass cancels)
 
+With linear drag (``drag_per_s`` k > 0, PX4 SIH's ``SIH_KDV / SIH_MASS``) the acceleration gets ``- k v``.
+
 The largest thrust is therefore ``F_max = m g / u_hover`` (u = 1): 2 m g for the default hover thrust 0.5.
 
 Attitude response: ``q_actual`` follows the commanded attitude ``q_cmd`` with a first-order lag of time
@@ -33,6 +35,15 @@ vehicle is at the ground (``p_d >= ground_down_m``) and its net vertical acceler
 ground (``a_d >= 0``), it rests: ``p_d`` is clamped to the ground and the whole velocity is zero (no sliding).
 It lifts off as soon as the net acceleration points up. A vehicle reaching the ground in flight stops there (a
 fully inelastic impact, found at the exact crossing time of the constant-acceleration parabola).
+
+PX4 SIH's fake ground (``fake_ground``, ``src/modules/sih/sih.cpp`` ``equations_of_motion``): while the vehicle
+rests on the ground as above, judged at its *actual* attitude, SIH zeroes the body rates and integrates nothing,
+so the attitude is frozen: a vehicle that tilted while its thrust briefly exceeded its weight and then sank back
+stays tilted, and lifts off only once ``(g u / u_hover) cos(tilt) > g``.
+
+Drag (``drag_per_s`` > 0) is integrated in substeps of at most ``MAX_SUBSTEP_S`` with the acceleration at the
+substep's midpoint velocity (second order), since the exact exponential solution has no closed-form ground
+crossing; with ``drag_per_s`` = 0 and no fake ground the integration is exactly the one above.
 """
 
 from __future__ import annotations
@@ -195,6 +206,12 @@ class PhysicsParams:
     """Time constant of the first-order attitude response; 0 applies the commanded attitude instantly."""
     ground_down_m: float | None = 0.0
     """NED down coordinate of a flat ground; None: no ground at all (free fall is unbounded)."""
+    drag_per_s: float = 0.0
+    """Linear drag per unit mass k [1/s]: v' gets -k v (PX4 SIH: SIH_KDV / SIH_MASS); 0: no drag."""
+    fake_ground: bool = False
+    """PX4 SIH's ground: while resting on it (the net vertical acceleration into the ground at the *actual*
+    attitude) the attitude is frozen and the body rates are zero, so a vehicle tilted on the ground stays
+    tilted until its vertical thrust alone exceeds its weight."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mass_kg) and self.mass_kg > 0.0):
@@ -207,6 +224,8 @@ class PhysicsParams:
             raise ValueError(f"attitude_lag_s must be >= 0, got {self.attitude_lag_s!r}")
         if self.ground_down_m is not None and not math.isfinite(self.ground_down_m):
             raise ValueError(f"ground_down_m must be finite or None, got {self.ground_down_m!r}")
+        if not (math.isfinite(self.drag_per_s) and 0.0 <= self.drag_per_s <= 100.0):
+            raise ValueError(f"drag_per_s must be in [0, 100], got {self.drag_per_s!r}")
 
     @property
     def max_thrust_n(self) -> float:
@@ -347,6 +366,8 @@ def advance(
     rates = actuation.body_rates_radps
     ground = params.ground_down_m
     q_cmd = actuation.attitude_q
+    if params.fake_ground or params.drag_per_s > 0.0:
+        return _advance_substeps(state, actuation, dt_s, params)
     if rates is None and (lag == 0.0 or np.array_equal(state.attitude_q, q_cmd)):
         # attitude and thrust constant over the step: the acceleration is constant, integrate exactly
         a = acceleration_ned(q_cmd, actuation.thrust, params)
@@ -370,6 +391,50 @@ def advance(
             q_cmd = quat_normalize(quat_multiply(q_cmd, step_rotation))
     if lag == 0.0:
         q = q_cmd
+    return VehicleState(p, v, quat_normalize(q), on_ground), replace(actuation, attitude_q=q_cmd)
+
+
+def frozen_on_fake_ground(state: VehicleState, thrust: float, params: PhysicsParams) -> bool:
+    """True while SIH's fake ground holds the vehicle: touching the ground, not moving up, and the thrust at the
+    actual attitude not lifting it (``fake_ground`` only)."""
+    ground = params.ground_down_m
+    if not params.fake_ground or ground is None:
+        return False
+    p_d, v_d = float(state.position_ned_m[2]), float(state.velocity_ned_mps[2])
+    if p_d < ground - _GROUND_EPS_M or v_d < -_GROUND_EPS_M:
+        return False
+    return float(acceleration_ned(state.attitude_q, thrust, params)[2]) >= 0.0
+
+
+def _advance_substeps(
+    state: VehicleState, actuation: Actuation, dt_s: float, params: PhysicsParams
+) -> tuple[VehicleState, Actuation]:
+    """``advance`` with drag and / or SIH's fake ground: midpoint substeps of <= MAX_SUBSTEP_S."""
+    n = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
+    h = dt_s / n
+    lag, rates, ground, k = params.attitude_lag_s, actuation.body_rates_radps, params.ground_down_m, params.drag_per_s
+    p, v, q, q_cmd = state.position_ned_m, state.velocity_ned_mps, state.attitude_q, actuation.attitude_q
+    on_ground = state.on_ground
+    step_rotation = None if rates is None else quat_from_rotvec(rates * h)
+    half_rotation = None if rates is None else quat_from_rotvec(rates * (h / 2.0))
+    for _ in range(n):
+        q_cmd_mid = q_cmd if half_rotation is None else quat_multiply(q_cmd, half_rotation)
+        frozen = frozen_on_fake_ground(VehicleState(p, v, q, on_ground), actuation.thrust, params)
+        if frozen:
+            # SIH integrates nothing on its ground: position, attitude and (zero) velocity stay
+            p = p.copy()
+            p[2] = ground
+            v, on_ground = np.zeros(3), True
+        else:
+            q_mid = lagged_attitude(q, q_cmd_mid, h / 2.0, lag)
+            a_thrust = acceleration_ned(q_mid, actuation.thrust, params)
+            v_mid = v + (a_thrust - k * v) * (h / 2.0)  # drag at the substep's midpoint velocity
+            p, v, on_ground = constant_acceleration_motion(p, v, a_thrust - k * v_mid, h, ground)
+            q = lagged_attitude(q, q_cmd_mid, h, lag)
+        if step_rotation is not None:
+            q_cmd = quat_normalize(quat_multiply(q_cmd, step_rotation))
+        if lag == 0.0 and not frozen:
+            q = q_cmd
     return VehicleState(p, v, quat_normalize(q), on_ground), replace(actuation, attitude_q=q_cmd)
 
 
