@@ -181,6 +181,8 @@ class Launcher:
                     restartable=True)
                 agent_args += ["--vehicle", f"udpin:127.0.0.1:{api_port}", "--auto-reengage",
                                "--tlog", str(self.out / f"follower{spec.id}.tlog")]
+                if self.vehicle_profile == "ardupilot":  # that profile speaks as ArduCopter (docs/vehicle.md)
+                    agent_args += ["--autopilot", "ardupilot"]
             elif self.vehicles == "external":
                 # Vehicles this launcher does not own (PX4/ArduPilot SITL, real ones): never re-engaged by itself.
                 agent_args += ["--vehicle", external_vehicle_url(spec.vehicle_url, spec.id),

@@ -12,11 +12,13 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.vehicle.ardupilot import GUID_OPTIONS_THRUST_AS_THRUST, climb_rate_thrust
 from sim.vehicle.modes import (
     AUTO_MODES,
     PREVENT_ARMING_MODES,
@@ -28,7 +30,15 @@ from sim.vehicle.modes import (
 )
 from sim.vehicle.navigator import Navigator
 from sim.vehicle.params import ParamStore
-from sim.vehicle.physics import Actuation, PhysicsParams, VehicleState, advance, lag_body_rates
+from sim.vehicle.physics import (
+    Actuation,
+    PhysicsParams,
+    VehicleState,
+    advance,
+    frozen_on_fake_ground,
+    lag_body_rates,
+    quat_multiply,
+)
 from sim.vehicle.profiles import (
     IDEAL,
     ResponseProfile,
@@ -96,6 +106,20 @@ def landing_candidate(
     return specific_force >= 2.0
 
 
+def offboard_thrust(
+    thrust: float, state: VehicleState, profile: ResponseProfile, params: ParamStore, physics: PhysicsParams
+) -> float:
+    """The thrust flown for an offboard setpoint's thrust: as is (PX4); ArduCopter: a climb-rate command unless
+    GUID_OPTIONS has 8, then boosted by the *actual* tilt while ATC_ANGLE_BOOST is on."""
+    if profile.dialect == "ardupilot" and not int(params.get_or("GUID_OPTIONS", 8)) & GUID_OPTIONS_THRUST_AS_THRUST:
+        thrust = climb_rate_thrust(
+            thrust, -float(state.velocity_ned_mps[2]), physics.hover_thrust, physics.gravity_mps2
+        )
+    if profile.angle_boost and params.get_or("ATC_ANGLE_BOOST", 1.0) != 0.0:
+        thrust = min(1.0, thrust * angle_boost_factor(state.attitude_q))  # by the actual tilt, not the commanded
+    return thrust
+
+
 class Autopilot:
     """The observable part of PX4's commander for one multicopter (auto-mode targets: ``self.navigator``).
 
@@ -138,6 +162,9 @@ class Autopilot:
         self._landing_candidate_since: float | None = None
         self.navigator = Navigator(state, params, self.say)
         self.navigator.enter(self.nav, self.state, self.landed, self.home_ned)
+        self.mode_number: int | None = None  # ArduCopter's Mode::Number selected (dialect ardupilot), else None
+        # the estimator's attitude error at t (a body rotation): believed wrongly, so the command is flown turned by it
+        self.attitude_error: Callable[[float], np.ndarray] | None = None
 
     # ---------------------------------------------------------------- configuration
 
@@ -147,6 +174,7 @@ class Autopilot:
 
     def on_param_changed(self, name: str) -> None:
         """React to a parameter change (ideal profile: MPC_THR_HOVER changes the physics thrust mapping)."""
+        name = self.params.internal_name(name)
         if name == "MPC_THR_HOVER" and self.profile.hover_thrust_ratio is None:
             self.physics = replace(self.physics, hover_thrust=self.params.get(name))
 
@@ -164,10 +192,6 @@ class Autopilot:
     def _fallback_action(self) -> str:
         """COM_OBL_RC_ACT mapped to an action; the manual-mode fallbacks (0-2) become Hold (no RC here)."""
         return {3: "rtl", 4: "land", 6: "terminate", 7: "disarm"}.get(int(self.params.get("COM_OBL_RC_ACT")), "hold")
-
-    def arming_denied_reason(self, nav: NavState, signal_ok: bool) -> str | None:
-        """Why arming in nav would be denied (PX4 HealthAndArmingChecks::canArm), or None."""
-        return arming_denied_reason(nav, signal_ok)
 
     @property
     def base_mode(self) -> int:
@@ -208,6 +232,8 @@ class Autopilot:
     def body_rates(self) -> np.ndarray:
         """Body angular velocity reported in ATTITUDE (rad/s, FRD)."""
         applied = self.applied
+        if frozen_on_fake_ground(self.state, applied.thrust, self.physics):
+            return np.zeros(3)  # SIH zeroes the body rates on its ground
         if applied.body_rates_radps is not None:
             return applied.body_rates_radps
         return lag_body_rates(self.state.attitude_q, applied.attitude_q, self.physics.attitude_lag_s)
@@ -294,7 +320,7 @@ class Autopilot:
         """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1; PX4 checks external commands even when forced."""
         if self.armed:
             return ACCEPTED
-        reason = self.arming_denied_reason(self.nav, signal_ok)
+        reason = arming_denied_reason(self.nav, signal_ok)
         if reason is not None:
             self.say(SEVERITY_CRITICAL, f"Arming denied: {reason}")
             return TEMPORARILY_REJECTED
@@ -364,9 +390,8 @@ class Autopilot:
 
     def _chunk_limit(self) -> float:
         uses_controller = self.armed and self.nav not in (NavState.OFFBOARD, NavState.TERMINATION)
-        boosts = self.profile.angle_boost and self.armed and self.nav == NavState.OFFBOARD  # boost follows tilt
-        if boosts:
-            return BOOST_CHUNK_S
+        if self.profile.angle_boost and self.armed and self.nav == NavState.OFFBOARD:
+            return BOOST_CHUNK_S  # the boost (and a climb-rate loop) follows the tilt and speed
         return CONTROL_DT_S if uses_controller else OFFBOARD_CHUNK_S
 
     def _learn_hover_thrust(self, dt_s: float) -> None:
@@ -483,8 +508,11 @@ class Autopilot:
             sp = self._flown_setpoint
             if sp is None:
                 return Actuation(self.navigator.level_attitude(), 0.0)
-            thrust = sp.thrust
-            if self.profile.angle_boost:  # ArduPilot: boosted by the actual tilt, not the commanded one
-                thrust = min(1.0, thrust * angle_boost_factor(self.state.attitude_q))
-            return Actuation(sp.attitude_q, thrust, sp.body_rates_radps)
-        return self.navigator.actuation(self.nav, self.state, self.landed, self.home_ned, self.physics.gravity_mps2)
+            thrust = offboard_thrust(sp.thrust, self.state, self.profile, self.params, self.physics)
+            actuation = Actuation(sp.attitude_q, thrust, sp.body_rates_radps)
+        else:
+            g = self.physics.gravity_mps2
+            actuation = self.navigator.actuation(self.nav, self.state, self.landed, self.home_ned, g)
+        if self.attitude_error is None or actuation.body_rates_radps is not None:
+            return actuation
+        return replace(actuation, attitude_q=quat_multiply(actuation.attitude_q, self.attitude_error(self.t)))

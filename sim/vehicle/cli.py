@@ -16,11 +16,12 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from sim.vehicle.ardupilot import ARDUPILOT_PARAMS, BOOT_MODE, COPTER_MODES
 from sim.vehicle.autopilot import Autopilot
 from sim.vehicle.framing import load_signing_key
 from sim.vehicle.links import LinkConfig
 from sim.vehicle.node import NodeConfig, VehicleNode
-from sim.vehicle.params import ParamStore
+from sim.vehicle.params import PX4_PARAMS, ParamStore
 from sim.vehicle.physics import PhysicsParams, VehicleState
 from sim.vehicle.profiles import PROFILES
 from sim.vehicle.telemetry import GeoOrigin
@@ -78,9 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile",
         choices=tuple(PROFILES),
         default="ideal",
-        help="response profile: ideal (instant attitude, true hover = MPC_THR_HOVER), px4 (PX4 SIH's "
-        "identified attitude delay and lag, true hover thrust 2 %% below MPC_THR_HOVER) or ardupilot "
-        "(ArduCopter's delay and lag, angle boost by the actual tilt, hover-thrust learning); see docs/vehicle.md",
+        help="response profile: ideal (instant attitude, true hover = MPC_THR_HOVER), px4 (PX4 SIH: identified "
+        "attitude delay and lag, true hover thrust 2 %% below MPC_THR_HOVER, linear drag, fake ground, EKF noise) "
+        "or ardupilot (speaks as ArduCopter; its delay and lag, angle boost by the actual tilt, hover-thrust "
+        "learning); see docs/vehicle.md",
     )
     phy.add_argument(
         "--hover-thrust",
@@ -102,6 +104,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     phy.add_argument(
         "--attitude-delay-s", type=float, default=None, help="offboard setpoint delay [s]; unset: the profile's"
+    )
+    phy.add_argument(
+        "--drag-per-s", type=float, default=None,
+        help="linear drag per unit mass [1/s] (PX4 SIH: SIH_KDV / SIH_MASS); unset: the profile's (px4 1.0, else 0)",
+    )
+    phy.add_argument(
+        "--estimator-noise-scale", type=float, default=1.0,
+        help="multiplies the profile's estimator errors (px4: EKF-like coloured noise); 0 turns them off",
+    )
+    phy.add_argument(
+        "--altitude-offset-m", type=float, default=0.0,
+        help="reported altitude above the truth [m] (PX4's EKF read -0.68 to +0.85 m at rest); the truth stays",
+    )
+    phy.add_argument(
+        "--ekf-gps-delay-s", type=float, default=None,
+        help="position messages only this long after start [s] (unset: ardupilot 1.0, real ArduCopter SITL ~41; "
+        "px4 0)",
     )
     phy.add_argument("--noise-std", type=float, default=0.0, help="position [m] / velocity [m/s] noise std")
     phy.add_argument("--seed", type=int, default=None, help="noise seed (default: random, logged)")
@@ -140,7 +159,17 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         raise ValueError("--telemetry-rate-scale must be > 0")
     if not (math.isfinite(args.noise_std) and args.noise_std >= 0.0):
         raise ValueError("--noise-std must be >= 0")
+    if not (math.isfinite(args.altitude_offset_m) and abs(args.altitude_offset_m) <= 1000.0):
+        raise ValueError("--altitude-offset-m must be within [-1000, 1000]")
+    if not (math.isfinite(args.estimator_noise_scale) and 0.0 <= args.estimator_noise_scale <= 100.0):
+        raise ValueError("--estimator-noise-scale must be in [0, 100]")
+    if args.ekf_gps_delay_s is not None and not (
+        math.isfinite(args.ekf_gps_delay_s) and 0.0 <= args.ekf_gps_delay_s <= 3600.0
+    ):
+        raise ValueError("--ekf-gps-delay-s must be in [0, 3600]")
     profile = PROFILES[args.profile]
+    if args.drag_per_s is not None:
+        profile = replace(profile, drag_per_s=args.drag_per_s)
     hover_param = profile.default_hover_thrust if args.hover_thrust is None else args.hover_thrust
     if args.attitude_lag_s is not None:
         profile = replace(profile, attitude_lag_s=args.attitude_lag_s)
@@ -152,27 +181,41 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         hover_thrust=profile.true_hover_thrust(hover_param),
         attitude_lag_s=profile.attitude_lag_s,
         ground_down_m=None if args.no_ground else args.ground_down_m,
+        drag_per_s=profile.drag_per_s,
+        fake_ground=profile.fake_ground,
     )
+    ardu = profile.dialect == "ardupilot"
     params = ParamStore(
         {
             "MPC_THR_HOVER": hover_param,
             "COM_OBL_RC_ACT": 5 if args.failsafe == "hold" else 4,
             "MAV_SYS_ID": sysid,
-        }
+        },
+        ARDUPILOT_PARAMS if ardu else PX4_PARAMS,
     )
     state = VehicleState.initial(args.init_ned, args.init_vel_ned, 0.0, physics)
     autopilot = Autopilot(physics, params, state, profile=profile)
+    if ardu:
+        autopilot.change_mode(COPTER_MODES[BOOT_MODE].flies_as, signal_ok=False)  # disarmed: always allowed
+        autopilot.mode_number = BOOT_MODE
+    noise = profile.estimator_noise
+    if noise is not None and args.estimator_noise_scale != 1.0:
+        noise = noise.scaled(args.estimator_noise_scale)
     logger.info(
-        "response profile %s: setpoint delay %.3f s, attitude lag %.3f s, true hover thrust %.4f (MPC_THR_HOVER %.4f)",
+        "response profile %s (speaks %s): setpoint delay %.3f s, attitude lag %.3f s, true hover thrust %.4f "
+        "(hover parameter %.4f), drag %.2f 1/s, estimator noise %s",
         profile.name,
+        profile.dialect,
         profile.attitude_delay_s,
         profile.attitude_lag_s,
         physics.hover_thrust,
         hover_param,
+        physics.drag_per_s,
+        "off" if noise is None or args.estimator_noise_scale == 0.0 else f"x{args.estimator_noise_scale:g}",
     )
     signing_key = load_signing_key(args.signing_key) if args.signing_key is not None else None
     seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little")
-    if args.noise_std > 0.0:
+    if args.noise_std > 0.0 or noise is not None:
         logger.info("measurement noise seed %d", seed)
     host, remote = args.bind_host, args.remote_host
     links = [
@@ -204,6 +247,9 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         telemetry_rate_scale=args.telemetry_rate_scale,
         stats_file=args.stats_file,
         instance=instance,
+        estimator_noise=None if args.estimator_noise_scale == 0.0 else noise,
+        altitude_offset_m=args.altitude_offset_m,
+        ekf_gps_delay_s=(1.0 if ardu else 0.0) if args.ekf_gps_delay_s is None else args.ekf_gps_delay_s,
     )
     return VehicleNode(config, autopilot)
 

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.vehicle import ardupilot
 from sim.vehicle.modes import NavState
 from sim.vehicle.telemetry import STREAM_DEFAULT_HZ, default_interval_s
 
@@ -62,14 +63,32 @@ def _cmd_arm_disarm(req: CommandRequest) -> int:
     action = as_int(p[0])
     forced = as_int(p[1]) == FORCE_MAGIC
     if action == 1:
-        return ap.arm(req.signal_ok)
+        # ArduCopter arms in GUIDED_NOGPS without a setpoint stream (PX4 needs one for OFFBOARD)
+        return ap.arm(req.signal_ok or req.node.speaks_ardupilot)
     if action == 0:
         return ap.disarm(forced)
     ap.say(MAV.MAV_SEVERITY_CRITICAL, f"Unsupported ARM_DISARM param: {p[0]:.3f}")
     return UNSUPPORTED
 
 
+def _ardupilot_set_mode(req: CommandRequest) -> int:
+    """ArduCopter's DO_SET_MODE: param1 base mode (CUSTOM_MODE_ENABLED), param2 the mode number; FAILED for a
+    mode it does not know or cannot enter now (GCS_MAVLINK::_set_mode_common)."""
+    base, number = as_int(req.params[0]), as_int(req.params[1])
+    mode = None if base is None or number is None else ardupilot.requested_mode(base, number)
+    if mode is None:
+        return FAILED
+    ap = req.node.autopilot
+    # GUIDED_NOGPS is entered without a setpoint stream (it levels and holds until one arrives)
+    if not ap.change_mode(mode.flies_as, signal_ok=True):
+        return FAILED
+    ap.mode_number = mode.number
+    return ACCEPTED
+
+
 def _cmd_do_set_mode(req: CommandRequest) -> int:
+    if req.node.speaks_ardupilot:
+        return _ardupilot_set_mode(req)
     # PX4 casts the params to uint8; a non-finite one reads as 0 here
     base, main, sub = ((as_int(x) or 0) & 0xFF for x in req.params[:3])
     from_qgc = req.source_component == QGC_COMPONENT_ID
@@ -109,7 +128,9 @@ def _cmd_set_message_interval(req: CommandRequest) -> int:
         # at most 1 kHz (the loop's tick floor is 2 ms anyway), at least once in ~11 days
         stream.interval_s = min(1e6, max(1e-3, interval_us / 1e6))
     else:
-        stream.interval_s = default_interval_s(msg_id, link.is_api, req.node.config.telemetry_rate_scale)
+        stream.interval_s = default_interval_s(
+            msg_id, link.is_api, req.node.config.telemetry_rate_scale, silent=req.node.speaks_ardupilot
+        )
     stream.next_due = req.node.now_s()
     return ACCEPTED
 

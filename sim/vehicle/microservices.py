@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.vehicle import ardupilot
 from sim.vehicle.params import ParamRefused
 
 if TYPE_CHECKING:
@@ -28,10 +29,13 @@ MAV = mavlink2  # enum and message constants of the common dialect
 # ---------------------------------------------------------------- parameters
 
 
-def _send_param(node: VehicleNode, link: Link, addr: Address, name: str) -> None:
+def _send_param(node: VehicleNode, link: Link, addr: Address, name: str, by_name: bool = False) -> None:
     store = node.autopilot.params
     value, ptype = store.wire_value(name)
-    msg = link.mav.param_value_encode(name.encode(), value, ptype, len(store), store.index(name))
+    index = store.index(name)
+    if by_name and store.dialect.read_by_name_index is not None:
+        index = store.dialect.read_by_name_index  # ArduPilot answers a read by name with 65535
+    msg = link.mav.param_value_encode(name.encode(), value, ptype, len(store), index)
     node.send(link, msg, [addr])
 
 
@@ -60,7 +64,7 @@ def _on_param_request_read(node: VehicleNode, link: Link, msg: Any, addr: Addres
             node.counters["param_unknown"] += 1
             node.statustext(MAV.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
             return
-    _send_param(node, link, addr, name)
+    _send_param(node, link, addr, name, by_name=index < 0)
 
 
 def _on_param_set(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
@@ -73,13 +77,34 @@ def _on_param_set(node: VehicleNode, link: Link, msg: Any, addr: Address) -> Non
         node.statustext(MAV.MAV_SEVERITY_WARNING, refused.text)
         logger.warning("PARAM_SET %s = %r (type %d) refused: %s", name, msg.param_value, msg.param_type, refused)
         if name in store:  # the unchanged value: how a refused set shows in MAVLink (the client's did not take)
-            _send_param(node, link, addr, name)
+            _send_param(node, link, addr, name, by_name=True)
         return
     node.catch_up()  # the old value applied until now
     store.set(name, value)
     node.autopilot.on_param_changed(name)
     logger.info("param %s set to %g", name, store.get(name))
-    _send_param(node, link, addr, name)
+    _send_param(node, link, addr, name, by_name=True)
+
+
+# ---------------------------------------------------------------- ArduPilot's stream requests
+
+
+def _on_request_data_stream(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+    """REQUEST_DATA_STREAM (ArduPilot): start (at req_message_rate Hz) or stop a group of messages on this link;
+    PX4 does not implement it (counted, ignored)."""
+    if not node.speaks_ardupilot:
+        node.counters["unhandled_message"] += 1
+        return
+    ids = ardupilot.data_stream_messages(int(msg.req_stream_id))
+    if not ids:
+        node.counters["data_stream_unknown"] += 1
+        return
+    rate_hz = int(msg.req_message_rate)
+    interval = 1.0 / min(rate_hz, 400) if int(msg.start_stop) and rate_hz > 0 else 0.0
+    for msg_id in ids:
+        stream = link.streams[msg_id]
+        stream.interval_s = interval
+        stream.next_due = node.now_s()
 
 
 # ---------------------------------------------------------------- mission (always empty)
@@ -125,6 +150,7 @@ MESSAGE_HANDLERS: dict[str, Callable[[VehicleNode, Link, Any, Address], None]] =
     "PARAM_REQUEST_LIST": _on_param_request_list,
     "PARAM_REQUEST_READ": _on_param_request_read,
     "PARAM_SET": _on_param_set,
+    "REQUEST_DATA_STREAM": _on_request_data_stream,
     "MISSION_REQUEST_LIST": _on_mission_request_list,
     "MISSION_COUNT": _on_mission_count,
     "MISSION_CLEAR_ALL": _on_mission_clear_all,

@@ -33,7 +33,8 @@ from sim.vehicle.commands import COMMAND_HANDLERS, UNSUPPORTED, CommandRequest
 from sim.vehicle.links import COMPONENT_ID, Address, Link, LinkConfig, LinkSet
 from sim.vehicle.microservices import MESSAGE_HANDLERS
 from sim.vehicle.modes import NavState
-from sim.vehicle.physics import quat_normalize
+from sim.vehicle.noise import EstimatorNoise, EstimatorNoiseModel
+from sim.vehicle.physics import quat_from_euler, quat_normalize
 from sim.vehicle.telemetry import STREAM_DEFAULT_HZ, GeoOrigin, Stream, Telemetry, default_interval_s
 
 logger = logging.getLogger(__name__)
@@ -58,6 +59,7 @@ TARGETED_MSG_TYPES = frozenset(
         "MISSION_CLEAR_ALL",
         "MISSION_SET_CURRENT",
         "SET_MODE",
+        "REQUEST_DATA_STREAM",
     }
 )
 """Message types with target_system / target_component: dropped (``wrong_target``) unless for us."""
@@ -87,6 +89,12 @@ class NodeConfig:
     """Where to write the counters as JSON at exit."""
     instance: int = 0
     """PX4 SITL instance number (only reported)."""
+    estimator_noise: EstimatorNoiseModel | None = None
+    """The estimator's coloured errors on what is reported (the profile's, ``sim.vehicle.noise``); None: none."""
+    altitude_offset_m: float = 0.0
+    """The reported altitude is this much above the truth (an EKF's altitude at rest is not 0)."""
+    ekf_gps_delay_s: float = 0.0
+    """Position messages exist only this long after start (ArduCopter: once its EKF uses GPS) [s, wall]."""
 
 
 class VehicleNode:
@@ -110,6 +118,11 @@ class VehicleNode:
         self._sim_ms = 0  # lockstep physics time [ms]
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
+        self._ekf_announced = config.ekf_gps_delay_s <= 0.0
+        estimator = None
+        if config.estimator_noise is not None:
+            estimator = EstimatorNoise(config.estimator_noise, config.seed)
+            autopilot.attitude_error = lambda t_s: quat_from_euler(*estimator.at(t_s)[2])
         self.telemetry = Telemetry(
             autopilot,
             config.origin,
@@ -120,8 +133,20 @@ class VehicleNode:
             self.time_boot_ms,
             self._signal_ok,
             wall_clock,
+            estimator,
+            config.altitude_offset_m,
+            self.position_valid,
         )
         autopilot.set_origin_altitude(config.origin.alt_m)
+
+    @property
+    def speaks_ardupilot(self) -> bool:
+        """True for the ArduCopter dialect (modes, parameters, streams)."""
+        return self.autopilot.profile.dialect == "ardupilot"
+
+    def position_valid(self) -> bool:
+        """The position messages exist (ArduCopter: ``ekf_gps_delay_s`` after start, in wall time as SITL's)."""
+        return self.now_s() >= self.config.ekf_gps_delay_s
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -132,7 +157,8 @@ class VehicleNode:
         scale = self.config.telemetry_rate_scale
         for link in self._links.links:
             for msg_id in STREAM_DEFAULT_HZ:
-                link.streams[msg_id] = Stream(default_interval_s(msg_id, link.is_api, scale), now)
+                interval = default_interval_s(msg_id, link.is_api, scale, silent=self.speaks_ardupilot)
+                link.streams[msg_id] = Stream(interval, now)
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
@@ -200,6 +226,9 @@ class VehicleNode:
             now = self.now_s()
             if not self.config.lockstep:
                 self.autopilot.advance_to(now)
+            if not self._ekf_announced and self.position_valid():
+                self._ekf_announced = True
+                self.statustext(MAV.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")  # as ArduCopter says it
             self._send_due_streams(now)
             self._flush_statustexts()
             self._links.flush()
@@ -344,6 +373,8 @@ class VehicleNode:
             q = np.array(msg.q, dtype=float)
             if not np.all(np.isfinite(q)) or float(q @ q) < 1e-6:
                 return "invalid"
+            if self.speaks_ardupilot and abs(math.sqrt(float(q @ q)) - 1.0) > 1e-3:
+                return "invalid"  # ArduPilot ignores a quaternion that is not unit length within 1e-3
             return OffboardSetpoint(quat_normalize(q), min(1.0, max(0.0, thrust)), None, mask)
         rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], dtype=float)
         if mask & MAV.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE:
@@ -366,8 +397,6 @@ class VehicleNode:
 
     # ---------------------------------------------------------------- commands
 
-    # ---------------------------------------------------------------- commands
-
     def _on_command_long(self, link: Link, msg: Any, addr: Address) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         self._handle_command(link, msg, addr, int(msg.command), params)
@@ -378,9 +407,13 @@ class VehicleNode:
         self._handle_command(link, msg, addr, int(msg.command), params)
 
     def _on_set_mode(self, link: Link, msg: Any, addr: Address) -> None:
-        # PX4 turns the deprecated SET_MODE into MAV_CMD_DO_SET_MODE and acknowledges that command
+        # PX4 (and ArduPilot) turn the deprecated SET_MODE into MAV_CMD_DO_SET_MODE and acknowledge that command
         custom = int(msg.custom_mode)
-        params = (float(msg.base_mode), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF), 0.0, 0.0, 0.0, 0.0)
+        if self.speaks_ardupilot:  # param2 is the mode number itself
+            params = (float(msg.base_mode), float(custom), 0.0, 0.0, 0.0, 0.0, 0.0)
+        else:
+            params = (float(msg.base_mode), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF), 0.0, 0.0,
+                      0.0, 0.0)
         self._handle_command(link, msg, addr, MAV.MAV_CMD_DO_SET_MODE, params)
 
     def _handle_command(self, link: Link, msg: Any, addr: Address, command: int, p: Sequence[float]) -> None:

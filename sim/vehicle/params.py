@@ -52,6 +52,12 @@ class ParamSpec:
     where PX4 gives none."""
     description: str
     """What the simulator does with it."""
+    wire_type: int | None = None
+    """MAV_PARAM_TYPE in PARAM_VALUE / PARAM_SET; None: INT32 if ``is_int`` else REAL32 (PX4 has only these).
+    ArduPilot's integers are INT8, INT16 or INT32."""
+    stands_for: str | None = None
+    """The internal (PX4) parameter whose value this one is, e.g. ArduPilot's MOT_THST_HOVER for MPC_THR_HOVER:
+    the autopilot reads the internal name, clients see this one."""
 
     def __post_init__(self) -> None:
         if len(self.name) > 16:
@@ -67,6 +73,13 @@ class ParamSpec:
     def range_text(self) -> str:
         """The range as written in refusals and docs, e.g. ``[0, 60]``."""
         return f"[{_number_text(self.minimum)}, {_number_text(self.maximum)}]"
+
+    @property
+    def param_type(self) -> int:
+        """The MAV_PARAM_TYPE it travels as."""
+        if self.wire_type is not None:
+            return self.wire_type
+        return MAV.MAV_PARAM_TYPE_INT32 if self.is_int else MAV.MAV_PARAM_TYPE_REAL32
 
     def violation(self, value: float) -> str | None:
         """Why ``value`` (already decoded) may not be set, or None. REAL32 bounds are compared in float32: the
@@ -140,6 +153,25 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 )
 
 
+PARAM_ENCODE_BYTEWISE = "bytewise"
+"""PX4: an integer's bytes are the float32 field's (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)."""
+PARAM_ENCODE_C_CAST = "c_cast"
+"""ArduPilot: an integer is cast to float (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)."""
+
+
+@dataclass(frozen=True)
+class ParamDialect:
+    """The parameters a client sees: the table and the integer encoding."""
+
+    specs: tuple[ParamSpec, ...]
+    """The public table (PARAM_REQUEST_LIST lists it, in name order)."""
+    encoding: str
+    """``PARAM_ENCODE_BYTEWISE`` or ``PARAM_ENCODE_C_CAST``."""
+    read_by_name_index: int | None = None
+    """param_index of a PARAM_VALUE answering a read by name; None: the parameter's index (PX4). ArduPilot
+    answers 65535."""
+
+
 class ParamRefused(ValueError):
     """A PARAM_SET the vehicle refuses; ``reason`` is the counter it is filed under, ``text`` the STATUSTEXT.
     (A ``ValueError`` only: the vehicle imports nothing from ``agents``, the project's error base included.)"""
@@ -160,16 +192,32 @@ def int_from_float_bits(value: float) -> int:
     return struct.unpack("<i", struct.pack("<f", value))[0]
 
 
-class ParamStore:
-    """The emulated PX4 parameters, indexed in name order (PX4 sorts its parameters by name)."""
+PX4_PARAMS = ParamDialect(PARAM_SPECS, PARAM_ENCODE_BYTEWISE)
+"""What PX4 shows: the internal table itself, INT32 bytewise."""
 
-    def __init__(self, overrides: dict[str, float] | None = None) -> None:
-        self._specs = {spec.name: spec for spec in sorted(PARAM_SPECS, key=lambda s: s.name)}
-        self._values: dict[str, float] = {name: spec.default for name, spec in self._specs.items()}
+
+class ParamStore:
+    """The emulated parameters, indexed in name order (PX4 and ArduPilot sort their parameters by name).
+
+    The autopilot reads and writes PX4's names (``PARAM_SPECS``, always all present); a client sees the
+    dialect's table, whose rows either stand for an internal parameter (``ParamSpec.stands_for``: one value,
+    two names) or hold a value of their own (ArduPilot's GUID_OPTIONS).
+    """
+
+    def __init__(self, overrides: dict[str, float] | None = None, dialect: ParamDialect = PX4_PARAMS) -> None:
+        self.dialect = dialect
+        self._internal = {spec.name: spec for spec in PARAM_SPECS}
+        self._specs = {spec.name: spec for spec in sorted(dialect.specs, key=lambda s: s.name)}
+        self._values: dict[str, float] = {name: spec.default for name, spec in self._internal.items()}
+        for name, spec in self._specs.items():
+            if spec.stands_for is not None:
+                self._values[spec.stands_for] = spec.default  # the dialect's default wins (MOT_THST_HOVER 0.39)
+            elif name not in self._internal:
+                self._values[name] = spec.default
         for name, value in (overrides or {}).items():
-            if name not in self._specs:
+            if name not in self._internal and name not in self._specs:
                 raise KeyError(f"unknown parameter {name!r}")
-            self._values[name] = float(int(value)) if self._specs[name].is_int else float(value)
+            self.set(name, value)
         self.names: tuple[str, ...] = tuple(self._specs)
 
     def __contains__(self, name: object) -> bool:
@@ -178,13 +226,26 @@ class ParamStore:
     def __len__(self) -> int:
         return len(self.names)
 
+    def _key(self, name: str) -> str:
+        spec = self._specs.get(name)
+        return spec.stands_for if spec is not None and spec.stands_for is not None else name
+
+    def internal_name(self, name: str) -> str:
+        """The name the autopilot knows a public parameter by (itself unless it stands for another)."""
+        return self._key(name)
+
     def get(self, name: str) -> float:
-        """Current value (ints as float)."""
-        return self._values[name]
+        """Current value (ints as float), by internal or public name."""
+        return self._values[self._key(name)]
+
+    def get_or(self, name: str, default: float) -> float:
+        """Current value, or ``default`` for a parameter this dialect does not have."""
+        return self._values.get(self._key(name), default)
 
     def is_int(self, name: str) -> bool:
-        """True for INT32 parameters."""
-        return self._specs[name].is_int
+        """True for integer parameters."""
+        spec = self._specs.get(name) or self._internal[self._key(name)]
+        return spec.is_int
 
     def index(self, name: str) -> int:
         """PARAM_VALUE param_index of a parameter."""
@@ -192,30 +253,37 @@ class ParamStore:
 
     def set(self, name: str, value: float) -> None:
         """Store a value (callers validate); ints are truncated."""
-        self._values[name] = float(int(value)) if self._specs[name].is_int else float(value)
+        self._values[self._key(name)] = float(int(value)) if self.is_int(name) else float(value)
 
     def spec(self, name: str) -> ParamSpec:
-        """The table row of a parameter."""
+        """The public table row of a parameter."""
         return self._specs[name]
 
     def decode_set(self, name: str, param_value: float, param_type: int) -> float:
-        """The value a PARAM_SET asks for, decoded (INT32 bytewise) and checked; raises ``ParamRefused`` for an
-        unknown name, the wrong type, a value that is not finite or outside the range. Stores nothing."""
+        """The value a PARAM_SET asks for, decoded (the dialect's integer encoding) and checked; raises
+        ``ParamRefused`` for an unknown name, the wrong type, a value that is not finite, not an integer (C-cast
+        encoding) or outside the range. Stores nothing."""
         spec = self._specs.get(name)
         if spec is None:
             raise ParamRefused("param_unknown", f"[pm] unknown param: {name}")
-        expected = MAV.MAV_PARAM_TYPE_INT32 if spec.is_int else MAV.MAV_PARAM_TYPE_REAL32
-        if param_type != expected:
+        if param_type != spec.param_type:
             raise ParamRefused("param_type_mismatch", f"[pm] param types mismatch param: {name}")
-        # the range is checked after decoding: an INT32 travels as its bytes, so 4 sent as a float reads 1082130432
-        value = float(int_from_float_bits(param_value)) if spec.is_int else float(param_value)
+        value = float(param_value)
+        if spec.is_int and self.dialect.encoding == PARAM_ENCODE_BYTEWISE:
+            # the range is checked after decoding: an INT32 travels as its bytes, so 4 sent as a float reads
+            # 1082130432
+            value = float(int_from_float_bits(param_value))
+        elif spec.is_int and math.isfinite(value) and not value.is_integer():
+            raise ParamRefused("param_rejected", f"[pm] {name} refused: not an integer")
         why = spec.violation(value)
         if why is not None:
             raise ParamRefused("param_rejected", f"[pm] {name} refused: {why}")
         return value
 
     def wire_value(self, name: str) -> tuple[float, int]:
-        """(param_value, param_type) as PX4 puts them in PARAM_VALUE (INT32 bytewise)."""
-        if self.is_int(name):
-            return float_bits_from_int(int(self._values[name])), MAV.MAV_PARAM_TYPE_INT32
-        return self._values[name], MAV.MAV_PARAM_TYPE_REAL32
+        """(param_value, param_type) as the autopilot puts them in PARAM_VALUE (integers bytewise or C-cast)."""
+        spec = self._specs[name]
+        value = self.get(name)
+        if spec.is_int and self.dialect.encoding == PARAM_ENCODE_BYTEWISE:
+            return float_bits_from_int(int(value)), spec.param_type
+        return value, spec.param_type

@@ -10,13 +10,17 @@ autopilots flying this project's agents (``python bench/identify_vehicle.py PATH
 * ``px4``: PX4 SIH (x quad). The offboard setpoint takes effect ``attitude_delay_s`` late, then the attitude
   follows it as a first-order lag of time constant ``attitude_lag_s`` (``sim.vehicle.physics``: along the
   geodesic); the true hover thrust is ``hover_thrust_ratio`` times the initial MPC_THR_HOVER and does not
-  change when the parameter is set (a parameter does not change a vehicle's mass).
-* ``ardupilot``: ArduCopter SITL (quad) in GUIDED_NOGPS with GUID_OPTIONS 8 (thrust, not climb rate), as far as
-  its response goes (the vehicle still speaks PX4's protocol): its identified delay and lag; the offboard thrust
+  change when the parameter is set (a parameter does not change a vehicle's mass). SIH's linear drag
+  (SIH_KDV / SIH_MASS, ``drag_per_s``) and fake ground (``fake_ground``); the EKF's coloured errors on the
+  reported position and velocity, and on the attitude the controller believes (``estimator_noise``,
+  ``sim.vehicle.noise``).
+* ``ardupilot``: ArduCopter SITL (quad), speaking as ArduCopter (``dialect``: ``sim.vehicle.ardupilot``), in
+  GUIDED_NOGPS with GUID_OPTIONS 8 (thrust, not climb rate): its identified delay and lag; the offboard thrust
   boosted by the *actual* tilt (ATC_ANGLE_BOOST, ``AC_AttitudeControl_Multi::get_throttle_boosted``); the
   true hover thrust below the parameter (MOT_THST_HOVER 0.39 against ~0.36), and hover-thrust learning
   (MOT_HOVER_LEARN, ``Copter::update_throttle_hover``) moving MPC_THR_HOVER, which stands for MOT_THST_HOVER
-  here, toward the throttle flown in level hover.
+  here, toward the throttle flown in level hover; the EKF altitude rising on the ground as the thrust unloads it
+  (``ground_unload_m``).
 
 Pure values and functions only.
 """
@@ -28,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.vehicle.noise import EstimatorNoiseModel, NoiseSpectrum
 from sim.vehicle.physics import VehicleState, body_z_axis_ned, quat_to_euler
 
 HOVER_LEARN_TC_S = 10.0  # AP_MOTORS_THST_HOVER_TC: time constant of ArduPilot's hover-throttle learner
@@ -55,6 +60,18 @@ class ResponseProfile:
     """Offboard thrust divided by the actual cos(tilt) (ArduPilot ATC_ANGLE_BOOST)."""
     hover_learning: bool = False
     """MPC_THR_HOVER learns the throttle flown in level hover (ArduPilot MOT_HOVER_LEARN = 2)."""
+    drag_per_s: float = 0.0
+    """Linear drag per unit mass [1/s] (PX4 SIH: SIH_KDV / SIH_MASS); ``--drag-per-s`` overrides it."""
+    fake_ground: bool = False
+    """PX4 SIH's ground: attitude frozen and body rates zero while resting on it (``sim.vehicle.physics``)."""
+    estimator_noise: EstimatorNoiseModel | None = None
+    """The estimator's error processes (``sim.vehicle.noise``); None: what is reported is the truth (plus the
+    white ``--noise-std``, if given)."""
+    dialect: str = "px4"
+    """What the vehicle speaks: ``px4`` (PX4's modes, parameters and streams) or ``ardupilot`` (ArduCopter's)."""
+    ground_unload_m: float = 0.0
+    """On the ground, the reported altitude rises by up to this much as the vertical thrust approaches the weight
+    (ArduCopter SITL: +0.05 to +0.12 m before lift-off)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.attitude_delay_s) and self.attitude_delay_s >= 0.0):
@@ -64,6 +81,12 @@ class ResponseProfile:
         ratio = self.hover_thrust_ratio
         if ratio is not None and not (math.isfinite(ratio) and ratio > 0.0):
             raise ValueError(f"hover_thrust_ratio must be > 0 or None, got {ratio!r}")
+        if not (math.isfinite(self.drag_per_s) and 0.0 <= self.drag_per_s <= 100.0):
+            raise ValueError(f"drag_per_s must be in [0, 100], got {self.drag_per_s!r}")
+        if self.dialect not in ("px4", "ardupilot"):
+            raise ValueError(f"dialect must be 'px4' or 'ardupilot', got {self.dialect!r}")
+        if not (math.isfinite(self.ground_unload_m) and 0.0 <= self.ground_unload_m <= 1.0):
+            raise ValueError(f"ground_unload_m must be in [0, 1], got {self.ground_unload_m!r}")
 
     def true_hover_thrust(self, mpc_thr_hover: float) -> float:
         """The physics' hover thrust for an initial MPC_THR_HOVER, clipped to (0, 1]."""
@@ -86,6 +109,25 @@ PX4 = ResponseProfile(
     # true hover ~0.49 against MPC_THR_HOVER 0.5: least squares with a linear drag term 0.492-0.500, and the
     # open-loop hover at u = 0.5 climbing steadily at 0.19 m/s against that drag gives 0.491
     hover_thrust_ratio=0.98,
+    # SIH_KDV 1.0 N/(m/s) on SIH_MASS 1 kg; identified (bench/identify_vehicle.py) as 1.04 / 1.04 (N / E) and
+    # 0.93 (D) 1/s on px4-sih-field5-follower1, 1.01 / 0.95 and 0.69 on px4-sih-ex2_one
+    drag_per_s=1.0,
+    fake_ground=True,
+    # PX4's EKF output error (bench/identify_vehicle.py --rest 10:66 on px4-sih-field5-follower3-stuck: 56 s
+    # frozen on SIH's ground, so every change reported is error): position N / E / D std 0.21 / 0.18 / 0.28 m,
+    # autocorrelation below zero after 6-10 s (second-order spectra of period 16-25 s, damping 0.2-0.6);
+    # velocity 0.26 / 0.26 / 0.15 m/s there, but in flight its v - dp/dt (error only) is 0.13-0.37 / 0.14-0.19
+    # m/s on three recordings, so the horizontal velocity std is set to 0.2 m/s to match flight; attitude
+    # roll / pitch 1.0 / 0.9 deg, yaw 1.7 deg. The attitude error is what the controller believes wrongly: the
+    # vehicle flies the command turned by it, and reports the command's response (see Autopilot)
+    estimator_noise=EstimatorNoiseModel(
+        position_ne=NoiseSpectrum(0.20, 18.0, 0.4),
+        position_d=NoiseSpectrum(0.28, 25.0, 0.2),
+        velocity_ne=NoiseSpectrum(0.20, 18.0, 0.35),
+        velocity_d=NoiseSpectrum(0.15, 18.0, 0.55),
+        attitude_rp=NoiseSpectrum(math.radians(0.95), 20.0, 0.35),
+        attitude_yaw=NoiseSpectrum(math.radians(1.7), 20.0, 0.4),
+    ),
 )
 
 ARDUPILOT = ResponseProfile(
@@ -100,10 +142,21 @@ ARDUPILOT = ResponseProfile(
     default_hover_thrust=0.39,
     angle_boost=True,
     hover_learning=True,
+    dialect="ardupilot",
+    # arducopter-ex2_one: armed at MOT_THST_HOVER on the ground, the EKF altitude rose to +0.12 m before
+    # lift-off; arducopter-field1-liftoff-breach: +0.10-0.11 m at 0.95 of the weight. Its EKF is otherwise
+    # nearly noiseless (v - dp/dt 0.01-0.03 m/s in flight): no estimator noise
+    ground_unload_m=0.12,
 )
 
 PROFILES: dict[str, ResponseProfile] = {profile.name: profile for profile in (IDEAL, PX4, ARDUPILOT)}
 """Profiles by name, as ``--profile`` selects them."""
+
+
+def ground_unload_height_m(profile: ResponseProfile, vertical_thrust_ratio: float) -> float:
+    """How far the reported altitude rises on the ground: ``ground_unload_m`` times the vertical thrust / weight
+    (clipped to [0, 1]): the ground stops pushing as the thrust takes the weight."""
+    return profile.ground_unload_m * min(1.0, max(0.0, vertical_thrust_ratio))
 
 
 def angle_boost_factor(attitude_q: np.ndarray) -> float:

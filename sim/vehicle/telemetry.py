@@ -18,9 +18,20 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.vehicle import ardupilot
 from sim.vehicle.autopilot import Autopilot
-from sim.vehicle.modes import NavState
-from sim.vehicle.physics import Actuation, VehicleState, quat_to_euler
+from sim.vehicle.modes import NavState, arming_denied_reason
+from sim.vehicle.noise import EstimatorNoise
+from sim.vehicle.physics import (
+    Actuation,
+    VehicleState,
+    acceleration_ned,
+    quat_conjugate,
+    quat_from_euler,
+    quat_multiply,
+    quat_to_euler,
+)
+from sim.vehicle.profiles import ground_unload_height_m
 
 MAV = mavlink2  # enum and message constants of the common dialect
 
@@ -59,11 +70,14 @@ SYS_STATUS_SENSORS = (
 """SYS_STATUS present / enabled bits (and healthy, except PREARM_CHECK while not armable)."""
 
 
-def default_interval_s(msg_id: int, api: bool, rate_scale: float = 1.0) -> float:
+def default_interval_s(msg_id: int, api: bool, rate_scale: float = 1.0, silent: bool = False) -> float:
     """Default stream interval [s] of a message on the API (or GCS) link; 0 means not streamed.
 
-    rate_scale multiplies every rate except HEARTBEAT's (``--telemetry-rate-scale``).
+    rate_scale multiplies every rate except HEARTBEAT's (``--telemetry-rate-scale``); silent: only HEARTBEAT
+    streams unasked (ArduPilot sends nothing else on a link until asked).
     """
+    if silent and msg_id != MAV.MAVLINK_MSG_ID_HEARTBEAT:
+        return 0.0
     rates = STREAM_DEFAULT_HZ.get(msg_id, (0.0, 0.0))
     hz = rates[0] if api else rates[1]
     if msg_id != MAV.MAVLINK_MSG_ID_HEARTBEAT:
@@ -121,7 +135,10 @@ class Telemetry:
     time_boot_ms() is the stamp of outgoing messages (physics time, or the lockstep sim time), signal_ok() the
     node's "live offboard stream" test (for the prearm bit), wall_time_s() the wall clock (SYSTEM_TIME).
     Reported position and velocity carry seeded Gaussian noise of std noise_std that depends only on
-    (seed, time_boot_ms), so a lockstep run is reproducible whatever the wall-clock timing.
+    (seed, time_boot_ms), so a lockstep run is reproducible whatever the wall-clock timing; with an ``estimator``
+    (the profile's coloured EKF errors, ``sim.vehicle.noise``) also its errors on position, velocity and
+    attitude; the reported altitude is ``altitude_offset_m`` (and the profile's ground unloading) above the
+    truth. position_valid() says whether the position messages exist yet (ArduCopter: once its EKF uses GPS).
     """
 
     def __init__(
@@ -135,8 +152,14 @@ class Telemetry:
         time_boot_ms: Callable[[], int],
         signal_ok: Callable[[], bool],
         wall_time_s: Callable[[], float],
+        estimator: EstimatorNoise | None = None,
+        altitude_offset_m: float = 0.0,
+        position_valid: Callable[[], bool] = lambda: True,
     ) -> None:
         self.autopilot = autopilot
+        self.estimator = estimator
+        self.altitude_offset_m = altitude_offset_m
+        self.position_valid = position_valid
         self.origin = origin
         self.sysid = sysid
         self.instance = instance
@@ -152,21 +175,53 @@ class Telemetry:
         """The current content of a message (packed with mav, a link's pymavlink encoder), or None if this
         vehicle cannot produce it."""
         encoder = ENCODERS.get(msg_id)
-        return None if encoder is None else encoder(self, mav)
+        if encoder is None:
+            return None
+        if msg_id in ardupilot.POSITION_MESSAGES and not self.position_valid():
+            return None  # no EKF origin yet
+        return encoder(self, mav)
 
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
         """Reported position and velocity: truth plus seeded noise depending only on (seed, time_boot_ms)."""
         state = self.autopilot.state
         std = self.noise_std
+        p, v = state.position_ned_m, state.velocity_ned_mps
+        if self.estimator is not None:
+            dp, dv, _ = self.estimator.at(self.time_boot_ms() / 1000.0)
+            p, v = p + dp, v + dv
+        up = self.altitude_offset_m + self.ground_unload_m()
+        if up != 0.0:
+            p = p - np.array([0.0, 0.0, up])  # reported higher than the truth: smaller down coordinate
         if std <= 0.0:
-            return state.position_ned_m, state.velocity_ned_mps
+            return p, v
         t_ms = self.time_boot_ms()
         cache = self._noise_cache
         if cache is None or cache[0] != t_ms:
             rng = np.random.default_rng([self.seed, t_ms])
             cache = (t_ms, rng.normal(0.0, std, 3), rng.normal(0.0, std, 3))
             self._noise_cache = cache
-        return state.position_ned_m + cache[1], state.velocity_ned_mps + cache[2]
+        return p + cache[1], v + cache[2]
+
+    def ground_unload_m(self) -> float:
+        """The profile's altitude error from the ground (ArduCopter SITL): on the ground ``ground_unload_m`` times
+        the vertical thrust / weight, in the air all of it (the estimate's zero is the loaded rest)."""
+        ap = self.autopilot
+        full = ap.profile.ground_unload_m
+        if full <= 0.0:
+            return 0.0
+        if not ap.state.on_ground:
+            return full if ap.have_taken_off or not ap.landed else 0.0
+        g = ap.physics.gravity_mps2
+        vertical = g - float(acceleration_ned(ap.state.attitude_q, ap.applied.thrust, ap.physics)[2])
+        return ground_unload_height_m(ap.profile, vertical / g)
+
+    def reported_attitude(self) -> np.ndarray:
+        """The attitude the estimator reports (4,): the truth turned back by its attitude error."""
+        q = self.autopilot.state.attitude_q
+        if self.estimator is None:
+            return q
+        _, _, euler = self.estimator.at(self.time_boot_ms() / 1000.0)
+        return quat_multiply(q, quat_conjugate(quat_from_euler(*euler)))
 
     def snapshot(self) -> Snapshot:
         """Derived telemetry values of the current state, computed once (many messages share them)."""
@@ -182,7 +237,7 @@ class Telemetry:
         ):
             return snap
         p, v = self.measured()
-        q = ap.state.attitude_q
+        q = self.reported_attitude()
         roll, pitch, yaw = quat_to_euler(q)
         lat, lon, alt = self.origin.to_global(p)
         snap = Snapshot(
@@ -221,6 +276,12 @@ def clamp_i32(value: float) -> int:
 
 def _encode_heartbeat(tm: Telemetry, mav: Any) -> Any:
     ap = tm.autopilot
+    if ap.profile.dialect == "ardupilot":
+        number = ap.mode_number or 0
+        return mav.heartbeat_encode(
+            MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_ARDUPILOTMEGA, ardupilot.base_mode(number, ap.armed), number,
+            ardupilot.system_status(ap.armed, ap.state.on_ground),
+        )
     return mav.heartbeat_encode(
         MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, ap.base_mode, ap.custom_mode, ap.system_status
     )
@@ -288,7 +349,7 @@ def _encode_gps_raw_int(tm: Telemetry, mav: Any) -> Any:
 def _encode_sys_status(tm: Telemetry, mav: Any) -> Any:
     ap = tm.autopilot
     health = SYS_STATUS_SENSORS
-    armable = ap.arming_denied_reason(ap.nav, tm.signal_ok()) is None
+    armable = arming_denied_reason(ap.nav, tm.signal_ok()) is None
     if not armable or ap.nav == NavState.TERMINATION:
         health &= ~MAV.MAV_SYS_STATUS_PREARM_CHECK  # bit 28 healthy only while armable, as on PX4
     return mav.sys_status_encode(SYS_STATUS_SENSORS, SYS_STATUS_SENSORS, health, 100, 16200, 100, 100, 0, 0, 0, 0, 0, 0)
@@ -381,11 +442,15 @@ def _encode_autopilot_version(tm: Telemetry, mav: Any) -> Any:
         | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
         | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     )
+    version = FLIGHT_SW_VERSION
+    if tm.autopilot.profile.dialect == "ardupilot":
+        caps |= MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        version = ardupilot.FLIGHT_SW_VERSION
     uid = (0x53494D00 << 16) | (tm.sysid << 8) | (tm.instance & 0xFF)
     return mav.autopilot_version_encode(
         caps,
-        FLIGHT_SW_VERSION,
-        FLIGHT_SW_VERSION,
+        version,
+        version,
         0,
         0,
         [0] * 8,

@@ -851,7 +851,8 @@ def test_an_armed_vehicle_idles_on_the_ground_until_the_first_command(
     # arming to t = 0 flew it open loop (measured: 0.62 m up after the 2.5 s arming lead of `swarm up`). From
     # arming to the first command the link streams the ground idle: it stays down, armed.
     log_path = tmp_path / "vehicle.log"
-    port = _start_simulated_vehicle(closer, log_path, "--profile", "px4")
+    # estimator noise off: the assertion is about the vehicle staying down, to the centimetre
+    port = _start_simulated_vehicle(closer, log_path, "--profile", "px4", "--estimator-noise-scale", "0")
     link = MavlinkVehicleLink(url=f"udpin:127.0.0.1:{port}", autopilot="px4", mass_kg=MASS_KG, pre_stream_s=0.5)
     closer.callback(link.close)
     link.start(timeout_s=20.0)

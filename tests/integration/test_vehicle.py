@@ -455,7 +455,10 @@ def test_lockstep_advances_time_exactly_and_measures_offboard_loss_in_sim_time(s
 
 
 def test_px4_profile_delays_and_lags_the_attitude_and_hovers_below_its_parameter(spawn, connect) -> None:
-    vehicle = spawn("--profile", "px4", "--lockstep", "--no-ground", "--init-ned", "0,0,-10")
+    # the profile's estimator noise off: this test checks the delay, lag and hover thrust to float32 precision
+    vehicle = spawn(
+        "--profile", "px4", "--lockstep", "--no-ground", "--init-ned", "0,0,-10", "--estimator-noise-scale", "0"
+    )
     c = connect(vehicle.api_remote)
     c.wait("HEARTBEAT", timeout_s=10.0)
     c.conn.mav.param_request_read_send(1, 1, b"MPC_THR_HOVER", -1)
