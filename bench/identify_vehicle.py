@@ -1,6 +1,6 @@
 """Identify a real autopilot's response from a .tlog of this project's follower link, and print the figures.
 
-    python bench/identify_vehicle.py PATH.tlog [PATH.tlog ...]
+    python -m bench.identify_vehicle PATH.tlog [PATH.tlog ...] [--rest T0:T1]
 
 Input: a .tlog written by ``swarm agent --tlog`` (both directions; pymavlink's ``_link`` is 1 for frames the
 agent sent, 0 for frames it received). Commands are the agent's SET_ATTITUDE_TARGETs (quaternion + thrust);
@@ -31,6 +31,21 @@ Hover thrust: along the vertical, with u the commanded normalised thrust, phi / 
 u_hover and k_drag by least squares, with a_down the derivative of the recorded down velocity over 0.2 s and
 u delayed by the identified roll+pitch delay. The drag term matters: Example 2 climbs at ~1 m/s for tens of
 seconds, and without it the fit reads the thrust that holds the climb against drag as hover thrust.
+
+Horizontal drag: along N and E, ``a = -(g u / u_hover) R(q)[:, 2] - k v`` with the identified u_hover; k by least
+squares per axis (PX4 SIH's SIH_KDV / SIH_MASS acts on N, E and D alike).
+
+Estimator noise (``--rest T0:T1``, seconds after the tlog's first frame, repeatable; default: the disarmed
+stretches): over a stretch where the vehicle is known to be still (disarmed on the ground, or frozen on SIH's
+fake ground), every change of the reported position, velocity and attitude is the estimator's error. Per channel,
+its standard deviation and its autocorrelation up to 12 s, and the second-order Gauss-Markov spectrum
+(``sim.vehicle.noise``: natural period, damping) whose autocorrelation is nearest. In flight the truth is not
+known, but ``v - dp/dt`` (the reported velocity against the derivative of the reported position over 0.2 s) is
+error only, since the true velocity is the true position's derivative: its RMS is printed for the flown intervals.
+
+Reporting latency: the age of each sample at arrival beyond the lower envelope (what the autopilot adds between
+its estimate's timestamp and the frame leaving), and the shift between the reported velocity and the
+acceleration the reported attitude predicts (0 if position and attitude are reported with the same latency).
 """
 
 from __future__ import annotations
@@ -67,6 +82,16 @@ class Recording:
     """(k,) vehicle time of each LOCAL_POSITION_NED sample on the agent's clock."""
     vel_ned: np.ndarray
     """(k, 3) recorded velocity NED [m/s]."""
+    pos_ned: np.ndarray
+    """(k, 3) recorded position NED [m]."""
+    pos_arrival_t: np.ndarray
+    """(k,) arrival time of each LOCAL_POSITION_NED [s, Unix]."""
+    att_arrival_t: np.ndarray
+    """(m,) arrival time of each attitude sample [s, Unix]."""
+    disarmed: list[tuple[float, float]]
+    """Intervals [start, end) disarmed (from the HEARTBEAT), on the agent's clock."""
+    t0: float
+    """Arrival time of the tlog's first frame [s, Unix] (``--rest`` is relative to it)."""
     flown: list[tuple[float, float]]
     """Intervals [start, end) armed in the offboard mode with setpoints arriving."""
     autopilot: str
@@ -116,12 +141,15 @@ def read_recording(path: str) -> Recording:
     att_q: list[tuple[float, int, float, float, float]] = []
     pos: list[tuple[float, int, float, float, float]] = []
     beats: list[tuple[float, bool]] = []
+    armed_beats: list[tuple[float, bool]] = []
     autopilot = "px4"
+    t0: float | None = None
     while True:
         msg = log.recv_match()
         if msg is None:
             break
         kind, t, sent = msg.get_type(), float(msg._timestamp), getattr(msg, "_link", 0) == 1
+        t0 = t if t0 is None else t0
         if sent and kind == "SET_ATTITUDE_TARGET":
             cmd.append((t, *quat_to_euler(np.asarray(msg.q, dtype=float)), float(msg.thrust)))
         elif not sent and kind == "ATTITUDE":
@@ -130,7 +158,7 @@ def read_recording(path: str) -> Recording:
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
             att_q.append((t, int(msg.time_boot_ms), *quat_to_euler(q)))
         elif not sent and kind == "LOCAL_POSITION_NED":
-            pos.append((t, int(msg.time_boot_ms), msg.vx, msg.vy, msg.vz))
+            pos.append((t, int(msg.time_boot_ms), msg.vx, msg.vy, msg.vz, msg.x, msg.y, msg.z))
         elif not sent and kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != 6:
             if msg.autopilot == 3:  # MAV_AUTOPILOT_ARDUPILOTMEGA
                 autopilot = "ardupilot"
@@ -138,6 +166,7 @@ def read_recording(path: str) -> Recording:
             else:
                 flying = msg.custom_mode == PX4_OFFBOARD
             beats.append((t, flying and bool(msg.base_mode & SAFETY_ARMED)))
+            armed_beats.append((t, not msg.base_mode & SAFETY_ARMED))
     att = att or att_q
     if not cmd or not att or not pos:
         raise ValueError(f"{path}: no SET_ATTITUDE_TARGET, ATTITUDE or LOCAL_POSITION_NED")
@@ -147,7 +176,26 @@ def read_recording(path: str) -> Recording:
     att_t = vehicle_to_agent_clock(a[:, 0], a[:, 1])
     pos_t = vehicle_to_agent_clock(p[:, 0], p[:, 1])
     flown = _flown_intervals(beats, c[:, 0])
-    return Recording(c[:, 0], c[:, 1:4], c[:, 4], att_t, a[:, 2:5], pos_t, p[:, 2:5], flown, autopilot)
+    disarmed = _intervals(armed_beats)
+    return Recording(
+        c[:, 0], c[:, 1:4], c[:, 4], att_t, a[:, 2:5], pos_t, p[:, 2:5], p[:, 5:8], p[:, 0], a[:, 0], disarmed,
+        float(t0 or 0.0), flown, autopilot,
+    )
+
+
+def _intervals(beats: list[tuple[float, bool]]) -> list[tuple[float, float]]:
+    """The intervals (between heartbeats) over which the flag held."""
+    out: list[tuple[float, float]] = []
+    start: float | None = None
+    for t, flag in beats:
+        if flag and start is None:
+            start = t
+        elif not flag and start is not None:
+            out.append((start, t))
+            start = None
+    if start is not None and beats:
+        out.append((start, beats[-1][0]))
+    return out
 
 
 def _flown_intervals(beats: list[tuple[float, bool]], cmd_t: np.ndarray) -> list[tuple[float, float]]:
@@ -281,30 +329,211 @@ def hover_thrust(rec: Recording, thrust_delay_s: float) -> HoverFit:
     return HoverFit(G_MPS2 / k, float(k_drag), G_MPS2 / k_no_drag, float(np.sqrt(np.mean(residual**2))))
 
 
+def horizontal_drag(rec: Recording, hover_thrust_n: float, thrust_delay_s: float) -> tuple[float, float]:
+    """k_N, k_E [1/s] of a = -(g u / u_hover) R(q)[:, 2] - k v over the flown intervals (least squares)."""
+    ks = []
+    for axis in (0, 1):
+        xs, ys = [], []
+        for lo, hi in rec.flown:
+            m = (rec.pos_t >= lo + 1.0) & (rec.pos_t < hi - 0.5)
+            t, v = rec.pos_t[m], rec.vel_ned[m, axis]
+            if t.size < 30:
+                continue
+            a = (np.interp(t + 0.1, t, v) - np.interp(t - 0.1, t, v)) / 0.2
+            idx = np.searchsorted(rec.cmd_t, t - thrust_delay_s, side="right") - 1
+            u = rec.cmd_thrust[np.clip(idx, 0, None)]
+            roll, pitch, yaw = (np.interp(t, rec.att_t, rec.att_euler[:, j]) for j in range(3))
+            # body down axis in NED, north and east components (ZYX Euler)
+            cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+            body_z = cy * sp * cr + sy * sr if axis == 0 else sy * sp * cr - cy * sr
+            if rec.autopilot == "ardupilot":
+                u = u / np.maximum(0.1, cr * cp)  # boosted by the actual tilt
+            thrust_acc = -G_MPS2 * u / hover_thrust_n * body_z
+            keep = (t > t[0] + 0.2) & (t < t[-1] - 0.2)
+            xs.append(v[keep])
+            ys.append((a - thrust_acc)[keep])
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        ks.append(float(-(x @ y) / (x @ x)))
+    return ks[0], ks[1]
+
+
+@dataclass(frozen=True)
+class NoiseFit:
+    """One channel's estimator error over the still stretches."""
+
+    std: float
+    """Standard deviation about each stretch's mean."""
+    period_s: float
+    """Natural period of the nearest second-order Gauss-Markov spectrum [s]."""
+    damping: float
+    """Its damping ratio."""
+    acf: np.ndarray
+    """The measured autocorrelation at ``ACF_LAGS_S``."""
+
+
+ACF_LAGS_S = np.array([0.1, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 12.0])
+"""Lags at which the noise autocorrelation is measured and fitted [s]."""
+
+
+def _model_acf(lags_s: np.ndarray, period_s: float, damping: float) -> np.ndarray:
+    omega = 2.0 * math.pi / period_s
+    zeta = min(damping, 0.999)
+    omega_d = omega * math.sqrt(1.0 - zeta * zeta)
+    return np.exp(-zeta * omega * lags_s) * (
+        np.cos(omega_d * lags_s) + zeta / math.sqrt(1.0 - zeta * zeta) * np.sin(omega_d * lags_s)
+    )
+
+
+def measured_acf(series: list[tuple[np.ndarray, np.ndarray]], lags_s: np.ndarray, step_s: float = 0.05) -> np.ndarray:
+    """Autocorrelation at lags_s of (time, value) stretches, each resampled on step_s and taken about its mean;
+    pooled over the stretches long enough for a lag."""
+    out = []
+    for lag in lags_s:
+        k = round(lag / step_s)
+        num, den = 0.0, 0.0
+        for t, y in series:
+            grid = np.arange(t[0], t[-1], step_s)
+            if grid.size <= k + 10:
+                continue
+            z = np.interp(grid, t, y)
+            z = z - z.mean()
+            num += float(np.sum(z[:-k] * z[k:])) if k > 0 else float(z @ z)
+            den += float(z @ z) * (grid.size - k) / grid.size
+        out.append(num / den if den > 0 else math.nan)
+    return np.array(out)
+
+
+def fit_noise(series: list[tuple[np.ndarray, np.ndarray]]) -> NoiseFit:
+    """Std and the nearest spectrum (grid search over period 1-60 s, damping 0.05-1) of still stretches."""
+    values = np.concatenate([y - y.mean() for _, y in series])
+    acf = measured_acf(series, ACF_LAGS_S)
+    ok = np.isfinite(acf)
+    best = (math.inf, 1.0, 1.0)
+    for period in np.geomspace(1.0, 60.0, 80):
+        for damping in np.linspace(0.05, 1.0, 39):
+            err = float(np.sum((_model_acf(ACF_LAGS_S[ok], period, damping) - acf[ok]) ** 2))
+            best = min(best, (err, float(period), float(damping)))
+    return NoiseFit(float(values.std()), best[1], best[2], acf)
+
+
+def still_stretches(rec: Recording, rest: list[tuple[float, float]] | None) -> list[tuple[float, float]]:
+    """The stretches known still: ``rest`` (seconds after the tlog's first frame), else the disarmed ones >= 2 s."""
+    if rest:
+        return [(rec.t0 + lo, rec.t0 + hi) for lo, hi in rest]
+    return [(lo + 0.3, hi - 0.3) for lo, hi in rec.disarmed if hi - lo >= 2.6]
+
+
+def estimator_noise(rec: Recording, stretches: list[tuple[float, float]]) -> dict[str, NoiseFit]:
+    """NoiseFit per channel (pN, pE, pD, vN, vE, vD, roll, pitch, yaw) over the still stretches."""
+    fits = {}
+    for j, name in enumerate(("pN", "pE", "pD", "vN", "vE", "vD", "roll", "pitch", "yaw")):
+        t_all, y_all = (rec.pos_t, rec.pos_ned[:, j]) if j < 3 else (
+            (rec.pos_t, rec.vel_ned[:, j - 3]) if j < 6 else (rec.att_t, rec.att_euler[:, j - 6]))
+        series = []
+        for lo, hi in stretches:
+            m = (t_all >= lo) & (t_all < hi)
+            if m.sum() > 20:
+                series.append((t_all[m], y_all[m]))
+        if series:
+            fits[name] = fit_noise(series)
+    return fits
+
+
+def velocity_consistency_rms(rec: Recording, intervals: list[tuple[float, float]]) -> np.ndarray:
+    """RMS of v - dp/dt (central difference over 0.2 s) per axis N, E, D over intervals: estimator error only."""
+    res = []
+    for lo, hi in intervals:
+        m = (rec.pos_t >= lo) & (rec.pos_t < hi)
+        if m.sum() < 30:
+            continue
+        t = rec.pos_t[m]
+        grid = np.arange(t[0] + 0.2, t[-1] - 0.2, 0.05)
+        for_axes = []
+        for axis in range(3):
+            p_ = rec.pos_ned[m, axis]
+            dp = (np.interp(grid + 0.1, t, p_) - np.interp(grid - 0.1, t, p_)) / 0.2
+            for_axes.append(np.interp(grid, t, rec.vel_ned[m, axis]) - dp)
+        res.append(np.column_stack(for_axes))
+    if not res:
+        return np.full(3, math.nan)
+    r = np.concatenate(res)
+    return np.sqrt(np.mean(r * r, axis=0))
+
+
+def arrival_age_ms(arrival_t: np.ndarray, sample_t: np.ndarray) -> tuple[float, float]:
+    """Median and 90th percentile of each sample's age at arrival beyond the lower envelope [ms]."""
+    late = arrival_t - sample_t
+    return float(np.median(late) * 1e3), float(np.percentile(late, 90) * 1e3)
+
+
+def _parse_rest(text: str) -> tuple[float, float]:
+    lo, hi = (float(x) for x in text.split(":"))
+    if not hi > lo:
+        raise argparse.ArgumentTypeError(f"--rest wants T0:T1 with T1 > T0, got {text!r}")
+    return lo, hi
+
+
+def _print_noise(rec: Recording, rest: list[tuple[float, float]] | None) -> None:
+    stretches = still_stretches(rec, rest)
+    still_s = sum(hi - lo for lo, hi in stretches)
+    fits = estimator_noise(rec, stretches) if stretches else {}
+    print(f"  estimator noise over {still_s:.1f} s still ({'--rest' if rest else 'disarmed'}):")
+    for name, fit in fits.items():
+        unit, scale = ("deg", math.degrees(1.0)) if name in ("roll", "pitch", "yaw") else ("", 1.0)
+        print(
+            f"    {name:5s}: std {fit.std * scale:.3f} {unit or ('m' if name[0] == 'p' else 'm/s')}, "
+            f"spectrum period {fit.period_s:.1f} s damping {fit.damping:.2f}; "
+            f"acf at {'/'.join(f'{x:g}' for x in ACF_LAGS_S)} s: {' '.join(f'{x:.2f}' for x in fit.acf)}"
+        )
+    flown_rms = velocity_consistency_rms(rec, rec.flown)
+    still_rms = velocity_consistency_rms(rec, stretches) if stretches else np.full(3, math.nan)
+    print(
+        "  v - dp/dt rms N/E/D: flown " + " / ".join(f"{x:.3f}" for x in flown_rms)
+        + " m/s, still " + " / ".join(f"{x:.3f}" for x in still_rms) + " m/s"
+    )
+    pos_age = arrival_age_ms(rec.pos_arrival_t, rec.pos_t)
+    att_age = arrival_age_ms(rec.att_arrival_t, rec.att_t)
+    print(
+        f"  age at arrival beyond the envelope, median / p90: LOCAL_POSITION_NED {pos_age[0]:.1f} / {pos_age[1]:.1f} "
+        f"ms, attitude {att_age[0]:.1f} / {att_age[1]:.1f} ms"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the identified attitude response and hover thrust of each tlog."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("tlogs", nargs="+", help=".tlog files of a follower link")
+    parser.add_argument(
+        "--rest", type=_parse_rest, action="append", metavar="T0:T1",
+        help="a stretch (s after the tlog's first frame) where the vehicle is still, for the estimator noise "
+        "(repeatable; default: the disarmed stretches)",
+    )
+    parser.add_argument("--no-attitude", action="store_true", help="skip the (slow) attitude delay and lag fit")
     args = parser.parse_args(argv)
     for path in args.tlogs:
         rec = read_recording(path)
         flown_s = sum(hi - lo for lo, hi in rec.flown)
         print(f"{os.path.basename(path)} ({rec.autopilot}): {rec.cmd_t.size} setpoints, flown {flown_s:.1f} s")
-        fits = []
-        for axes, name in (((0,), "roll"), ((1,), "pitch"), ((2,), "yaw"), ((0, 1), "roll+pitch")):
-            fit = fit_axis(rec, axes)
-            fits.append(fit)
+        delay = 0.08
+        if rec.flown and not args.no_attitude:
+            fits = []
+            for axes, name in (((0,), "roll"), ((1,), "pitch"), ((2,), "yaw"), ((0, 1), "roll+pitch")):
+                fit = fit_axis(rec, axes)
+                fits.append(fit)
+                print(
+                    f"  {name:10s}: delay {fit.delay_s * 1e3:5.0f} ms, lag tau {fit.lag_s * 1e3:5.0f} ms, rms "
+                    f"{math.degrees(fit.rms_rad):.3f} deg (ideal response: {math.degrees(fit.ideal_rms_rad):.3f} deg)"
+                )
+            delay = fits[3].delay_s
+        if rec.flown:
+            hover = hover_thrust(rec, delay)
+            k_n, k_e = horizontal_drag(rec, hover.hover_thrust, delay)
             print(
-                f"  {name:10s}: delay {fit.delay_s * 1e3:5.0f} ms, lag tau {fit.lag_s * 1e3:5.0f} ms, "
-                f"rms {math.degrees(fit.rms_rad):.3f} deg (ideal response: {math.degrees(fit.ideal_rms_rad):.3f} deg)"
+                f"  hover thrust {hover.hover_thrust:.4f} with linear drag {hover.drag_per_s:.2f} 1/s "
+                f"(rms {hover.rms_mps2:.3f} m/s^2; without the drag term {hover.hover_thrust_no_drag:.4f}), "
+                f"thrust delayed {delay * 1e3:.0f} ms; horizontal drag N {k_n:.2f} E {k_e:.2f} 1/s"
             )
-        delay = fits[3].delay_s
-        hover = hover_thrust(rec, delay)
-        print(
-            f"  hover thrust {hover.hover_thrust:.4f} with linear drag {hover.drag_per_s:.2f} 1/s "
-            f"(rms {hover.rms_mps2:.3f} m/s^2; without the drag term {hover.hover_thrust_no_drag:.4f}), "
-            f"thrust delayed {delay * 1e3:.0f} ms"
-        )
+        _print_noise(rec, args.rest)
     return 0
 
 
