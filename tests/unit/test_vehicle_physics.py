@@ -210,3 +210,57 @@ def test_invalid_parameters_are_refused() -> None:
         PhysicsParams(attitude_lag_s=-1.0)
     with pytest.raises(ValueError, match="dt_s"):
         advance(in_air(), Actuation(LEVEL, 0.5), -0.1, AIR)
+    with pytest.raises(ValueError, match="drag_per_s"):
+        PhysicsParams(drag_per_s=-0.5)
+    with pytest.raises(ValueError, match="drag_per_s"):
+        PhysicsParams(drag_per_s=math.inf)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# PX4 SIH: linear drag and the fake ground. Reference: sih.cpp (PX4-Autopilot src/modules/sih), _Fa_I = -KDV v
+# and the grounded branch of equations_of_motion. Drag is integrated by midpoint substeps of 2 ms: for v' = -k v
+# the per-step factor 1 - kh + (kh)^2/2 differs from exp(-kh) by (kh)^3/6, i.e. a relative error of
+# t k^3 h^2 / 6 ~ 1e-6 after 1 s at k = 1 /s: 1e-5 is the bound used.
+
+
+def test_drag_decays_the_horizontal_speed_exponentially_in_a_level_hover() -> None:
+    params = PhysicsParams(ground_down_m=None, drag_per_s=1.0)
+    s1, _ = advance(in_air(velocity=(3.0, -2.0, 0.0), params=params), Actuation(LEVEL, 0.5), 1.5, params)
+    np.testing.assert_allclose(s1.velocity_ned_mps[:2], np.array([3.0, -2.0]) * math.exp(-1.5), rtol=1e-5)
+    # p = p0 + v0 (1 - e^-kt) / k; the vertical stays balanced (hover thrust, no vertical speed, no drag)
+    np.testing.assert_allclose(s1.position_ned_m[:2], np.array([3.0, -2.0]) * (1.0 - math.exp(-1.5)), rtol=1e-5)
+    assert s1.position_ned_m[2] == pytest.approx(-10.0, abs=1e-12)
+
+
+def test_drag_sets_the_terminal_climb_speed() -> None:
+    # thrust 0.6 at hover 0.5: (0.2 g) up against k v: terminal climb 0.2 g / k = 3.924 m/s with k = 0.5 /s
+    params = PhysicsParams(ground_down_m=None, drag_per_s=0.5)
+    s1, _ = advance(in_air(params=params), Actuation(LEVEL, 0.6), 30.0, params)
+    assert -s1.velocity_ned_mps[2] == pytest.approx(0.2 * G / 0.5, rel=1e-5)
+
+
+def test_sih_fake_ground_freezes_a_tilted_vehicle_until_its_vertical_thrust_lifts_it() -> None:
+    # the field incident (px4-sih-field5-follower3-stuck): tilted by 33 deg on the ground at 1.16 x hover, the
+    # vertical thrust 1.16 cos 33 deg = 0.97 of the weight: SIH keeps it frozen there for good
+    params = PhysicsParams(ground_down_m=0.0, attitude_lag_s=0.08, fake_ground=True)
+    tilted = quat_from_euler(0.0, -math.radians(33.0), 0.0)
+    resting = VehicleState((np.zeros(3)), np.zeros(3), tilted, True)
+    s1, _ = advance(resting, Actuation(LEVEL, 0.58), 5.0, params)  # commanded level: it cannot turn
+    np.testing.assert_array_equal(s1.attitude_q, resting.attitude_q)
+    np.testing.assert_array_equal(s1.position_ned_m, np.zeros(3))
+    assert s1.on_ground
+    # the same on the project's ground without SIH's rule: the attitude follows the command and it lifts off
+    plain = PhysicsParams(ground_down_m=0.0, attitude_lag_s=0.08)
+    s2, _ = advance(resting, Actuation(LEVEL, 0.58), 5.0, plain)
+    assert not s2.on_ground and s2.position_ned_m[2] < -1.0
+    # enough thrust for the frozen tilt (0.62 / 0.5 cos 33 deg = 1.04 of the weight) lifts it, then it turns
+    s3, _ = advance(resting, Actuation(LEVEL, 0.62), 2.0, params)
+    assert not s3.on_ground and abs(quat_to_euler(s3.attitude_q)[1]) < math.radians(1.0)
+
+
+def test_sih_fake_ground_leaves_a_level_take_off_as_before() -> None:
+    # level on the ground above hover: SIH's rule does not apply, the motion is the plain ground's
+    params = PhysicsParams(ground_down_m=0.0, fake_ground=True)
+    ground = VehicleState.initial((0.0, 0.0, 0.0), params=params)
+    s1, _ = advance(ground, Actuation(LEVEL, 0.6), 1.0, params)
+    assert s1.position_ned_m[2] == pytest.approx(-0.5 * G * 0.2, rel=1e-9)  # 0.2 g up for 1 s, exact substeps

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from sim.vehicle.ardupilot import ARDUPILOT_PARAMS
 from sim.vehicle.autopilot import Autopilot, OffboardSetpoint
 from sim.vehicle.modes import NavState
 from sim.vehicle.params import ParamStore
@@ -139,3 +140,48 @@ def test_ardupilot_hover_learning_pauses_while_tilted() -> None:
     hover = ap.params.get("MPC_THR_HOVER")
     stream(ap, quat_from_euler(math.radians(10.0), 0.0, 0.0), true_hover, 3.0)
     assert ap.params.get("MPC_THR_HOVER") == hover
+
+
+def test_px4_profile_is_sih_with_drag_fake_ground_and_estimator_noise() -> None:
+    # SIH_KDV 1.0 N/(m/s) on SIH_MASS 1 kg; identified 0.89-1.04 1/s on N, E and D (docs/vehicle.md)
+    assert 0.89 <= PX4.drag_per_s <= 1.04 and PX4.fake_ground and PX4.estimator_noise is not None
+    assert IDEAL.drag_per_s == 0.0 and not IDEAL.fake_ground and IDEAL.estimator_noise is None
+    assert PX4.dialect == "px4" and ARDUPILOT.dialect == "ardupilot" and IDEAL.dialect == "px4"
+
+
+def ardupilot_flying(guid_options: int, angle_boost: int) -> Autopilot:
+    """The ardupilot profile with ArduPilot's parameter table, flying level at rest in the air."""
+    true_hover = ARDUPILOT.true_hover_thrust(0.39)
+    physics = PhysicsParams(gravity_mps2=G, hover_thrust=true_hover, attitude_lag_s=ARDUPILOT.attitude_lag_s,
+                            ground_down_m=None)
+    params = ParamStore({"GUID_OPTIONS": guid_options, "ATC_ANGLE_BOOST": angle_boost}, ARDUPILOT_PARAMS)
+    state = VehicleState(np.array([0.0, 0.0, -10.0]), np.zeros(3), quat_from_euler(0.0, 0.0, 0.0))
+    ap = Autopilot(physics, params, state, profile=ARDUPILOT)
+    ap.latch_offboard_setpoint(OffboardSetpoint(quat_from_euler(0.0, 0.0, 0.0), 0.5 if guid_options == 0 else
+                                                true_hover, None, 7))
+    assert ap.change_mode(NavState.OFFBOARD, signal_ok=True) and ap.arm(signal_ok=True) == 0
+    return ap
+
+
+def test_ardupilot_thrust_is_a_climb_rate_without_guid_options_8() -> None:
+    # GUID_OPTIONS 0: thrust 0.5 holds the altitude, 0.7 climbs at (2 * 0.7 - 1) PILOT_SPEED_UP = 1 m/s
+    # (a proportional speed loop of 2 /s: within 1 % of the rate after 3 s, e^-6)
+    ap = ardupilot_flying(0, 1)
+    stream(ap, quat_from_euler(0.0, 0.0, 0.0), 0.5, 2.0)
+    assert abs(ap.state.velocity_ned_mps[2]) < 1e-6
+    stream(ap, quat_from_euler(0.0, 0.0, 0.0), 0.7, 5.0)
+    assert -ap.state.velocity_ned_mps[2] == pytest.approx(1.0, abs=0.01)
+    # GUID_OPTIONS 8: thrust is thrust, 0.5 is far above the true hover 0.367 and accelerates up at ~3.6 m/s^2
+    ap8 = ardupilot_flying(8, 1)
+    stream(ap8, quat_from_euler(0.0, 0.0, 0.0), 0.5, 1.0)
+    assert -ap8.state.velocity_ned_mps[2] > 3.0
+
+
+def test_ardupilot_angle_boost_follows_its_parameter() -> None:
+    true_hover = ARDUPILOT.true_hover_thrust(0.39)
+    tilted = quat_from_euler(math.radians(25.0), 0.0, 0.0)
+    for boost, sinks in ((1, False), (0, True)):
+        ap = ardupilot_flying(8, boost)
+        stream(ap, quat_from_euler(0.0, 0.0, 0.0), true_hover, 1.0)
+        stream(ap, tilted, true_hover, 3.0)
+        assert (ap.state.velocity_ned_mps[2] > 1.0) == sinks, (boost, ap.state.velocity_ned_mps)
