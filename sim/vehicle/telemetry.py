@@ -253,7 +253,7 @@ class Telemetry:
             lat=lat,
             lon=lon,
             alt=alt,
-            home_alt=self.origin.alt_m - float(ap.home_ned[2]),
+            home_alt=self.origin.alt_m - float(ap.home_ned[2]) + self.altitude_offset_m,  # home from the estimate
         )
         self._snap = snap
         return snap
@@ -361,7 +361,7 @@ def _encode_extended_sys_state(tm: Telemetry, mav: Any) -> Any:
 
 def _encode_home_position(tm: Telemetry, mav: Any) -> Any:
     ap = tm.autopilot
-    home = ap.home_ned
+    home = ap.home_ned - np.array([0.0, 0.0, tm.altitude_offset_m])  # PX4 sets home from its (offset) estimate
     home_lat, home_lon, home_alt = tm.origin.to_global(home)
     return mav.home_position_encode(
         clamp_i32(home_lat * 1e7),
