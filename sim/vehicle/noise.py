@@ -2,7 +2,7 @@
 
 An EKF's output error is the response of its filter to sensor noise, so it is low-pass: on PX4 SIH at rest the
 reported position wanders by ~0.2-0.3 m with a period of several seconds, the velocity by ~0.15-0.26 m/s
-(``bench/identify_vehicle.py --rest``). Each channel (N, E, D position; N, E, D velocity; roll, pitch, yaw) is
+(``python -m bench.identify_vehicle --rest``). Each channel (N, E, D position; N, E, D velocity; roll, pitch, yaw) is
 modelled as an independent second-order Gauss-Markov process, white noise through a damped oscillator::
 
     e'' + 2 zeta omega e' + omega^2 e = q w(t)         w: unit white noise, omega = 2 pi / period_s

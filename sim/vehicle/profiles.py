@@ -3,7 +3,7 @@
 A controller that assumes the commanded attitude is the attitude and that MPC_THR_HOVER is the true hover
 thrust tracks the project's ideal vehicle to millimetres and real autopilots to decimetres. The profiles make
 the simulated vehicle as demanding as the real ones, with figures identified from recordings of real SITL
-autopilots flying this project's agents (``python bench/identify_vehicle.py PATH.tlog`` prints them):
+autopilots flying this project's agents (``python -m bench.identify_vehicle PATH.tlog`` prints them):
 
 * ``ideal``: the commanded attitude is applied at once, and the true hover thrust is MPC_THR_HOVER (the
   physics follow the parameter when it is set). This is the vehicle's historical behaviour, exactly.
