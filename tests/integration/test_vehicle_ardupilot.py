@@ -71,12 +71,20 @@ def test_heartbeat_params_streams_and_modes_are_arducopters(tmp_path: Path, clos
     gcs.wait("ATTITUDE", timeout_s=2.0)
     # DO_SET_MODE: param2 is the mode number; an unknown one FAILS, as on ArduPilot
     assert gcs.command(MAV.MAV_CMD_DO_SET_MODE, 1, 99).result == MAV.MAV_RESULT_FAILED
+    # bad input is refused and counted, never a crash: a NaN mode, no CUSTOM_MODE_ENABLED, an unknown stream
+    # group at an absurd rate, a quaternion that is not unit length (ArduPilot's 1e-3 rule)
+    assert gcs.command(MAV.MAV_CMD_DO_SET_MODE, 1, math.nan).result == MAV.MAV_RESULT_FAILED
+    assert gcs.command(MAV.MAV_CMD_DO_SET_MODE, 0, GUIDED_NOGPS).result == MAV.MAV_RESULT_FAILED
+    gcs.conn.mav.request_data_stream_send(1, 1, 200, 65535, 1)
+    gcs.conn.mav.set_attitude_target_send(0, 1, 1, 7, [1.01, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
     assert gcs.command(MAV.MAV_CMD_DO_SET_MODE, 1, GUIDED_NOGPS).result == MAV.MAV_RESULT_ACCEPTED
     hb = gcs.wait_mode(GUIDED_NOGPS)
     assert hb.base_mode == 81  # recorded: GUIDED_NOGPS disarmed
     assert gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == MAV.MAV_RESULT_ACCEPTED
     assert gcs.wait("HEARTBEAT", lambda m: m.base_mode == 209 and m.custom_mode == GUIDED_NOGPS)  # armed, recorded
     assert vehicle.stop() == 0
+    counters = vehicle.counters()
+    assert counters["data_stream_unknown"] == 1 and counters["setpoint_invalid"] == 1, counters
 
 
 def test_guided_nogps_ground_unloading_flight_and_setpoint_timeout(

@@ -224,3 +224,26 @@ def test_an_out_of_range_hover_thrust_does_not_reach_the_physics() -> None:
     assert vehicle.node.autopilot.physics.hover_thrust == before
     _one(vehicle.param_set("MPC_THR_HOVER", 0.6, REAL32), "PARAM_VALUE")
     assert vehicle.node.autopilot.physics.hover_thrust == pytest.approx(0.6)  # ideal profile: follows the parameter
+
+
+def test_the_ardupilot_table_is_arducopters_and_c_cast() -> None:
+    from sim.vehicle.ardupilot import ARDUPILOT_PARAM_SPECS, ARDUPILOT_PARAMS
+
+    internal = {spec.name for spec in PARAM_SPECS}
+    for spec in ARDUPILOT_PARAM_SPECS:
+        assert spec.stands_for is None or spec.stands_for in internal, spec.name
+        assert spec.param_type in (MAV.MAV_PARAM_TYPE_INT8, MAV.MAV_PARAM_TYPE_INT16, MAV.MAV_PARAM_TYPE_INT32,
+                                   MAV.MAV_PARAM_TYPE_REAL32), spec.name
+    store = ParamStore({"MPC_THR_HOVER": 0.39}, ARDUPILOT_PARAMS)
+    assert "MPC_THR_HOVER" not in store and "MOT_THST_HOVER" in store  # clients see ArduPilot's names only
+    assert store.wire_value("GUID_OPTIONS") == (0.0, MAV.MAV_PARAM_TYPE_INT32)  # C-cast: 0 is 0.0, not its bytes
+    assert store.decode_set("GUID_OPTIONS", 8.0, MAV.MAV_PARAM_TYPE_INT32) == 8.0
+    for bad, reason in ((8.5, "not an integer"), (1e30, "not in"), (math.nan, "not finite")):
+        with pytest.raises(ParamRefused, match=reason):
+            store.decode_set("GUID_OPTIONS", bad, MAV.MAV_PARAM_TYPE_INT32)
+    with pytest.raises(ParamRefused, match="mismatch"):
+        store.decode_set("ATC_ANGLE_BOOST", 1.0, MAV.MAV_PARAM_TYPE_INT32)  # it is an INT8
+    store.set("MOT_THST_HOVER", 0.37)
+    assert store.get("MPC_THR_HOVER") == 0.37  # one value, two names: the autopilot reads PX4's
+    store.set("GUID_TIMEOUT", 2.0)
+    assert store.get("COM_OF_LOSS_T") == 2.0
