@@ -110,14 +110,15 @@ PX4 = ResponseProfile(
     # open-loop hover at u = 0.5 climbing steadily at 0.19 m/s against that drag gives 0.491
     hover_thrust_ratio=0.98,
     # SIH_KDV 1.0 N/(m/s) on SIH_MASS 1 kg; identified (bench/identify_vehicle.py) as 1.04 / 1.04 (N / E) and
-    # 0.93 (D) 1/s on px4-sih-field5-follower1, 1.01 / 0.95 and 0.69 on px4-sih-ex2_one
+    # 0.93 (D) 1/s on px4-sih-field5-follower1, 1.01 / 0.95 and 0.69 on px4-sih-ex2_one, 0.92 / 1.04 and 0.92 on
+    # px4-sih-ex2-follower1
     drag_per_s=1.0,
     fake_ground=True,
     # PX4's EKF output error (bench/identify_vehicle.py --rest 10:66 on px4-sih-field5-follower3-stuck: 56 s
     # frozen on SIH's ground, so every change reported is error): position N / E / D std 0.21 / 0.18 / 0.28 m,
     # autocorrelation below zero after 6-10 s (second-order spectra of period 16-25 s, damping 0.2-0.6);
-    # velocity 0.26 / 0.26 / 0.15 m/s there, but in flight its v - dp/dt (error only) is 0.13-0.37 / 0.14-0.19
-    # m/s on three recordings, so the horizontal velocity std is set to 0.2 m/s to match flight; attitude
+    # velocity 0.26 / 0.26 / 0.15 m/s there; in flight its v - dp/dt (error only) is 0.13-0.18 / 0.24-0.37 /
+    # 0.14-0.19 m/s (N / E / D) on three recordings, which the horizontal std 0.2 m/s gives (0.18 / 0.22); attitude
     # roll / pitch 1.0 / 0.9 deg, yaw 1.7 deg. The attitude error is what the controller believes wrongly: the
     # vehicle flies the command turned by it, and reports the command's response (see Autopilot)
     estimator_noise=EstimatorNoiseModel(
