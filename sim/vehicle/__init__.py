@@ -3,7 +3,9 @@
 Modules, from pure to I/O (docs/vehicle.md has the table and the PX4 behaviour emulated):
 
 * ``physics``: the truth model (translational dynamics under attitude and thrust).
-* ``profiles``: how the vehicle responds (ideal, or PX4 SIH's / ArduCopter's identified response).
+* ``profiles``: how the vehicle responds (ideal, or PX4 SIH's / ArduCopter's identified response);
+  ``noise``: the estimator's coloured errors on what is reported; ``ardupilot``: ArduCopter's face (modes,
+  parameters, streams) for the ``ardupilot`` profile.
 * ``modes``, ``params``, ``position_control``, ``navigator``, ``autopilot``: PX4's commander, navigator and
   position controller as a MAVLink client observes them; pure (time is an argument, no sockets).
 * ``framing`` (datagrams, signing), ``links`` (UDP sockets, peers, outbox), ``telemetry`` (one encoder per
