@@ -371,6 +371,8 @@ class NoiseFit:
     """The measured autocorrelation at ``ACF_LAGS_S``."""
 
 
+MIN_SPECTRUM_STRETCH_S = 20.0
+"""Shortest still stretch a noise spectrum is fitted on [s]."""
 ACF_LAGS_S = np.array([0.1, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 12.0])
 """Lags at which the noise autocorrelation is measured and fitted [s]."""
 
@@ -477,14 +479,19 @@ def _print_noise(rec: Recording, rest: list[tuple[float, float]] | None) -> None
     stretches = still_stretches(rec, rest)
     still_s = sum(hi - lo for lo, hi in stretches)
     fits = estimator_noise(rec, stretches) if stretches else {}
-    print(f"  estimator noise over {still_s:.1f} s still ({'--rest' if rest else 'disarmed'}):")
+    # a spectrum of periods of tens of seconds needs a still stretch of that length: shorter ones (the few
+    # seconds disarmed before a flight) give the std only, and even that is low (the slow part is missing)
+    long_enough = max((hi - lo for lo, hi in stretches), default=0.0) >= MIN_SPECTRUM_STRETCH_S
+    note = "" if long_enough else f"; shorter than {MIN_SPECTRUM_STRETCH_S:g} s: std only, a lower bound"
+    print(f"  estimator noise over {still_s:.1f} s still ({'--rest' if rest else 'disarmed'}{note}):")
     for name, fit in fits.items():
         unit, scale = ("deg", math.degrees(1.0)) if name in ("roll", "pitch", "yaw") else ("", 1.0)
-        print(
-            f"    {name:5s}: std {fit.std * scale:.3f} {unit or ('m' if name[0] == 'p' else 'm/s')}, "
-            f"spectrum period {fit.period_s:.1f} s damping {fit.damping:.2f}; "
+        spectrum = (
+            f", spectrum period {fit.period_s:.1f} s damping {fit.damping:.2f}; "
             f"acf at {'/'.join(f'{x:g}' for x in ACF_LAGS_S)} s: {' '.join(f'{x:.2f}' for x in fit.acf)}"
+            if long_enough else ""
         )
+        print(f"    {name:5s}: std {fit.std * scale:.3f} {unit or ('m' if name[0] == 'p' else 'm/s')}{spectrum}")
     flown_rms = velocity_consistency_rms(rec, rec.flown)
     still_rms = velocity_consistency_rms(rec, stretches) if stretches else np.full(3, math.nan)
     print(
