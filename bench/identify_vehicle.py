@@ -462,6 +462,21 @@ def velocity_consistency_rms(rec: Recording, intervals: list[tuple[float, float]
     return np.sqrt(np.mean(r * r, axis=0))
 
 
+def velocity_white_std(rec: Recording, intervals: list[tuple[float, float]]) -> np.ndarray:
+    """The white part of the velocity error per axis [m/s]: RMS of the second difference of consecutive
+    LOCAL_POSITION_NED velocities / sqrt(6) (a white sequence's second difference has 6 times its variance; the
+    motion and the slow error hardly show in it at 30 Hz)."""
+    res = []
+    for lo, hi in intervals:
+        v = rec.vel_ned[(rec.pos_t >= lo) & (rec.pos_t < hi)]
+        if len(v) > 10:
+            res.append(v[2:] - 2.0 * v[1:-1] + v[:-2])
+    if not res:
+        return np.full(3, math.nan)
+    d2 = np.concatenate(res)
+    return np.sqrt(np.mean(d2 * d2, axis=0) / 6.0)
+
+
 def arrival_age_ms(arrival_t: np.ndarray, sample_t: np.ndarray) -> tuple[float, float]:
     """Median and 90th percentile of each sample's age at arrival beyond the lower envelope [ms]."""
     late = arrival_t - sample_t
@@ -497,6 +512,12 @@ def _print_noise(rec: Recording, rest: list[tuple[float, float]] | None) -> None
     print(
         "  v - dp/dt rms N/E/D: flown " + " / ".join(f"{x:.3f}" for x in flown_rms)
         + " m/s, still " + " / ".join(f"{x:.3f}" for x in still_rms) + " m/s"
+    )
+    white_flown = velocity_white_std(rec, rec.flown)
+    white_still = velocity_white_std(rec, stretches) if stretches else np.full(3, math.nan)
+    print(
+        "  white part of the velocity error N/E/D: flown " + " / ".join(f"{x:.4f}" for x in white_flown)
+        + " m/s, still " + " / ".join(f"{x:.4f}" for x in white_still) + " m/s"
     )
     pos_age = arrival_age_ms(rec.pos_arrival_t, rec.pos_t)
     att_age = arrival_age_ms(rec.att_arrival_t, rec.att_t)

@@ -10,7 +10,9 @@ modelled as an independent second-order Gauss-Markov process, white noise throug
 
 whose autocorrelation is ``exp(-zeta omega tau) (cos(omega_d tau) + zeta / sqrt(1 - zeta^2) sin(omega_d tau))``
 with ``omega_d = omega sqrt(1 - zeta^2)``: it falls below zero around a quarter of a period, as the recorded one
-does. The process is advanced exactly on a fixed grid of ``STEP_S`` (transition ``Phi = expm(A h)``, process
+does. On top, the velocity carries a small white part (``velocity_white``, one independent draw per 10 ms
+step: what the recorded velocity's second differences at 30 Hz show, 0.003-0.011 m/s). The process is advanced
+exactly on a fixed grid of ``STEP_S`` (transition ``Phi = expm(A h)``, process
 covariance ``P - Phi P Phi^T`` with the stationary covariance ``P = diag(std^2, omega^2 std^2)``) from a seeded
 generator, so the noise at a time depends only on the seed and that time (lockstep runs are reproducible).
 Pure: no clock, no I/O.
@@ -73,6 +75,12 @@ class EstimatorNoiseModel:
     """Roll and pitch [rad]."""
     attitude_yaw: NoiseSpectrum
     """Yaw [rad]."""
+    velocity_white: float = 0.0
+    """Std of the white part of the velocity error [m/s], N, E and D alike (a new draw every ``STEP_S``)."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.velocity_white) and 0.0 <= self.velocity_white <= 100.0):
+            raise ValueError(f"velocity_white must be in [0, 100], got {self.velocity_white!r}")
 
     def channels(self) -> tuple[NoiseSpectrum, ...]:
         """The nine channels in the order of ``EstimatorNoise.at``: p N E D, v N E D, roll, pitch, yaw."""
@@ -91,7 +99,7 @@ class EstimatorNoiseModel:
 
         return EstimatorNoiseModel(*(scale(s) for s in (
             self.position_ne, self.position_d, self.velocity_ne, self.velocity_d, self.attitude_rp,
-            self.attitude_yaw)))
+            self.attitude_yaw)), velocity_white=self.velocity_white * factor)
 
 
 def _expm2(a: np.ndarray) -> np.ndarray:
@@ -142,6 +150,7 @@ class EstimatorNoise:
         # start in the stationary distribution: a run's first samples are as noisy as its last
         stationary = np.stack([np.sqrt(np.diag(p[2])) for p in parts])  # (9, 2), independent e and e'
         self._x = stationary * self._rng.standard_normal((len(parts), 2))
+        self._white = np.zeros(3)
         self._k = 0
 
     def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -150,6 +159,8 @@ class EstimatorNoise:
         while self._k < k:
             w = self._rng.standard_normal(self._x.shape)
             self._x = np.einsum("cij,cj->ci", self._phi, self._x) + np.einsum("cij,cj->ci", self._sqrt_q, w)
+            if self.model.velocity_white > 0.0:
+                self._white = self._rng.normal(0.0, self.model.velocity_white, 3)
             self._k += 1
         e = self._x[:, 0]
-        return e[0:3].copy(), e[3:6].copy(), e[6:9].copy()
+        return e[0:3].copy(), e[3:6] + self._white, e[6:9].copy()

@@ -128,6 +128,9 @@ PX4 = ResponseProfile(
         velocity_d=NoiseSpectrum(0.15, 18.0, 0.55),
         attitude_rp=NoiseSpectrum(math.radians(0.95), 20.0, 0.35),
         attitude_yaw=NoiseSpectrum(math.radians(1.7), 20.0, 0.4),
+        # the recorded velocity's second differences at 30 Hz, / sqrt(6): 0.006 / 0.011 / 0.008 m/s at rest,
+        # 0.003 / 0.011 / 0.009 in flight (px4-sih-field5-follower1), where the spectra above give ~0.0003
+        velocity_white=0.008,
     ),
 )
 

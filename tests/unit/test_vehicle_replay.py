@@ -32,7 +32,8 @@ a few independent samples (sampling error of its std ~30-40 %). Both the recorde
 autocorrelation at 0.1 s above 0.9 (coloured, not white) and negative by 12 s. In flight the truth is unknown but
 ``v - dp/dt`` of what is reported is error only (the true velocity is the true position's derivative): its RMS
 per axis on each PX4 recording within a factor 2 of the model's (the recordings themselves spread 0.11-0.37
-m/s). The ``ideal`` profile (no error) would give 0 and fails this.
+m/s). The ``ideal`` profile (no error) would give 0 and fails this. The white part of the velocity error (second
+differences at 30 Hz / sqrt(6)), mean over the axes, within a factor 1.6 of the model's.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from bench.identify_vehicle import estimator_noise
+from bench.identify_vehicle import estimator_noise, velocity_white_std
 from bench.identify_vehicle import read_recording as read_for_identification
 from sim.vehicle.autopilot import Autopilot, OffboardSetpoint
 from sim.vehicle.modes import NavState
@@ -294,6 +295,19 @@ def test_px4_estimator_noise_matches_the_recorded_flight(path: Path) -> None:
     flown = np.asarray(recorded).mean(axis=0)
     model = model_consistency_rms()
     assert np.all(model / 2.0 <= flown) and np.all(flown <= model * 2.0), (flown, model)
+
+
+@pytest.mark.parametrize("path", [TLOG, FIELD_TLOG], ids=["ex2_one", "field5-follower1"])
+def test_px4_velocity_noise_has_the_recorded_white_part(path: Path) -> None:
+    # the second difference of consecutive velocities at 30 Hz / sqrt(6): the white part, which the slow
+    # spectra do not give. Mean over the axes within a factor 1.6 (the axes spread 0.003-0.011 m/s recorded)
+    rec = read_for_identification(str(need(path)))
+    recorded = float(np.mean(velocity_white_std(rec, rec.flown)))
+    noise = EstimatorNoise(PX4.estimator_noise, seed=2)
+    v = np.array([noise.at(t)[1] for t in np.arange(0.0, 120.0, 1.0 / 30.0)])
+    d2 = v[2:] - 2.0 * v[1:-1] + v[:-2]
+    model = float(np.mean(np.sqrt(np.mean(d2 * d2, axis=0) / 6.0)))
+    assert model / 1.6 <= recorded <= model * 1.6, (recorded, model)
 
 
 def test_the_px4_noise_model_is_coloured_and_ideal_has_none() -> None:
