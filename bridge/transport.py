@@ -5,10 +5,15 @@ What it guarantees:
 - Malformed input never raises: pymavlink's robust parsing turns it into BAD_DATA, counted by reason (``garbage``
   for bytes that are not MAVLink, ``bad_crc``, ``bad_signature``, ``malformed``) and dropped. A datagram that ends
   in a partial frame is dropped (``truncated``) so it cannot swallow the next one.
-- udpin answers only peers that sent valid MAVLink (pymavlink would answer any sender).
+- udpin answers only peers that sent valid MAVLink (pymavlink would answer any sender), and its socket is
+  exclusive: bound without SO_REUSEADDR (pymavlink sets it), so no other process, of this user or another,
+  can bind the port beside it, and a port already taken is a `LinkSetupError` naming it.
 - TCP (ArduPilot SITL): the link is the client and reconnects once a second after the server closes.
 - Signing: with a key, every frame sent is signed and unsigned input is dropped except RADIO_STATUS (SiK radios
-  inject it unsigned) unless ``accept_unsigned``; the signing timestamp is persisted so it never goes back.
+  inject it unsigned) unless ``accept_unsigned``. Outgoing timestamps follow the wall clock and are persisted
+  so they never go back; incoming signatures are verified before anything about the frame is recorded
+  (`bridge.signing`). A signed frame that fails is dropped whatever its message (it is never taken for an
+  unsigned one), counted by reason (`SIGNING_COUNTERS`), and logged as a warning (rate-limited).
 - .tlog: every frame sent and every valid frame received, with its direction.
 """
 
@@ -22,11 +27,18 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from bridge._mavlink import mavutil
 from bridge.settings import HandshakeTimeout, LinkSettings, LinkSetupError
-from bridge.signing import SigningTimestampStore, load_signing_key
+from bridge.signing import (
+    REJECTIONS,
+    SignedStreams,
+    SigningTimestampStore,
+    WallClockSigning,
+    load_signing_key,
+)
 from bridge.tlog import DIRECTION_RECEIVED, DIRECTION_SENT, TlogWriter
 
 _MAV = mavutil.mavlink
@@ -34,17 +46,70 @@ _MSG_ID_RADIO_STATUS = 109  # injected unsigned by SiK radios; accepted unsigned
 _TCP_RECONNECT_PERIOD_S = 1.0
 _SIGNING_SAVE_PERIOD_S = 5.0
 _UDP_DATAGRAMS_PER_POLL = 256  # bounded, so the periodic sends stay on time under a flood
+_SIGNING_WARNING_PERIOD_S = 5.0  # a flood of forgeries is one warning line per this, not one per frame
 
-COUNTERS = ("garbage", "bad_crc", "bad_signature", "malformed", "truncated", "unknown_messages", "send_errors")
-"""The transport's counters, as `MavlinkTransport.counters` reports them."""
+SIGNING_COUNTERS = (*REJECTIONS, "unsigned_rejected")
+"""Why a frame was dropped by signing: `bridge.signing.REJECTIONS`, or unsigned and not allowed."""
+COUNTERS = (
+    "garbage", "bad_crc", "bad_signature", "malformed", "truncated", "unknown_messages", "send_errors",
+    *SIGNING_COUNTERS,
+)
+"""The transport's counters, as `MavlinkTransport.counters` reports them; ``bad_signature`` is every frame
+dropped by signing (a bad or missing signature), the sum of `SIGNING_COUNTERS`."""
+
+
+def _udp_server_address(url: str) -> tuple[str, int] | None:
+    """(host, port) a UDP URL listens on (``udpin:`` and pymavlink's ``udp:``), else None."""
+    for prefix in ("udpin:", "udp:"):
+        if url.startswith(prefix):
+            host, _, port = url[len(prefix) :].rpartition(":")
+            try:
+                return host, int(port)
+            except ValueError:
+                return None  # pymavlink's own parsing reports it
+    return None
+
+
+def _open_exclusive_udp_server(url: str, address: tuple[str, int], ids: dict[str, int]) -> Any:
+    """pymavlink's udpin connection on a socket bound without SO_REUSEADDR.
+
+    pymavlink's mavudp sets SO_REUSEADDR before binding a udpin socket; on Linux that lets a second socket
+    (any local user's) that also sets it bind the same port and take the datagrams. So the socket is bound
+    here, exclusively, and handed to a mavudp built as a client (which binds nothing), then made a server.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(address)
+    except OSError as exc:
+        sock.close()
+        reason = "already in use (another process holds it)" if exc.errno == errno.EADDRINUSE else exc.strerror
+        raise LinkSetupError("connect", f"cannot bind UDP {address[0]}:{address[1]} for {url}: {reason}") from None
+    sock.setblocking(False)
+    conn = mavutil.mavudp(f"{address[0]}:{address[1]}", input=False, **ids)
+    conn.port.close()
+    conn.port = sock
+    conn.fd = sock.fileno()
+    conn.udp_server = True
+    return conn
 
 
 class MavlinkTransport:
     """One MAVLink connection: open, poll for parsed messages, send, close. Thread-safe for sending."""
 
-    def __init__(self, settings: LinkSettings, log: logging.Logger, stop: threading.Event) -> None:
-        """``stop``: set when the link closes (a poll waiting on a closed TCP link returns at once)."""
+    def __init__(
+        self,
+        settings: LinkSettings,
+        log: logging.Logger,
+        stop: threading.Event,
+        wall_clock_s: Callable[[], float] = time.time,
+    ) -> None:
+        """``stop``: set when the link closes (a poll waiting on a closed TCP link returns at once);
+        ``wall_clock_s``: the Unix time the signing timestamps follow (injectable for tests)."""
         self._settings = settings
+        self._wall_clock_s = wall_clock_s
+        self._streams: SignedStreams | None = None
+        self._signed_frame_refused = False
+        self._next_signing_warning_s = 0.0
         self._stop = stop
         self._log = log
         self._conn: Any = None  # a pymavlink mavfile
@@ -87,7 +152,9 @@ class MavlinkTransport:
                 if url.startswith("tcp:"):
                     # retries=0: one attempt, no pymavlink sleeps or prints; we retry until the deadline.
                     conn = mavutil.mavlink_connection(url, retries=0, **ids)
-                elif url.startswith(("udpin:", "udpout:", "udp:", "udpbcast:")):
+                elif (server := _udp_server_address(url)) is not None:
+                    conn = _open_exclusive_udp_server(url, server, ids)
+                elif url.startswith(("udpout:", "udpbcast:")):
                     conn = mavutil.mavlink_connection(url, **ids)
                 else:
                     conn = mavutil.mavlink_connection(url, baud=s.baud, **ids)  # a serial device
@@ -108,14 +175,19 @@ class MavlinkTransport:
                 s.signing_key_path.name + ".timestamp"
             )
             self._signing_store = SigningTimestampStore(ts_path)
-            accept_unsigned = s.accept_unsigned
+            signing = WallClockSigning(self._wall_clock_s)
+            conn.mav.signing = signing
             conn.setup_signing(
                 key,
                 sign_outgoing=True,
-                allow_unsigned_callback=lambda _mav, msg_id: accept_unsigned or msg_id == _MSG_ID_RADIO_STATUS,
-                initial_timestamp=self._signing_store.initial_timestamp(),
+                allow_unsigned_callback=self._allow_unsigned,
+                initial_timestamp=self._signing_store.initial_timestamp(self._wall_clock_s()),
                 link_id=s.signing_link_id,
             )
+            self._streams = SignedStreams(key, lambda: signing.timestamp)
+            # pymavlink's decode calls mav.check_signature for every signed frame; ours verifies before it
+            # records anything (pymavlink's records the stream's timestamp first).
+            conn.mav.check_signature = self._check_signature
             del key
             self._next_signing_save_s = time.monotonic() + _SIGNING_SAVE_PERIOD_S
         if s.tlog_path is not None:
@@ -181,6 +253,39 @@ class MavlinkTransport:
         if self._conn is not None:
             with contextlib.suppress(OSError):
                 self._conn.close()
+
+    # ------------------------------------------------------------------------------------------- signing
+
+    def _check_signature(self, msgbuf: bytearray, sysid: int, compid: int) -> bool:
+        """pymavlink's check_signature: True for an authentic, fresh frame (and only then is state changed)."""
+        assert self._streams is not None
+        rejection, timestamp = self._streams.check(msgbuf, sysid, compid)
+        if rejection is None:
+            self._conn.mav.signing.observe(timestamp)
+            return True
+        # pymavlink asks _allow_unsigned next: a signed frame that failed must not pass as an unsigned one.
+        self._signed_frame_refused = True
+        self._refused(rejection, f"link {msgbuf[-13]} sys {sysid} comp {compid}, timestamp {timestamp}")
+        return False
+
+    def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        """pymavlink's allow_unsigned_callback: after a refused signed frame, or for an unsigned one."""
+        if self._signed_frame_refused:
+            self._signed_frame_refused = False
+            return False
+        if self._settings.accept_unsigned or msg_id == _MSG_ID_RADIO_STATUS:
+            return True
+        self._refused("unsigned_rejected", f"message id {msg_id}")
+        return False
+
+    def _refused(self, reason: str, detail: str) -> None:
+        self._count(reason)
+        now_s = time.monotonic()
+        if now_s >= self._next_signing_warning_s:
+            self._next_signing_warning_s = now_s + _SIGNING_WARNING_PERIOD_S
+            counts = self.counters()
+            so_far = ", ".join(f"{name} {counts[name]}" for name in SIGNING_COUNTERS if counts[name])
+            self._log.warning("MAVLink frame refused by signing: %s (%s); so far %s", reason, detail, so_far)
 
     # ------------------------------------------------------------------------------------------- receiving
 
@@ -260,7 +365,10 @@ class MavlinkTransport:
                 self._count("unknown_messages")
             else:
                 messages.append(msg)
-        valid = len(parsed) > 0 and any(m.get_type() != "BAD_DATA" for m in parsed)
+        # With signing, a peer is a sender of a verified frame (an unsigned RADIO_STATUS is accepted, but
+        # makes nobody a peer, unless accept_unsigned); without it, a sender of valid MAVLink.
+        any_sender = self._streams is None or self._settings.accept_unsigned
+        valid = any(m.get_type() != "BAD_DATA" and (any_sender or m.get_signed()) for m in parsed)
         if valid and address is not None and getattr(conn, "udp_server", False):
             # udpin answers every peer it heard from; only peers that sent valid MAVLink are peers.
             conn.clients.add(address)
@@ -286,4 +394,4 @@ class MavlinkTransport:
         mav.have_prefix_error = False
 
 
-__all__ = ["COUNTERS", "MavlinkTransport"]
+__all__ = ["COUNTERS", "SIGNING_COUNTERS", "MavlinkTransport"]
