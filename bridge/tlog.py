@@ -37,13 +37,40 @@ DIRECTION_SENT = 1
 _FLUSH_INTERVAL_S = 1.0
 
 
+PRIVATE_DIR_MODE = 0o700
+PRIVATE_FILE_MODE = 0o600
+
+
+def make_private_dirs(directory: Path) -> None:
+    """Create ``directory`` and its missing parents, each 0700 whatever the umask; existing ones are left as
+    they are (they are not ours to change)."""
+    missing = [d for d in (directory, *directory.parents) if not d.exists()]
+    for d in reversed(missing):
+        try:
+            d.mkdir(mode=PRIVATE_DIR_MODE)
+        except FileExistsError:
+            continue  # made by someone else meanwhile: not ours
+        os.chmod(d, PRIVATE_DIR_MODE)
+
+
 class TlogWriter:
-    """Appends timestamped frames to a .tlog file; thread-safe; a write error is logged once and stops it."""
+    """Appends timestamped frames to a .tlog file; thread-safe; a write error is logged once and stops it.
+
+    The file is private to its user (0600, whatever the umask; directories it creates 0700): it holds every
+    signed frame of the link, and a frame read from it is what a replay would send. A replay is refused by
+    the receiver's per-stream timestamps, but a tlog is also the whole flight's telemetry.
+    """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO | None = open(self.path, "wb")  # noqa: SIM115  (closed in close())
+        make_private_dirs(self.path.parent)
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, PRIVATE_FILE_MODE)
+        try:
+            os.fchmod(fd, PRIVATE_FILE_MODE)  # an existing file keeps its mode through O_CREAT; the umask too
+        except OSError:
+            os.close(fd)
+            raise
+        self._file: BinaryIO | None = os.fdopen(fd, "wb")
         self._lock = threading.Lock()
         self._last_flush_s = time.monotonic()
         self.frames_written = 0
