@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -19,9 +20,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.vehicle.framing import (
     UNSIGNED_ALLOWED_MSG_IDS,
+    ClockedSigning,
     SignatureChecker,
     pack_datagrams,
-    signing_timestamp_now,
     split_frames,
 )
 from sim.vehicle.telemetry import Stream
@@ -81,7 +82,7 @@ class LinkSet:
     """All UDP links of one vehicle and its outbox.
 
     counters is the node's counter set (shared, so all drops of the vehicle are in one place); now_s() the
-    node's clock (peer expiry).
+    node's clock (peer expiry); wall_clock_s() the Unix time the signing timestamps follow.
     """
 
     def __init__(
@@ -91,12 +92,15 @@ class LinkSet:
         signing_key: bytes | None,
         counters: Counter[str],
         now_s: Callable[[], float],
+        wall_clock_s: Callable[[], float] = time.time,
     ) -> None:
         self._configs = tuple(configs)
         self._sysid = sysid
         self._signing_key = signing_key
         self.counters = counters
         self._now_s = now_s
+        self._wall_clock_s = wall_clock_s
+        self._checker: SignatureChecker | None = None
         self.links: list[Link] = []
         self._parser = mavlink2.MAVLink(None)  # decode only; signatures are checked by SignatureChecker
         self._outbox: dict[tuple[Link, Address], list[bytes]] = {}
@@ -104,7 +108,12 @@ class LinkSet:
     # ---------------------------------------------------------------- lifecycle
 
     def open(self) -> None:
-        """Bind the sockets (non-blocking); on a failure every socket is closed and the OSError raised."""
+        """Bind the sockets (non-blocking); on a failure every socket is closed and an OSError naming the link
+        and its address raised.
+
+        Exclusive: no SO_REUSEADDR / SO_REUSEPORT, so while the vehicle runs no other socket (any user's) can
+        bind its ports, and a port someone else holds is an error, never a shared socket.
+        """
         for link_cfg in self._configs:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
@@ -112,31 +121,29 @@ class LinkSet:
                 # room for bursts (the kernel caps this at net.core.rmem_max)
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                 sock.bind(link_cfg.bind_addr)
-            except OSError:
+            except OSError as exc:
                 sock.close()
                 self.close()
-                raise
+                host, port = link_cfg.bind_addr
+                raise OSError(exc.errno, f"{link_cfg.name} link, UDP {host}:{port}: {exc.strerror}") from None
             link = Link(link_cfg, sock, self._sysid)
             if self._signing_key is not None:
                 self._setup_signing(link, self._signing_key)
             self.links.append(link)
 
     def _setup_signing(self, link: Link, key: bytes) -> None:
-        signing = link.mav.signing
+        if self._checker is None:
+            # One replay state for the key, shared by every link: a frame accepted on one link is refused
+            # as a replay on the other. Its own timestamp: any link's (they share the clock and the floor).
+            self._checker = SignatureChecker(key, lambda: signing.timestamp, self._now_s)
+        checker = self._checker
+        # MAVLink 2: our next timestamp is at least the newest authentic one seen (the checker's floor).
+        signing = ClockedSigning(self._wall_clock_s, lambda: checker.newest_authentic_timestamp)
         signing.secret_key = key
         signing.sign_outgoing = True
         signing.link_id = link.config.link_id
-        signing.timestamp = signing_timestamp_now()
-
-        def own() -> int:
-            return max(lk.mav.signing.timestamp for lk in self.links) if self.links else signing.timestamp
-
-        def bump(ts: int) -> None:
-            # MAVLink 2: our next timestamp is at least the newest one seen
-            for lk in [*self.links, link]:
-                lk.mav.signing.timestamp = max(lk.mav.signing.timestamp, ts)
-
-        link.checker = SignatureChecker(key, own, bump)
+        link.mav.signing = signing
+        link.checker = checker
 
     def close(self) -> None:
         """Close every socket; idempotent."""
@@ -197,8 +204,10 @@ class LinkSet:
         if link.checker is not None:
             msg_id = msg.get_msgId()
             if signed:
-                rejection = link.checker.check(frame, msg.get_srcSystem(), msg.get_srcComponent())
-                if rejection is not None and msg_id not in UNSIGNED_ALLOWED_MSG_IDS:
+                where = f"on link {link.config.name} from {addr[0]}:{addr[1]}"
+                rejection = link.checker.check(frame, msg.get_srcSystem(), msg.get_srcComponent(), where)
+                if rejection is not None:
+                    # A frame whose signature fails is dropped whatever it is: never taken for an unsigned one.
                     self.counters[rejection] += 1
                     return None
             elif msg_id not in UNSIGNED_ALLOWED_MSG_IDS:
