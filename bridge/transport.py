@@ -108,6 +108,7 @@ class MavlinkTransport:
         self._settings = settings
         self._wall_clock_s = wall_clock_s
         self._streams: SignedStreams | None = None
+        self._signing: WallClockSigning | None = None
         self._signed_frame_refused = False
         self._next_signing_warning_s = 0.0
         self._stop = stop
@@ -175,19 +176,7 @@ class MavlinkTransport:
                 s.signing_key_path.name + ".timestamp"
             )
             self._signing_store = SigningTimestampStore(ts_path)
-            signing = WallClockSigning(self._wall_clock_s)
-            conn.mav.signing = signing
-            conn.setup_signing(
-                key,
-                sign_outgoing=True,
-                allow_unsigned_callback=self._allow_unsigned,
-                initial_timestamp=self._signing_store.initial_timestamp(self._wall_clock_s()),
-                link_id=s.signing_link_id,
-            )
-            self._streams = SignedStreams(key, lambda: signing.timestamp)
-            # pymavlink's decode calls mav.check_signature for every signed frame; ours verifies before it
-            # records anything (pymavlink's records the stream's timestamp first).
-            conn.mav.check_signature = self._check_signature
+            self.install_signing(conn.mav, key, self._signing_store.initial_timestamp(self._wall_clock_s()))
             del key
             self._next_signing_save_s = time.monotonic() + _SIGNING_SAVE_PERIOD_S
         if s.tlog_path is not None:
@@ -256,12 +245,29 @@ class MavlinkTransport:
 
     # ------------------------------------------------------------------------------------------- signing
 
+    def install_signing(self, mav: Any, key: bytes, initial_timestamp: int) -> None:
+        """Sign with ``key`` on pymavlink's MAVLink object ``mav`` and verify what it parses, as open() does
+        (public so that a harness parsing bytes without a socket, such as ``bench/fuzz.py``, runs this path)."""
+        signing = WallClockSigning(self._wall_clock_s)
+        signing.secret_key = key
+        signing.sign_outgoing = True
+        signing.allow_unsigned_callback = self._allow_unsigned
+        signing.link_id = self._settings.signing_link_id
+        signing.timestamp = initial_timestamp
+        mav.signing = signing
+        self._signing = signing
+        self._streams = SignedStreams(key, lambda: signing.timestamp)
+        # pymavlink's decode calls mav.check_signature for every signed frame; ours verifies before it records
+        # anything (pymavlink's records the stream's timestamp first).
+        mav.check_signature = self._check_signature
+
     def _check_signature(self, msgbuf: bytearray, sysid: int, compid: int) -> bool:
         """pymavlink's check_signature: True for an authentic, fresh frame (and only then is state changed)."""
         assert self._streams is not None
         rejection, timestamp = self._streams.check(msgbuf, sysid, compid)
         if rejection is None:
-            self._conn.mav.signing.observe(timestamp)
+            assert self._signing is not None
+            self._signing.observe(timestamp)
             return True
         # pymavlink asks _allow_unsigned next: a signed frame that failed must not pass as an unsigned one.
         self._signed_frame_refused = True

@@ -18,11 +18,11 @@ way a local process without the key could make it, and each test checks that the
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import logging
 import os
 import secrets
+import shutil
 import socket
 import struct
 import subprocess
@@ -354,21 +354,42 @@ def test_a_setpoint_replayed_from_the_tlog_to_the_vehicles_other_link_is_refused
 # ----------------------------------------------------------------------------------------------------- item 4
 
 
-def _second_binds(port: int) -> list[str]:
-    """Every way another socket could try to share a UDP port; the ones that succeeded."""
-    shared = []
-    for host in ("127.0.0.1", "0.0.0.0"):
-        for option in (None, socket.SO_REUSEADDR, socket.SO_REUSEPORT):
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-                if option is not None:
-                    sock.setsockopt(socket.SOL_SOCKET, option, 1)
-                try:
-                    sock.bind((host, port))
-                except OSError as exc:
-                    assert exc.errno == errno.EADDRINUSE
-                    continue
-                shared.append(f"{host} {option}")
-    return shared
+_BIND_PROBE = """
+import errno, json, socket, sys
+shared = []
+for host in ("127.0.0.1", "0.0.0.0"):
+    for name in ("none", "SO_REUSEADDR", "SO_REUSEPORT"):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            if name != "none":
+                sock.setsockopt(socket.SOL_SOCKET, getattr(socket, name), 1)
+            try:
+                sock.bind((host, int(sys.argv[1])))
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    raise
+                continue
+            shared.append(f"{host} {name}")
+print(json.dumps(shared))
+"""
+NOBODY = 65534
+
+
+def _second_binds(port: int, *, as_nobody: bool = False) -> list[str]:
+    """Every way another socket could try to share a UDP port (this user's, or ``nobody``'s): the ones that
+    succeeded."""
+    prefix = ["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups"] if as_nobody else []
+    probe = subprocess.run([*prefix, sys.executable, "-I", "-S", "-c", _BIND_PROBE, str(port)],
+                           capture_output=True, text=True, timeout=20)
+    assert probe.returncode == 0, probe.stderr
+    return json.loads(probe.stdout)
+
+
+def _can_run_as_nobody() -> bool:
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        return False
+    check = subprocess.run(["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", sys.executable,
+                            "-I", "-S", "-c", "import os; print(os.getuid())"], capture_output=True, text=True)
+    return check.returncode == 0 and check.stdout.strip() == str(NOBODY)
 
 
 def test_no_second_socket_binds_a_running_follower_or_vehicle_port(
@@ -383,6 +404,23 @@ def test_no_second_socket_binds_a_running_follower_or_vehicle_port(
     assert _second_binds(vehicle.api_remote) == []  # the follower's udpin port (pymavlink would share it)
     received = link.status()["local_position_received"]
     assert _wait_for(lambda: link.status()["local_position_received"] > received + 10, 2.0)  # undisturbed
+
+
+def test_another_user_cannot_take_a_running_followers_or_vehicles_port(
+    closer: contextlib.ExitStack, tmp_path: Path
+) -> None:
+    # The issue's attack: `nobody` bound the follower's port with SO_REUSEADDR and took its datagrams.
+    if not _can_run_as_nobody():
+        pytest.skip("needs root and setpriv to run the attacker as nobody")
+    key_path = tmp_path / "vehicle1.key"
+    _write_key(key_path)
+    vehicle = _start_vehicle(closer, tmp_path, key_path)
+    link = _link(closer, vehicle, key_path)
+    link.start(timeout_s=20.0)
+    assert _second_binds(vehicle.api_remote, as_nobody=True) == []
+    assert _second_binds(vehicle.api_local, as_nobody=True) == []
+    received = link.status()["local_position_received"]
+    assert _wait_for(lambda: link.status()["local_position_received"] > received + 10, 2.0)
 
 
 _HOLD_PORT = """
