@@ -104,6 +104,30 @@ class TlogWriter:
             self._file = None
 
 
+def read_frames(tlog: str | os.PathLike[str]) -> list[tuple[int, int, bytes]]:
+    """Every (microseconds since the Unix epoch, direction, raw frame) of a .tlog, in order; a truncated last
+    record (a run killed mid-write) is left out. The frames are the bytes on the wire, signature included."""
+    data = Path(tlog).read_bytes()
+    out: list[tuple[int, int, bytes]] = []
+    i = 0
+    while i + 8 + 2 < len(data):
+        (stamp,) = struct.unpack_from(">Q", data, i)
+        start = i + 8
+        magic, payload_len = data[start], data[start + 1]
+        if magic == 0xFD:  # MAVLink 2: 10-byte header, CRC, and the 13-byte signature if flagged
+            length = 12 + payload_len + (13 if data[start + 2] & 0x01 else 0)
+        elif magic == 0xFE:  # MAVLink 1: 6-byte header, CRC
+            length = 8 + payload_len
+        else:
+            _LOG.warning("tlog %s: no frame at byte %d; reading stopped", tlog, start)
+            break
+        if start + length > len(data):
+            break
+        out.append((stamp & ~3, stamp & 3, data[start : start + length]))
+        i = start + length
+    return out
+
+
 def read_follower_states(tlog: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
     """(sample times, states) of every LOCAL_POSITION_NED a bridge's .tlog received, after a run.
 

@@ -24,7 +24,6 @@ import os
 import secrets
 import shutil
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -40,6 +39,7 @@ import pytest
 
 from bridge.link import LinkSetupError, MavlinkVehicleLink
 from bridge.settings import LinkSettings
+from bridge.tlog import DIRECTION_SENT, read_frames
 from bridge.transport import MavlinkTransport
 from sim.cli.common import ERROR_EXIT_CODE, run_command
 from sim.cli.process import free_port
@@ -299,17 +299,9 @@ def test_a_follower_restarted_after_70_s_flies_its_vehicle_again(
 
 
 def _tlog_frames(path: Path, msg_id: int, direction: int) -> list[bytes]:
-    """Raw frames of one message id from a .tlog (8-byte big-endian microseconds, low 2 bits = direction)."""
-    data, i, out = path.read_bytes(), 0, []
-    while i + 8 + 12 <= len(data):
-        (usec,) = struct.unpack(">Q", data[i : i + 8])
-        start = i + 8
-        length = 12 + data[start + 1] + (13 if data[start + 2] & 1 else 0)
-        frame = data[start : start + length]
-        if usec & 3 == direction and int.from_bytes(frame[7:10], "little") == msg_id:
-            out.append(frame)
-        i = start + length
-    return out
+    """Raw frames of one message id and direction from a .tlog (as the bridge wrote them)."""
+    return [frame for _, way, frame in read_frames(path)
+            if way == direction and int.from_bytes(frame[7:10], "little") == msg_id]
 
 
 def test_a_setpoint_replayed_from_the_tlog_to_the_vehicles_other_link_is_refused(
@@ -329,7 +321,7 @@ def test_a_setpoint_replayed_from_the_tlog_to_the_vehicles_other_link_is_refused
     link.arm(timeout_s=10.0)
     link.command(np.array([3.0, 0.0, 0.0, 0.0]))  # climbing: the setpoints the attacker will replay
     time.sleep(1.5)  # the tlog is flushed once a second
-    replayed = _tlog_frames(tlog, mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, 1)
+    replayed = _tlog_frames(tlog, mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, DIRECTION_SENT)
     assert len(replayed) >= 20 and all(f[2] & 1 for f in replayed)  # signed setpoints, as the bridge sent them
     link.command(np.array([-3.0, 0.0, 0.0, 0.0]))
     assert vehicle.gcs_local is not None
@@ -345,7 +337,7 @@ def test_a_setpoint_replayed_from_the_tlog_to_the_vehicles_other_link_is_refused
     counters = vehicle.counters()
     assert counters["signature_replayed"] == 2 * len(replayed), counters
     # Exactly the follower's own setpoints were applied (every one it sent, as its complete tlog lists them).
-    sent = _tlog_frames(tlog, mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, 1)
+    sent = _tlog_frames(tlog, mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, DIRECTION_SENT)
     assert counters["setpoints"] == len(sent), (counters["setpoints"], len(sent))
     log = vehicle.log.read_text()
     assert "refused a signed frame (signature_replayed) on link gcs" in log, log
