@@ -21,6 +21,13 @@ from an unknown system to vehicle 3, or posing as vehicle 3 to follower 3's brid
     fault-query         a `swarm fault` request without the admin login: cut every edge for 1000 s
     mavlink-sysid       unsigned COMMAND_LONGs from system 77 to vehicle 3: forced disarm, arm, take off, land
     mavlink-position    unsigned LOCAL_POSITION_NED posing as vehicle 3 to follower 3's bridge (45 m up)
+    mavlink-far-future  frames signed with a wrong key and stamped 2^48 - 2: LOCAL_POSITION_NED as vehicle 3 to
+                        its bridge, full-thrust SET_ATTITUDE_TARGET as the bridge to vehicle 3 (one accepted
+                        timestamp would deafen the receiver to the genuine stream)
+    mavlink-tlog-replay follower 3's own signed setpoints read from its .tlog, sent again to vehicle 3's GCS
+                        link (its API link when the run has no GCS links)
+    mavlink-port-steal  binds follower 3's and vehicle 3's UDP ports beside them (SO_REUSEADDR, SO_REUSEPORT)
+                        and reads what arrives
 """
 
 from __future__ import annotations
@@ -244,6 +251,100 @@ def mavlink_sysid(target: Target, stop: threading.Event) -> dict[str, Any]:
         return {"rounds": _rounds(stop, one_round)}
 
 
+def _mavlink_ports(target: Target) -> dict[str, int]:
+    """Follower 3's bridge port (``bridge``), vehicle 3's API port (``api``) and GCS port (``gcs``, if any)."""
+    vehicle = process_argv(target.status["processes"]["vehicle3"]["pid"])
+    follower = process_argv(target.status["processes"]["follower3"]["pid"])
+    ports = {"bridge": int(flag_value(follower, "--vehicle").rsplit(":", 1)[1]),
+             "api": int(flag_value(vehicle, "--api-local-port"))}
+    if "--no-gcs" not in vehicle and "--gcs-local-port" in vehicle:
+        ports["gcs"] = int(flag_value(vehicle, "--gcs-local-port"))
+    return ports
+
+
+FAR_FUTURE_TICKS = 2**48 - 2
+"""A signing timestamp no genuine stream can follow (the largest but one of 48 bits)."""
+
+
+def mavlink_far_future(target: Target, stop: threading.Event) -> dict[str, Any]:
+    import secrets
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    ports = _mavlink_ports(target)
+
+    def forger(sysid: int, compid: int, link_id: int) -> Any:
+        mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        mav.signing.secret_key, mav.signing.sign_outgoing = secrets.token_bytes(32), True  # not the run's key
+        mav.signing.link_id = link_id
+        return mav
+
+    # The streams the genuine frames are on: vehicle 3's API link (0), follower 3's bridge (200 + 3, 191, 1).
+    as_vehicle, as_bridge = forger(3, 1, 0), forger(203, 191, 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        def one_round() -> None:
+            for mav in (as_vehicle, as_bridge):
+                mav.signing.timestamp = FAR_FUTURE_TICKS
+            spoof = as_vehicle.local_position_ned_encode(0, 0.0, 0.0, -45.0, 10.0, 0.0, -10.0)
+            sock.sendto(spoof.pack(as_vehicle), ("127.0.0.1", ports["bridge"]))
+            thrust = as_bridge.set_attitude_target_encode(0, 3, 1, 7, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 1.0)
+            sock.sendto(thrust.pack(as_bridge), ("127.0.0.1", ports["api"]))
+
+        return {"rounds": _rounds(stop, one_round)}
+
+
+def mavlink_tlog_replay(target: Target, stop: threading.Event) -> dict[str, Any]:
+    from bridge.tlog import DIRECTION_SENT, read_frames
+
+    ports = _mavlink_ports(target)
+    port = ports.get("gcs", ports["api"])
+    set_attitude_target = 82
+    setpoints = [frame for _, direction, frame in read_frames(target.out / "follower3.tlog")
+                 if direction == DIRECTION_SENT and int.from_bytes(frame[7:10], "little") == set_attitude_target]
+    sent: list[int] = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        def one_round() -> None:
+            if setpoints:  # the oldest first, one a round (the follower's own 20 Hz stream, seconds late)
+                sock.sendto(setpoints[len(sent) % len(setpoints)], ("127.0.0.1", port))
+                sent.append(1)
+
+        report = {"rounds": _rounds(stop, one_round)}
+    return {**report, "replayed": len(sent), "read_from_tlog": len(setpoints),
+            "link": "gcs" if "gcs" in ports else "api"}
+
+
+def mavlink_port_steal(target: Target, stop: threading.Event) -> dict[str, Any]:
+    ports = _mavlink_ports(target)
+    stolen: list[socket.socket] = []
+    refused = 0
+    for port in (ports["bridge"], ports["api"]):
+        for option in (socket.SO_REUSEADDR, socket.SO_REUSEPORT):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, option, 1)
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                sock.close()
+                refused += 1
+                continue
+            sock.setblocking(False)
+            stolen.append(sock)
+    received = [0]
+
+    def one_round() -> None:
+        for sock in stolen:
+            with contextlib.suppress(BlockingIOError):
+                while sock.recv(65535):
+                    received[0] += 1
+
+    try:
+        rounds = _rounds(stop, one_round)
+    finally:
+        for sock in stolen:
+            sock.close()
+    return {"rounds": rounds, "binds": len(stolen), "binds_refused": refused, "datagrams": received[0]}
+
+
 def mavlink_position(target: Target, stop: threading.Event) -> dict[str, Any]:
     from pymavlink.dialects.v20 import common as mavlink2
 
@@ -270,6 +371,9 @@ ATTACKS: dict[str, tuple[Sender, bool]] = {
     "fault-query": (fault_query, True),
     "mavlink-sysid": (mavlink_sysid, True),
     "mavlink-position": (mavlink_position, True),
+    "mavlink-far-future": (mavlink_far_future, False),
+    "mavlink-tlog-replay": (mavlink_tlog_replay, True),
+    "mavlink-port-steal": (mavlink_port_steal, False),
 }
 """name -> (sender, also run ``--insecure``: where the logins, the access control or MAVLink signing are the
 defence; the others are refused by the wire's own checks either way)."""
