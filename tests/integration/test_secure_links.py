@@ -45,6 +45,7 @@ from sim.cli.common import ERROR_EXIT_CODE, run_command
 from sim.cli.process import free_port
 from sim.vehicle.links import LinkConfig, LinkSet
 from tests.integration.swarm_helpers import ROOT
+from tests.integration.test_bridge import wait_for
 
 from pymavlink.dialects.v20 import common as mavlink2  # isort: skip  (after bridge: MAVLink 2 is chosen)
 
@@ -66,15 +67,6 @@ def _write_key(path: Path) -> bytes:
     os.write(fd, key.hex().encode() + b"\n")
     os.close(fd)
     return key
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 @dataclass
@@ -124,7 +116,7 @@ def _start_vehicle(closer: contextlib.ExitStack, tmp_path: Path, key_path: Path 
     vehicle = Vehicle(process, api_remote, api_local, gcs_local, tmp_path / f"v{api_local}.json", log)
     closer.callback(vehicle.stop)
     if wait:
-        assert _wait_for(lambda: "ready" in log.read_text() or process.poll() is not None, 20.0), log.read_text()
+        assert wait_for(lambda: "ready" in log.read_text() or process.poll() is not None, 20.0), log.read_text()
     return vehicle
 
 
@@ -133,6 +125,17 @@ def _link(closer: contextlib.ExitStack, vehicle: Vehicle, key_path: Path, **sett
                               signing_key_path=key_path, pre_stream_s=0.3, **settings)
     closer.callback(link.close)
     return link
+
+
+def _linked_pair(closer: contextlib.ExitStack, tmp_path: Path, **settings: object
+                 ) -> tuple[Vehicle, MavlinkVehicleLink]:
+    """A signed vehicle process and its started link (a fresh key for the two)."""
+    key_path = tmp_path / "vehicle1.key"
+    _write_key(key_path)
+    vehicle = _start_vehicle(closer, tmp_path, key_path)
+    link = _link(closer, vehicle, key_path, **settings)
+    link.start(timeout_s=20.0)
+    return vehicle, link
 
 
 def _forged(sysid: int, compid: int, link_id: int, build: Callable[[mavlink2.MAVLink], mavlink2.MAVLink_message]
@@ -153,12 +156,8 @@ def _forged(sysid: int, compid: int, link_id: int, build: Callable[[mavlink2.MAV
 def test_a_forged_frame_stamped_far_ahead_deafens_neither_the_bridge_nor_the_vehicle(
     closer: contextlib.ExitStack, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    key_path = tmp_path / "vehicle1.key"
-    _write_key(key_path)
-    vehicle = _start_vehicle(closer, tmp_path, key_path)
-    link = _link(closer, vehicle, key_path)
-    link.start(timeout_s=20.0)
-    assert _wait_for(lambda: link.status()["local_position_received"] > 20, 5.0)
+    vehicle, link = _linked_pair(closer, tmp_path)
+    assert wait_for(lambda: link.status()["local_position_received"] > 20, 5.0)
     # To the bridge, as the vehicle's API stream (link 0, system 1, component 1): its position, 45 m up.
     to_bridge = [_forged(1, 1, VEHICLE_API_LINK_ID,
                          lambda m: m.local_position_ned_encode(0, 0.0, 0.0, -45.0, 0.0, 0.0, 0.0)),
@@ -189,7 +188,7 @@ def test_a_forged_frame_stamped_far_ahead_deafens_neither_the_bridge_nor_the_veh
     assert "refused by signing: signature_forged" in caplog.text  # the warning names the reason
     # The vehicle still obeys its follower: arming is acknowledged, and the forged disarm never arrived.
     link.arm(timeout_s=10.0)
-    assert _wait_for(lambda: link.status()["armed"], 3.0)
+    assert wait_for(lambda: link.status()["armed"], 3.0)
     link.close()
     assert vehicle.stop() == 0
     counters = vehicle.counters()
@@ -278,20 +277,16 @@ def test_a_follower_restarted_after_70_s_flies_its_vehicle_again(
     closer: contextlib.ExitStack, tmp_path: Path
 ) -> None:
     # The issue's own case in real time: a real vehicle process up for 70 s, its follower's link restarted.
-    key_path = tmp_path / "vehicle1.key"
-    _write_key(key_path)
-    vehicle = _start_vehicle(closer, tmp_path, key_path)
     started = time.monotonic()
-    first = _link(closer, vehicle, key_path)
-    first.start(timeout_s=20.0)
+    vehicle, first = _linked_pair(closer, tmp_path)
     time.sleep(max(0.0, 70.0 - (time.monotonic() - started)))
     assert not first.status()["lost"]
     first.close()
-    restarted = _link(closer, vehicle, key_path)
+    restarted = _link(closer, vehicle, tmp_path / "vehicle1.key")
     restarted.start(timeout_s=10.0)  # failed here: "heartbeat: no heartbeat ... frames with a bad signature"
     restarted.arm(timeout_s=10.0)
     restarted.command(np.array([3.0, 0.0, 0.0, 0.0]))
-    assert _wait_for(lambda: (s := restarted.state()) is not None and s[2] > 0.1, 5.0)  # it flies
+    assert wait_for(lambda: (s := restarted.state()) is not None and s[2] > 0.1, 5.0)  # it flies
     assert restarted.status()["bad_signature"] == 0
 
 
@@ -384,35 +379,19 @@ def _can_run_as_nobody() -> bool:
     return check.returncode == 0 and check.stdout.strip() == str(NOBODY)
 
 
+@pytest.mark.parametrize("as_nobody", [False, True], ids=["same-user", "nobody"])
 def test_no_second_socket_binds_a_running_follower_or_vehicle_port(
-    closer: contextlib.ExitStack, tmp_path: Path
-) -> None:
-    key_path = tmp_path / "vehicle1.key"
-    _write_key(key_path)
-    vehicle = _start_vehicle(closer, tmp_path, key_path)
-    link = _link(closer, vehicle, key_path)
-    link.start(timeout_s=20.0)
-    assert _second_binds(vehicle.api_local) == []
-    assert _second_binds(vehicle.api_remote) == []  # the follower's udpin port (pymavlink would share it)
-    received = link.status()["local_position_received"]
-    assert _wait_for(lambda: link.status()["local_position_received"] > received + 10, 2.0)  # undisturbed
-
-
-def test_another_user_cannot_take_a_running_followers_or_vehicles_port(
-    closer: contextlib.ExitStack, tmp_path: Path
+    closer: contextlib.ExitStack, tmp_path: Path, as_nobody: bool
 ) -> None:
     # The issue's attack: `nobody` bound the follower's port with SO_REUSEADDR and took its datagrams.
-    if not _can_run_as_nobody():
+    if as_nobody and not _can_run_as_nobody():
         pytest.skip("needs root and setpriv to run the attacker as nobody")
-    key_path = tmp_path / "vehicle1.key"
-    _write_key(key_path)
-    vehicle = _start_vehicle(closer, tmp_path, key_path)
-    link = _link(closer, vehicle, key_path)
-    link.start(timeout_s=20.0)
-    assert _second_binds(vehicle.api_remote, as_nobody=True) == []
-    assert _second_binds(vehicle.api_local, as_nobody=True) == []
+    vehicle, link = _linked_pair(closer, tmp_path)
+    assert _second_binds(vehicle.api_local, as_nobody=as_nobody) == []
+    # The follower's udpin port: pymavlink's own udpin would have shared it.
+    assert _second_binds(vehicle.api_remote, as_nobody=as_nobody) == []
     received = link.status()["local_position_received"]
-    assert _wait_for(lambda: link.status()["local_position_received"] > received + 10, 2.0)
+    assert wait_for(lambda: link.status()["local_position_received"] > received + 10, 2.0)  # undisturbed
 
 
 _HOLD_PORT = """
