@@ -39,6 +39,7 @@ import pytest
 
 from bridge.link import LinkSetupError, MavlinkVehicleLink
 from bridge.settings import LinkSettings
+from bridge.signing import SIGNING_TIMESTAMP_SAVE_MARGIN_TICKS
 from bridge.tlog import DIRECTION_SENT, read_frames
 from bridge.transport import MavlinkTransport
 from sim.cli.common import ERROR_EXIT_CODE, run_command
@@ -257,20 +258,28 @@ def test_a_bridge_restarted_after_a_long_uptime_relinks_with_its_vehicle_simulat
             assert restarted.counters()["signature_too_old"] == 0 and restarted.counters()["bad_signature"] == 0
             # And back: the restarted bridge's frames are a fresh stream the vehicle accepts.
             restarted.send(restarted.mav.heartbeat_encode(18, 8, 0, 0, 4))
-            handled: list[str] = []
+            handled: list[Any] = []
             deadline = time.monotonic() + 2.0
             while not handled and time.monotonic() < deadline:
                 time.sleep(0.02)
-                vehicle.drain(api, lambda _link, msg, _addr: handled.append(msg.get_type()))
-            assert handled == ["HEARTBEAT"], counters
+                vehicle.drain(api, lambda _link, msg, _addr: handled.append(msg))
+            assert [m.get_type() for m in handled] == ["HEARTBEAT"], counters
             assert counters["signature_too_old"] == 0 and counters["bad_signature"] == 0
+            # The bridge's follow the clock too, never behind it; ahead by at most the margin it persists above
+            # its last timestamp (a restart resumes above every timestamp the last session may have used).
+            ahead_s = _signed_at_unix_s(handled[0]) - clock.now_s
+            assert 0.0 <= ahead_s <= SIGNING_TIMESTAMP_SAVE_MARGIN_TICKS / 1e5 + 0.01, ahead_s
         finally:
             restarted.close()
     finally:
         vehicle.close()
-    # The timestamps followed the clock: 70 s later the vehicle's newest is the clock's (10 us units since 2015).
-    newest_ticks = int.from_bytes(bytes(received[-1].get_msgbuf())[-12:-6], "little")
-    assert abs(newest_ticks / 1e5 + 1_420_070_400 - clock.now_s) < 0.01
+    # The timestamps followed the clock: 70 s later the vehicle's newest is the clock's, not 70 s behind it.
+    assert abs(_signed_at_unix_s(received[-1]) - clock.now_s) < 0.01
+
+
+def _signed_at_unix_s(msg: Any) -> float:
+    """The Unix time of a received message's signing timestamp (10 us units since 2015-01-01 00:00 UTC)."""
+    return int.from_bytes(bytes(msg.get_msgbuf())[-12:-6], "little") / 1e5 + 1_420_070_400
 
 
 def test_a_follower_restarted_after_70_s_flies_its_vehicle_again(
