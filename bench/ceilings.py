@@ -61,7 +61,8 @@ import numpy as np  # noqa: E402
 from agents import wire  # noqa: E402
 from agents.bus import Bus  # noqa: E402
 from agents.estimate import Estimate  # noqa: E402
-from bench.swarm import free_port, read_cpu_s  # noqa: E402  (the same /proc and port helpers)
+from bench.swarm.machine import read_cpu_s  # noqa: E402  (the same /proc helper)
+from sim.cli.process import free_port  # noqa: E402
 
 PYTHON = sys.executable
 TARGETS = {"followers": 100, "lockstep_x_real_time": 10.0, "relay_msgs_per_s": 50_000}
@@ -436,7 +437,7 @@ def cores() -> int:
 def follower_math_ms_per_s(step_s: float, seconds: float = 15.0, followers: int = 10) -> float:
     """CPU ms per follower per simulated second of the reference simulation on the scale scenario (warm)."""
     from agents.scenario import load_scenario
-    from bench.swarm import generate_scenario
+    from bench.swarm.scenarios import generate_scenario
     from sim.world.reference import ClosedLoop
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -452,7 +453,7 @@ def follower_math_ms_per_s(step_s: float, seconds: float = 15.0, followers: int 
 
 def measure_followers(n: int, seconds: float, *, lean: bool, step_s: float = 0.05) -> dict[str, Any]:
     """N null (or lean) followers for ``seconds`` after a start-up allowance; CPU sampled mid-run."""
-    from bench.swarm import generate_scenario
+    from bench.swarm.scenarios import generate_scenario
 
     group = Group()
     tmp = tempfile.TemporaryDirectory()
@@ -535,7 +536,8 @@ def example2_compute_cpu_s() -> float:
 
 def measure_product_lockstep(ticks: int) -> dict[str, Any]:
     """The product in the same run: ``swarm up ex2 --mode lockstep --vehicles plant`` (bench/swarm.py's phases)."""
-    from bench.swarm import PROCS, _phases, run_swarm_up
+    from bench.swarm.machine import PROCS
+    from bench.swarm.runs import phases, run_swarm_up
 
     duration_s = ticks * EX2_STEP_S
     with tempfile.TemporaryDirectory() as tmp:
@@ -546,7 +548,7 @@ def measure_product_lockstep(ticks: int) -> dict[str, Any]:
             PROCS.stop_all()
         if run.code != 0 or run.error:
             raise RuntimeError(f"swarm up exited {run.code} {run.error}")
-        return _phases(run, duration_s)
+        return phases(run, duration_s)
 
 
 def measure_relay(seconds: float, through_hub: bool) -> dict[str, Any]:
