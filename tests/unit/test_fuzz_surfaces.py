@@ -1,4 +1,4 @@
-"""A seeded slice of ``bench/fuzz.py`` on the other input surfaces: the launcher's status table, the recorder, the
+"""A seeded slice of ``bench.fuzz`` on the other input surfaces: the launcher's status table, the recorder, the
 fault admin, the scenario loader, the simulated vehicle's and the bridge's MAVLink parsers, and the vehicle's
 PARAM_SET handler.
 
@@ -17,7 +17,10 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tests.unit.test_fuzz_wire import INPUTS, load_fuzz
+from bench.fuzz.core import Mutator
+from bench.fuzz.mavlink import FrameMaker
+from bench.fuzz.surfaces import run_surface
+from tests.unit.test_fuzz_wire import INPUTS
 
 KNOWN_BUGS: dict[str, str] = {}
 """Surface -> the bug the fuzzer found there, while one is open (none now)."""
@@ -33,7 +36,7 @@ def _surface(name: str) -> Any:
     "status_board", "recorder", "admin", "scenario", "vehicle", "vehicle.param_set", "bridge")])
 def test_a_surface_refuses_garbage_cleanly_and_lets_no_nan_through(surface: str) -> None:
     inputs = INPUTS * 2 // 3 if surface == "status_board" else INPUTS  # each of its inputs redraws the table
-    report = load_fuzz().run_surface(surface, inputs, seed=7)
+    report = run_surface(surface, inputs, seed=7)
     assert report.inputs == inputs
     assert report.unexpected == 0, report.text()
     assert not report.non_finite, report.text()
@@ -42,18 +45,16 @@ def test_a_surface_refuses_garbage_cleanly_and_lets_no_nan_through(surface: str)
 
 
 def test_the_mutator_is_seeded_and_changes_what_it_mutates() -> None:
-    fuzz = load_fuzz()
     doc = {"a": [1.0, 2.0], "b": {"c": "text"}}
-    first, again = (fuzz.Mutator(random.Random(3)).mutate(doc) for _ in range(2))
+    first, again = (Mutator(random.Random(3)).mutate(doc) for _ in range(2))
     assert repr(first) == repr(again)  # repr: a NaN never equals itself
-    mutants = [fuzz.Mutator(random.Random(seed)).mutate(doc) for seed in range(50)]
+    mutants = [Mutator(random.Random(seed)).mutate(doc) for seed in range(50)]
     assert sum(repr(m) != repr(doc) for m in mutants) >= 45
     assert doc == {"a": [1.0, 2.0], "b": {"c": "text"}}  # the original is never changed
 
 
 def test_a_fixed_checksum_lets_a_mutated_frame_reach_the_decoder() -> None:
-    fuzz = load_fuzz()
-    maker = fuzz.FrameMaker(random.Random(1), (400,))
+    maker = FrameMaker(random.Random(1), (400,))
     frame = bytearray(maker.frame(("HEARTBEAT",)))
     frame[10] ^= 0xFF  # a payload byte: the CRC no longer matches
     parser = mavlink2.MAVLink(None)
@@ -72,6 +73,6 @@ def test_the_param_set_surface_catches_a_vehicle_that_stores_what_it_is_sent(mon
         return float(int_from_float_bits(param_value)) if spec.is_int else float(param_value)
 
     monkeypatch.setattr(ParamStore, "decode_set", take_anything)
-    report = load_fuzz().run_surface("vehicle.param_set", 300, seed=7)
+    report = run_surface("vehicle.param_set", 300, seed=7)
     assert report.unexpected > 0
     assert any(" stored" in text for texts in report.failures.values() for text in texts), report.text()

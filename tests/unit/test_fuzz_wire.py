@@ -1,16 +1,11 @@
-"""A seeded slice of ``bench/fuzz.py`` on the wire decoders: valid, mutated and random messages are either decoded
+"""A seeded slice of ``bench.fuzz`` on the wire decoders: valid, mutated and random messages are either decoded
 or refused with a ``WireError`` reason, and nothing non-finite reaches a decoded value.
 
-The full run (10^5 inputs a surface) is ``python bench/fuzz.py``; here 1500 inputs a surface, a fraction of a second
+The full run (10^5 inputs a surface) is ``python -m bench.fuzz``; here 1500 inputs a surface, a fraction of a second
 each, from a fixed seed so a failure reproduces.
 """
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
-from types import ModuleType
 
 import msgpack
 import numpy as np
@@ -19,25 +14,14 @@ import pytest
 from agents import wire
 from agents.errors import WireError
 from agents.estimate import Estimate
+from bench.fuzz.surfaces import run_surface
 
-ROOT = Path(__file__).resolve().parents[2]
 INPUTS = 1500
-
-
-def load_fuzz() -> ModuleType:
-    """bench/fuzz.py as a module (bench/ is scripts, not a package)."""
-    if "bench_fuzz" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("bench_fuzz", ROOT / "bench" / "fuzz.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["bench_fuzz"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["bench_fuzz"]
 
 
 @pytest.mark.parametrize("surface", ["wire.estimate", "wire.delivery", "wire.clock", "wire.report", "wire.peek_kind"])
 def test_a_wire_decoder_refuses_garbage_cleanly_and_lets_no_nan_through(surface: str) -> None:
-    report = load_fuzz().run_surface(surface, INPUTS, seed=7)
+    report = run_surface(surface, INPUTS, seed=7)
     assert report.inputs == INPUTS
     assert report.unexpected == 0, report.text()
     assert not report.non_finite, report.text()
