@@ -1,4 +1,4 @@
-"""Forged-message attacks on a running swarm, one sender per attack: the attack rows of ``bench/chaos.py``.
+"""Forged-message attacks on a running swarm, one sender per attack: the attack rows of ``bench.chaos``.
 
 They are the attacks of ``tests/integration/test_hostile.py`` and ``test_secure_swarm.py``, written once more
 here because those send all of theirs from one loop (a row needs one attack at a time) and live in test

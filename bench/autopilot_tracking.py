@@ -14,7 +14,7 @@ each follower measured at its MPC instants, against the leader's true state and 
 scenario files stay as they are.
 
 Usage:
-    python bench/autopilot_tracking.py [--scenarios ex2_one ex2] [--profiles ideal px4 ardupilot]
+    python -m bench.autopilot_tracking [--scenarios ex2_one ex2] [--profiles ideal px4 ardupilot]
         [--duration 40] [--from 20] [--out runs/tracking] [--mpc KEY=VALUE ...] [--repeat N]
 """
 
@@ -24,23 +24,17 @@ import argparse
 import csv
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from sim.cli.process import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "deploy" / "scenarios"
 SWARM = [sys.executable, "-m", "sim.cli"]
-
-
-def free_tcp_port() -> int:
-    """A TCP port free on loopback now (the embedded router's): other swarms may hold the default 7447."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def scenario_with_mpc(source: Path, settings: list[str], out: Path) -> Path:
@@ -81,7 +75,7 @@ def stalls(out: Path) -> dict[int, int]:
 def fly(scenario: Path, profile: str, duration_s: float, from_s: float, out: Path) -> dict[str, object]:
     """One realtime swarm; returns its per-follower medians, fallbacks and wall time."""
     command = [*SWARM, "up", str(scenario), "--mode", "realtime", "--duration", str(duration_s),
-               "--vehicle-profile", profile, "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
+               "--vehicle-profile", profile, "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_port()}",
                "--quiet", "--no-gcs"]
     started, load_before = time.monotonic(), os.getloadavg()[0]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env={**os.environ}, check=False)
@@ -100,7 +94,7 @@ def fly(scenario: Path, profile: str, duration_s: float, from_s: float, out: Pat
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.autopilot_tracking", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenarios", nargs="+", default=["ex2_one", "ex2"])
     parser.add_argument("--profiles", nargs="+", default=["ideal", "px4", "ardupilot"])
     parser.add_argument("--duration", type=float, default=40.0)

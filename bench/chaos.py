@@ -11,7 +11,7 @@ damage:
   delay-100       100 ms delay with 30 ms jitter on every link until the end.
   cut-<edge>      a 5 s outage of one edge (``--cut-s 5``): every edge (``--quick``: the pinning edge 0-1 and
                   the edge 3-5).
-  attack-<name>   5 s of one forged-message attack (``bench/attacks.py``: forged estimates and statuses, a
+  attack-<name>   5 s of one forged-message attack (``bench.attacks``: forged estimates and statuses, a
                   proxy-kind status, a far-future status time, epoch and clock forgeries, wildcard puts, a fault
                   query without the admin login, MAVLink from an unknown system, spoofed LOCAL_POSITION_NED),
                   against the default (secure) swarm; ``attack-<name>-insecure`` the same against
@@ -24,9 +24,10 @@ the peak error after the damage, the final formation error (the largest over the
 ``swarm up``, and what was lost: rows missing from log.csv per cause (``summary.json: completeness``), and
 whether the results were complete. The undisturbed case runs first as the baseline. Writes chaos.json.
 
-    .venv/bin/python bench/chaos.py --quick            # ~25 min on this 2-core machine (full: ~30 min)
-    .venv/bin/python bench/chaos.py --only kill-proxy,cut-0-1
-    .venv/bin/python bench/chaos.py --only attacks     # the attack rows (and the baseline)
+Usage (from the repository root):
+    python -m bench.chaos --quick            # ~25 min on this 2-core machine (full: ~30 min)
+    python -m bench.chaos --only kill-proxy,cut-0-1
+    python -m bench.chaos --only attacks     # the attack rows (and the baseline)
 """
 
 from __future__ import annotations
@@ -37,7 +38,6 @@ import csv
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -47,12 +47,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from agents.bus import Bus, KeySpace
+from bench.attacks import ATTACKS, Sender, Target
+from sim.cli.process import free_port
+from sim.network.acl import RUN_FILE
 
-from agents.bus import Bus, KeySpace  # noqa: E402  (after the path: the script runs from anywhere)
-from bench.attacks import ATTACKS, Sender, Target  # noqa: E402
-from sim.network.acl import RUN_FILE  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 THRESHOLD_M = 0.05
 """Recovered: the largest formation error is below this again (25x the converged realtime floor, ~2e-3 m)."""
@@ -131,15 +131,9 @@ def cases(quick: bool) -> list[Case]:
     return out + attack_cases()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     """One ``swarm up`` with ``case`` applied at ``cfg.at``; the figures of the result."""
-    port = _free_port()
+    port = free_port()
     endpoint, run_id = f"tcp/127.0.0.1:{port}", f"chaos-{case.name}-{os.getpid()}"
     argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(cfg.duration),
             "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs",
@@ -290,7 +284,7 @@ def table(results: list[dict[str, Any]]) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The bench's command line."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.chaos", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="two edge outages instead of all seven (~25 min)")
     p.add_argument("--only", help="comma-separated case names (baseline, kill-proxy, cut-0-1, attack-fault-query,"
                                   " ...; attacks: the baseline and every attack row)")

@@ -9,7 +9,7 @@ estimates) is also solved by
 Printed figures: p50/p99 per solve for product and baseline, their ratio, bound violations of the applied
 inputs, and the largest difference between the product's first input and the tight solve's.
 
-Usage: python bench/mpc.py [--examples ex1 ex2] [--duration S]
+Usage: python -m bench.mpc [--examples ex1 ex2] [--duration S]
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.mpc import FormationMpc
 from agents.scenario import load_scenario
@@ -82,7 +80,7 @@ def bench(name: str, duration: float | None) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.mpc", description=__doc__.split("\n")[0])
     parser.add_argument("--examples", nargs="+", default=["ex1", "ex2"])
     parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     args = parser.parse_args(argv)

@@ -10,7 +10,7 @@ between the position the MPC used and the true one (which shows a measurement ta
 
 Usage:
     swarm up ex2 --mode realtime --duration 22 --out RUN | tee RUN.out
-    /work/venv/bin/python bench/realtime_truth.py RUN deploy/scenarios/ex2.toml --launcher-output RUN.out
+    python -m bench.realtime_truth RUN deploy/scenarios/ex2.toml --launcher-output RUN.out
 """
 
 from __future__ import annotations
@@ -22,16 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run as a script from anywhere: the project's packages come from this checkout
-
-from agents.scenario import load_scenario  # noqa: E402
-from bridge.tlog import read_follower_states, states_at  # noqa: E402
-from sim.cli.process import t0_from_output  # noqa: E402
+from agents.scenario import load_scenario
+from bridge.tlog import read_follower_states, states_at
+from sim.cli.process import t0_from_output
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.realtime_truth", description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path, help="the run's --out directory (log.csv, follower<i>.tlog)")
     parser.add_argument("scenario", type=Path)
     parser.add_argument("--launcher-output", type=Path, required=True, help="what `swarm up` printed")
