@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -97,7 +98,9 @@ def test_a_biased_value_is_the_known_failure_mode(bench: results.BenchResult) ->
     # Outside Assumption 2: the estimates converge, to the wrong value. The dynamics and displacement estimates
     # do not see the bias (only xi_hat is offset) and still converge.
     bias_norm = BIAS_PER_COMPONENT * math.sqrt(6)
-    for r in (r for r in bench.records if r["sweep"] == "bias"):
+    biased = [r for r in bench.records if r["sweep"] == "bias"]
+    assert len(biased) == len(SEEDS)  # one biased run a seed: an empty loop would check nothing
+    for r in biased:
         assert r["leader_state"]["floor"] > 0.3 * bias_norm
         assert r["leader_state"]["t_0.01"] is None
         assert r["dynamics"]["floor"] < 1e-8 and r["displacement"]["floor"] < 1e-8
@@ -111,10 +114,23 @@ def test_explicit_euler_breaks_where_the_product_scheme_does_not(ex2: Scenario) 
     assert metrics.metrics(product)["all"]["t_0.0001"] < 20.0
 
 
+def delay_compensation_verdict(text: str) -> str | None:
+    """The report's verdict on the delay-compensation target ("met" or "NOT met"), None if the line is missing."""
+    match = re.search(r"^- \*\*Delay-compensation target\*\* \([^)]*\): (met|NOT met);", text, re.M)
+    return match.group(1) if match else None
+
+
+def test_the_verdict_reader_tells_met_from_not_met() -> None:
+    line = "- **Delay-compensation target** (Example 2, 200 ms delay, floor down >= 10x): {}; the smallest ratio"
+    assert delay_compensation_verdict(line.format("met")) == "met"
+    assert delay_compensation_verdict(line.format("NOT met")) == "NOT met"
+    assert delay_compensation_verdict("no such line; met") is None
+
+
 def test_report_is_written(bench: results.BenchResult, tmp_path) -> None:  # type: ignore[no-untyped-def]
     path = report.write_report(bench, tmp_path, figures=True)
     text = path.read_text()
-    assert "Delay-compensation target" in text and "met" in text
+    assert delay_compensation_verdict(text) == "met"
     document = json.loads((tmp_path / "results.json").read_text())
     assert len(document["records"]) == len(bench.records)
     assert document["findings"]["adaptive_vs_fixed_1"]["exceptions"] == []
