@@ -3,6 +3,7 @@ results (it used to wait for a SIGTERM that no launcher sends)."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -25,8 +26,9 @@ def test_a_realtime_recorder_with_an_epoch_ends_by_itself_and_writes_the_results
         try:
             # One follower's counters, so that the results have something in them.
             time.sleep(2.0)
+            # Non-zero counts, each different: the summary must carry these very numbers, not defaults.
             body = {"agent": 1, "t": 1.0, "pid": 1, "final": True, "received": 0, "rejected": {}, "fallbacks": 0,
-                    "missed_deadlines": 0, "late_ticks": 0, "superseded": 0}
+                    "missed_deadlines": 2, "late_ticks": 3, "superseded": 1}
             router.put(keys.status(1), wire.encode_report("counters", wire.COUNTER_FIELDS, body))
             # The run ends at epoch + 1 s; the recorder 12 s after that (after the proxy): at ~16 s from now.
             output, _ = recorder.communicate(timeout=45)
@@ -35,4 +37,9 @@ def test_a_realtime_recorder_with_an_epoch_ends_by_itself_and_writes_the_results
                 recorder.kill()
     text = output.decode()
     assert "recorder stopping: end of run" in text, text[-2000:]
-    assert (tmp_path / "run" / "summary.json").exists(), text[-2000:]
+    summary_path = tmp_path / "run" / "summary.json"
+    assert summary_path.exists(), text[-2000:]
+    realtime = json.loads(summary_path.read_text())["realtime"]
+    assert realtime["followers"] == {"1": {"missed_deadlines": 2, "late_ticks": 3, "superseded": 1, "final": True,
+                                           "incarnations": 1}}, realtime
+    assert (realtime["missed_deadlines"], realtime["late_ticks"]) == (2, 3), realtime
