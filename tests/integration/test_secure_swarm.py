@@ -179,25 +179,31 @@ def test_mavlink_from_anyone_but_the_follower_and_its_vehicle_is_ignored(tmp_pat
         assert value < (5e-2 if key.startswith("u_") else 1e-3), (key, value)
 
 
+def _anonymous(endpoint: str, deadline: float) -> Bus:
+    """An anonymous session on the swarm's router, retried until ``deadline`` (the router may not be up yet)."""
+    while True:
+        try:
+            return _connect(endpoint, None, timeout_s=1.0)
+        except ConnectionError:
+            assert time.monotonic() < deadline, "no anonymous session within 30 s"
+
+
 def test_insecure_turns_it_all_off(tmp_path: Path) -> None:
     # `--insecure` (debugging): no credentials written, an anonymous session joins and reads and writes freely.
     swarm = Swarm(tmp_path / "run", str(EX1), "--mode", "lockstep", "--duration", "2", "--insecure")
-    heard: list[str] = []
+    heard: list[tuple[str, bytes]] = []
     try:
         deadline = time.monotonic() + 30
-        while True:
-            try:
-                bus = _connect(swarm.endpoint, None, timeout_s=1.0)
-                break
-            except ConnectionError:
-                assert time.monotonic() < deadline, "no anonymous session within 30 s"
-        with bus:
-            bus.subscribe(f"swarm/{swarm.run_id}/tx/*", lambda key, _p: heard.append(key))
+        # Two sessions: what the writer puts reaches the listener only through the router, which must let it by.
+        with _anonymous(swarm.endpoint, deadline) as listener, _anonymous(swarm.endpoint, deadline) as writer:
+            listener.subscribe(f"swarm/{swarm.run_id}/tx/*", lambda key, payload: heard.append((key, payload)))
             time.sleep(0.5)
-            bus.put(f"swarm/{swarm.run_id}/tx/9", MARK)  # accepted by the router (the proxy drops it: no node 9)
+            writer.put(f"swarm/{swarm.run_id}/tx/9", MARK)  # accepted by the router (the proxy drops it: no node 9)
             output = swarm.wait(120)
     finally:
         swarm.kill()
-    assert "INSECURE" in output and heard
+    assert "INSECURE" in output
+    assert (f"swarm/{swarm.run_id}/tx/9", MARK) in heard, "the anonymous put did not arrive"
+    assert any(key != f"swarm/{swarm.run_id}/tx/9" for key, _ in heard), "the anonymous reader saw no swarm traffic"
     assert not (tmp_path / "run" / "secrets").exists()
     assert json.loads((tmp_path / "run" / "swarm.json").read_text())["secure"] is False
