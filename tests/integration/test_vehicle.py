@@ -549,7 +549,12 @@ def test_signing_rejects_unsigned_and_forged_traffic(spawn, connect, tmp_path: P
             peer.mav.command_long_send(1, 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
             for _ in range(5):
                 peer.mav.set_attitude_target_send(0, 1, 1, 7, list(LEVEL), 0, 0, 0, 0.6)
-        assert peer.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.7) is None
+            # The vehicle answers on the API link, where the signed client listens (not to the peer's port):
+            # each peer in turn must get no ACK of its arm command there, and leave the vehicle disarmed.
+            seen = signed.drain(1.2)  # > 1 s: at least one heartbeat after the attempt
+            assert not [m for m in seen if m.get_type() == "COMMAND_ACK"], peer.source_system
+            beats = [m for m in seen if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+            assert beats and not beats[-1].base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED, peer.source_system
     finally:
         unsigned.close()
         forged.close()
