@@ -918,7 +918,9 @@ def test_settings_are_validated_and_name_the_field(tmp_path: Path) -> None:
         with pytest.raises(LinkConfigError) as excinfo:
             LinkSettings(**fields)
         assert excinfo.value.field_name == field_name
-    assert LinkSettings(url="x", autopilot="px4", mass_kg=1.0, min_stream_rate_hz=5.0, stream_rate_hz=5.0)
+    # A lowered floor lets a lower rate through, kept as given (an instance is always truthy: check the values).
+    lowered = LinkSettings(url="x", autopilot="px4", mass_kg=1.0, min_stream_rate_hz=5.0, stream_rate_hz=5.0)
+    assert (lowered.min_stream_rate_hz, lowered.stream_rate_hz) == (5.0, 5.0)
     with pytest.raises(TypeError):
         MavlinkVehicleLink(url="x", autopilot="px4", mass_kg=1.0, no_such_setting=1)
 
