@@ -8,7 +8,6 @@ what those defaults come from, so changing a key changes what the command does.
 from __future__ import annotations
 
 import argparse
-import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -215,8 +214,11 @@ def test_the_dispatcher_knows_every_command_module() -> None:
     for command, target in dispatch.PASSTHROUGH.items():
         module, _, function = target.partition(":")
         assert callable(getattr(importlib.import_module(module), function)), command
-    assert isinstance(dispatch.build_parser(), argparse.ArgumentParser)
-    assert sys.modules["sim.cli.dispatch"] is dispatch
+    # The parser offers exactly reproduce and the pass-through commands (`swarm --help` lists what main runs),
+    # and a global --log-level is only handed on to a command main dispatches.
+    [commands] = [a for a in dispatch.build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    assert set(commands.choices) == {"reproduce", *dispatch.PASSTHROUGH}
+    assert set(dispatch.TAKES_LOG_LEVEL) <= set(dispatch.PASSTHROUGH)
 
 
 def test_vehicles_profile_is_the_simulated_vehicles_response(tmp_path: Path) -> None:
