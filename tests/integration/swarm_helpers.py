@@ -6,20 +6,15 @@ import csv
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from sim.cli.process import free_port as free_tcp_port  # the one definition (TCP by default)
+
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def swarm_cmd(*args: str) -> list[str]:

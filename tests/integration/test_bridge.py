@@ -33,6 +33,7 @@ from pymavlink import mavutil
 
 from agents.errors import VehicleLost
 from bridge.link import HandshakeTimeout, LinkSetupError, MavlinkVehicleLink
+from sim.cli.process import free_port
 
 MAV = mavutil.mavlink
 MASS_KG = 2.618
@@ -43,11 +44,6 @@ PX4_AUTO_LAND = (4 << 16) | (6 << 24)
 PX4_POSCTL = 3 << 16
 PX4_POSITION_NED = ((1.0, 2.0, -3.0), (0.1, 0.2, -0.3))  # (x, y, z) m, (vx, vy, vz) m/s, fixed in realtime
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
@@ -272,7 +268,7 @@ def closer() -> Iterator[contextlib.ExitStack]:
 def make_pair(
     closer: contextlib.ExitStack, *, peer: dict[str, Any] | None = None, **link_settings: Any
 ) -> tuple[MavlinkVehicleLink, FakeAutopilot]:
-    port = free_udp_port()
+    port = free_port(socket.SOCK_DGRAM)
     settings: dict[str, Any] = {
         "url": f"udpin:127.0.0.1:{port}",
         "autopilot": "px4",
@@ -291,7 +287,7 @@ def make_pair(
 
 
 def test_start_without_a_vehicle_times_out_naming_the_step(closer: contextlib.ExitStack) -> None:
-    link = MavlinkVehicleLink(url=f"udpin:127.0.0.1:{free_udp_port()}", autopilot="px4", mass_kg=MASS_KG)
+    link = MavlinkVehicleLink(url=f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}", autopilot="px4", mass_kg=MASS_KG)
     closer.callback(link.close)
     with pytest.raises(HandshakeTimeout) as excinfo:
         link.start(timeout_s=0.5)
@@ -523,7 +519,7 @@ def test_ardupilot_guided_nogps_path(closer: contextlib.ExitStack) -> None:
 
 def test_ardupilot_over_tcp_reconnects(closer: contextlib.ExitStack) -> None:
     # ArduPilot SITL serves MAVLink on TCP 5760 + 10 i; the bridge is the TCP client.
-    port = free_udp_port()  # also free for TCP in practice on loopback; the fake binds it first
+    port = free_port(socket.SOCK_DGRAM)  # also free for TCP in practice on loopback; the fake binds it first
     params = {
         "GUID_OPTIONS": (8.0, MAV.MAV_PARAM_TYPE_INT32),  # already thrust-as-thrust: no PARAM_SET
         "MOT_THST_HOVER": (0.4, MAV.MAV_PARAM_TYPE_REAL32),
@@ -823,7 +819,7 @@ def test_the_envelope_does_not_override_the_autopilots_own_failsafe(closer: cont
 
 def _start_simulated_vehicle(closer: contextlib.ExitStack, log_path: Path, *args: str) -> int:
     """`python -m sim.vehicle` with ``args``, stopped at the end of the test; the port its follower talks to."""
-    api_remote, api_local = free_udp_port(), free_udp_port()
+    api_remote, api_local = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     log_file = closer.enter_context(log_path.open("wb"))
     root = Path(__file__).resolve().parents[2]
     vehicle = subprocess.Popen(

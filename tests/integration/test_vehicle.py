@@ -29,6 +29,8 @@ import pytest
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: mavutil picks the wire version at import time
 from pymavlink import mavutil
 
+from sim.cli.process import free_port
+
 MAV = mavutil.mavlink
 ROOT = Path(__file__).resolve().parents[2]
 G = 9.81
@@ -40,11 +42,6 @@ ATTITUDE_AND_THRUST = 7  # ignore the three body rates (what MAVSDK sends)
 NO_THRUST = 7 | 64  # thrust ignored: no proof of life on current PX4 (lockstep uses it to advance time)
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
 
 def quat_roll(roll_rad: float) -> tuple[float, float, float, float]:
     return (math.cos(roll_rad / 2.0), math.sin(roll_rad / 2.0), 0.0, 0.0)
@@ -54,10 +51,10 @@ class VehicleProcess:
     """One ``python -m sim.vehicle`` subprocess on free loopback ports; logs and stats go to tmp files."""
 
     def __init__(self, tmp_path: Path, name: str, *extra: str) -> None:
-        self.api_remote = free_udp_port()  # where the client listens (PX4 SITL: 14540 + i)
-        self.api_local = free_udp_port()  # where the vehicle listens (PX4 SITL: 14580 + i)
-        self.gcs_remote = free_udp_port()
-        self.gcs_local = free_udp_port()
+        self.api_remote = free_port(socket.SOCK_DGRAM)  # where the client listens (PX4 SITL: 14540 + i)
+        self.api_local = free_port(socket.SOCK_DGRAM)  # where the vehicle listens (PX4 SITL: 14580 + i)
+        self.gcs_remote = free_port(socket.SOCK_DGRAM)
+        self.gcs_local = free_port(socket.SOCK_DGRAM)
         self.stats_path = tmp_path / f"{name}-stats.json"
         self.log_path = tmp_path / f"{name}.log"
         cmd = [
