@@ -140,7 +140,7 @@ class Proxy:
         for e in scenario.edges:
             self.out_edges.setdefault(e.source, []).append(e.name)
             self.edge_ends[e.name] = (e.source, e.target)
-        # rx/<i>/<j> of every edge, built once: forwarding is the per-message hot path (bench/swarm.py).
+        # rx/<i>/<j> of every edge, built once: forwarding is the per-message hot path (python -m bench.swarm).
         self.rx_keys = {e.name: keys.rx(e.target, e.source) for e in scenario.edges}
         # The same per-edge streams as the reference loop's channels: in lockstep an edge's messages come in tick
         # order whatever the interleaving of the participants, so fates and corrupted bytes are reproducible.
@@ -265,7 +265,7 @@ class Proxy:
 
     def _forward(self, edge_name: str, payload: bytes, forward_s: float) -> None:
         # Not express: under load Zenoh then writes the deliveries queued behind a busy link in one go. Measured
-        # (bench/swarm.py --only proxy): 70 against 79-96 us of proxy CPU per delivery to a subscriber, receiver
+        # (python -m bench.swarm --only proxy): 70 against 79-96 us of proxy CPU per delivery to a subscriber, receiver
         # rate 18-19k against 13k msg/s, the same added latency p50 (0.2-0.35 ms) on an idle link.
         self.bus.put(self.rx_keys[edge_name], self._delivery(edge_name, payload, forward_s), express=False)
 

@@ -1,4 +1,4 @@
-"""bench/chaos.py's attack rows: one per attack of bench/attacks.py, insecure twins where security is the defence."""
+"""bench.chaos's attack rows: one per attack of bench.attacks, insecure twins where security is the defence."""
 
 from __future__ import annotations
 
