@@ -49,8 +49,8 @@ from typing import Any
 
 from agents.bus import Bus, KeySpace
 from bench.attacks import ATTACKS, Sender, Target
+from bench.swarm.runs import admin_login
 from sim.cli.process import free_port
-from sim.network.acl import RUN_FILE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -164,18 +164,6 @@ def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     return result
 
 
-def _admin_login(out: Path, deadline: float) -> Path | None:
-    """A secure run's admin credentials (only ``admin`` may query the launcher's status), from its swarm.json;
-    None for an insecure run."""
-    record_path = out / RUN_FILE
-    while not record_path.exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    with contextlib.suppress(OSError, ValueError):
-        admin = json.loads(record_path.read_text()).get("admin")
-        return Path(admin) if admin else None
-    return None
-
-
 def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: str, up: subprocess.Popen[bytes],
                   out: Path, reports: dict[str, Any], threads: list[threading.Thread]) -> float | None:
     """Wait (querying the launcher's status) until every follower is at ``cfg.at``, then act; the run time."""
@@ -187,7 +175,7 @@ def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: st
         return done.returncode
 
     deadline = time.monotonic() + 120 + cfg.at * 2
-    admin = None if case.insecure else _admin_login(out, deadline)
+    admin = None if case.insecure else admin_login(out, deadline)
     bus: Bus | None = None
     try:
         while time.monotonic() < deadline and up.poll() is None:

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     results: dict[str, Any] = {"started": dt.datetime.now().isoformat(timespec="seconds"), "machine": machine(),
-                               "argv": [PYTHON, *sys.argv], "quick": cfg.quick}
+                               "argv": [PYTHON, "-m", "bench.swarm", *sys.argv[1:]], "quick": cfg.quick}
     report.line(f"python -m bench.swarm{' --quick' if cfg.quick else ''}: {results['machine']['cpus']} CPUs, load "
                 f"{', '.join(f'{v:.2f}' for v in results['machine']['loadavg'])}; {results['machine']['cpu_pressure']}")
     started = time.monotonic()

@@ -121,7 +121,7 @@ def _profile_lockstep(work: Path, out_dir: Path, duration: float, report: Report
     result: dict[str, Any] = {"argv": argv}
     spies: list[tuple[str, subprocess.Popen[bytes], Path]] = []
     try:
-        monitor = open_monitor(endpoint, keys, process, port)
+        monitor = open_monitor(endpoint, keys, process, port, out)
         deadline = time.monotonic() + 120
         while not monitor.statuses() and time.monotonic() < deadline and process.poll() is None:
             time.sleep(0.1)  # the first status: ticking has begun

@@ -20,15 +20,17 @@ from agents import wire
 from agents.bus import Bus, KeySpace
 from bench.swarm.machine import PROCS, read_cpu_s, read_epoch, read_memory, swarm_argv, wait_for_port
 from sim.cli.process import free_port
+from sim.network.acl import RUN_FILE
 
 
 # ----------------------------------------------------------------------------------------------- bus monitor
 class Monitor:
     """A client session on a swarm's router that timestamps samples on arrival (callbacks only append)."""
 
-    def __init__(self, endpoint: str, keys: KeySpace, *, tx: bool = False, connect_timeout_s: float = 30.0) -> None:
+    def __init__(self, endpoint: str, keys: KeySpace, *, tx: bool = False, connect_timeout_s: float = 30.0,
+                 config_file: Path | None = None) -> None:
         self.keys = keys
-        self.bus = Bus(endpoint, connect_timeout_s=connect_timeout_s)
+        self.bus = Bus(endpoint, connect_timeout_s=connect_timeout_s, config_file=config_file)
         self.status: list[tuple[float, str, bytes]] = []
         self.tx: list[tuple[float, str, bytes]] = []
         self.bus.subscribe(f"{keys.root}/status/*", lambda k, p: self.status.append((time.monotonic(), k, p)))
@@ -73,11 +75,27 @@ class Monitor:
         self.bus.close()
 
 
-def open_monitor(endpoint: str, keys: KeySpace, process: subprocess.Popen[bytes], port: int,
-                  tx: bool = False) -> Monitor:
-    """A Monitor on the router of ``process`` once its port listens."""
+def admin_login(out: Path, deadline: float) -> Path | None:
+    """A secure run's admin credentials file, from the run record `swarm up` writes in ``out``; None for an
+    insecure run (or no record by ``deadline``, monotonic s).
+
+    A secure router refuses an anonymous session, and only ``admin`` may query the launcher's status.
+    """
+    record_path = out / RUN_FILE
+    while not record_path.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    with contextlib.suppress(OSError, ValueError):
+        admin = json.loads(record_path.read_text()).get("admin")
+        return Path(admin) if admin else None
+    return None
+
+
+def open_monitor(endpoint: str, keys: KeySpace, process: subprocess.Popen[bytes], port: int, out: Path,
+                 tx: bool = False) -> Monitor:
+    """A Monitor on the router of ``process`` (a `swarm up` writing to ``out``) once its port listens, logged in
+    as the run's admin when the run is secure."""
     wait_for_port(port, 60.0, lambda: process.poll() is None)
-    return Monitor(endpoint, keys, tx=tx)
+    return Monitor(endpoint, keys, tx=tx, config_file=admin_login(out, time.monotonic() + 30.0))
 
 
 # ------------------------------------------------------------------------------------------------- swarm up
@@ -129,7 +147,7 @@ def run_swarm_up(scenario: str, out: Path, extra: Sequence[str], timeout_s: floa
     process = PROCS.start(argv, out / "launcher.out")
     try:
         try:
-            run.monitor = open_monitor(endpoint, keys, process, port, tx=tx)
+            run.monitor = open_monitor(endpoint, keys, process, port, out, tx=tx)
         except Exception as exc:
             run.error = f"monitor: {exc}"
         deadline = run.started_mono + timeout_s
