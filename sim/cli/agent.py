@@ -15,7 +15,7 @@ from agents.ground import take_off_ground
 from agents.runtime import RunSettings, StopFlag, initial_epoch
 from agents.scenario import AgentSpec, Scenario
 from agents.vehicle_link import VehicleLink
-from sim.cli.common import add_run_arguments, configure_logging, resolve_run, run_command
+from sim.cli.common import VEHICLE_REFUSED_EXIT_CODE, add_run_arguments, configure_logging, resolve_run, run_command
 
 log = logging.getLogger("swarm.agent")
 
@@ -102,8 +102,17 @@ def _run(args: argparse.Namespace) -> int:
     )
     # Real vehicles start on the ground, and so do the simulated ones and the plants of `swarm up`.
     core = FollowerCore(scenario, args.id, ground=take_off_ground(spec))
-    with Bus(options.router) as bus:
-        reason = run_follower(core, bus, link, settings, stop, start_timeout_s=args.start_timeout)
+    try:
+        with Bus(options.router) as bus:
+            reason = run_follower(core, bus, link, settings, stop, start_timeout_s=args.start_timeout)
+    except SwarmError as exc:
+        from bridge.settings import LinkSetupError  # here, not on top: a plant follower never loads pymavlink
+
+        if not isinstance(exc, LinkSetupError):
+            raise
+        # The vehicle said no: a restart would be refused again, so this exit code tells `swarm up` to give up.
+        print(f"swarm agent: error: the vehicle refused follower {args.id}: {exc}", file=sys.stderr, flush=True)
+        return VEHICLE_REFUSED_EXIT_CODE
     log.info("follower %d stopping: %s", args.id, reason)
     return 0
 

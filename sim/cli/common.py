@@ -30,10 +30,11 @@ MODES = ("lockstep", "realtime")
 
 def add_run_arguments(parser: argparse.ArgumentParser, *, scenario_positional: bool = False,
                       scenario_default: str | None = None, run_default: str | None = DEFAULT_RUN,
-                      epoch: bool = True, seed: bool = True) -> None:
+                      epoch: bool = True, seed: bool = True, router_help: str | None = None) -> None:
     """Add the run flags every process command shares (see the module docstring) to ``parser``.
 
     Flags whose default is the scenario's are left ``None`` here and filled in by ``resolve_run``.
+    ``router_help``: the ``--router`` help of a command for which the flag means more (``swarm up``).
     """
     names = ", ".join(builtin_scenarios())
     if scenario_positional:
@@ -45,7 +46,8 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, scenario_positional: b
     parser.add_argument("--run", default=run_default,
                         help=f"run id: keys <prefix>/<run>/... (default {run_default or 'generated'})")
     parser.add_argument("--prefix", help="Zenoh key prefix (default: the scenario's [runtime] key_prefix)")
-    parser.add_argument("--router", help="Zenoh router to connect to (default: the scenario's [runtime] listen)")
+    parser.add_argument("--router", help=router_help or "Zenoh router to connect to (default: the scenario's "
+                                                       "[runtime] listen)")
     parser.add_argument("--mode", choices=MODES, help="lockstep or realtime (default: the scenario's [runtime] mode)")
     parser.add_argument("--duration", type=float, help="seconds of the run (default: the scenario's [timing])")
     if seed:
@@ -98,6 +100,12 @@ def configure_logging(level: str, name: str) -> None:
 
 ERROR_EXIT_CODE = 2
 """Exit code of a command that could not do what was asked (a ``SwarmError``), as argparse's for a bad flag."""
+
+
+VEHICLE_REFUSED_EXIT_CODE = 3
+"""Exit code of a follower whose vehicle refused it (a refused command or arming, the wrong autopilot, a vehicle
+armed in another mode, a breached envelope): starting it again would be refused again, so ``swarm up`` gives up
+on it at once instead of restarting it (docs/architecture.md, "The launcher: a plan and a supervisor")."""
 
 
 def run_command(prog: str, body: Callable[[], int]) -> int:
