@@ -1,6 +1,6 @@
 """The launcher's processes: a supervised child, and the helpers that build and rewrite the children's argv.
 
-``swarm up`` (``sim.cli.up``) composes these; they are apart so that the launcher's module is about the run.
+``sim.cli.plan`` builds the children's specs with these helpers, ``sim.cli.supervisor`` runs them as ``Child``.
 """
 
 from __future__ import annotations
@@ -15,10 +15,14 @@ import socket
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from agents.bus import CONFIG_ENV, role_environment
 from agents.errors import SwarmError
 from agents.runtime import EPOCH_FROM_LAUNCHER
+
+if TYPE_CHECKING:
+    from sim.cli.plan import ChildSpec
 
 
 def ready_timeout_s(followers: int) -> float:
@@ -91,36 +95,53 @@ def _die_with_parent() -> None:
 
 @dataclass
 class Child:
-    """One supervised process."""
+    """One supervised process of the plan: its spec, its current process and its history."""
 
-    name: str
-    argv: list[str]
-    log_path: Path
-    restartable: bool
-    essential: bool = False
-    roles: tuple[str, ...] = ()
-    """Its Zenoh identities, most specific first (``("node3", "agent")``, ``("proxy",)``), which pick the first
-    ``SWARM_ZENOH_CONFIG_<ROLE>`` set; empty: no Zenoh."""
-    zenoh_config: Path | None = None
-    """Its Zenoh config file (this run's credentials, or the embedded router's logins and rules), which wins
-    over ``roles``."""
+    spec: ChildSpec
     process: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
+    """Monotonic time of its next (re)start, once it has died and is to be restarted."""
     finished: bool = False
+    """It ended the run normally (exit 0)."""
+    gave_up: str | None = None
+    """Why the launcher gave up on it (it is never started again), or None."""
     exit_codes: list[int] = field(default_factory=list)
+    epoch: float | None = None
+    """The run's epoch once fixed (realtime): what replaces ``--epoch launcher`` from then on."""
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def log_path(self) -> Path:
+        return self.spec.log_path
+
+    @property
+    def argv(self) -> list[str]:
+        """Its command line now: a process (re)started after the epoch was fixed is given it."""
+        argv = list(self.spec.argv)
+        return argv if self.epoch is None else with_epoch(argv, self.epoch)
+
+    def environment(self) -> dict[str, str]:
+        """The launcher's environment with its Zenoh identity and the plan's additions."""
+        spec = self.spec
+        env = role_environment(spec.zenoh_roles) if spec.zenoh_roles else dict(os.environ)
+        if spec.zenoh_config is not None:
+            env[CONFIG_ENV] = str(spec.zenoh_config)
+        elif not spec.zenoh_roles:
+            env.pop(CONFIG_ENV, None)  # no Zenoh: no credentials either (the launcher's own are not its)
+        env.update(spec.environment)
+        return env
 
     def start(self) -> None:
+        """Start it (again), its output appended to its log."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        handle = self.log_path.open("ab")
-        env = role_environment(self.roles) if self.roles else dict(os.environ)
-        if self.zenoh_config is not None:
-            env[CONFIG_ENV] = str(self.zenoh_config)
-        elif not self.roles:
-            env.pop(CONFIG_ENV, None)  # no Zenoh: no credentials either (the launcher's own are not its)
-        self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                        preexec_fn=_die_with_parent, env=env)
-        handle.close()
+        with self.log_path.open("ab") as handle:
+            self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent,
+                                            env=self.environment())
 
     @property
     def pid(self) -> int | None:

@@ -153,7 +153,8 @@ def launcher_verdict(summary: dict[str, Any], processes: dict[str, dict[str, Any
                      router_outages: list[tuple[float, float]]) -> list[str]:
     """Complete ``summary["completeness"]`` (in place) with what the launcher knows and return its problems.
 
-    ``processes``: per child, ``restarts``, ``exit_codes`` and ``gave_up``; ``router_outages``: run times
+    ``processes``: per child, ``restarts``, ``exit_codes``, ``gave_up`` and, if so, ``gave_up_reason``;
+    ``router_outages``: run times
     (from_s, to_s) the router was down, which explain the rows lost meanwhile (the recorder cannot know). The
     results are ``complete`` with no problem: rows within tolerance, no process given up on, a normal end.
     """
@@ -164,8 +165,9 @@ def launcher_verdict(summary: dict[str, Any], processes: dict[str, dict[str, Any
         explain_outages(completeness, router_outages, "router")
         completeness["router_outages_s"] = [[round(a, 3), round(b, 3)] for a, b in router_outages]
     problems = list(completeness.get("problems", []))
-    problems += [f"{name} was given up on after {p['restarts']} restarts" for name, p in processes.items()
-                 if p.get("gave_up")]
+    problems += [f"{name} was given up on after {p['restarts']} restarts"
+                 + (f" ({p['gave_up_reason']})" if p.get("gave_up_reason") else "")
+                 for name, p in processes.items() if p.get("gave_up")]
     if stop_reason != "end of run":
         problems.append(f"the run did not end normally: {stop_reason}")
     completeness["problems"] = problems

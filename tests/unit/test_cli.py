@@ -19,6 +19,7 @@ from agents.errors import RouterUnreachable, ScenarioError
 from agents.scenario import BUILTIN_SCENARIO_DIR, parse_scenario, resolve_scenario
 from sim.cli import agent, dispatch, leader, proxy, recorder, up
 from sim.cli.common import DEFAULT_RUN, resolve_run, run_command
+from sim.cli.plan import Plan, RunConfig, plan_run
 
 ROOT_DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "scenarios"
 
@@ -129,18 +130,31 @@ def test_runtime_keys_are_the_defaults_of_every_process(tmp_path: Path) -> None:
         options = resolve_run(build().parse_args(["--scenario", str(path), *extra]))
         assert (options.mode, options.prefix, options.router) == ("realtime", "fleet7", "tcp/127.0.0.1:17447"), \
             command
-    launcher = up.Launcher(up.build_parser().parse_args([str(path), "--out", str(tmp_path / "run")]))
-    assert launcher.endpoint == "tcp/127.0.0.1:17447" and launcher.keys.root.startswith("fleet7/")
-    assert launcher.mode == "realtime"
+    config = _config([str(path), "--out", str(tmp_path / "run")])
+    assert config.endpoint == "tcp/127.0.0.1:17447" and config.keys.root.startswith("fleet7/")
+    assert config.mode == "realtime"
     # A flag still wins over the scenario.
     options = resolve_run(leader.build_parser().parse_args(["--scenario", str(path), "--prefix", "p", "--mode",
                                                              "lockstep", "--router", "tcp/127.0.0.1:1"]))
     assert (options.mode, options.prefix, options.router) == ("lockstep", "p", "tcp/127.0.0.1:1")
 
 
-def _follower_argv(launcher: up.Launcher, agent_id: int) -> list[str]:
-    launcher.build()
-    return launcher.children[f"follower{agent_id}"].argv
+def _config(argv: list[str]) -> RunConfig:
+    return RunConfig.from_args(up.build_parser().parse_args(argv))
+
+
+def _plan(argv: list[str]) -> Plan:
+    """`swarm up argv`'s plan, with this run's secrets written (under --out) as `swarm up` writes them."""
+    config = _config(argv)
+    return plan_run(config, up.write_secrets(config), now=0.0)
+
+
+def _follower_argv(plan: Plan, agent_id: int) -> list[str]:
+    return list(plan.child(f"follower{agent_id}").argv)
+
+
+def _vehicles(plan: Plan) -> list[str]:
+    return sorted(c.name for c in plan.children if c.name.startswith("vehicle"))
 
 
 def _flag(argv: list[str], name: str) -> str | None:
@@ -150,16 +164,17 @@ def _flag(argv: list[str], name: str) -> str | None:
 def test_vehicles_kind_picks_what_swarm_up_flies(tmp_path: Path) -> None:
     for kind in ("sim", "plant", "external"):
         path = _scenario_file(tmp_path, vehicles={"kind": kind, "autopilot": "ardupilot"})
-        launcher = up.Launcher(up.build_parser().parse_args([str(path), "--out", str(tmp_path / kind)]))
-        argv = _follower_argv(launcher, 2)
-        vehicles = sorted(n for n in launcher.children if n.startswith("vehicle"))
-        assert launcher.vehicles == kind
+        plan = _plan([str(path), "--out", str(tmp_path / kind)])
+        argv = _follower_argv(plan, 2)
+        vehicles = _vehicles(plan)
+        assert plan.config.vehicles == kind
         if kind == "sim":
             assert len(vehicles) == 5 and _flag(argv, "--vehicle", ).startswith("udpin:127.0.0.1:")
             assert "--auto-reengage" in argv
-            assert _flag(launcher.children["vehicle2"].argv, "--profile") == "ideal"
+            assert _flag(list(plan.child("vehicle2").argv), "--profile") == "ideal"
         elif kind == "plant":
-            assert not vehicles and _flag(argv, "--vehicle") is None and _flag(argv, "--checkpoint")
+            assert not vehicles and _flag(argv, "--vehicle") is None
+            assert _flag(argv, "--checkpoint") == str(tmp_path / kind / "plant2.json")
         else:
             # No vehicle processes; PX4 SITL's port convention; the scenario's autopilot; never re-engaged.
             assert not vehicles and _flag(argv, "--vehicle") == "udpin:0.0.0.0:14542"
@@ -172,9 +187,9 @@ def test_an_agents_vehicle_url_is_its_vehicle_in_swarm_up_and_swarm_agent(tmp_pa
     data["vehicles"]["kind"] = "external"
     path = tmp_path / "urls.toml"
     path.write_text(_to_toml(data))
-    launcher = up.Launcher(up.build_parser().parse_args([str(path), "--out", str(tmp_path / "run")]))
-    assert _flag(_follower_argv(launcher, 3), "--vehicle") == "udpin:0.0.0.0:24003"
-    assert _flag(launcher.children["follower1"].argv, "--vehicle") == "udpin:0.0.0.0:14541"
+    plan = _plan([str(path), "--out", str(tmp_path / "run")])
+    assert _flag(_follower_argv(plan, 3), "--vehicle") == "udpin:0.0.0.0:24003"
+    assert _flag(_follower_argv(plan, 1), "--vehicle") == "udpin:0.0.0.0:14541"
 
     args = agent.build_parser().parse_args(["--id", "3", "--scenario", str(path)])
     scenario = resolve_run(args).scenario
@@ -200,7 +215,7 @@ def test_results_of_a_scenario_named_to_escape_runs_are_refused(tmp_path: Path,
     path = tmp_path / "escape.toml"
     path.write_text(_to_toml(data))
     with pytest.raises(Exception, match="outside runs/"):
-        up.Launcher(up.build_parser().parse_args([str(path)]))
+        _config([str(path)])
 
 
 def test_a_scenario_name_or_path_resolves_and_an_unknown_name_says_which_exist() -> None:
@@ -221,14 +236,10 @@ def test_the_dispatcher_knows_every_command_module() -> None:
 
 def test_vehicles_profile_is_the_simulated_vehicles_response(tmp_path: Path) -> None:
     path = _scenario_file(tmp_path, vehicles={"profile": "px4", "attitude_lag_s": 0.05})
-    launcher = up.Launcher(up.build_parser().parse_args([str(path), "--out", str(tmp_path / "run")]))
-    launcher.build()
-    argv = launcher.children["vehicle1"].argv
+    argv = list(_plan([str(path), "--out", str(tmp_path / "run")]).child("vehicle1").argv)
     assert _flag(argv, "--profile") == "px4" and _flag(argv, "--attitude-lag-s") == "0.05"
-    launcher = up.Launcher(up.build_parser().parse_args([str(path), "--vehicle-profile", "ardupilot",
-                                                         "--out", str(tmp_path / "run2")]))
-    launcher.build()
-    assert _flag(launcher.children["vehicle1"].argv, "--profile") == "ardupilot"
+    plan = _plan([str(path), "--vehicle-profile", "ardupilot", "--out", str(tmp_path / "run2")])
+    assert _flag(list(plan.child("vehicle1").argv), "--profile") == "ardupilot"
 
 
 def test_the_field_scenario_defaults_every_process_to_realtime_on_external_vehicles(tmp_path: Path) -> None:
@@ -236,9 +247,9 @@ def test_the_field_scenario_defaults_every_process_to_realtime_on_external_vehic
     for command, (build, extra) in PROCESS_PARSERS.items():
         assert resolve_run(build().parse_args(["--scenario", "field", *extra])).mode == "realtime", command
     assert (ROOT_DEPLOY / "field.toml").resolve() == (BUILTIN_SCENARIO_DIR / "field.toml").resolve()
-    launcher = up.Launcher(up.build_parser().parse_args(["field", "--out", str(tmp_path / "run")]))
-    argv = _follower_argv(launcher, 4)
-    assert not [n for n in launcher.children if n.startswith("vehicle")]
+    plan = _plan(["field", "--out", str(tmp_path / "run")])
+    argv = _follower_argv(plan, 4)
+    assert not _vehicles(plan)
     assert _flag(argv, "--vehicle") == "udpin:0.0.0.0:14544" and _flag(argv, "--mode") == "realtime"
 
 

@@ -29,6 +29,8 @@ from agents.runtime import (
 )
 from agents.scenario import Scenario
 from sim.cli import up as launch
+from sim.cli.plan import FAULT_STATE_FILE, RunConfig, plan_run
+from sim.cli.process import with_epoch
 from sim.results.recorder import Recorder, valid_status
 from sim.world.plant_link import PlantLink
 
@@ -138,14 +140,14 @@ def test_a_given_epoch_is_used_without_asking() -> None:
 
 
 # ------------------------------------------------------------------------------------------- launcher
-def _launcher(mode: str, tmp_path: Path) -> launch.Launcher:
+def _launcher(mode: str, tmp_path: Path) -> launch.Launch:
+    """`swarm up ex1`'s run, planned and ready to supervise, with nothing started."""
     args = launch.build_parser().parse_args(["ex1", "--mode", mode, "--out", str(tmp_path), "--run", "r1", "--quiet"])
-    launcher = launch.Launcher(args)
-    launcher.build()
-    return launcher
+    config = RunConfig.from_args(args)
+    return launch.Launch(plan_run(config, launch.write_secrets(config), now=time.monotonic()), launch.StopSignal())
 
 
-def _epoch_args(launcher: launch.Launcher) -> dict[str, str]:
+def _epoch_args(launcher: launch.Launch) -> dict[str, str]:
     return {name: child.argv[child.argv.index("--epoch") + 1] for name, child in launcher.children.items()
             if "--epoch" in child.argv}
 
@@ -164,17 +166,18 @@ def test_realtime_processes_wait_for_the_epoch_until_everyone_is_ready(tmp_path:
     assert set(_epoch_args(launcher).values()) == {EPOCH_FROM_LAUNCHER}
     assert launcher.epoch is None and launcher.status_json()["epoch"] is None
     bus = _PutBus()
-    launcher.ready_by = time.monotonic() + 60.0
+    gate = launcher.gate
+    gate.ready_by = time.monotonic() + 60.0
     for token in ("0", "1", "2", "recorder"):
         launcher.board.on_alive(KEYS.alive(token), True)
-    assert launcher._start_when_ready(bus, time.monotonic()) is None  # type: ignore[arg-type]
-    assert launcher.epoch is None and not bus.puts  # follower 3 is not ready
+    assert gate.step(bus, time.monotonic()) is None  # type: ignore[arg-type]
+    assert launcher.epoch is None and not bus.puts and gate.open  # follower 3 is not ready
     launcher.board.on_alive(KEYS.alive("3"), True)
     before = time.monotonic()
-    assert launcher._start_when_ready(bus, time.monotonic()) is None  # type: ignore[arg-type]
+    assert gate.step(bus, time.monotonic()) is None  # type: ignore[arg-type]
     epoch = launcher.epoch
     assert epoch is not None and before + launch.EPOCH_MARGIN_S <= epoch <= time.monotonic() + launch.EPOCH_MARGIN_S
-    assert bus.puts == [(launcher.keys.epoch, epoch_reply(epoch))]
+    assert bus.puts == [(launcher.config.keys.epoch, epoch_reply(epoch))] and not gate.open
     # A process restarted from now on is told the epoch on its command line.
     assert set(_epoch_args(launcher).values()) == {repr(epoch)}
     assert json.loads(epoch_reply(epoch))["epoch"] == epoch
@@ -182,12 +185,27 @@ def test_realtime_processes_wait_for_the_epoch_until_everyone_is_ready(tmp_path:
 
 def test_a_swarm_that_never_gets_ready_stops_saying_who(tmp_path: Path) -> None:
     launcher = _launcher("realtime", tmp_path)
-    launcher.ready_by = time.monotonic() - 1.0
+    launcher.gate.ready_by = time.monotonic() - 1.0
     launcher.board.on_alive(KEYS.alive("1"), True)
-    failure = launcher._start_when_ready(_PutBus(), time.monotonic())  # type: ignore[arg-type]
+    failure = launcher.gate.step(_PutBus(), time.monotonic())  # type: ignore[arg-type]
     assert failure is not None and "leader" in failure and "follower2" in failure and "follower1" not in failure
     launcher.board.on_alive(KEYS.alive("1"), False)  # a token that goes is not ready any more
-    assert "follower1" in launcher._not_ready()
+    assert "follower1" in launcher.gate.not_ready()
+
+
+def test_while_it_waits_the_launcher_says_whom_it_waits_for(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    launcher = _launcher("realtime", tmp_path)
+    for token in ("0", "1", "3", "recorder"):
+        launcher.board.on_alive(KEYS.alive(token), True)
+    started = launcher.gate.started
+    assert launcher.gate.step(_PutBus(), started + 1.0) is None  # type: ignore[arg-type]
+    assert "waiting" not in capsys.readouterr().out  # not at once: most starts take a few seconds
+    assert launcher.gate.step(_PutBus(), started + launch.WAITING_REPORT_S + 0.1) is None  # type: ignore[arg-type]
+    said = capsys.readouterr().out
+    assert "waiting for follower2 (" in said and "follower1" not in said
+    assert launcher.gate.step(_PutBus(), started + launch.WAITING_REPORT_S + 0.2) is None  # type: ignore[arg-type]
+    assert capsys.readouterr().out == ""  # once per WAITING_REPORT_S, not every pass
 
 
 def test_lockstep_keeps_a_fixed_epoch_on_the_command_line(tmp_path: Path) -> None:
@@ -198,17 +216,15 @@ def test_lockstep_keeps_a_fixed_epoch_on_the_command_line(tmp_path: Path) -> Non
 
 def test_with_epoch_replaces_only_the_launcher_placeholder() -> None:
     argv = ["x", "--epoch", EPOCH_FROM_LAUNCHER, "--id", "launcher"]
-    assert launch.with_epoch(argv, 5.5) == ["x", "--epoch", "5.5", "--id", "launcher"]
-    assert launch.with_epoch(["--epoch", "1.0"], 5.5) == ["--epoch", "1.0"]
+    assert with_epoch(argv, 5.5) == ["x", "--epoch", "5.5", "--id", "launcher"]
+    assert with_epoch(["--epoch", "1.0"], 5.5) == ["--epoch", "1.0"]
 
 
-def test_the_launcher_removes_a_previous_runs_plant_checkpoints(tmp_path: Path) -> None:
-    (tmp_path / "plant1.json").write_text("{}")
-    launcher = _launcher("lockstep", tmp_path)
-    launcher.build = lambda: (_ for _ in ()).throw(RuntimeError("stop here"))  # type: ignore[method-assign]
-    with pytest.raises(RuntimeError, match="stop here"):
-        launcher.run()
-    assert not (tmp_path / "plant1.json").exists()
+def test_the_launcher_removes_a_previous_runs_results_plant_checkpoints_and_faults(tmp_path: Path) -> None:
+    for name in ("plant1.json", "summary.json", "log.csv", FAULT_STATE_FILE, "keep.txt"):
+        (tmp_path / name).write_text("{}")
+    launch.prepare_output(_launcher("lockstep", tmp_path).config)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == ["keep.txt"]
 
 
 # ------------------------------------------------------------------------------------------ checkpoint
@@ -395,39 +411,41 @@ def test_incomplete_results_at_the_end_of_a_run_are_an_error_with_the_reason(tmp
     launcher = _launcher("lockstep", tmp_path)
     launcher.stop_reason = "end of run"
     with pytest.raises(SwarmError, match=r"no summary\.json"):
-        launcher._finish()
+        launcher.finish()
     _summary_with(tmp_path, {"rows_complete": False, "problems": ["follower 2: 4 of 151 rows missing"],
                              "followers": {}})
     with pytest.raises(SwarmError, match="follower 2: 4 of 151"):
-        launcher._finish()
+        launcher.finish()
     written = json.loads((tmp_path / "summary.json").read_text())["completeness"]
     assert not written["complete"] and written["stop_reason"] == "end of run"
     assert written["processes"]["recorder"] == {"restarts": 0, "exit_codes": [], "gave_up": False}
     _summary_with(tmp_path, {"rows_complete": True, "problems": [], "followers": {}})
-    launcher._finish()  # complete: no error
+    launcher.finish()  # complete: no error
     assert json.loads((tmp_path / "summary.json").read_text())["completeness"]["complete"]
 
 
 def test_a_process_given_up_on_or_an_unhealthy_end_is_recorded_and_left_to_the_exit_code(tmp_path: Path) -> None:
     launcher = _launcher("lockstep", tmp_path)
-    launcher.gave_up = ["follower2"]
+    launcher.children["follower2"].gave_up = "died 9 times"
     launcher.stop_reason = "follower2 died 9 times (see x)"
     _summary_with(tmp_path, {"rows_complete": True, "problems": [], "followers": {}})
-    launcher._finish()  # not the end of the run: _supervise's code (1) already says it failed
+    launcher.finish()  # not the end of the run: supervise's code (1) already says it failed
     written = json.loads((tmp_path / "summary.json").read_text())["completeness"]
     assert not written["complete"] and written["processes"]["follower2"]["gave_up"]
-    assert any("given up" in p for p in written["problems"]) and any("did not end" in p for p in written["problems"])
+    assert written["processes"]["follower2"]["gave_up_reason"] == "died 9 times"
+    assert "follower2 was given up on after 0 restarts (died 9 times)" in written["problems"]
+    assert any("did not end" in p for p in written["problems"])
 
 
 def test_a_router_outage_explains_the_rows_lost_meanwhile(tmp_path: Path) -> None:
     launcher = _launcher("realtime", tmp_path)
     launcher.stop_reason = "end of run"
-    launcher.router_outages = [[4.0, 6.0]]
+    launcher.supervisor.outages.spans = [[4.0, 6.0]]
     gap = {"from_s": 4.6, "to_s": 5.4, "rows": 5, "cause": "lost"}
     follower = {"expected": 100, "gaps": [gap], "unaccounted": 5, "tolerance": 1, "missing_by_cause": {"lost": 5}}
     _summary_with(tmp_path, {"rows_complete": False, "problems": ["follower 1: 5 of 100"],
                              "followers": {"1": follower}})
-    launcher._finish()
+    launcher.finish()
     written = json.loads((tmp_path / "summary.json").read_text())["completeness"]
     assert written["complete"] and written["followers"]["1"]["missing_by_cause"] == {"router": 5}
     assert written["router_outages_s"] == [[4.0, 6.0]]
