@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any, Protocol
 
 import numpy as np
@@ -21,6 +22,9 @@ from agents.scenario import Scenario
 from sim.results.journal import Backlog
 from sim.results.recorder import LeaderTruth, health_agent, valid_counters, valid_status
 
+STALE_AFTER_S = 3.0
+"""A running follower's last report older than this (15 MPC periods of the shipped scenarios) is stale."""
+
 
 class Supervised(Protocol):
     """What the table needs of a supervised process."""
@@ -29,6 +33,7 @@ class Supervised(Protocol):
     def pid(self) -> int | None: ...
 
     restarts: int
+    gave_up: str | None
 
 
 class StatusBoard:
@@ -41,6 +46,8 @@ class StatusBoard:
         self.lock = threading.Lock()
         self.last: dict[int, dict[str, Any]] = {}
         self.vehicle: dict[int, dict[str, Any]] = {}
+        self.heard_at: dict[int, float] = {}
+        """Monotonic time of each follower's last accepted report (status or health)."""
         self.alive: set[str] = set()
         self.alive_since: dict[str, float] = {}
         """Monotonic time each live token (last) appeared: a restarted process is ready once its new one is."""
@@ -59,8 +66,10 @@ class StatusBoard:
                 # (the recorder counts the invalid ones)
                 self.last[obj["agent"]] = obj
                 self.vehicle[obj["agent"]] = obj["vehicle"]
+                self.heard_at[obj["agent"]] = time.monotonic()
             elif kind == "health" and health_agent(self.scenario, key, obj, self.duration_s) is not None:
                 self.vehicle[obj["agent"]] = obj["vehicle"]
+                self.heard_at[obj["agent"]] = time.monotonic()
             elif kind == "proxy" and key.endswith("/status/proxy") and isinstance(obj.get("stats"), dict):
                 self.proxy = obj
             else:
@@ -81,8 +90,11 @@ class StatusBoard:
             else:
                 self.alive_since.pop(name, None)
 
-    def rows(self, children: dict[str, Supervised]) -> list[dict[str, Any]]:
-        """One row of the table per follower: its process, liveliness and latest status."""
+    def rows(self, children: Mapping[str, Supervised], now: float | None = None) -> list[dict[str, Any]]:
+        """One row of the table per follower: its process, its state, the age of its last report, its latest
+        status. What a follower that is not ``live`` reported is not current: its row says so (``state``
+        ``dead``, ``gave up``, ``stale``, with ``age_s``) and its vehicle is shown as last heard, not as now."""
+        now = time.monotonic() if now is None else now
         out = []
         with self.lock:
             dropped = self.proxy.get("stats", {}).get("dropped_by_edge", {})
@@ -91,12 +103,20 @@ class StatusBoard:
             for spec in self.scenario.agents:
                 s = self.last.get(spec.id)
                 child = children.get(f"follower{spec.id}")
+                heard = self.heard_at.get(spec.id)
+                age = None if heard is None else max(0.0, now - heard)
+                alive = str(spec.id) in self.alive
+                state = _state(child, alive, age)
+                vehicle = _vehicle_text(self.vehicle.get(spec.id, {}))
+                if state != "live" and vehicle != "-":
+                    vehicle = f"last {vehicle}, {age or 0.0:.0f} s ago"
                 row: dict[str, Any] = {
-                    "agent": spec.id, "alive": str(spec.id) in self.alive,
+                    "agent": spec.id, "alive": alive, "state": state,
+                    "age_s": None if age is None else round(age, 3),
                     "pid": child.pid if child else None, "restarts": child.restarts if child else 0,
                     "dropped": sum(n for edge, n in dropped.items() if isinstance(edge, str)
                                    and edge.endswith(f"-{spec.id}") and isinstance(n, int)),
-                    "vehicle": _vehicle_text(self.vehicle.get(spec.id, {})),
+                    "vehicle": vehicle,
                 }
                 if s is not None:
                     rn = self.scenario.leader_initial_state.shape[0]
@@ -116,6 +136,17 @@ class StatusBoard:
         return out
 
 
+def _state(child: Supervised | None, alive: bool, age_s: float | None) -> str:
+    """``live``, ``starting`` (nothing reported yet), ``stale`` (running, silent), ``dead``, ``gave up``."""
+    if child is not None and child.gave_up:
+        return "gave up"
+    if (child is not None and child.pid is None) or (child is None and not alive and age_s is not None):
+        return "dead"  # its process is down (a restart may be due): nothing it reported is current
+    if age_s is None:
+        return "starting"
+    return "stale" if age_s > STALE_AFTER_S else "live"
+
+
 def _vehicle_text(status: dict[str, Any]) -> str:
     """A vehicle link's status in a few characters: LOST, or mode and armed state."""
     if not status:
@@ -130,7 +161,7 @@ def _vehicle_text(status: dict[str, Any]) -> str:
 
 def format_table(rows: list[dict[str, Any]], header: str) -> str:
     """The live status table."""
-    lines = [header, f"{'agent':>5} {'alive':>5} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
+    lines = [header, f"{'agent':>5} {'state':>11} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
                      f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
                      f"{'msgs in':>7} {'dropped':>7} {'reject':>6}  vehicle"]
     def num(r: dict[str, Any], key: str, fmt: str) -> str:
@@ -141,10 +172,21 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
 
     for r in rows:
         lines.append(
-            f"{r['agent']:>5} {('yes' if r['alive'] else 'no'):>5} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
+            f"{r['agent']:>5} {_state_text(r):>11} {r.get('pid') or '-'!s:>7} {r['restarts']:>3} "
             f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
             f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
             f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'dropped', '7d')} "
             f"{num(r, 'rejected', '6d')}  {r.get('vehicle', '-')}"
         )
     return "\n".join(lines)
+
+
+def _state_text(row: dict[str, Any]) -> str:
+    """A row's state with the age of its last report where it is not current (``dead 12s``)."""
+    state = row.get("state")
+    if not isinstance(state, str):  # a row without one (fuzzed, or an older launcher's): its liveliness
+        return "yes" if row.get("alive") else "no"
+    age = row.get("age_s")
+    if state in ("live", "starting") or not isinstance(age, (int, float)) or not math.isfinite(age):
+        return state[:11]
+    return f"{state} {age:.0f}s"[:11]
