@@ -268,9 +268,9 @@ class Supervisor:
         for k, group in enumerate(groups):
             if k == 1 and end_of_run and not self.ensure_recorder(recorder_alive_since, 60.0):
                 log.error("the recorder did not come up to write the results (see %s)",
-                          self.children["recorder"].log_path)
+                          self.plan.config.out / "logs")
             started = time.monotonic()
-            running = [self.children[n] for n in group if self.children[n].running()]
+            running = [self.children[n] for n in group if n in self.children and self.children[n].running()]
             for child in running:
                 child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
             for child in running:
