@@ -170,9 +170,12 @@ class EpochGate:
         return self.supervisor.epoch is None
 
     def not_ready(self) -> list[str]:
-        """Participants (child names) whose liveliness token the launcher has not seen, or has seen go."""
+        """Participants (child names) whose liveliness token the launcher has not seen, or has seen go; not one
+        given up on (a follower its vehicle refused): the others start without it."""
+        given_up = set(self.supervisor.gave_up)
         with self.board.lock:
-            return [name for token, name in self.plan.ready_tokens.items() if token not in self.board.alive]
+            return [name for token, name in self.plan.ready_tokens.items()
+                    if token not in self.board.alive and name not in given_up]
 
     def step(self, bus: Bus, now: float) -> str | None:
         """Fix the epoch if everyone is ready; the reason to give up if that takes too long."""

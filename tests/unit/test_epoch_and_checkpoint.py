@@ -193,6 +193,17 @@ def test_a_swarm_that_never_gets_ready_stops_saying_who(tmp_path: Path) -> None:
     assert "follower1" in launcher.gate.not_ready()
 
 
+def test_a_follower_given_up_on_before_t0_is_not_waited_for(tmp_path: Path) -> None:
+    launcher = _launcher("realtime", tmp_path)
+    for token in ("0", "1", "3", "recorder"):
+        launcher.board.on_alive(KEYS.alive(token), True)
+    assert launcher.gate.not_ready() == ["follower2"]
+    launcher.children["follower2"].gave_up = "its vehicle refused it (exit code 3): not restarted"
+    bus = _PutBus()
+    assert launcher.gate.step(bus, time.monotonic()) is None and launcher.epoch is not None  # type: ignore[arg-type]
+    assert bus.puts == [(launcher.config.keys.epoch, epoch_reply(launcher.epoch))]
+
+
 def test_while_it_waits_the_launcher_says_whom_it_waits_for(tmp_path: Path,
                                                             capsys: pytest.CaptureFixture[str]) -> None:
     launcher = _launcher("realtime", tmp_path)
