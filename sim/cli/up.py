@@ -238,6 +238,9 @@ class Launch:
             return all(float(self.board.last.get(a.id, {}).get("t", -1.0)) > run_t
                        for a in self.config.scenario.agents)
 
+    def _rows(self) -> list[dict[str, Any]]:
+        return self.board.rows(self.children, given_up=self.supervisor.gave_up)
+
     def status_json(self) -> dict[str, Any]:
         """The launcher's status queryable (`swarm status`)."""
         c = self.config
@@ -248,7 +251,7 @@ class Launch:
             "processes": {name: {"pid": ch.pid, "restarts": ch.restarts, "running": ch.running(),
                                  **({"gave_up": ch.gave_up} if ch.gave_up else {})}
                           for name, ch in self.children.items()},
-            "agents": self.board.rows(self.children), "proxy": self.board.proxy.get("stats", {}),
+            "agents": self._rows(), "proxy": self.board.proxy.get("stats", {}),
         }
 
     def listen(self, bus: Bus) -> None:
@@ -287,7 +290,7 @@ class Launch:
 
     def _print_table(self, now: float, tty: bool) -> None:
         c = self.config
-        table = format_table(self.board.rows(self.children),
+        table = format_table(self._rows(),
                              f"[{now - self.started:6.1f} s] {c.scenario.name} {c.mode} run {c.run_id}")
         sys.stdout.write(("\x1b[H\x1b[J" if tty else "") + table + "\n")
         sys.stdout.flush()

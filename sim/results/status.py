@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any, Protocol
 
 import numpy as np
@@ -33,7 +33,6 @@ class Supervised(Protocol):
     def pid(self) -> int | None: ...
 
     restarts: int
-    gave_up: str | None
 
 
 class StatusBoard:
@@ -90,10 +89,12 @@ class StatusBoard:
             else:
                 self.alive_since.pop(name, None)
 
-    def rows(self, children: Mapping[str, Supervised], now: float | None = None) -> list[dict[str, Any]]:
+    def rows(self, children: Mapping[str, Supervised], now: float | None = None,
+             given_up: Collection[str] = ()) -> list[dict[str, Any]]:
         """One row of the table per follower: its process, its state, the age of its last report, its latest
         status. What a follower that is not ``live`` reported is not current: its row says so (``state``
-        ``dead``, ``gave up``, ``stale``, with ``age_s``) and its vehicle is shown as last heard, not as now."""
+        ``dead``, ``gave up``, ``stale``, with ``age_s``) and its vehicle is shown as last heard, not as now.
+        ``given_up``: the children the launcher gave up on."""
         now = time.monotonic() if now is None else now
         out = []
         with self.lock:
@@ -106,7 +107,7 @@ class StatusBoard:
                 heard = self.heard_at.get(spec.id)
                 age = None if heard is None else max(0.0, now - heard)
                 alive = str(spec.id) in self.alive
-                state = _state(child, alive, age)
+                state = "gave up" if f"follower{spec.id}" in given_up else _state(child, alive, age)
                 vehicle = _vehicle_text(self.vehicle.get(spec.id, {}))
                 if state != "live" and vehicle != "-":
                     vehicle = f"last {vehicle}, {age or 0.0:.0f} s ago"
@@ -137,9 +138,7 @@ class StatusBoard:
 
 
 def _state(child: Supervised | None, alive: bool, age_s: float | None) -> str:
-    """``live``, ``starting`` (nothing reported yet), ``stale`` (running, silent), ``dead``, ``gave up``."""
-    if child is not None and child.gave_up:
-        return "gave up"
+    """``live``, ``starting`` (nothing reported yet), ``stale`` (running, silent) or ``dead``."""
     if (child is not None and child.pid is None) or (child is None and not alive and age_s is not None):
         return "dead"  # its process is down (a restart may be due): nothing it reported is current
     if age_s is None:

@@ -18,7 +18,6 @@ ROOT = "t/run1"
 class _Process:
     pid: int | None
     restarts: int = 0
-    gave_up: str | None = None
 
 
 def _status(agent: int, t: float) -> bytes:
@@ -57,8 +56,8 @@ def test_a_running_but_silent_follower_is_stale_and_a_given_up_one_says_so() -> 
     board = _board()
     now = board.heard_at[1] + STALE_AFTER_S + 1.0
     board.heard_at[2] = now - 0.1
-    rows = board.rows({"follower1": _Process(101), "follower2": _Process(202),
-                       "follower3": _Process(None, gave_up="its vehicle refused it")}, now=now)
+    rows = board.rows({"follower1": _Process(101), "follower2": _Process(202), "follower3": _Process(None)},
+                      now=now, given_up=["follower3"])
     assert [r["state"] for r in rows] == ["stale", "live", "gave up"]
     assert rows[0]["vehicle"].startswith("last OFFBOARD/armed") and rows[1]["vehicle"] == "OFFBOARD/armed"
     assert rows[2]["vehicle"].startswith("last ")
