@@ -9,6 +9,7 @@ as a SITL instance would be.
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 from agents.scenario import BUILTIN_SCENARIO_DIR
+from sim.cli.admin import runs_registry
 from sim.cli.common import ERROR_EXIT_CODE, VEHICLE_REFUSED_EXIT_CODE
 from sim.cli.process import free_port
 from sim.cli.up import WAITING_REPORT_S
@@ -88,3 +90,23 @@ def test_a_follower_its_vehicle_refuses_is_given_up_on_at_once_and_the_run_goes_
     log = (tmp_path / "run" / "logs" / "follower1.log").read_text()
     assert "MAV_AUTOPILOT" in log  # why it was refused, in its own log
     assert run_ids_alive(swarm.run_id) == []
+
+
+def test_sigint_while_waiting_for_external_vehicles_stops_every_child_and_says_why(tmp_path: Path) -> None:
+    swarm = Swarm(tmp_path / "run", str(_scenario(tmp_path, free_port(socket.SOCK_DGRAM), "px4")), "--mode",
+                  "realtime", "--duration", "3", "--start-timeout", "60")
+    try:
+        # Every process up (the proxy, the recorder, the leader, the follower waiting for its vehicle).
+        status = swarm.wait_until(lambda s: all(p["pid"] for p in s["processes"].values()), 60, "every process")
+        assert set(status["processes"]) == {"proxy", "recorder", "leader", "follower1"}  # no vehicle of its own
+        assert status["epoch"] is None and status["agents"][0]["state"] == "starting"
+        swarm.process.send_signal(signal.SIGINT)
+        output, _ = swarm.process.communicate(timeout=15)
+    finally:
+        swarm.kill()
+    text = output.decode()
+    assert swarm.process.returncode == 130, text
+    assert "swarm up: stopping every process: signal SIGINT" in text
+    time.sleep(0.5)
+    assert run_ids_alive(swarm.run_id) == []
+    assert not (runs_registry() / f"{swarm.run_id}.json").exists()  # `swarm status` no longer finds it
