@@ -43,6 +43,7 @@ from bridge.io_thread import LinkIO
 from bridge.microservices import CommandClient, ParameterClient
 from bridge.parts import LinkParts
 from bridge.profiles import profile_for
+from bridge.recovery import Recovery
 from bridge.settings import CommandRejected, HandshakeTimeout, LinkConfigError, LinkSettings, LinkSetupError
 from bridge.stream import SetpointStream
 from bridge.sync import LinkSync, Workers
@@ -62,7 +63,6 @@ _LOCKSTEP_QUIET_STREAMS = (
     _MAV.MAVLINK_MSG_ID_ALTITUDE, _MAV.MAVLINK_MSG_ID_VFR_HUD, _MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET,
 )
 _LOCKSTEP_RESEND_S = 0.5
-_WORKER_TIMEOUT_S = 10.0  # background re-engage / hold: at least this long for mode and arming answers
 
 
 class MavlinkVehicleLink:
@@ -123,12 +123,12 @@ class MavlinkVehicleLink:
         self._setup = VehicleSetup(
             settings, profile, sync, vehicle, p.commands, p.params, log, lambda: vehicle.last_statustext
         )
-        self._io = LinkIO(p, self._neutral_setpoint_locked, self._on_breach)
         self._workers = Workers(sync.lock)  # "re-engage", "hold": mode changes that wait for answers
+        self._recovery = Recovery(p, self._setup, self._workers)
+        self._io = LinkIO(p, self._neutral_setpoint_locked, self._recovery.on_breach)
         self._closed = False
         self._opened = False
         self._ready = False  # start() done: control mode selected, setpoints streaming
-        self._hold_mode: str | None = None  # after a breach: the hold mode the autopilot accepted, or "failed"
         self._hover_thrust: float | None = settings.hover_thrust
         self._hover_thrust_source = "configuration" if settings.hover_thrust is not None else "unknown"
         self._tilt_compensation = bool(settings.angle_boost_compensation)
@@ -340,36 +340,13 @@ class MavlinkVehicleLink:
                 # Lockstep: the world waits for this tick, so re-engage within it, costing wall time but no
                 # simulated time. In a worker it waited in wall time while the run went on at several times
                 # real time: a restarted vehicle stayed on the ground 10-24 simulated seconds.
-                self._reengage_worker()
+                self._recovery.reengage_worker()
             else:
-                self._workers.start("re-engage", self._reengage_worker)
+                self._workers.start("re-engage", self._recovery.reengage_worker)
 
     def reengage(self, timeout_s: float) -> None:
-        """Put the vehicle back under control (mode + arm) after a lost link or a failsafe, streaming the held
-        command. Needs a command() accepted after the vehicle came back. Raises like start()."""
-        with self._lock:
-            health = self._health
-            if health.breach is not None:
-                raise LinkSetupError("re-engage", f"the safety envelope was breached ({health.breach})")
-            if self._stream.held is None or health.awaiting_fresh_command or health.lost:
-                raise LinkSetupError("re-engage", "needs the vehicle back, fresh telemetry and a new command()")
-            if self.settings.lockstep:
-                self._stream.handshake = True
-        mode = self._profile.control_mode
-        deadline = time.monotonic() + timeout_s
-        try:
-            self._sync.pause(min(deadline - time.monotonic(), self.settings.pre_stream_s))
-            with self._lock:
-                if health.breach is not None:  # breached while the setpoints streamed: never retake it
-                    raise LinkSetupError("re-engage", f"the safety envelope was breached ({health.breach})")
-            self._setup.set_mode(mode, deadline, step=f"re-engage: set mode {mode.name}")
-            self._setup.arm(deadline)
-            with self._lock:
-                health.engage(self._telemetry.state_nwu)
-            self._log.warning("vehicle %s re-engaged", self._vehicle.system_id)
-        finally:
-            with self._lock:
-                self._stream.handshake = False
+        """Put the vehicle back under control (mode + arm) after a lost link or a failsafe (``bridge.recovery``)."""
+        self._recovery.reengage(timeout_s)
 
     def status(self) -> dict[str, Any]:
         """Health and counters: connected, lost, engaged, failsafe_mode, envelope_breach, counters (see docs)."""
@@ -386,7 +363,7 @@ class MavlinkVehicleLink:
                 "awaiting_fresh_command": health.awaiting_fresh_command,
                 "failsafe_mode": health.failsafe_mode,
                 "envelope_breach": health.breach,
-                "hold_mode": self._hold_mode,
+                "hold_mode": self._recovery.hold_mode,
                 "mode": v.mode_name,
                 "in_control_mode": in_mode,
                 "armed": v.armed,
@@ -408,15 +385,22 @@ class MavlinkVehicleLink:
             }
 
     def close(self) -> None:
-        """Stop streaming and the I/O thread, persist the signing timestamp, close tlog and socket.
+        """Hand a vehicle it flies to the autopilot's hold (realtime, ``hold_on_close``: ``bridge.recovery``), stop
+        streaming and the I/O thread, persist the signing timestamp, close tlog and socket.
 
-        Idempotent. Does not disarm unless ``disarm_on_close``: a flying multicopter would fall. When the stream
-        stops the autopilot's own failsafe takes over (PX4: COM_OF_LOSS_T then COM_OBL_RC_ACT; ArduPilot:
-        GUID_TIMEOUT).
+        Idempotent. Does not disarm unless ``disarm_on_close``: a flying multicopter would fall. Without a hold
+        taken, the autopilot's own failsafe takes over when the stream stops (PX4: COM_OF_LOSS_T then
+        COM_OBL_RC_ACT; ArduPilot: GUID_TIMEOUT).
         """
         with self._lock:
             if self._closed:
                 return
+        if self.settings.hold_on_close and self._ready:
+            try:
+                self._recovery.hand_over(self.settings.command_timeout_s * 3)
+            except SwarmError as exc:
+                self._log.warning("hand-over at the end failed: %s", exc)
+        with self._lock:
             self._closed = True
             self._stream.stop_locked()
             armed = self._vehicle.armed
@@ -470,29 +454,6 @@ class MavlinkVehicleLink:
         weight_n = self.settings.mass_kg * self.settings.gravity_mps2 if on_ground else None
         return neutral_setpoint(self._hover_thrust, self._telemetry.attitude_paper_rad, on_ground_weight_n=weight_n)
 
-    def _reengage_worker(self) -> None:
-        try:
-            self.reengage(timeout_s=max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s))
-        except SwarmError as exc:
-            self._log.error("automatic re-engage failed (will retry on a later command): %s", exc)
-
-    def _on_breach(self, reason: str) -> None:
-        """The I/O thread found the vehicle outside the safety envelope (and stopped the stream)."""
-        holds = ", ".join(mode.name for mode in self._profile.hold_modes)
-        self._log.error(
-            "vehicle %s left the safety envelope: %s; setpoint stream stopped, handing it to the autopilot's "
-            "hold (%s)", self._vehicle.system_id, reason, holds,
-        )
-        self._workers.start("hold", self._hold_worker)
-
-    def _hold_worker(self) -> None:
-        taken = self._setup.hold(time.monotonic() + max(_WORKER_TIMEOUT_S, 3 * self.settings.mode_confirm_timeout_s))
-        with self._lock:
-            self._hold_mode = taken or "failed"
-        if taken is None:
-            self._log.error("no hold mode taken: the autopilot's own stream-loss failsafe takes over")
-        else:
-            self._log.warning("vehicle %s handed to %s after the breach", self._vehicle.system_id, taken)
 
 __all__ = [
     "CommandRejected",

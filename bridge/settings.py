@@ -151,6 +151,9 @@ class LinkSettings:
     """Rate asked of ArduPilot for LOCAL_POSITION_NED and ATTITUDE_QUATERNION (SET_MESSAGE_INTERVAL)."""
     angle_boost_compensation: bool | None = None
     """Multiply thrust by cos(tilt); None = only for ArduPilot with ATC_ANGLE_BOOST on (read at start)."""
+    hold_on_close: bool = True
+    """Realtime: close() first hands a vehicle this link flies to the autopilot's hold (PX4 Hold, ArduCopter
+    BRAKE; ``bridge.recovery``), instead of leaving it to the stream-loss failsafe."""
     disarm_on_close: bool = False
     """Send a disarm in close(); off by default: disarming a flying multicopter drops it."""
 

@@ -29,12 +29,7 @@ SIZED_PACKAGES = ("agents", "bridge", "sim", "bench")
 
 # Known offenders being fixed, (file, class) -> why it is here. Each entry is temporary: the test fails once the
 # class is back under the limit, so the entry is removed with the fix (see test_the_allowlist_names_only_offenders).
-KNOWN_OVERSIZED_CLASSES: dict[tuple[str, str], str] = {
-    # Being split on branch h-launcher (issue 20); remove this entry when that branch is merged.
-    ("sim/cli/up.py", "Launcher"): "435 lines, split under way",
-    # Found by this test when it was written (not named in issue 20's list); owner: bridge/. Remove with its split.
-    ("bridge/link.py", "MavlinkVehicleLink"): "414 lines, not yet assigned",
-}
+KNOWN_OVERSIZED_CLASSES: dict[tuple[str, str], str] = {}
 
 
 def _sizes() -> tuple[dict[str, int], dict[tuple[str, str], int]]:
