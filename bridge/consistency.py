@@ -24,8 +24,9 @@ import math
 
 import numpy as np
 
-BANDWIDTH_RAD_S = 1.0
-"""omega: the bias is followed over ~1 s; the estimator's inconsistency changes over 5-10 s (measured)."""
+BANDWIDTH_RAD_S = 3.0
+"""omega: the bias is followed within ~0.5 s (the inconsistency changes over seconds: measured on PX4 SIH, 5 s
+windows after the filter: 0.02-0.11 m/s at 1 rad/s, 0.002-0.04 m/s at 3 rad/s, with no more velocity noise)."""
 
 MAX_GAP_S = 0.5
 """A gap between samples longer than this (a lost link, a reboot) restarts the filter from the sample."""
@@ -44,12 +45,13 @@ class VelocityConsistency:
         self.bias = np.zeros(3)
         """b^ (3,), the reported velocity's estimated bias [m/s], in the frame it is given in."""
         self._position: np.ndarray | None = None  # p^
+        self._velocity: np.ndarray | None = None  # the last reported velocity
         self._stamp_s: float | None = None
 
     def reset(self) -> None:
         """Forget everything (the vehicle was lost): the next sample starts the filter afresh."""
         self.bias = np.zeros(3)
-        self._position = None
+        self._position = self._velocity = None
         self._stamp_s = None
 
     def update(self, stamp_s: float, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
@@ -60,16 +62,19 @@ class VelocityConsistency:
         if self._position is None or gap is None or not 0.0 < gap <= MAX_GAP_S:
             if gap is not None and gap == 0.0 and self._position is not None:
                 return velocity - self.bias  # the same sample again: nothing new to learn
-            self._position, self._stamp_s = position.copy(), stamp_s
+            self._position, self._stamp_s, self._velocity = position.copy(), stamp_s, velocity.copy()
             if gap is not None and gap > MAX_GAP_S:
                 self.bias = np.zeros(3)
             return velocity - self.bias
         omega = self.bandwidth_rad_s
-        predicted = self._position + gap * (velocity - self.bias)  # p^ carried to this sample
+        # p^ carried to this sample with the mean of the two reported velocities (exact at constant acceleration:
+        # the last one alone would read the curvature of a turn as a bias, v' dt / 2).
+        assert self._velocity is not None
+        predicted = self._position + gap * (0.5 * (self._velocity + velocity) - self.bias)
         innovation = position - predicted  # p - p^
         self._position = predicted + gap * 2.0 * omega * innovation
         self.bias = np.clip(self.bias - gap * omega * omega * innovation, -MAX_BIAS_MPS, MAX_BIAS_MPS)
-        self._stamp_s = stamp_s
+        self._stamp_s, self._velocity = stamp_s, velocity.copy()
         return velocity - self.bias
 
 

@@ -1,0 +1,63 @@
+"""Real autopilots in the loop: short flights of PX4 SIH and ArduCopter SITL (marked ``sitl``).
+
+Skipped with the reason unless ``PX4_SITL_BUILD`` / ``ARDUPILOT_SITL_BUILD`` name a build (deploy/field/README.md
+says how to build them; CI has none). Each test starts one instance with ``swarm sitl``'s fleet, flies the
+one-vehicle field template with ``swarm up --vehicles external`` and checks the bounds a short run can show
+(issue 18's targets): it lifts off within 5 s of t = 0, tilts at most 15 deg until 0.5 m above its take-off
+point, never goes 0.3 m below that point nor 2 m above the leader's highest, breaches no envelope, has no
+fallback run longer than 2 s after t = 10 s, and is handed to the autopilot's hold at the end. The tracking
+figures themselves come from ``python -m bench.sitl_tracking`` (longer runs).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agents.scenario import load_scenario, resolve_scenario
+from bench.sitl_tracking.metrics import follower_figures
+from sim.cli.process import t0_from_output
+from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, resolve_build
+
+pytestmark = [pytest.mark.sitl, pytest.mark.slow]
+
+CASES = {
+    # autopilot: (template, its hold mode's name in pymavlink, the agents' start timeout: ArduCopter has a
+    # position only ~41 s after boot)
+    "px4": ("field_one", "LOITER", 60.0),
+    "ardupilot": ("field_ardupilot_one", "BRAKE", 120.0),
+}
+
+
+def _build_or_skip(autopilot: str) -> Path:
+    try:
+        return resolve_build(AUTOPILOTS[autopilot], None)
+    except SitlError as exc:
+        pytest.skip(f"no {autopilot} SITL build: {exc}")
+
+
+@pytest.mark.parametrize("autopilot", sorted(CASES))
+def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(autopilot: str,
+                                                                              tmp_path: Path) -> None:
+    build = _build_or_skip(autopilot)
+    template, hold, start_timeout = CASES[autopilot]
+    out = tmp_path / "run"
+    with SitlFleet(AUTOPILOTS[autopilot], build, 1, workroot=tmp_path / "sitl"):
+        done = subprocess.run(
+            [sys.executable, "-m", "sim.cli", "up", template, "--vehicles", "external", "--duration", "16",
+             "--start-timeout", repr(start_timeout), "--out", str(out)],
+            capture_output=True, text=True, timeout=start_timeout + 120.0, env={**os.environ, "MAVLINK20": "1"},
+            check=False)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    [f] = follower_figures(out, load_scenario(resolve_scenario(template)), from_s=10.0,
+                           t0_unix=t0_from_output(done.stdout))
+    assert f.lift_off_s is not None and f.lift_off_s <= 5.0, f
+    assert f.max_tilt_until_lift_off_deg is not None and f.max_tilt_until_lift_off_deg <= 15.0, f
+    assert f.lowest_below_take_off_m <= 0.3 and f.highest_above_leader_m <= 2.0, f
+    assert not f.breach and "left the safety envelope" not in (out / "logs" / "follower1.log").read_text()
+    assert f.longest_fallback_after_10_s <= 2.0, f
+    assert f.mode_changes and f.mode_changes[-1].split(" ", 1)[1].startswith(hold), f.mode_changes
