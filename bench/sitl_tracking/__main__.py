@@ -84,25 +84,29 @@ def _figures(out: Path, scenario: str, stdout: str, from_s: float) -> list[Follo
                             breached=_breached(out))
 
 
-def fly_real(case: Case, build: Path, params: list[tuple[str, float]], out: Path, duration_s: float,
+def fly_real(case: Case, build: Path | None, params: list[tuple[str, float]], out: Path, duration_s: float,
              from_s: float) -> list[FollowerFigures]:
-    """One real flight of ``case``; the instances are stopped whatever happens."""
-    fleet = SitlFleet(AUTOPILOTS[case.autopilot], build, case.count, params=params)
-    with fleet:
-        code, stdout = _swarm_up(case.scenario, out, duration_s,
-                                 ["--vehicles", "external", "--start-timeout", repr(case.start_timeout_s)])
-    if code not in (0, 2):
-        raise RuntimeError(f"swarm up exited {code}: see {out}.out")
-    return _figures(out, case.scenario, stdout, from_s)
+    """One real flight of ``case`` (the instances are stopped whatever happens); build None: only the figures
+    of the flight already in ``out`` (``--report``)."""
+    if build is not None:
+        with SitlFleet(AUTOPILOTS[case.autopilot], build, case.count, params=params):
+            code, _ = _swarm_up(case.scenario, out, duration_s,
+                                ["--vehicles", "external", "--start-timeout", repr(case.start_timeout_s)])
+        if code not in (0, 2):
+            raise RuntimeError(f"swarm up exited {code}: see {out}.out")
+    return _figures(out, case.scenario, (out.parent / f"{out.name}.out").read_text(), from_s)
 
 
-def fly_simulated(case: Case, out: Path, duration_s: float, from_s: float) -> list[FollowerFigures]:
-    """The same template on the simulated vehicle with the autopilot's profile, realtime."""
-    code, stdout = _swarm_up(case.scenario, out, duration_s,
-                             ["--vehicles", "sim", "--vehicle-profile", case.profile, "--mode", "realtime"])
-    if code not in (0, 2):
-        raise RuntimeError(f"swarm up exited {code}: see {out}.out")
-    return _figures(out, case.scenario, stdout, from_s)
+def fly_simulated(case: Case, out: Path, duration_s: float, from_s: float, *,
+                  fly: bool = True) -> list[FollowerFigures]:
+    """The same template on the simulated vehicle with the autopilot's profile, realtime (``fly`` False: the
+    figures of the run already in ``out``)."""
+    if fly:
+        code, _ = _swarm_up(case.scenario, out, duration_s,
+                            ["--vehicles", "sim", "--vehicle-profile", case.profile, "--mode", "realtime"])
+        if code not in (0, 2):
+            raise RuntimeError(f"swarm up exited {code}: see {out}.out")
+    return _figures(out, case.scenario, (out.parent / f"{out.name}.out").read_text(), from_s)
 
 
 def _fmt(value: float | None, spec: str = ".3f") -> str:
@@ -155,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--param", action="append", default=[], metavar="AUTOPILOT:NAME=VALUE",
                    help="a parameter for that autopilot's instances (repeatable), e.g. px4:SIH_KDV=0")
     p.add_argument("--no-sim", action="store_true", help="real SITL only")
+    p.add_argument("--report", action="store_true", help="fly nothing: the figures of the runs already in --out")
     p.add_argument("--out", type=Path, default=Path("runs/sitl"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -170,24 +175,29 @@ def main(argv: list[str] | None = None) -> int:
                                   "duration_s": args.duration, "from_s": args.from_s, "cases": {}, "starts": {}}
     for name in args.cases:
         case = CASES[name]
-        build = builds[case.autopilot]
-        if isinstance(build, str):
-            print(f"\n{name}: skipped: {build}")
+        build = None if args.report else builds[case.autopilot]
+        if isinstance(build, str) or (args.report and not (args.out / f"{name}-real").is_dir()):
+            print(f"\n{name}: skipped: {build or 'no run in --out'}")
             continue
         real = fly_real(case, build, params[case.autopilot], args.out / f"{name}-real", args.duration, args.from_s)
-        sim = [] if args.no_sim else fly_simulated(case, args.out / f"{name}-sim", args.duration, args.from_s)
+        sim_dir = args.out / f"{name}-sim"
+        sim = [] if args.no_sim or (args.report and not sim_dir.is_dir()) else \
+            fly_simulated(case, sim_dir, args.duration, args.from_s, fly=not args.report)
         print_case(case, real, sim)
         results["cases"][name] = {"real": [f.as_dict() for f in real], "sim": [f.as_dict() for f in sim]}  # type: ignore[index]
     for autopilot in sorted({CASES[n].autopilot for n in args.cases}):
-        build = builds[autopilot]
+        build = None if args.report else builds[autopilot]
         if args.starts <= 0 or isinstance(build, str):
             continue
         case = next(c for c in CASES.values() if c.autopilot == autopilot and c.count == 1)
         outcomes = []
         for k in range(args.starts):
-            figures = fly_real(case, build, params[autopilot], args.out / f"{autopilot}-start{k + 1}",
-                               args.start_duration, 0.0)
-            outcomes.extend(figures)
+            run = args.out / f"{autopilot}-start{k + 1}"
+            if args.report and not run.is_dir():
+                break
+            outcomes.extend(fly_real(case, build, params[autopilot], run, args.start_duration, 0.0))
+        if not outcomes:
+            continue
         good = sum(lift_off_ok(f) for f in outcomes)
         tilts = [f.max_tilt_until_lift_off_deg for f in outcomes if f.max_tilt_until_lift_off_deg is not None]
         take_offs = [f.take_off_altitude_m for f in outcomes]

@@ -95,11 +95,14 @@ def _tlog_modes_and_tilts(tlog: Path, t0_unix: float | None) -> tuple[list[str],
     modes: list[str] = []
     tilts: list[tuple[float, float]] = []
     last = None
-    while (msg := reader.recv_match(type=["HEARTBEAT", "ATTITUDE"])) is not None:
+    while (msg := reader.recv_match(type=["HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION"])) is not None:
         t = msg._timestamp - t0_unix if t0_unix is not None else msg._timestamp
-        if msg.get_type() == "ATTITUDE":
+        if msg.get_type() == "ATTITUDE":  # PX4 streams it; ArduPilot sends the quaternion the bridge asks for
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(msg.roll) * math.cos(msg.pitch)))))
             tilts.append((t, tilt))
+        elif msg.get_type() == "ATTITUDE_QUATERNION":  # the body z axis' angle from the vertical
+            cos_tilt = 1.0 - 2.0 * (msg.q2 * msg.q2 + msg.q3 * msg.q3)
+            tilts.append((t, math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))))
         elif msg.get_srcComponent() == 1 and msg.autopilot != 8:  # the autopilot, not a GCS (MAV_AUTOPILOT_INVALID)
             name = mavutil.mode_string_v10(msg) + ("/armed" if msg.base_mode & 128 else "")
             if name != last:

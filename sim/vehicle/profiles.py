@@ -146,6 +146,9 @@ ARDUPILOT = ResponseProfile(
     default_hover_thrust=0.39,
     angle_boost=True,
     hover_learning=True,
+    # ArduCopter SITL's quad drags too: 0.30-0.33 1/s horizontally (bench.identify_vehicle on arducopter-ex2_one;
+    # 0.08 vertically): one coefficient, the horizontal one, as the field template's model has
+    drag_per_s=0.3,
     dialect="ardupilot",
     # arducopter-ex2_one: armed at MOT_THST_HOVER on the ground, the EKF altitude rose to +0.12 m before
     # lift-off; arducopter-field1-liftoff-breach: +0.10-0.11 m at 0.95 of the weight. Its EKF is otherwise
