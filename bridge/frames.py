@@ -57,6 +57,19 @@ TYPE_MASK_THROTTLE_IGNORE = 64
 TYPE_MASK_ATTITUDE_IGNORE = 128
 
 
+EARTH_RADIUS_M = 6_371_000.0
+"""Mean Earth radius: the flat-earth offset between two origins a few km apart is exact to ~1e-4 of it."""
+
+
+def ned_offset_m(origin: tuple[float, float, float], common: tuple[float, float, float]) -> np.ndarray:
+    """Where ``origin`` (lat, lon deg, alt AMSL m) lies in the local NED frame of ``common``, flat-earth (3,)."""
+    lat, lon, alt = origin
+    lat0, lon0, alt0 = common
+    north = math.radians(lat - lat0) * EARTH_RADIUS_M
+    east = math.radians((lon - lon0 + 180.0) % 360.0 - 180.0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    return np.array([north, east, -(alt - alt0)])
+
+
 def nwu_to_ned(vector_nwu: np.ndarray) -> np.ndarray:
     """A position/velocity/acceleration (3,) from NWU to NED: (x, y, z) -> (x, -y, -z)."""
     return np.asarray(vector_nwu, dtype=float) * _NWU_NED_SIGNS

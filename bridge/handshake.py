@@ -11,13 +11,16 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 
+import numpy as np
+
 from agents.errors import SwarmError
+from bridge import frames
 from bridge._mavlink import mavutil
 from bridge.microservices import CommandClient, ParameterClient
 from bridge.profiles import AutopilotProfile, FlightMode
 from bridge.settings import CommandRejected, HandshakeTimeout, LinkSettings, LinkSetupError, result_name
 from bridge.sync import LinkSync
-from bridge.telemetry import VehicleView
+from bridge.telemetry import Telemetry, VehicleView
 
 _MAV = mavutil.mavlink
 _ARM_RETRY_S = 1.0  # pre-arm checks fail for a while after boot (EKF settling): ask again this often
@@ -84,6 +87,23 @@ class VehicleSetup:
             )
             if result != _MAV.MAV_RESULT_ACCEPTED:
                 self._log.warning("SET_MESSAGE_INTERVAL(%d) answered %s", msg_id, result_name(result))
+
+    def common_frame_offset(self, telemetry: Telemetry, common: tuple[float, float, float],
+                            deadline: float) -> np.ndarray:
+        """Where the vehicle's local origin lies in the common frame (NED, m): its GPS_GLOBAL_ORIGIN (asked for
+        with MAV_CMD_REQUEST_MESSAGE, once a second) against ``common``. HandshakeTimeout if it never comes (no
+        EKF origin yet: no GPS fix, or SET_GPS_GLOBAL_ORIGIN never sent)."""
+        while True:
+            with self._sync.lock:
+                origin = telemetry.global_origin
+            if origin is not None:
+                return frames.ned_offset_m(origin, common)
+            if time.monotonic() >= deadline:
+                raise HandshakeTimeout("origin", "no GPS_GLOBAL_ORIGIN from the vehicle: it has no EKF origin (no "
+                                                 "GPS fix yet?); [vehicles] origin needs one to place it")
+            self._commands.send(_MAV.MAV_CMD_REQUEST_MESSAGE, [float(_MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)],
+                                step="request GPS_GLOBAL_ORIGIN", deadline=deadline)
+            self._sync.wait_until(lambda: telemetry.global_origin is not None, min(deadline, time.monotonic() + 1.0))
 
     def ensure_required_params(self, deadline: float) -> None:
         """Check the profile's required parameter bits and set the missing ones (confirmed by PARAM_VALUE)."""

@@ -155,6 +155,9 @@ class LinkIO:
             if not p.telemetry.on_local_position(msg, time.monotonic()):
                 p.counts["malformed"] += 1
             return self._check_envelope_locked()
+        if msg_type == "GPS_GLOBAL_ORIGIN":
+            p.telemetry.on_global_origin(msg)
+            return None
         if msg_type == "ATTITUDE_QUATERNION":
             p.telemetry.on_attitude_quaternion(msg)
             return self._check_envelope_locked()

@@ -167,6 +167,8 @@ class MavlinkVehicleLink:
             self._setup.wait_heartbeat(deadline, lambda: p.transport.counters()["bad_signature"])
             self._refuse_armed_elsewhere("start")  # before anything is streamed or set
             self._setup.request_streams(deadline)
+            if s.common_origin is not None and not s.lockstep:
+                self._place_in_common_frame(deadline)
             self._setup.ensure_required_params(deadline)
             hover = self._setup.read_hover_thrust(deadline)
             if hover is not None:
@@ -425,6 +427,15 @@ class MavlinkVehicleLink:
     def _refuse_armed_elsewhere(self, step: str) -> None:
         s = self.settings
         self._setup.refuse_armed_elsewhere(step, may_take=s.take_armed_vehicle or s.auto_reengage)
+
+    def _place_in_common_frame(self, deadline: float) -> None:
+        assert self.settings.common_origin is not None
+        offset_ned = self._setup.common_frame_offset(self._telemetry, self.settings.common_origin, deadline)
+        with self._lock:
+            self._telemetry.frame_offset_nwu = frames.ned_to_nwu(offset_ned)
+            self._telemetry.forget()  # no sample from before the offset may be flown
+        self._log.info("vehicle %s: its EKF origin is %.2f m N, %.2f m E, %.2f m up of the common origin",
+                       self._vehicle.system_id, offset_ned[0], offset_ned[1], -offset_ned[2])
 
     def _wait_stream_and_telemetry(self, deadline: float) -> None:
         s = self.settings

@@ -151,6 +151,9 @@ class LinkSettings:
     """Rate asked of ArduPilot for LOCAL_POSITION_NED and ATTITUDE_QUATERNION (SET_MESSAGE_INTERVAL)."""
     angle_boost_compensation: bool | None = None
     """Multiply thrust by cos(tilt); None = only for ArduPilot with ATC_ANGLE_BOOST on (read at start)."""
+    common_origin: tuple[float, float, float] | None = None
+    """The common frame's origin (lat, lon deg, alt AMSL m): start() reads the vehicle's GPS_GLOBAL_ORIGIN and
+    moves every position into that frame (several real vehicles, one frame); None: the vehicle's own frame."""
     hold_on_close: bool = True
     """Realtime: close() first hands a vehicle this link flies to the autopilot's hold (PX4 Hold, ArduCopter
     BRAKE; ``bridge.recovery``), instead of leaving it to the stream-loss failsafe."""

@@ -85,6 +85,10 @@ class Telemetry:
         self.attitude_paper_rad: tuple[float, float, float] | None = None
         """(phi, theta, psi) of the paper from ATTITUDE_QUATERNION / ATTITUDE."""
         self._sample_clock = SampleClock()  # the vehicle's time_boot_ms on our monotonic clock
+        self.frame_offset_nwu = np.zeros(3)
+        """Added to every reported position: where the vehicle's local origin lies in the common frame (NWU)."""
+        self.global_origin: tuple[float, float, float] | None = None
+        """The vehicle's EKF origin (lat, lon deg, alt AMSL m) from its GPS_GLOBAL_ORIGIN, once it sent one."""
         self.consistency = None if velocity_consistency_rad_s is None else \
             VelocityConsistency(velocity_consistency_rad_s)
         """The velocity's bias estimate, or None when the velocity is handed over as reported."""
@@ -95,6 +99,7 @@ class Telemetry:
         if not np.all(np.isfinite(state)):
             return False
         stamp_ms = int(msg.time_boot_ms)
+        state[:3] += self.frame_offset_nwu
         if self.consistency is not None:
             state[3:] = self.consistency.update(stamp_ms / 1000.0, state[:3], state[3:])
         self.state_nwu = state
@@ -103,6 +108,12 @@ class Telemetry:
         self._sample_clock.add(self.stamp_ms / 1000.0, now_s)
         self.local_position_count += 1
         return True
+
+    def on_global_origin(self, msg: Any) -> None:
+        """Take a GPS_GLOBAL_ORIGIN (degE7, degE7, mm); one outside the Earth's ranges is ignored."""
+        lat, lon, alt = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
+        if -90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0:
+            self.global_origin = (float(lat), float(lon), float(alt))
 
     def on_attitude_quaternion(self, msg: Any) -> None:
         """Take an ATTITUDE_QUATERNION (q = [w, x, y, z], NED to FRD); a non-unit one is ignored."""

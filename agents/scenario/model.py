@@ -238,6 +238,11 @@ class Vehicles:
     """... the farthest from where it armed, horizontally (None: the link's default, 100 m)."""
     max_tilt_deg: float | None = None
     """... the largest tilt (None: the link's default, 60 deg)."""
+    origin: tuple[float, float, float] | None = None
+    """External vehicles: the common frame's origin (latitude, longitude [deg], altitude AMSL [m]). Each follower's
+    link reads its vehicle's EKF origin (GPS_GLOBAL_ORIGIN) and moves its positions into this frame, so vehicles
+    with different local origins share one frame; None: every vehicle's local frame is taken as the common one
+    (SITL instances with one home)."""
 
 
 @dataclass(frozen=True, eq=False)

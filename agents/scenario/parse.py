@@ -393,6 +393,16 @@ def _parse_runtime(r: _Table) -> Runtime:
     return runtime
 
 
+def _origin(v: _Table) -> tuple[float, float, float]:
+    lat, lon, alt = (float(x) for x in v.vector("origin", 3))
+    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0):
+        raise ScenarioError(v.key("origin"), f"[latitude, longitude, altitude] in degrees and metres: latitude in "
+                                             f"(-90, 90) and longitude in [-180, 180], got [{lat}, {lon}, {alt}]")
+    if not -1000.0 <= alt <= 10000.0:
+        raise ScenarioError(v.key("origin"), f"altitude AMSL must lie in [-1000, 10000] m, got {alt}")
+    return lat, lon, alt
+
+
 def _parse_vehicles(v: _Table) -> Vehicles:
     vehicles = Vehicles(
         kind=v.string("kind", Vehicles.kind, choices=VEHICLE_KINDS),
@@ -403,6 +413,7 @@ def _parse_vehicles(v: _Table) -> Vehicles:
         max_altitude_m=v.number("max_altitude_m", positive=True) if v.has("max_altitude_m") else None,
         max_distance_m=v.number("max_distance_m", positive=True) if v.has("max_distance_m") else None,
         max_tilt_deg=v.number("max_tilt_deg", positive=True) if v.has("max_tilt_deg") else None,
+        origin=_origin(v) if v.has("origin") else None,
     )
     v.finish()
     if vehicles.max_tilt_deg is not None and vehicles.max_tilt_deg > 90.0:

@@ -378,6 +378,12 @@ def _encode_home_position(tm: Telemetry, mav: Any) -> Any:
     )
 
 
+def _encode_gps_global_origin(tm: Telemetry, mav: Any) -> Any:
+    # The EKF origin: the geodetic point of the local NED origin (PX4 and ArduPilot send it on request).
+    return mav.gps_global_origin_encode(clamp_i32(tm.origin.lat_deg * 1e7), clamp_i32(tm.origin.lon_deg * 1e7),
+                                        clamp_i32(tm.origin.alt_m * 1000.0), int(tm.autopilot.t * 1e6))
+
+
 def _encode_altitude(tm: Telemetry, mav: Any) -> Any:
     sn = tm.snapshot()
     ap = tm.autopilot
@@ -472,6 +478,7 @@ ENCODERS: dict[int, Callable[[Telemetry, Any], Any]] = {
     MAV.MAVLINK_MSG_ID_SYS_STATUS: _encode_sys_status,
     MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _encode_extended_sys_state,
     MAV.MAVLINK_MSG_ID_HOME_POSITION: _encode_home_position,
+    MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _encode_gps_global_origin,
     MAV.MAVLINK_MSG_ID_ALTITUDE: _encode_altitude,
     MAV.MAVLINK_MSG_ID_VFR_HUD: _encode_vfr_hud,
     MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET: _encode_attitude_target,
