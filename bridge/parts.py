@@ -14,7 +14,7 @@ from bridge.settings import LinkSettings
 from bridge.stream import SetpointStream
 from bridge.sync import LinkSync
 from bridge.telemetry import Telemetry, VehicleView
-from bridge.transport import MavlinkTransport
+from bridge.transport import SIGNING_COUNTERS, MavlinkTransport
 
 
 @dataclass
@@ -45,6 +45,8 @@ class LinkParts:
             "local_position_received": self.telemetry.local_position_count,
             "heartbeats_received": self.vehicle.heartbeats_received,
             **{name: transport[name] for name in ("garbage", "bad_crc", "bad_signature")},
+            # why signed frames were refused (bad_signature is their total): a forgery, a replay, a stale stream
+            **{name: transport.get(name, 0) for name in SIGNING_COUNTERS},
             "malformed": transport["malformed"] + counts["malformed"],
             "truncated": transport["truncated"],
             "unknown_messages": transport["unknown_messages"],

@@ -5,12 +5,9 @@
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import datetime as dt
 import os
 import re
-import signal
 import socket
 import subprocess
 from dataclasses import dataclass, field
@@ -20,6 +17,7 @@ from typing import TYPE_CHECKING
 from agents.bus import CONFIG_ENV, role_environment
 from agents.errors import SwarmError
 from agents.runtime import EPOCH_FROM_LAUNCHER
+from sim.sitl.fleet import die_with_parent
 
 if TYPE_CHECKING:
     from sim.cli.plan import ChildSpec
@@ -87,12 +85,6 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
         return int(s.getsockname()[1])
 
 
-def _die_with_parent() -> None:
-    # Linux: the child gets SIGKILL if the launcher dies, even by SIGKILL (no orphans).
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
-
-
 @dataclass
 class Child:
     """One supervised process of the plan: its spec, its current process and its history."""
@@ -137,10 +129,12 @@ class Child:
 
     def start(self) -> None:
         """Start it (again), its output appended to its log."""
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with self.log_path.open("ab") as handle:
+        self.log_path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        descriptor = os.open(self.log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        os.fchmod(descriptor, 0o600)  # a log names the run's keys and ports: its user's only
+        with os.fdopen(descriptor, "ab") as handle:
             self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent,
+                                            stdin=subprocess.DEVNULL, preexec_fn=die_with_parent,
                                             env=self.environment())
 
     @property

@@ -64,7 +64,10 @@ ROUTER_START_TIMEOUT_S = 15.0
 def prepare_output(config: RunConfig) -> None:
     """The results directory, without a previous run's results, plants' checkpoints or runtime faults."""
     out = config.out
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if out.stat().st_uid != os.getuid():
+        raise SwarmError(f"results directory {out} belongs to another user: give --out a directory of your own")
+    os.chmod(out, 0o700)  # logs, tlogs (signed setpoints) and secrets: private to the user who ran it
     for name in ("log.csv", "summary.json", FAULT_STATE_FILE):
         (out / name).unlink(missing_ok=True)
     for stale in out.glob("plant*.json"):
