@@ -43,7 +43,7 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    return not Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"  # a zombie is gone
 
 
 def test_a_fleet_starts_waits_for_ready_and_stops_every_instance(tmp_path: Path) -> None:
@@ -63,17 +63,17 @@ def test_a_fleet_starts_waits_for_ready_and_stops_every_instance(tmp_path: Path)
 def test_an_instance_that_dies_while_starting_is_a_clear_error_and_the_others_are_stopped(tmp_path: Path) -> None:
     dying = "#!{python}\nimport sys\nprint('ERROR [px4] PX4 server already running for instance 1')\nsys.exit(1)\n"
     fleet = SitlFleet(PX4, _build(tmp_path, dying), 2, first=111, workroot=tmp_path / "work")
-    with pytest.raises(SitlError, match="(?s)exited with 1 while starting.*already running"):
+    with pytest.raises(SitlError, match=r"(?s)exited with 1 while starting.*already running"):
         fleet.start(ready_timeout_s=10.0)
     assert fleet.instances == []
 
 
-def test_missing_builds_and_bad_parameters_are_refused_with_what_was_looked_for(tmp_path: Path,
-                                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def test_missing_builds_and_bad_parameters_are_refused_with_what_was_looked_for(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("PX4_SITL_BUILD", raising=False)
     with pytest.raises(SitlError, match="give --build PATH or set PX4_SITL_BUILD"):
         resolve_build(PX4, None)
-    with pytest.raises(SitlError, match="no ArduCopter SITL binary.*build/sitl/bin/arducopter"):
+    with pytest.raises(SitlError, match=r"no ArduCopter SITL binary.*build/sitl/bin/arducopter"):
         resolve_build(ARDUPILOT, tmp_path)
     for bad, rule in (("SIH_KDV", "NAME=VALUE"), ("=1", "NAME=VALUE"), ("A=x", "number"), ("A=nan", "finite")):
         with pytest.raises(ValueError, match=rule):
