@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from agents.estimate import Estimate
-from agents.ground import Ground, lift_off_input
+from agents.ground import Ground, hold_altitude_input, lift_off_input
 from agents.models import UavTranslationalModel
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, message_age_s, observer_step
@@ -69,7 +69,7 @@ class FollowerCore:
         self.lifting = False
         """Lifting off: from a ground until ``Ground.clearance_m`` above it (then never again)."""
         self.lift_offs = 0
-        """MPC instants whose input was the lift-off's."""
+        """MPC instants whose input was the lift-off's, or shaped near the ground not to sink."""
         self._was_lifting = False  # at the previous MPC instant: its disturbance sample spans the lift-off
         self.set_ground(ground)
 
@@ -143,13 +143,16 @@ class FollowerCore:
     def decide(self, state: np.ndarray) -> ControlDecision:
         """The MPC decision at an MPC instant from the measured state x_i (the lift-off's input while lifting)."""
         o = self.observer
-        if self.lifting and self.ground is not None and self.ground.cleared(state):
-            self.lifting = False  # the formation's commands from now on
+        if self.ground is not None:
+            if self.lifting and self.ground.cleared(state):
+                self.lifting = False  # the formation's commands from now on
+            elif not self.lifting and self.ground.resting(state):
+                self.lifting = True  # back on the ground: lift off level again
         lifting = self.lifting
         if self.tracker is None:
             decision = self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
                                        o.displacement_estimate)
-            return self._lift_off(state, decision, None) if lifting else decision
+            return self._lift_off(state, decision, None) if lifting else self._near_ground(state, decision)
         # The sample spans the last period: a lift-off at either end of it (ground contact) explains the motion.
         plan = self.tracker.plan(self.time_s, state, sample_disturbance=not (lifting or self._was_lifting))
         self._was_lifting = lifting
@@ -157,10 +160,20 @@ class FollowerCore:
             leader_prediction(o.dynamics_matrix_estimate, o.leader_state_estimate, plan.lead_s, 2)[1]  # (16d)
         decision = self.mpc.decide(plan.state, leader, o.dynamics_matrix_estimate, o.displacement_estimate,
                                    disturbance=plan.disturbance)
-        if lifting:
-            decision = self._lift_off(state, decision, plan.disturbance)
+        decision = self._lift_off(state, decision, plan.disturbance) if lifting else \
+            self._near_ground(state, decision)
         self.tracker.sent(self.time_s, decision.input)  # what is sent, lift-off included, is what will act
         return decision
+
+    def _near_ground(self, state: np.ndarray, decision: ControlDecision) -> ControlDecision:
+        """Within the low-altitude band, the decision's tilt scaled so it does not sink (``hold_altitude_input``)."""
+        if self.ground is None or self._uav_model is None or not self.ground.low(state):
+            return decision
+        shaped = hold_altitude_input(self._uav_model, decision.input)
+        if shaped is None:
+            return decision
+        self.lift_offs += 1
+        return dataclasses.replace(decision, input=shaped, lift_off=True)
 
     def _lift_off(self, state: np.ndarray, decision: ControlDecision,
                   disturbance: np.ndarray | None) -> ControlDecision:

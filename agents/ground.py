@@ -17,6 +17,15 @@ loop asks for the vertical acceleration k_v (v_climb - v_z); the thrust that giv
 lift-off command is always admissible. At rest the wish is k_v v_climb = 2 m/s^2, more than the box's 4 N on
 2.618 kg gives (1.53 m/s^2): the vehicle lifts at full thrust, level.
 
+Near the ground the formation's commands are still watched (``hold_altitude_input``): Lemma 1's full tilt at
++4 N lifts 22.9 N of the 25.7 N weight, so a vehicle that has just lifted off sinks back under it (on real
+PX4 SIH it touched down again and sat frozen tilted; the altitude floor brakes, but only after the autopilot's
+delay and lag). Within ``LOW_ALTITUDE_BAND_M`` of the ground, a command that asks for more than the weight
+(F = m g + u_F > m g) but tilts so far that its vertical thrust is below it gets roll and pitch scaled by one
+common factor until the vertical thrust is the weight (or F, when smaller): it keeps its height while it moves,
+and the scaled angles lie between the command's and zero, inside the box. And a vehicle found back on the
+ground (within ``REST_M`` of it) lifts off level again.
+
 The take-off point is where the *vehicle* says it is when it is armed on the ground, not the scenario's initial
 state: a real autopilot's altitude at rest is off by -0.68 to +0.85 m (PX4 SIH's EKF) or +0.05 to +0.12 m
 (ArduCopter, as its thrust unloads the legs), far beyond any contact tolerance.
@@ -24,6 +33,7 @@ state: a real autopilot's altitude at rest is off by -0.68 to +0.85 m (PX4 SIH's
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +52,16 @@ CLIMB_GAIN_PER_S = 2.0
 """k_v, the climb-rate loop's gain [1/s]: a 0.5 s time constant, slower than any autopilot's thrust response."""
 
 
+LOW_ALTITUDE_BAND_M = 2.0
+"""Height above the ground within which a command may not trade height for tilt (``hold_altitude_input``)."""
+
+REST_M = 0.1
+"""Within this height of the ground (or below it) a vehicle is back on it: the lift-off starts again."""
+
+_BISECTION_STEPS = 50
+"""Halvings of the tilt scale: 2^-50 of the command's tilt, far below any attitude loop's resolution."""
+
+
 @dataclass(frozen=True)
 class Ground:
     """A flat ground at the follower's take-off point (world z, up; the paper's frame), and how to leave it."""
@@ -55,6 +75,14 @@ class Ground:
     def cleared(self, state: np.ndarray) -> bool:
         """Whether the follower (state [p; v], NWU) is ``clearance_m`` or more above the take-off point."""
         return float(state[2]) >= self.altitude_m + self.clearance_m
+
+    def resting(self, state: np.ndarray) -> bool:
+        """Whether the follower is back on the ground (within ``REST_M`` of the take-off point, or below it)."""
+        return float(state[2]) <= self.altitude_m + REST_M
+
+    def low(self, state: np.ndarray) -> bool:
+        """Whether the follower is within ``LOW_ALTITUDE_BAND_M`` of the ground (or below it)."""
+        return float(state[2]) < self.altitude_m + LOW_ALTITUDE_BAND_M
 
 
 def take_off_ground(spec: AgentSpec) -> Ground | None:
@@ -85,3 +113,33 @@ def lift_off_input(model: UavTranslationalModel, ground: Ground, state: np.ndarr
     u = np.zeros(model.input_dim)
     u[0] = model.mass_kg * wanted_mps2  # F - m g, level: u_F = m (k_v (v_climb - v_z) + k_d v_z - w_z)
     return model.saturate(u)
+
+
+def hold_altitude_input(model: UavTranslationalModel, u: np.ndarray) -> np.ndarray | None:
+    """The command with its tilt scaled so that its vertical thrust is the weight (module docstring), or None when
+    ``u`` needs no change: it does not ask for more than the weight, or its vertical thrust already holds it.
+
+    ``u`` = [u_F, phi, theta, psi]; only phi and theta are changed, by one common factor in [0, 1).
+    """
+    weight_n = model.mass_kg * model.gravity_mps2
+    thrust_n = weight_n + float(u[0])
+    if thrust_n <= weight_n:
+        return None  # it asks to sink or hover: the altitude floor keeps it off the ground
+
+    def vertical_thrust(scale: float) -> float:
+        return thrust_n * math.cos(scale * float(u[1])) * math.cos(scale * float(u[2]))
+
+    if vertical_thrust(1.0) >= weight_n:
+        return None
+    # The vertical thrust falls monotonically as the tilt grows (|angles| <= pi/2): bisect for the largest scale.
+    holding, too_far = 0.0, 1.0
+    for _ in range(_BISECTION_STEPS):
+        middle = 0.5 * (holding + too_far)
+        if vertical_thrust(middle) >= weight_n:
+            holding = middle
+        else:
+            too_far = middle
+    shaped = np.array(u, dtype=float)
+    shaped[1] *= holding
+    shaped[2] *= holding
+    return shaped

@@ -33,6 +33,8 @@ class LinkHealth:
         self._control_mode_name = control_mode_name
         self._auto_reengage = auto_reengage
         self.engaged = False
+        self.released = False
+        """The link handed the vehicle to the autopilot on purpose (its hold at the end): not a failsafe."""
         """The link flies the vehicle (armed it, or took it armed, in the control mode)."""
         self.origin_nwu_m: np.ndarray | None = None
         """(3,) NWU position where the link started flying the vehicle: the envelope's take-off point."""
@@ -87,7 +89,7 @@ class LinkHealth:
                 self.needs_reengage = True  # back in the mode but disarmed: re-engage arms it
                 self._log.warning("vehicle %s came back disarmed; it needs re-engage", system)
             return
-        if not ours:
+        if not ours or self.released:
             return
         if self.failsafe_mode is None and (returned or was_in_mode):
             self.needs_reengage = True

@@ -99,6 +99,7 @@ class Recovery:
             flying = p.vehicle.armed and p.vehicle.in_mode(p.profile.control_mode) and not p.health.lost
             if not flying or p.health.breach is not None or p.settings.lockstep:
                 return None
+            p.health.released = True  # the mode change that follows is ours, not a failsafe
         taken = self._setup.hold(time.monotonic() + timeout_s)
         with p.sync.lock:
             self.hold_mode = taken or "failed"

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
 import pytest
 
 from agents.follower_core import FollowerCore
-from agents.ground import Ground, ground_at, lift_off_input, take_off_ground
+from agents.ground import LOW_ALTITUDE_BAND_M, Ground, ground_at, hold_altitude_input, lift_off_input, take_off_ground
 from agents.models import UavTranslationalModel
 from agents.mpc import FormationMpc
 from agents.scenario import load_scenario
@@ -61,7 +62,7 @@ def _core_on(ground: Ground) -> FollowerCore:
     return FollowerCore(scenario, 1, ground=ground)
 
 
-def test_a_follower_lifts_off_until_the_clearance_then_flies_the_formation_for_good() -> None:
+def test_a_follower_lifts_off_until_the_clearance_then_flies_the_formation() -> None:
     # A real autopilot's ground is where it says (+0.85 m seen on PX4 SIH): the lift-off starts from there.
     ground = Ground(0.85)
     core = _core_on(ground)
@@ -72,11 +73,38 @@ def test_a_follower_lifts_off_until_the_clearance_then_flies_the_formation_for_g
     assert core.decide(state).lift_off
     state[2] = ground.altitude_m + ground.clearance_m
     cleared = core.decide(state)
-    assert not cleared.lift_off and not core.lifting
-    assert np.max(np.abs(cleared.input[1:3])) > 0.1  # 10 m from its slot: the formation's tilt
-    state[2] = ground.altitude_m  # back near the ground: the floor's business now, never the lift-off again
-    assert not core.decide(state).lift_off
-    assert core.lift_offs == 2
+    assert not core.lifting
+    # Still low (within the band): 10 m from its slot the formation asks for a tilt, but not one that sinks it.
+    assert _vertical_thrust(cleared.input) >= WEIGHT_N * (1.0 - 1e-9) or cleared.input[0] <= 0.0
+    assert np.max(np.abs(cleared.input[1:3])) > 0.05
+    state[2] = ground.altitude_m + LOW_ALTITUDE_BAND_M + 1.0  # high enough: the formation's command as it is
+    high = core.decide(state)
+    assert not high.lift_off and np.max(np.abs(high.input[1:3])) > 0.1
+    state[2] = ground.altitude_m  # back on the ground: it lifts off level again
+    again = core.decide(state)
+    assert again.lift_off and core.lifting and np.all(again.input[1:] == 0.0)
+
+
+def test_near_the_ground_a_climbing_command_keeps_its_height_and_stays_in_the_box() -> None:
+    # Lemma 1's first command, +4 N at roll and pitch 0.5 rad, lifts only 22.9 N of the 25.7 N weight.
+    u = np.array([4.0, 0.5, 0.5, 0.1])
+    assert _vertical_thrust(u) < WEIGHT_N
+    shaped = hold_altitude_input(MODEL, u)
+    assert shaped is not None
+    # Bisection to 2^-50 of the tilt: the vertical thrust meets the weight within 1e-9 N.
+    assert _vertical_thrust(shaped) == pytest.approx(WEIGHT_N, abs=1e-9)
+    assert shaped[0] == u[0] and shaped[3] == u[3]  # thrust and yaw kept
+    assert shaped[1] / u[1] == pytest.approx(shaped[2] / u[2], rel=1e-12)  # one factor: the tilt keeps its direction
+    assert hold_altitude_input(MODEL, np.array([-1.0, 0.5, 0.5, 0.0])) is None  # asks to sink: the floor's business
+    assert hold_altitude_input(MODEL, np.array([4.0, 0.1, 0.1, 0.0])) is None  # holds its height as it is
+    grid = [np.linspace(lo, hi, 7) for lo, hi in zip(MODEL.input_lower, MODEL.input_upper, strict=True)]
+    for values in itertools.product(*grid):
+        u = np.array(values)
+        applied = hold_altitude_input(MODEL, u)
+        applied = u if applied is None else applied
+        assert np.all(applied >= MODEL.input_lower) and np.all(applied <= MODEL.input_upper)
+        if u[0] > 0.0:
+            assert _vertical_thrust(applied) >= WEIGHT_N - 1e-9
 
 
 def test_no_lift_off_for_a_vehicle_found_flying_or_the_paper_world() -> None:
@@ -134,7 +162,7 @@ def _formation_error_at(loop: ClosedLoop, agent_index: int, t_s: float) -> tuple
 def test_example_2_on_the_ground_lifts_off_instead_of_sitting_for_seconds() -> None:
     # Follower 1's first commands tilt 0.5 rad: with the ground and no lift-off it sits on the ground for ~9 s
     # (measured: 17 m from its place at t = 10 s); lifting off first it is within centimetres by t = 10 s
-    # (measured 3.9e-3 m; the paper's world without a ground: 4e-3 m). Bounds: 0.1 m and 1 m, far from both.
+    # (measured 4.2e-3 m; the paper's world without a ground: 4e-3 m). Bounds: 0.1 m and 1 m, far from both.
     scenario = load_scenario(EX2)
     lifted = ClosedLoop(scenario, seed=scenario.seed, ground=True)
     error, lowest = _formation_error_at(lifted, 0, 10.0)
