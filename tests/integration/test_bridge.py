@@ -275,6 +275,10 @@ def make_pair(
         "mass_kg": MASS_KG,
         "gravity_mps2": G_MPS2,
         "pre_stream_s": 0.3,
+        # The fake's position does not integrate its velocity (a fixed sample): the consistency filter would
+        # correct the velocity toward zero, as it should; these tests check the conversions, so it is off here
+        # (tests/unit/test_velocity_consistency.py and the simulated-vehicle tests run it).
+        "velocity_consistency_rad_s": None,
     }
     settings.update(link_settings)
     link = MavlinkVehicleLink(**settings)
@@ -693,7 +697,8 @@ def test_start_refuses_a_vehicle_armed_in_another_mode(
 def test_a_restarted_link_does_not_retake_the_vehicle_from_its_failsafe(closer: contextlib.ExitStack) -> None:
     # kill -9 of the follower: its stream stops, PX4 fails safe to AUTO.LOITER after COM_OF_LOSS_T; the
     # restarted follower's new link (same port) must refuse, and never send OFFBOARD.
-    link, fake = make_pair(closer, peer={"offboard_loss_s": 0.3})
+    # (close() without its hand-over to the hold: what a kill -9 leaves)
+    link, fake = make_pair(closer, peer={"offboard_loss_s": 0.3}, hold_on_close=False)
     link.start(timeout_s=10.0)
     link.arm(timeout_s=5.0)
     link.command(np.zeros(4))
