@@ -77,6 +77,9 @@ class EstimatorNoiseModel:
     """Yaw [rad]."""
     velocity_white: float = 0.0
     """Std of the white part of the velocity error [m/s], N, E and D alike (a new draw every ``STEP_S``)."""
+    attitude_rp_fast: NoiseSpectrum | None = None
+    """A fast part of the roll and pitch error [rad], added to ``attitude_rp`` (an EKF's tilt estimate also
+    follows its accelerometer's and gyro's noise within a second, which the vehicle then flies); None: none."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.velocity_white) and 0.0 <= self.velocity_white <= 100.0):
@@ -99,7 +102,8 @@ class EstimatorNoiseModel:
 
         return EstimatorNoiseModel(*(scale(s) for s in (
             self.position_ne, self.position_d, self.velocity_ne, self.velocity_d, self.attitude_rp,
-            self.attitude_yaw)), velocity_white=self.velocity_white * factor)
+            self.attitude_yaw)), velocity_white=self.velocity_white * factor,
+            attitude_rp_fast=None if self.attitude_rp_fast is None else scale(self.attitude_rp_fast))
 
 
 def _expm2(a: np.ndarray) -> np.ndarray:
@@ -152,6 +156,12 @@ class EstimatorNoise:
         self._x = stationary * self._rng.standard_normal((len(parts), 2))
         self._white = np.zeros(3)
         self._k = 0
+        # The fast roll / pitch part from a stream of its own: the nine channels above stay what they were.
+        self._fast: tuple[np.random.Generator, np.ndarray, np.ndarray, np.ndarray] | None = None
+        if model.attitude_rp_fast is not None and model.attitude_rp_fast.std > 0.0:
+            phi, sqrt_q, p = discretize(model.attitude_rp_fast, step_s)
+            rng = np.random.default_rng([seed, 0x46_41_53_54])  # "FAST"
+            self._fast = (rng, phi, sqrt_q, np.sqrt(np.diag(p)) * rng.standard_normal((2, 2)))
 
     def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position (3,) [m], velocity (3,) [m/s], roll/pitch/yaw (3,) [rad]) errors at t_s."""
@@ -161,6 +171,13 @@ class EstimatorNoise:
             self._x = np.einsum("cij,cj->ci", self._phi, self._x) + np.einsum("cij,cj->ci", self._sqrt_q, w)
             if self.model.velocity_white > 0.0:
                 self._white = self._rng.normal(0.0, self.model.velocity_white, 3)
+            if self._fast is not None:
+                rng, phi, sqrt_q, x = self._fast
+                x = x @ phi.T + rng.standard_normal((2, 2)) @ sqrt_q.T
+                self._fast = (rng, phi, sqrt_q, x)
             self._k += 1
         e = self._x[:, 0]
-        return e[0:3].copy(), e[3:6] + self._white, e[6:9].copy()
+        attitude = e[6:9].copy()
+        if self._fast is not None:
+            attitude[:2] += self._fast[3][:, 0]
+        return e[0:3].copy(), e[3:6] + self._white, attitude

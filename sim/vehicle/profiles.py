@@ -35,6 +35,8 @@ import numpy as np
 from sim.vehicle.noise import EstimatorNoiseModel, NoiseSpectrum
 from sim.vehicle.physics import VehicleState, body_z_axis_ned, quat_to_euler
 
+FAST_TILT_DEG = 1.0
+"""Std of the px4 profile's fast roll / pitch estimate error [deg] (a 1 s process)."""
 HOVER_LEARN_TC_S = 10.0  # AP_MOTORS_THST_HOVER_TC: time constant of ArduPilot's hover-throttle learner
 HOVER_LEARN_RANGE = (0.125, 0.6875)  # AP_MOTORS_THST_HOVER_MIN / _MAX
 HOVER_LEARN_MAX_SPEED_MPS = 0.6  # learns only while the vertical speed is below 60 cm/s ...
@@ -131,6 +133,10 @@ PX4 = ResponseProfile(
         # the recorded velocity's second differences at 30 Hz, / sqrt(6): 0.006 / 0.011 / 0.008 m/s at rest,
         # 0.003 / 0.011 / 0.009 in flight (px4-sih-field5-follower1), where the spectra above give ~0.0003
         velocity_white=0.008,
+        # SIH's tilt estimate also follows its accelerometer and gyro noise (0.5-1.7 m/s^2, 0.03-0.14 rad/s per
+        # sample) within a second; flown, it is what makes real PX4's setpoints change 3-4 times more per MPC
+        # period than without it (bench.sitl_tracking: 0.7-0.85 N and 2.5-2.8 deg of roll per 0.2 s)
+        attitude_rp_fast=NoiseSpectrum(math.radians(FAST_TILT_DEG), 1.0, 0.5),
     ),
 )
 

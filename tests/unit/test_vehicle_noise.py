@@ -10,6 +10,7 @@ samples: a std error of ~3 % on the standard deviation (bound 10 %) and ~0.04 on
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -65,3 +66,20 @@ def test_scaling_keeps_the_shape_and_zero_is_silent() -> None:
         NoiseSpectrum(-1.0, 1.0, 0.5)
     with pytest.raises(ValueError, match="damping"):
         NoiseSpectrum(0.1, 1.0, math.nan)
+
+
+def test_the_fast_tilt_part_leaves_the_other_channels_as_they_were() -> None:
+    # The px4 profile's fast roll / pitch error is drawn from a stream of its own: with it, every other channel
+    # is bit for bit what it was without it (lockstep runs and their figures stay reproducible), and its own
+    # std is the one asked for (2 x 10^4 steps of a 1 s process: within 10 %).
+    assert PX4.estimator_noise is not None and PX4.estimator_noise.attitude_rp_fast is not None
+    without = dataclasses.replace(PX4.estimator_noise, attitude_rp_fast=None)
+    fast = dataclasses.replace(PX4.estimator_noise, attitude_rp_fast=NoiseSpectrum(math.radians(1.0), 1.0, 0.5))
+    a, b = EstimatorNoise(without, 7), EstimatorNoise(fast, 7)
+    extra = []
+    for k in range(1, 20_000):
+        (pa, va, ra), (pb, vb, rb) = a.at(k * 0.01), b.at(k * 0.01)
+        assert (pa == pb).all() and (va == vb).all() and ra[2] == rb[2]
+        extra.append(rb[:2] - ra[:2])
+    std_deg = math.degrees(float(np.std(np.array(extra))))
+    assert abs(std_deg - 1.0) < 0.1
