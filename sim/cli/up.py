@@ -42,7 +42,7 @@ from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.admin import register_run, unregister_run
 from sim.cli.common import add_run_arguments, print_summary
 from sim.cli.plan import EXTERNAL_START_TIMEOUT_S, FAULT_STATE_FILE, Plan, Role, RunConfig, plan_run
-from sim.cli.process import T0_LINE, Child
+from sim.cli.process import T0_LINE, Child, external_vehicle_url
 from sim.cli.supervisor import Supervisor
 from sim.network.acl import RUN_FILE, write_run_secrets
 from sim.results.completeness import launcher_verdict
@@ -150,6 +150,13 @@ def announce(config: RunConfig) -> None:
         signing = ", MAVLink signing" if config.vehicles == "sim" else ""
         print(f"swarm up: secure: per-node logins, default-deny access control{router}{signing}; "
               f"credentials in {config.out / 'secrets'}; `swarm status|fault --run-dir {config.out}`", flush=True)
+        if config.vehicles == "external":
+            # What the run cannot protect: a link to a vehicle it does not own, unless that vehicle has a key.
+            urls = sorted({external_vehicle_url(a.vehicle_url, a.id) for a in config.scenario.agents})
+            print(f"swarm up: NOT protected: the MAVLink links to the external vehicles ({', '.join(urls)}) are "
+                  "unsigned (provision each autopilot and its `swarm agent --signing-key` with one key: "
+                  "docs/field.md, Signing); any process that reaches those ports can read the telemetry and "
+                  "command the vehicles", flush=True)
     else:
         print("swarm up: INSECURE (--insecure): no logins, no access control, no MAVLink signing: any "
               "local process can publish on the swarm's keys and command the vehicles", flush=True)

@@ -7,6 +7,8 @@ import itertools
 import sys
 from pathlib import Path
 
+import pytest
+
 from agents.runtime import EPOCH_FROM_LAUNCHER
 from sim.cli import up
 from sim.cli.plan import (
@@ -129,3 +131,17 @@ def test_the_plan_is_a_value_the_same_inputs_give_the_same_plan(tmp_path: Path) 
 
     assert value(_plan(tmp_path, "ex2", "--mode", "realtime")) == value(_plan(tmp_path, "ex2", "--mode", "realtime"))
     assert value(_plan(tmp_path, "ex2")) != value(_plan(tmp_path, "ex2", "--mode", "realtime"))
+
+
+def test_the_banner_says_what_a_secure_run_with_external_vehicles_does_not_protect(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Secure by default covers the router and the simulated vehicles' links, not a vehicle the launcher does not
+    # own: the banner must say so instead of "secure" alone (issue 19, external vehicles).
+    for flags, unprotected in ((("field", "--vehicles", "external"), True), (("ex2",), False)):
+        args = up.build_parser().parse_args([*flags, "--out", str(tmp_path / "run"), "--run", "r1"])
+        up.announce(RunConfig.from_args(args))
+        out = capsys.readouterr().out
+        assert "swarm up: secure:" in out
+        assert ("NOT protected" in out) == unprotected, out
+        if unprotected:
+            assert "udpin:0.0.0.0:14541" in out and "udpin:0.0.0.0:14545" in out
