@@ -9,30 +9,24 @@ from __future__ import annotations
 import math
 import os
 import time
-from pathlib import Path
-
-import numpy as np
 
 from agents import wire
 from agents.bus import Bus
 from agents.errors import WireError
-from agents.estimate import Estimate
 from agents.leader_core import VirtualLeader
 from agents.realtime import last_tick, ticks_behind
 from agents.runtime import ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
-from agents.scenario import LEADER_ID, load_scenario
+from agents.scenario import LEADER_ID, Scenario
 
 
-def run_leader(scenario_path: str | Path, bus: Bus, settings: RunSettings, stop: StopFlag) -> str:
+def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFlag) -> str:
     """The leader process: publish xi_0 and S_0 on tx/0 every tick (the proxy forwards them to pinned followers).
 
     Realtime: it also reports its counters (``counters`` on status/0: late ticks, messages published) at every
     MPC instant and once at the end.
     """
-    scenario = load_scenario(scenario_path)
     h = scenario.timing.observer_step_s
     leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, h)
-    zeros = np.zeros_like(leader.state)
     keys = settings.keys
     inc, seq = incarnation(), 0
     bus.token(keys.alive(LEADER_ID))
@@ -41,8 +35,7 @@ def run_leader(scenario_path: str | Path, bus: Bus, settings: RunSettings, stop:
     def publish(tick: int) -> None:
         nonlocal seq
         seq += 1
-        estimate = Estimate(LEADER_ID, leader.tick * h, leader.state, leader.dynamics_matrix, zeros)
-        bus.put(keys.tx(LEADER_ID), wire.encode_estimate(estimate, inc, seq, tick))
+        bus.put(keys.tx(LEADER_ID), wire.encode_estimate(leader.estimate(leader.tick * h), inc, seq, tick))
 
     def seek(tick: int) -> None:
         while leader.tick < tick:

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from agents.estimate import Estimate
 from agents.observer import expm
+from agents.scenario import LEADER_ID
 
 
 class VirtualLeader:
@@ -24,3 +26,7 @@ class VirtualLeader:
         """Move to the next tick."""
         self.state = self._transition @ self.state
         self.tick += 1
+
+    def estimate(self, stamp_s: float) -> Estimate:
+        """The leader's message on tx/0 (its state, S_0, and a zero displacement: node 0 has none), stamped."""
+        return Estimate(LEADER_ID, stamp_s, self.state, self.dynamics_matrix, np.zeros_like(self.state))

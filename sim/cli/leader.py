@@ -28,7 +28,7 @@ def _run(args: argparse.Namespace) -> int:
     settings = RunSettings(KeySpace(options.prefix, options.run or DEFAULT_RUN), options.mode, options.duration_s,
                            initial_epoch(args.epoch))
     with Bus(options.router) as bus:
-        reason = run_leader(options.scenario_path, bus, settings, stop)
+        reason = run_leader(options.scenario, bus, settings, stop)
     log.info("leader stopping: %s", reason)
     return 0
 

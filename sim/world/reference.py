@@ -120,8 +120,7 @@ class ClosedLoop:
 
     def _publish(self) -> None:
         t = self.t_s
-        messages = {LEADER_ID: Estimate(LEADER_ID, t, self.leader.state, self.leader.dynamics_matrix,
-                                        np.zeros_like(self.leader.state))}
+        messages = {LEADER_ID: self.leader.estimate(t)}
         for f in self.followers:
             messages[f.id] = f.own_estimate(t)
         for name, channel in self.channels.items():

@@ -34,7 +34,7 @@ from agents.realtime import (
     undecided_until,
 )
 from agents.runtime import RunSettings
-from agents.scenario import Scenario
+from agents.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -309,7 +309,7 @@ def test_the_leader_counts_and_reports_its_late_ticks(monkeypatch: pytest.Monkey
     bus = FakeBus(clock, on_put)
     stop = FakeStop(clock)
     settings = RunSettings(KeySpace("t", "r"), "realtime", 0.4, clock.now)
-    assert run_leader(str(ROOT / "deploy" / "scenarios" / "ex1.toml"), bus, settings, stop) == "end of run"
+    assert run_leader(load_scenario(ROOT / "deploy" / "scenarios" / "ex1.toml"), bus, settings, stop) == "end of run"
     reports = bus.messages("counters")
     assert [round(r["t"], 9) for r in reports] == [0.0, 0.2, 0.4, 0.4]  # at MPC instants, then the final one
     assert [r["late_ticks"] for r in reports] == [0, 4, 4, 4]
