@@ -21,6 +21,10 @@ from agents.observer import NeighbourEstimate, ObserverState, leader_prediction,
 from agents.scenario import LEADER_ID, Scenario
 from agents.tracking import DisturbanceTracker, from_options
 
+RESTING_TILT_RAD = 0.05
+"""On the ground, a command tilted more than this (3 deg) starts the lift-off again: a vehicle resting on its legs
+cannot fly a tilt (PX4 SIH freezes tilted; a real airframe tips)."""
+
 LONG_STEP_SUBSTEPS = 4
 """Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
 
@@ -67,7 +71,7 @@ class FollowerCore:
             self.spec, scenario.timing, scenario.mpc, min_altitude_m=scenario.mpc.min_altitude_m)
         self.ground: Ground | None = None
         self.lifting = False
-        """Lifting off: from a ground until ``Ground.clearance_m`` above it (then never again)."""
+        """Lifting off: from a ground until ``Ground.clearance_m`` above it (again if it is back on the ground)."""
         self.lift_offs = 0
         """MPC instants whose input was the lift-off's, or shaped near the ground not to sink."""
         self._was_lifting = False  # at the previous MPC instant: its disturbance sample spans the lift-off
@@ -143,11 +147,8 @@ class FollowerCore:
     def decide(self, state: np.ndarray) -> ControlDecision:
         """The MPC decision at an MPC instant from the measured state x_i (the lift-off's input while lifting)."""
         o = self.observer
-        if self.ground is not None:
-            if self.lifting and self.ground.cleared(state):
-                self.lifting = False  # the formation's commands from now on
-            elif not self.lifting and self.ground.resting(state):
-                self.lifting = True  # back on the ground: lift off level again
+        if self.ground is not None and self.lifting and self.ground.cleared(state):
+            self.lifting = False  # the formation's commands from now on
         lifting = self.lifting
         if self.tracker is None:
             decision = self.mpc.decide(state, o.leader_state_estimate, o.dynamics_matrix_estimate,
@@ -166,9 +167,13 @@ class FollowerCore:
         return decision
 
     def _near_ground(self, state: np.ndarray, decision: ControlDecision) -> ControlDecision:
-        """Within the low-altitude band, the decision's tilt scaled so it does not sink (``hold_altitude_input``)."""
+        """Within the low-altitude band, the decision's tilt scaled so it does not sink (``hold_altitude_input``);
+        back on the ground with a tilted command (which would leave it there, or tip it), the lift-off again."""
         if self.ground is None or self._uav_model is None or not self.ground.low(state):
             return decision
+        if self.ground.resting(state) and float(np.max(np.abs(decision.input[1:3]))) > RESTING_TILT_RAD:
+            self.lifting = True  # a level hover at the ground (a formation down there) is left alone
+            return self._lift_off(state, decision, None)
         shaped = hold_altitude_input(self._uav_model, decision.input)
         if shaped is None:
             return decision

@@ -24,7 +24,7 @@ delay and lag). Within ``LOW_ALTITUDE_BAND_M`` of the ground, a command that ask
 (F = m g + u_F > m g) but tilts so far that its vertical thrust is below it gets roll and pitch scaled by one
 common factor until the vertical thrust is the weight (or F, when smaller): it keeps its height while it moves,
 and the scaled angles lie between the command's and zero, inside the box. And a vehicle found back on the
-ground (within ``REST_M`` of it) lifts off level again.
+ground (within ``REST_M`` of it) with a tilted command lifts off level again.
 
 The take-off point is where the *vehicle* says it is when it is armed on the ground, not the scenario's initial
 state: a real autopilot's altitude at rest is off by -0.68 to +0.85 m (PX4 SIH's EKF) or +0.05 to +0.12 m
@@ -56,7 +56,11 @@ LOW_ALTITUDE_BAND_M = 2.0
 """Height above the ground within which a command may not trade height for tilt (``hold_altitude_input``)."""
 
 REST_M = 0.1
-"""Within this height of the ground (or below it) a vehicle is back on it: the lift-off starts again."""
+"""Within this height of the ground (or below it) a vehicle is back on it (``FollowerCore``: the lift-off starts
+again when its command tilts)."""
+
+REST_CLIMB_MPS = 0.2
+"""... unless it climbs faster than this (it is leaving the ground, not resting on it)."""
 
 _BISECTION_STEPS = 50
 """Halvings of the tilt scale: 2^-50 of the command's tilt, far below any attitude loop's resolution."""
@@ -77,8 +81,9 @@ class Ground:
         return float(state[2]) >= self.altitude_m + self.clearance_m
 
     def resting(self, state: np.ndarray) -> bool:
-        """Whether the follower is back on the ground (within ``REST_M`` of the take-off point, or below it)."""
-        return float(state[2]) <= self.altitude_m + REST_M
+        """Whether the follower is back on the ground: within ``REST_M`` of the take-off point (or below it) and
+        not climbing away from it."""
+        return float(state[2]) <= self.altitude_m + REST_M and float(state[5]) < REST_CLIMB_MPS
 
     def low(self, state: np.ndarray) -> bool:
         """Whether the follower is within ``LOW_ALTITUDE_BAND_M`` of the ground (or below it)."""

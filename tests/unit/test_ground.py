@@ -12,7 +12,7 @@ import pytest
 from agents.follower_core import FollowerCore
 from agents.ground import LOW_ALTITUDE_BAND_M, Ground, ground_at, hold_altitude_input, lift_off_input, take_off_ground
 from agents.models import UavTranslationalModel
-from agents.mpc import FormationMpc
+from agents.mpc import ControlDecision, FormationMpc
 from agents.scenario import load_scenario
 from sim.world.dynamics import Plant
 from sim.world.reference import ClosedLoop
@@ -222,3 +222,22 @@ def test_the_scenario_floor_wins_over_the_ground() -> None:
     own = dataclasses.replace(scenario, mpc=dataclasses.replace(scenario.mpc, min_altitude_m=2.0))
     assert FollowerCore(own, 1, ground=take_off_ground(spec)).mpc.min_altitude_m == 2.0
     assert FollowerCore(scenario, 1).mpc.min_altitude_m is None  # the paper's world: no ground, no floor
+
+
+def test_a_level_command_at_the_ground_is_left_alone_and_a_tilted_one_lifts_off_again() -> None:
+    # A formation whose slot is at the ground asks for a level hover there: no lift-off loop. A tilted command on
+    # the ground (the vehicle touched down under one) would freeze PX4 SIH or tip a real airframe: lift off level.
+    ground = Ground(0.0)
+    core = _core_on(ground)
+    core.lifting = False  # the first lift-off is over
+    at_rest = np.zeros(6)
+    level = ControlDecision(np.array([0.0, 0.0, 0.0, 0.02]), "mpc", 0.0, 1, True, True, 0.0)
+    assert core._near_ground(at_rest, level) is level and not core.lifting
+    tilted = dataclasses.replace(level, input=np.array([2.0, 0.2, 0.0, 0.0]))
+    again = core._near_ground(at_rest, tilted)
+    assert again.lift_off and core.lifting and np.all(again.input[1:] == 0.0)
+    climbing = at_rest.copy()
+    climbing[5] = 0.5  # leaving the ground: not resting
+    core.lifting = False
+    shaped = core._near_ground(climbing, tilted)
+    assert not core.lifting and shaped.input[1] > 0.0  # the band's rule only: tilt kept, scaled to hold height
