@@ -174,8 +174,11 @@ class SitlFleet:
         """Start every instance and wait until each is ready (PX4: "Ready for takeoff"); SitlError otherwise."""
         if self.workroot is None:
             self.workroot, self._own_root = Path(tempfile.mkdtemp(prefix=f"swarm-sitl-{self.autopilot.name}-")), True
-        self.workroot.mkdir(parents=True, exist_ok=True)
-        os.chmod(self.workroot, 0o700)
+        try:
+            self.workroot.mkdir(mode=0o700, parents=True, exist_ok=True)
+            os.chmod(self.workroot, 0o700)  # consoles and parameters: private to the user who runs them
+        except OSError as exc:
+            raise SitlError(f"working directory {self.workroot}: {exc.strerror}") from None
         binary = self.autopilot.find_binary(self.build)
         try:
             for number in range(self.first, self.first + self.count):
