@@ -9,8 +9,8 @@ seen); a real airframe tips over.
 
 So a follower that starts on the ground first **lifts off vertically** (docs/paper-notes.md, "The ground"):
 level (roll = pitch = yaw = 0), its thrust from a climb-rate loop, until it is ``clearance_m`` above the
-take-off point; only then do the formation's commands apply, and never again the lift-off (a vehicle that later
-comes near the ground is kept off it by the altitude floor, ``agents.control.altitude_guard``). The climb-rate
+take-off point; only then do the formation's commands apply (a vehicle that later comes near the ground is kept
+off it by the altitude floor, ``agents.control.altitude_guard``, and the rules below). The climb-rate
 loop asks for the vertical acceleration k_v (v_climb - v_z); the thrust that gives it level is
     F = m (g + k_v (v_climb - v_z) + k_d v_z - w_z)
 (k_d the model's linear drag, w_z the disturbance estimate when there is one), clipped to the input box, so the
@@ -22,7 +22,7 @@ Near the ground the formation's commands are still watched (``hold_altitude_inpu
 PX4 SIH it touched down again and sat frozen tilted; the altitude floor brakes, but only after the autopilot's
 delay and lag). Within ``LOW_ALTITUDE_BAND_M`` of the ground, a command that asks for more than the weight
 (F = m g + u_F > m g) but tilts so far that its vertical thrust is below it gets roll and pitch scaled by one
-common factor until the vertical thrust is the weight (or F, when smaller): it keeps its height while it moves,
+common factor until the vertical thrust is the weight: it keeps its height while it moves,
 and the scaled angles lie between the command's and zero, inside the box. And a vehicle found back on the
 ground (within ``REST_M`` of it) with a tilted command lifts off level again.
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.errors import SwarmError, VehicleLost
+from bridge.consistency import BANDWIDTH_RAD_S
 from bridge.profiles import PROFILES
 
 MAV_COMP_ID_AUTOPILOT1 = 1
@@ -103,7 +104,7 @@ class LinkSettings:
     """Realtime: state(at_s) moves the last LOCAL_POSITION_NED from when it was taken (its ``time_boot_ms`` on
     our clock, ``bridge.sample_time``) to ``at_s``: the position along the velocity, the velocity with the
     ``acceleration`` model given to the link (else held); False hands the sample over as it is."""
-    velocity_consistency_rad_s: float | None = 3.0
+    velocity_consistency_rad_s: float | None = BANDWIDTH_RAD_S
     """Realtime: the reported velocity is corrected so that it integrates to the reported position, with this
     bandwidth (``bridge.consistency``: a real autopilot's estimator reports the two inconsistently, and the
     follower would fly the difference as a position error); None hands the velocity over as it is. Lockstep

@@ -86,9 +86,9 @@ def _longest_run(times: np.ndarray, flags: np.ndarray, period_s: float) -> float
     return float(longest)
 
 
-def _tlog_modes_and_tilts(tlog: Path, t0_unix: float | None) -> tuple[list[str], list[tuple[float, float]], bool]:
-    """Mode changes (in order, with the run's time), (run time, tilt deg) of every ATTITUDE, and whether an
-    envelope breach shows (the bridge stops the stream: it logs that, not the tlog; so: a hold mode taken)."""
+def _tlog_modes_and_tilts(tlog: Path, t0_unix: float | None) -> tuple[list[str], list[tuple[float, float]]]:
+    """Mode changes (in order, with the run's time) and (run time, tilt deg) of every attitude message (a breach
+    of the envelope shows in the follower's log, not the tlog: ``follower_figures(breached=...)``)."""
     from pymavlink import mavutil
 
     reader = mavutil.mavlink_connection(str(tlog))
@@ -108,7 +108,7 @@ def _tlog_modes_and_tilts(tlog: Path, t0_unix: float | None) -> tuple[list[str],
             if name != last:
                 modes.append(f"{t:.1f}s {name}")
                 last = name
-    return modes, tilts, False
+    return modes, tilts
 
 
 def follower_figures(run: Path, scenario: Scenario, *, from_s: float = 20.0, t0_unix: float | None = None,
@@ -156,7 +156,7 @@ def follower_figures(run: Path, scenario: Scenario, *, from_s: float = 20.0, t0_
         tlog = run / f"follower{spec.id}.tlog"
         if t0_unix is not None and tlog.exists():
             _autopilot_errors(figures, tlog, scenario, spec.displacement[:3], t0_unix, from_s, t[-1])
-            modes, tilts, _ = _tlog_modes_and_tilts(tlog, t0_unix)
+            modes, tilts = _tlog_modes_and_tilts(tlog, t0_unix)
             figures.mode_changes = modes
             until = lift_off_s if lift_off_s is not None else t[-1]
             during = [tilt for when, tilt in tilts if -3.0 <= when <= until]
