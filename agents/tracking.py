@@ -24,6 +24,11 @@ off unless the scenario's ``[mpc]`` turns them on:
   the new input stays instant (the paper's); the lag counts in the prediction of the initial state and of the
   disturbance samples, so neither the delay nor the lag is mistaken for a disturbance. (Treating the lag as
   extra delay, deciding for t_k + d_a + tau_a, was tried first: it destabilised a vehicle without a lag.)
+  The inputs that act directly (the UAV's thrust) may have a delay d_F of their own (``thrust_delay_s``:
+  ArduCopter's thrust acts at once, its attitude 80 ms later); every prediction then switches each input at its
+  own time (``acting_schedule``). Modelled as acting d_a late, a thrust that acts at once is 80 ms early every
+  period: the disturbance samples take the difference for a disturbance, and the vertical loop rang at 2.5 Hz
+  on ArduCopter SITL (0.3-1 N of thrust change per period against 0.01 N on the simulated vehicle).
 
 Time is an argument (the MPC instant t_k, in the run's seconds).
 """
@@ -65,11 +70,19 @@ class TrackingSettings:
     """d_a, the setpoints' delay [s]: the MPC decides for t_k + d_a; 0: none."""
     lag_s: float
     """tau_a, the attitude inputs' lag in the predictions [s]; 0: none."""
+    direct_delay_s: float | None = None
+    """d_F, the delay of the inputs that act directly (not ``model.attitude_inputs``) [s]; None: d_a."""
 
     @property
     def active(self) -> bool:
         """Whether anything is compensated at all."""
-        return self.bias_estimation or self.delay_s > 0.0 or self.lag_s > 0.0
+        return self.bias_estimation or self.delay_s > 0.0 or self.lag_s > 0.0 or bool(self.direct_delay_s)
+
+    def input_delays(self, model: FollowerModel) -> np.ndarray:
+        """Each input's delay (m,): d_a for the attitude inputs, d_F (or d_a) for the others."""
+        delays = np.full(model.input_dim, self.delay_s if self.direct_delay_s is None else self.direct_delay_s)
+        delays[list(model.attitude_inputs)] = self.delay_s
+        return delays
 
 
 def from_options(options: MpcOptions) -> TrackingSettings:
@@ -80,7 +93,26 @@ def from_options(options: MpcOptions) -> TrackingSettings:
         bias_limit=options.bias_limit_mps2,
         delay_s=options.attitude_delay_s,
         lag_s=options.attitude_lag_s,
+        direct_delay_s=options.thrust_delay_s,
     )
+
+
+def acting_schedule(decisions: list[tuple[float, np.ndarray]], delays: np.ndarray,
+                    initial_input: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """The setpoint acting from each change on: input j of a decision made at t acts from t + delays[j].
+
+    ``decisions``: (time decided [s], input (m,)) in time order. Returns (time [s], acting input (m,)) in time
+    order, as ``propagate`` takes it; before the first change ``initial_input`` acts.
+    """
+    changes = sorted({t + float(d) for t, _ in decisions for d in delays})
+    schedule = []
+    for when in changes:
+        acting = np.asarray(initial_input, dtype=float).copy()
+        for t, u in decisions:
+            due = t + delays <= when + 1e-12
+            acting[due] = u[due]
+        schedule.append((when, acting))
+    return schedule
 
 
 def propagate(model: FollowerModel, state: np.ndarray, start_s: float, end_s: float,
@@ -161,7 +193,9 @@ class DisturbanceTracker:
         """Disturbance samples taken."""
         self.rejected_samples = 0
         """Disturbance samples beyond the bound, not taken."""
-        self._inputs: list[tuple[float, np.ndarray]] = []  # (time it acts = decided + d, input)
+        self._decisions: list[tuple[float, np.ndarray]] = []  # (time decided, input)
+        self._delays = settings.input_delays(model)
+        self._inputs: list[tuple[float, np.ndarray]] = []  # the acting schedule of _decisions
         # The previous measurement (t_{k-1}, x_{k-1}) and the lagged inputs then (None: settled on the setpoint).
         self._last: tuple[float, np.ndarray, np.ndarray | None] | None = None
         self._neutral = np.zeros(model.input_dim)  # what acts before the first decision (the bridge's level hover)
@@ -179,9 +213,10 @@ class DisturbanceTracker:
         return TrackingPlan(predicted, s.delay_s, self.disturbance.copy() if s.bias_estimation else None)
 
     def sent(self, t_s: float, u: np.ndarray) -> None:
-        """The input decided at t_k (sent now): it acts from t_k + d_a."""
-        self._inputs.append((t_s + self.settings.delay_s, np.asarray(u, dtype=float).copy()))
-        del self._inputs[:-HISTORY]
+        """The input decided at t_k (sent now): its attitude acts from t_k + d_a, the rest from t_k + d_F."""
+        self._decisions.append((t_s, np.asarray(u, dtype=float).copy()))
+        del self._decisions[:-HISTORY]
+        self._inputs = acting_schedule(self._decisions, self._delays, self._neutral)
 
     def _attitude_now(self, t_s: float, state: np.ndarray, sample_disturbance: bool) -> np.ndarray | None:
         """The lagged inputs at t_k, predicted from t_{k-1}; there, a disturbance sample is taken too."""

@@ -329,6 +329,38 @@ def hover_thrust(rec: Recording, thrust_delay_s: float) -> HoverFit:
     return HoverFit(G_MPS2 / k, float(k_drag), G_MPS2 / k_no_drag, float(np.sqrt(np.mean(residual**2))))
 
 
+def thrust_delay(rec: Recording, candidates_s: np.ndarray | None = None) -> tuple[float, float]:
+    """The thrust's own delay [s] and the RMS residual there [m/s^2]: the shift under which the vertical
+    acceleration (from v_down on a 10 ms grid, 50 ms moving mean) fits a_down = k u(t - d) + b best, over the flown
+    intervals from 10 s after lift-off (the lift-off's ground contact would dominate). ArduCopter SITL: 0 ms, its
+    thrust acts at once while its attitude acts 80 ms later; a controller that delays both alike mistakes the
+    difference for a disturbance (``agents.tracking``). PX4 SIH's estimator noise hides it (a flat fit). The
+    candidates stay below 0.125 s: a thrust that rings at the MPC's period 2 delta (0.4 s) fits as well shifted by
+    delta."""
+    delays = np.arange(0.0, 0.125, 0.01) if candidates_s is None else candidates_s
+    grids, accelerations = [], []
+    for lo, hi in rec.flown:
+        if hi - lo < 15.0:
+            continue
+        grid = np.arange(lo + 10.0, hi - 0.5, 0.01)
+        v_down = np.interp(grid, rec.pos_t, rec.vel_ned[:, 2])
+        a_down = np.convolve(np.gradient(v_down, 0.01), np.ones(5) / 5.0, "same")
+        grids.append(grid[5:-5])
+        accelerations.append(a_down[5:-5])
+    if not grids:
+        return math.nan, math.nan
+    grid, a_down = np.concatenate(grids), np.concatenate(accelerations)
+    fits = []
+    for d in delays:
+        idx = np.searchsorted(rec.cmd_t, grid - d, side="right") - 1
+        u = rec.cmd_thrust[np.clip(idx, 0, None)]
+        design = np.column_stack([u, np.ones_like(u)])
+        coef, *_ = np.linalg.lstsq(design, a_down, rcond=None)
+        fits.append((float(np.sqrt(np.mean((a_down - design @ coef) ** 2))), float(d)))
+    rms, best = min(fits)
+    return best, rms
+
+
 def horizontal_drag(rec: Recording, hover_thrust_n: float, thrust_delay_s: float) -> tuple[float, float]:
     """k_N, k_E [1/s] of a = -(g u / u_hover) R(q)[:, 2] - k v over the flown intervals (least squares)."""
     ks = []
@@ -554,6 +586,10 @@ def main(argv: list[str] | None = None) -> int:
                 )
             delay = fits[3].delay_s
         if rec.flown:
+            own_delay, own_rms = thrust_delay(rec)
+            at_attitude = thrust_delay(rec, np.array([delay]))[1]
+            print(f"  thrust delay {own_delay * 1e3:.0f} ms (vertical acceleration fit rms {own_rms:.4f} m/s^2, "
+                  f"{at_attitude:.4f} at the attitude's {delay * 1e3:.0f} ms): [mpc] thrust_delay_s")
             hover = hover_thrust(rec, delay)
             k_n, k_e = horizontal_drag(rec, hover.hover_thrust, delay)
             print(

@@ -192,6 +192,9 @@ class MpcOptions:
     """Pure delay of the vehicle's setpoints, compensated: the MPC decides for t_k + delay [s]."""
     attitude_lag_s: float = 0.0
     """Time constant of the vehicle's attitude response, modelled where the state at t_k + delay is predicted [s]."""
+    thrust_delay_s: float | None = None
+    """Pure delay of the inputs that act directly (the UAV's thrust) where it differs from the attitude's
+    (ArduCopter: its thrust acts at once) [s]; None: ``attitude_delay_s``, the whole setpoint acts at once."""
     input_reference: bool = False
     """Beyond the paper: the input cost of (16a) about the input that holds the reference trajectory,
     |u - u_ref|_R^2, instead of |u|_R^2 (``agents.mpc``). The paper's cost pulls every input toward zero, so a

@@ -371,6 +371,7 @@ def _parse_mpc(m: _Table) -> MpcOptions:
         bias_limit_mps2=m.number("bias_limit_mps2", MpcOptions.bias_limit_mps2, minimum=0.0),
         attitude_delay_s=m.number("attitude_delay_s", MpcOptions.attitude_delay_s, minimum=0.0),
         attitude_lag_s=m.number("attitude_lag_s", MpcOptions.attitude_lag_s, minimum=0.0),
+        thrust_delay_s=m.number("thrust_delay_s", 0.0, minimum=0.0) if m.has("thrust_delay_s") else None,
         input_reference=m.boolean("input_reference", MpcOptions.input_reference),
         min_altitude_m=m.number("min_altitude_m") if m.has("min_altitude_m") else None,
     )

@@ -151,6 +151,10 @@ class Autopilot:
         self.offboard_setpoint: OffboardSetpoint | None = None  # the newest one received
         self._flown_setpoint: OffboardSetpoint | None = None  # the one in effect (profile.attitude_delay_s later)
         self._pending: deque[tuple[float, OffboardSetpoint]] = deque()  # (time it acts, setpoint)
+        # With a thrust delay of its own (profile.thrust_delay_s), the thrust in effect and the thrusts still to
+        # act; the setpoint in effect then flies this thrust with its own attitude.
+        self._flown_thrust: float | None = None
+        self._pending_thrust: deque[tuple[float, float]] = deque()  # (time it acts, thrust)
         self.last_proof_t: float | None = None
         self.landed = True
         self.have_taken_off = False
@@ -263,12 +267,24 @@ class Autopilot:
         else:
             self._pending.clear()
             self._flown_setpoint = setpoint
+        if self.profile.thrust_delay_s is not None:
+            if self.profile.thrust_delay_s > 0.0 and self.armed:
+                self._pending_thrust.append((self.t + self.profile.thrust_delay_s, setpoint.thrust))
+            else:
+                self._pending_thrust.clear()
+                self._flown_thrust = setpoint.thrust
+            self._activate_pending()
         self._update_modes()
 
     def _activate_pending(self) -> None:
-        """Put into effect the delayed setpoints whose time has come."""
+        """Put into effect the delayed setpoints (and thrusts, with a thrust delay of their own) whose time has
+        come."""
         while self._pending and self._pending[0][0] <= self.t + 1e-12:
             self._flown_setpoint = self._pending.popleft()[1]
+        while self._pending_thrust and self._pending_thrust[0][0] <= self.t + 1e-12:
+            self._flown_thrust = self._pending_thrust.popleft()[1]
+        if self._flown_thrust is not None and self._flown_setpoint is not None:
+            self._flown_setpoint = replace(self._flown_setpoint, thrust=self._flown_thrust)
 
     def change_mode(self, nav: NavState, signal_ok: bool) -> bool:
         """PX4 UserModeIntention::change: always allowed while disarmed, else only if the mode can run."""
@@ -403,7 +419,7 @@ class Autopilot:
     def _next_deadline(self) -> float | None:
         """Physics time of the next offboard-loss, auto-disarm or delayed-setpoint event, to end a chunk
         exactly there."""
-        deadlines = [self._pending[0][0]] if self._pending else []
+        deadlines = [queue[0][0] for queue in (self._pending, self._pending_thrust) if queue]
         if self.armed and not self.landed and self._landing_candidate_since is not None:
             deadlines.append(self._landing_candidate_since + self.params.get("LNDMC_TRIG_TIME"))
         if self.armed and self.user_mode == NavState.OFFBOARD and self.last_proof_t is not None:

@@ -202,11 +202,12 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
     if noise is not None and args.estimator_noise_scale != 1.0:
         noise = noise.scaled(args.estimator_noise_scale)
     logger.info(
-        "response profile %s (speaks %s): setpoint delay %.3f s, attitude lag %.3f s, true hover thrust %.4f "
-        "(hover parameter %.4f), drag %.2f 1/s, estimator noise %s",
+        "response profile %s (speaks %s): setpoint delay %.3f s (thrust %.3f s), attitude lag %.3f s, true hover "
+        "thrust %.4f (hover parameter %.4f), drag %.2f 1/s, estimator noise %s",
         profile.name,
         profile.dialect,
         profile.attitude_delay_s,
+        profile.setpoint_thrust_delay_s,
         profile.attitude_lag_s,
         physics.hover_thrust,
         hover_param,

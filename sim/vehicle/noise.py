@@ -81,6 +81,11 @@ class EstimatorNoiseModel:
     """A fast part of the roll and pitch error [rad], added to ``attitude_rp`` (an EKF's tilt estimate also
     follows its accelerometer's and gyro's noise within a second, which the vehicle then flies); None: none."""
 
+    velocity_fast: NoiseSpectrum | None = None
+    """A fast part of the velocity error [m/s], N, E and D alike, added to ``velocity_ne`` / ``velocity_d`` (the
+    EKF's velocity answers its accelerometer's noise within a second, which the slow spectra leave out); None:
+    none."""
+
     def __post_init__(self) -> None:
         if not (math.isfinite(self.velocity_white) and 0.0 <= self.velocity_white <= 100.0):
             raise ValueError(f"velocity_white must be in [0, 100], got {self.velocity_white!r}")
@@ -103,7 +108,8 @@ class EstimatorNoiseModel:
         return EstimatorNoiseModel(*(scale(s) for s in (
             self.position_ne, self.position_d, self.velocity_ne, self.velocity_d, self.attitude_rp,
             self.attitude_yaw)), velocity_white=self.velocity_white * factor,
-            attitude_rp_fast=None if self.attitude_rp_fast is None else scale(self.attitude_rp_fast))
+            attitude_rp_fast=None if self.attitude_rp_fast is None else scale(self.attitude_rp_fast),
+            velocity_fast=None if self.velocity_fast is None else scale(self.velocity_fast))
 
 
 def _expm2(a: np.ndarray) -> np.ndarray:
@@ -156,12 +162,9 @@ class EstimatorNoise:
         self._x = stationary * self._rng.standard_normal((len(parts), 2))
         self._white = np.zeros(3)
         self._k = 0
-        # The fast roll / pitch part from a stream of its own: the nine channels above stay what they were.
-        self._fast: tuple[np.random.Generator, np.ndarray, np.ndarray, np.ndarray] | None = None
-        if model.attitude_rp_fast is not None and model.attitude_rp_fast.std > 0.0:
-            phi, sqrt_q, p = discretize(model.attitude_rp_fast, step_s)
-            rng = np.random.default_rng([seed, 0x46_41_53_54])  # "FAST"
-            self._fast = (rng, phi, sqrt_q, np.sqrt(np.diag(p)) * rng.standard_normal((2, 2)))
+        # The fast parts, each from a stream of its own: the nine channels above stay what they were.
+        self._fast = _FastPart.of(model.attitude_rp_fast, 2, [seed, 0x46_41_53_54], step_s)  # "FAST"
+        self._velocity_fast = _FastPart.of(model.velocity_fast, 3, [seed, 0x56_46_53_54], step_s)  # "VFST"
 
     def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position (3,) [m], velocity (3,) [m/s], roll/pitch/yaw (3,) [rad]) errors at t_s."""
@@ -171,13 +174,37 @@ class EstimatorNoise:
             self._x = np.einsum("cij,cj->ci", self._phi, self._x) + np.einsum("cij,cj->ci", self._sqrt_q, w)
             if self.model.velocity_white > 0.0:
                 self._white = self._rng.normal(0.0, self.model.velocity_white, 3)
-            if self._fast is not None:
-                rng, phi, sqrt_q, x = self._fast
-                x = x @ phi.T + rng.standard_normal((2, 2)) @ sqrt_q.T
-                self._fast = (rng, phi, sqrt_q, x)
+            for part in (self._fast, self._velocity_fast):
+                if part is not None:
+                    part.step()
             self._k += 1
         e = self._x[:, 0]
         attitude = e[6:9].copy()
         if self._fast is not None:
-            attitude[:2] += self._fast[3][:, 0]
-        return e[0:3].copy(), e[3:6] + self._white, attitude
+            attitude[:2] += self._fast.errors()
+        velocity = e[3:6] + self._white
+        if self._velocity_fast is not None:
+            velocity = velocity + self._velocity_fast.errors()
+        return e[0:3].copy(), velocity, attitude
+
+
+class _FastPart:
+    """``count`` independent channels of one spectrum, from a generator of their own."""
+
+    def __init__(self, spec: NoiseSpectrum, count: int, seed: list[int], step_s: float) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._phi, self._sqrt_q, p = discretize(spec, step_s)
+        self._x = np.sqrt(np.diag(p)) * self._rng.standard_normal((count, 2))  # stationary from the start
+
+    @classmethod
+    def of(cls, spec: NoiseSpectrum | None, count: int, seed: list[int], step_s: float) -> _FastPart | None:
+        """The part, or None where there is no spectrum (or a zero one)."""
+        return None if spec is None or spec.std <= 0.0 else cls(spec, count, seed, step_s)
+
+    def step(self) -> None:
+        """Advance one grid step."""
+        self._x = self._x @ self._phi.T + self._rng.standard_normal(self._x.shape) @ self._sqrt_q.T
+
+    def errors(self) -> np.ndarray:
+        """The channels' current errors (count,)."""
+        return self._x[:, 0].copy()

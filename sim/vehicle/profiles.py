@@ -50,7 +50,7 @@ class ResponseProfile:
     name: str
     """Profile name (``--profile``)."""
     attitude_delay_s: float
-    """Pure delay between a SET_ATTITUDE_TARGET's arrival and the moment it acts (whole setpoint) [s]."""
+    """Pure delay between a SET_ATTITUDE_TARGET's arrival and the moment its attitude acts [s]."""
     attitude_lag_s: float
     """Time constant of the first-order attitude response after the delay [s]; 0: applied at once."""
     hover_thrust_ratio: float | None
@@ -71,6 +71,8 @@ class ResponseProfile:
     white ``--noise-std``, if given)."""
     dialect: str = "px4"
     """What the vehicle speaks: ``px4`` (PX4's modes, parameters and streams) or ``ardupilot`` (ArduCopter's)."""
+    thrust_delay_s: float | None = None
+    """Pure delay of the setpoint's thrust [s]; None: the attitude's (the whole setpoint acts at once)."""
     ground_unload_m: float = 0.0
     """On the ground, the reported altitude rises by up to this much as the vertical thrust approaches the weight
     (ArduCopter SITL: +0.05 to +0.12 m before lift-off)."""
@@ -80,6 +82,9 @@ class ResponseProfile:
             raise ValueError(f"attitude_delay_s must be >= 0, got {self.attitude_delay_s!r}")
         if not (math.isfinite(self.attitude_lag_s) and self.attitude_lag_s >= 0.0):
             raise ValueError(f"attitude_lag_s must be >= 0, got {self.attitude_lag_s!r}")
+        thrust_delay = self.thrust_delay_s
+        if thrust_delay is not None and not (math.isfinite(thrust_delay) and thrust_delay >= 0.0):
+            raise ValueError(f"thrust_delay_s must be >= 0 or None, got {thrust_delay!r}")
         ratio = self.hover_thrust_ratio
         if ratio is not None and not (math.isfinite(ratio) and ratio > 0.0):
             raise ValueError(f"hover_thrust_ratio must be > 0 or None, got {ratio!r}")
@@ -89,6 +94,11 @@ class ResponseProfile:
             raise ValueError(f"dialect must be 'px4' or 'ardupilot', got {self.dialect!r}")
         if not (math.isfinite(self.ground_unload_m) and 0.0 <= self.ground_unload_m <= 1.0):
             raise ValueError(f"ground_unload_m must be in [0, 1], got {self.ground_unload_m!r}")
+
+    @property
+    def setpoint_thrust_delay_s(self) -> float:
+        """The thrust's delay in effect: its own, else the attitude's."""
+        return self.attitude_delay_s if self.thrust_delay_s is None else self.thrust_delay_s
 
     def true_hover_thrust(self, mpc_thr_hover: float) -> float:
         """The physics' hover thrust for an initial MPC_THR_HOVER, clipped to (0, 1]."""
@@ -137,6 +147,12 @@ PX4 = ResponseProfile(
         # sample) within a second; flown, it is what makes real PX4's setpoints change 3-4 times more per MPC
         # period than without it (bench.sitl_tracking: 0.7-0.85 N and 2.5-2.8 deg of roll per 0.2 s)
         attitude_rp_fast=NoiseSpectrum(math.radians(FAST_TILT_DEG), 1.0, 0.5),
+        # and its velocity answers the accelerometer's noise within a second: on SIH's ground (the stuck
+        # recording, 56 s still) the velocity's part faster than a 0.25 / 0.5 / 1 s moving mean is 0.007 / 0.011
+        # / 0.017 (N), 0.013 / 0.020 / 0.030 (E), 0.009 / 0.015 / 0.023 m/s (D), where the white part alone gives
+        # 0.008 at each; this spectrum with it gives 0.009 / 0.015 / 0.023 (fitted on D, N and E taken alike).
+        # Without it real PX4's thrust setpoints changed 3.4-4.5 times more per MPC period than the profile's
+        velocity_fast=NoiseSpectrum(0.037, 1.0, 1.0),
     ),
 )
 
@@ -146,6 +162,9 @@ ARDUPILOT = ResponseProfile(
     # one delay and lag for both 78 ms + 136 ms (per axis 80 + 132, 78 + 138)
     attitude_delay_s=0.08,
     attitude_lag_s=0.135,
+    # its thrust acts at once: the vertical acceleration fits the thrust sent 0.00 s before best (residual
+    # 0.029 m/s^2, 0.035 at 20 ms either way; bench.identify_vehicle on a GUIDED_NOGPS flight of field_ardupilot_one)
+    thrust_delay_s=0.0,
     # MOT_THST_HOVER 0.39 at boot; true hover 0.367 identified (boosted thrust, with or without a drag term
     # 0.367-0.368), where ArduCopter's own learner was heading (0.368)
     hover_thrust_ratio=0.367 / 0.39,

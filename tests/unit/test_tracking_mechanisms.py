@@ -32,31 +32,40 @@ class AutopilotLikePlant:
     """Example 2's UAV (NWU, u = [u_F, phi, theta, psi]) as an autopilot flies it: delayed, lagged, mis-scaled."""
 
     def __init__(self, state: np.ndarray, delay_s: float, lag_s: float, thrust_gain: float,
-                 disturbance: np.ndarray | None = None, dt_s: float = 0.002) -> None:
+                 disturbance: np.ndarray | None = None, dt_s: float = 0.002,
+                 thrust_delay_s: float | None = None) -> None:
         self.state = np.asarray(state, dtype=float).copy()
         self.delay_s, self.lag_s, self.thrust_gain, self.dt_s = delay_s, lag_s, thrust_gain, dt_s
+        self.thrust_delay_s = delay_s if thrust_delay_s is None else thrust_delay_s
         self.disturbance = np.zeros(3) if disturbance is None else np.asarray(disturbance, dtype=float)
         self.t_s = 0.0
-        self._queue: list[tuple[float, np.ndarray]] = []  # (time it acts, setpoint)
+        self._queue: list[tuple[float, np.ndarray]] = []  # (time the attitude acts, setpoint)
+        self._thrust_queue: list[tuple[float, float]] = []  # (time the thrust acts, thrust)
         self._setpoint = np.zeros(4)
+        self._thrust = 0.0
         self._attitude = np.zeros(3)
+        self._last_sent: np.ndarray | None = None
 
     def advance(self, u: np.ndarray, duration_s: float) -> None:
         """Hold the setpoint u (sent now, if it is new) for ``duration_s``."""
-        if not self._queue or not np.array_equal(self._queue[-1][1], u):
-            self._queue.append((self.t_s + self.delay_s, np.asarray(u, dtype=float).copy()))
+        if self._last_sent is None or not np.array_equal(self._last_sent, u):
+            self._last_sent = np.asarray(u, dtype=float).copy()
+            self._queue.append((self.t_s + self.delay_s, self._last_sent))
+            self._thrust_queue.append((self.t_s + self.thrust_delay_s, float(u[0])))
         steps = max(1, round(duration_s / self.dt_s))
         dt = duration_s / steps
         for _ in range(steps):
             while self._queue and self._queue[0][0] <= self.t_s + 1e-12:
                 self._setpoint = self._queue.pop(0)[1]
+            while self._thrust_queue and self._thrust_queue[0][0] <= self.t_s + 1e-12:
+                self._thrust = self._thrust_queue.pop(0)[1]
             target = self._setpoint[1:]
             if self.lag_s > 0.0:  # the lag's exact response; the step's acceleration at its midpoint attitude
                 mid = target + (self._attitude - target) * np.exp(-0.5 * dt / self.lag_s)
                 self._attitude = target + (self._attitude - target) * np.exp(-dt / self.lag_s)
             else:
                 mid = self._attitude = target.copy()
-            thrust_n = self.thrust_gain * (MASS_KG * GRAVITY + self._setpoint[0])
+            thrust_n = self.thrust_gain * (MASS_KG * GRAVITY + self._thrust)
             a = np.array([0.0, 0.0, -GRAVITY]) + thrust_direction(*mid) * thrust_n / MASS_KG
             a = a + self.disturbance
             p, v = self.state[:3], self.state[3:]
@@ -164,6 +173,31 @@ def test_delay_estimated_without_compensation_is_mistaken_for_a_disturbance(ex2:
     assert estimates[0.0] > 1e-2
 
 
+def test_a_thrust_that_acts_before_the_attitude_is_no_disturbance_once_its_own_delay_is_modelled(
+        ex2: Scenario) -> None:
+    """ArduCopter: thrust at once, attitude 80 ms + 135 ms lag. With d_F = 0 modelled the samples stay 0 (to the
+    lag's RK4 error, ~1e-7 m/s^2 a period); modelled as acting with the attitude, every thrust change leaves a
+    residual of O(|du_F| / m 0.08 / 0.2), above 1e-2 m/s^2 for the changes here."""
+    model = _uav_model(ex2)
+    rng = np.random.default_rng(11)
+    inputs = [model.saturate(np.array([rng.uniform(-4, 4), *rng.uniform(-0.3, 0.3, 2), 0.0])) for _ in range(15)]
+    peaks = {}
+    for direct_delay in (None, 0.0):
+        settings = TrackingSettings(bias_estimation=True, bias_time_constant_s=0.2, bias_limit=5.0, delay_s=0.08,
+                                    lag_s=0.135, direct_delay_s=direct_delay)
+        tracker = DisturbanceTracker(model, settings, 0.2)
+        plant = AutopilotLikePlant(np.zeros(6), 0.08, 0.135, 1.0, dt_s=0.001, thrust_delay_s=0.0)
+        peak = 0.0
+        for k, u in enumerate(inputs):
+            tracker.plan(0.2 * k, plant.state)
+            peak = max(peak, float(np.abs(tracker.disturbance).max()))
+            tracker.sent(0.2 * k, u)
+            plant.advance(u, 0.2)
+        peaks[direct_delay] = peak
+    assert peaks[0.0] < 1e-5
+    assert peaks[None] > 1e-2
+
+
 # ------------------------------------------------------------------------------------- delay compensation
 @pytest.mark.parametrize(("delay", "lag", "tolerance"), [
     # Pure delays below and above one MPC period (the second spans two sent inputs). The plant integrates in 1 ms
@@ -199,8 +233,9 @@ def test_delay_compensated_state_is_the_delayed_plants_state_when_the_new_input_
 
 def _copy(plant: AutopilotLikePlant) -> AutopilotLikePlant:
     twin = AutopilotLikePlant(plant.state, plant.delay_s, plant.lag_s, plant.thrust_gain, plant.disturbance,
-                              plant.dt_s)
+                              plant.dt_s, plant.thrust_delay_s)
     twin.t_s, twin._queue, twin._setpoint = plant.t_s, list(plant._queue), plant._setpoint.copy()
+    twin._thrust_queue, twin._thrust, twin._last_sent = list(plant._thrust_queue), plant._thrust, plant._last_sent
     twin._attitude = plant._attitude.copy()
     return twin
 
@@ -260,11 +295,13 @@ def test_scenario_keys_parse_and_are_validated(tmp_path: Path) -> None:
     text = (SCENARIOS / "ex2_one.toml").read_text()
     good = tmp_path / "good.toml"
     good.write_text(text + "\n[mpc]\nbias_estimation = true\nattitude_delay_s = 0.08\nattitude_lag_s = 0.08\n"
-                    "bias_time_constant_s = 0.5\nbias_limit_mps2 = 1.5\n")
+                    "bias_time_constant_s = 0.5\nbias_limit_mps2 = 1.5\nthrust_delay_s = 0.0\n")
     m = load_scenario(good).mpc
-    assert (m.bias_estimation, m.attitude_delay_s, m.attitude_lag_s, m.bias_time_constant_s, m.bias_limit_mps2) == \
-        (True, 0.08, 0.08, 0.5, 1.5)
-    for bad in ("attitude_delay_s = -0.1", "bias_time_constant_s = 0.0", "bias_estimation = 1"):
+    assert (m.bias_estimation, m.attitude_delay_s, m.attitude_lag_s, m.bias_time_constant_s, m.bias_limit_mps2,
+            m.thrust_delay_s) == (True, 0.08, 0.08, 0.5, 1.5, 0.0)
+    assert load_scenario(SCENARIOS / "ex2_one.toml").mpc.thrust_delay_s is None  # the attitude's
+    for bad in ("attitude_delay_s = -0.1", "thrust_delay_s = -0.01", "bias_time_constant_s = 0.0",
+                "bias_estimation = 1"):
         path = tmp_path / "bad.toml"
         path.write_text(text + f"\n[mpc]\n{bad}\n")
         with pytest.raises(ScenarioError, match=bad.split(" ")[0]):

@@ -9,6 +9,7 @@ after a 25 deg step (bounded at 5e-3 m/s; without the boost it is > 1 m/s).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -185,3 +186,22 @@ def test_ardupilot_angle_boost_follows_its_parameter() -> None:
         stream(ap, quat_from_euler(0.0, 0.0, 0.0), true_hover, 1.0)
         stream(ap, tilted, true_hover, 3.0)
         assert (ap.state.velocity_ned_mps[2] > 1.0) == sinks, (boost, ap.state.velocity_ned_mps)
+
+
+def test_thrust_with_a_delay_of_its_own_acts_before_the_attitude() -> None:
+    # ArduCopter's thrust acts at once, its attitude 80 ms later: a thrust step changes the vertical acceleration
+    # at the next instant while a roll step sent with it has not moved the vehicle yet.
+    profile = replace(PX4, name="split", thrust_delay_s=0.0, estimator_noise=None, drag_per_s=0.0)
+    assert profile.setpoint_thrust_delay_s == 0.0 and PX4.setpoint_thrust_delay_s == PX4.attitude_delay_s
+    ap = flying(profile, 0.5, 0.49)
+    stream(ap, quat_from_euler(0.0, 0.0, 0.0), 0.49, 1.0)  # settled, level
+    q_cmd = quat_from_euler(math.radians(20.0), 0.0, 0.0)
+    step = angle_between(ap.state.attitude_q, q_cmd)
+    t_step, vz_before = ap.t, ap.state.velocity_ned_mps[2]
+    ap.latch_offboard_setpoint(OffboardSetpoint(q_cmd, 0.6, None, 7))
+    ap.advance_to(t_step + 0.5 * profile.attitude_delay_s)
+    assert angle_between(ap.state.attitude_q, q_cmd) == pytest.approx(step, abs=1e-9)  # attitude: not yet
+    assert ap.applied.thrust > 0.55  # thrust: already flown (angle boost off: as sent)
+    assert ap.state.velocity_ned_mps[2] < vz_before - 0.05  # and climbing
+    with pytest.raises(ValueError, match="thrust_delay_s"):
+        replace(PX4, thrust_delay_s=-0.1)
