@@ -330,13 +330,9 @@ def hover_thrust(rec: Recording, thrust_delay_s: float) -> HoverFit:
 
 
 def thrust_delay(rec: Recording, candidates_s: np.ndarray | None = None) -> tuple[float, float]:
-    """The thrust's own delay [s] and the RMS residual there [m/s^2]: the shift under which the vertical
-    acceleration (from v_down on a 10 ms grid, 50 ms moving mean) fits a_down = k u(t - d) + b best, over the flown
-    intervals from 10 s after lift-off (the lift-off's ground contact would dominate). ArduCopter SITL: 0 ms, its
-    thrust acts at once while its attitude acts 80 ms later; a controller that delays both alike mistakes the
-    difference for a disturbance (``agents.tracking``). PX4 SIH's estimator noise hides it (a flat fit). The
-    candidates stay below 0.125 s: a thrust that rings at the MPC's period 2 delta (0.4 s) fits as well shifted by
-    delta."""
+    """The thrust's own delay [s] and the RMS residual there [m/s^2]: the shift d (below 0.125 s: a thrust ringing at
+    2 delta fits as well shifted by delta) that best fits a_down = k u(t - d) + b, a_down from v_down (10 ms grid,
+    50 ms mean), 10 s after lift-off on. ArduCopter SITL: 0 ms (its attitude: 80 ms); PX4 SIH: a flat fit."""
     delays = np.arange(0.0, 0.125, 0.01) if candidates_s is None else candidates_s
     grids, accelerations = [], []
     for lo, hi in rec.flown:

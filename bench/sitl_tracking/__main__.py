@@ -11,7 +11,9 @@ autopilot's own LOCAL_POSITION_NED in the .tlog), lowest altitude below the take
 leader's highest, time to lift-off, fallbacks by reason and the longest run of them after t = 10 s, mode
 changes, command smoothness (RMS change per MPC period), and the real / simulated ratios. ``--starts N`` then
 starts each autopilot N more times for short runs and counts the lift-offs that keep the issue's bounds (left
-the ground, tilt <= 15 deg until 0.5 m up, no envelope breach, never 0.3 m below the take-off point).
+the ground, tilt <= 15 deg until 0.5 m up, no envelope breach, never 0.3 m below the take-off point); the starts
+cycle through ``--rest-offsets`` (default 0, +1, -1 m): the resting estimator's altitude forced that far off
+before the follower arms (``sim.sitl.rest_offset``).
 
 The builds: ``--px4-build`` / ``$PX4_SITL_BUILD`` and ``--ardupilot-build`` / ``$ARDUPILOT_SITL_BUILD``
 (``deploy/field/README.md``); a case whose build is missing is skipped with the reason. Everything is written
@@ -34,6 +36,7 @@ from agents.scenario import load_scenario, resolve_scenario
 from bench.sitl_tracking.metrics import FollowerFigures, follower_figures
 from sim.cli.process import t0_from_output
 from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, parse_params, resolve_build
+from sim.sitl.rest_offset import offset_rest_altitude
 
 SWARM = [sys.executable, "-m", "sim.cli"]
 TILT_LIMIT_DEG = 15.0
@@ -85,11 +88,15 @@ def _figures(out: Path, scenario: str, stdout: str, from_s: float) -> list[Follo
 
 
 def fly_real(case: Case, build: Path | None, params: list[tuple[str, float]], out: Path, duration_s: float,
-             from_s: float) -> list[FollowerFigures]:
-    """One real flight of ``case`` (the instances are stopped whatever happens); build None: only the figures
-    of the flight already in ``out`` (``--report``)."""
+             from_s: float, rest_offset_m: float = 0.0) -> list[FollowerFigures]:
+    """One real flight of ``case`` (the instances are stopped whatever happens), each vehicle's resting altitude
+    forced ``rest_offset_m`` off first; build None: only the figures of the flight already in ``out``
+    (``--report``)."""
     if build is not None:
-        with SitlFleet(AUTOPILOTS[case.autopilot], build, case.count, params=params):
+        with SitlFleet(AUTOPILOTS[case.autopilot], build, case.count, params=params) as fleet:
+            if rest_offset_m != 0.0:
+                for instance in fleet.instances:
+                    offset_rest_altitude(fleet.autopilot, instance.number, rest_offset_m)
             code, _ = _swarm_up(case.scenario, out, duration_s,
                                 ["--vehicles", "external", "--start-timeout", repr(case.start_timeout_s)])
         if code not in (0, 2):
@@ -156,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--from", dest="from_s", type=float, default=20.0)
     p.add_argument("--starts", type=int, default=10, help="repeated short starts per autopilot for lift-off")
     p.add_argument("--start-duration", type=float, default=8.0)
+    p.add_argument("--rest-offsets", type=float, nargs="+", default=[0.0, 1.0, -1.0], metavar="M",
+                   help="the starts' forced resting-altitude offsets, cycled (default 0 1 -1)")
     p.add_argument("--param", action="append", default=[], metavar="AUTOPILOT:NAME=VALUE",
                    help="a parameter for that autopilot's instances (repeatable), e.g. px4:SIH_KDV=0")
     p.add_argument("--no-sim", action="store_true", help="real SITL only")
@@ -195,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             run = args.out / f"{autopilot}-start{k + 1}"
             if args.report and not run.is_dir():
                 break
-            outcomes.extend(fly_real(case, build, params[autopilot], run, args.start_duration, 0.0))
+            offset = args.rest_offsets[k % len(args.rest_offsets)]
+            outcomes.extend(fly_real(case, build, params[autopilot], run, args.start_duration, 0.0, offset))
         if not outcomes:
             continue
         good = sum(lift_off_ok(f) for f in outcomes)

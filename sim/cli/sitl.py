@@ -19,6 +19,7 @@ from agents.errors import SwarmError
 from agents.runtime import StopFlag
 from sim.cli.common import configure_logging, run_command
 from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, parse_params, resolve_build
+from sim.sitl.rest_offset import offset_rest_altitude
 
 log = logging.getLogger("swarm.sitl")
 
@@ -39,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until a signal)")
     p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
                    help="seconds each instance may take to start (default 60)")
+    p.add_argument("--rest-altitude-offset-m", type=float, default=0.0, metavar="M",
+                   help="force each vehicle's estimator to read its resting altitude M higher (negative: lower), "
+                        "once it has a position: the take-off a follower must find from the vehicle "
+                        "(sim.sitl.rest_offset; default 0)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -55,7 +60,11 @@ def _run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     try:
         fleet.start(ready_timeout_s=args.ready_timeout)
-    except SitlError as exc:
+        if args.rest_altitude_offset_m != 0.0:
+            for instance in fleet.instances:
+                offset_rest_altitude(autopilot, instance.number, args.rest_altitude_offset_m)
+    except (SitlError, ValueError) as exc:
+        fleet.stop()
         raise SwarmError(str(exc)) from None
     stop.in_setup = False
     ports = ", ".join(f"{i.number}: udpin:0.0.0.0:{i.api_port}" for i in fleet.instances)

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -46,6 +45,7 @@ from sim.vehicle.profiles import (
     hover_learning_applies,
     learned_hover_thrust,
 )
+from sim.vehicle.setpoints import DelayedSetpoints, OffboardSetpoint
 
 logger = logging.getLogger(__name__)
 
@@ -62,20 +62,6 @@ DENIED = MAV.MAV_RESULT_DENIED
 
 SEVERITY_CRITICAL = MAV.MAV_SEVERITY_CRITICAL
 SEVERITY_INFO = MAV.MAV_SEVERITY_INFO
-
-
-@dataclass(frozen=True)
-class OffboardSetpoint:
-    """A latched SET_ATTITUDE_TARGET that counts as proof of life (attitude or rates, with thrust)."""
-
-    attitude_q: np.ndarray
-    """(4,) commanded attitude (for rates: where the rate integration starts)."""
-    thrust: float
-    """Normalized thrust in [0, 1]."""
-    body_rates_radps: np.ndarray | None
-    """(3,) body rates when the attitude is ignored (type_mask bit 128), else None."""
-    type_mask: int
-    """The message's type_mask, echoed in ATTITUDE_TARGET."""
 
 
 def landing_candidate(
@@ -149,12 +135,7 @@ class Autopilot:
         self.nav = NavState.AUTO_LOITER
         self.failsafe_action: str | None = None  # active offboard-loss fallback: hold, land, rtl, terminate
         self.offboard_setpoint: OffboardSetpoint | None = None  # the newest one received
-        self._flown_setpoint: OffboardSetpoint | None = None  # the one in effect (profile.attitude_delay_s later)
-        self._pending: deque[tuple[float, OffboardSetpoint]] = deque()  # (time it acts, setpoint)
-        # With a thrust delay of its own (profile.thrust_delay_s), the thrust in effect and the thrusts still to
-        # act; the setpoint in effect then flies this thrust with its own attitude.
-        self._flown_thrust: float | None = None
-        self._pending_thrust: deque[tuple[float, float]] = deque()  # (time it acts, thrust)
+        self._setpoints = DelayedSetpoints(profile)  # the one in effect, profile.attitude_delay_s later
         self.last_proof_t: float | None = None
         self.landed = True
         self.have_taken_off = False
@@ -262,29 +243,8 @@ class Autopilot:
         effect at once: the stream that runs before arming is what the vehicle flies when it arms."""
         self.offboard_setpoint = setpoint
         self.last_proof_t = self.t
-        if self.profile.attitude_delay_s > 0.0 and self.armed:
-            self._pending.append((self.t + self.profile.attitude_delay_s, setpoint))
-        else:
-            self._pending.clear()
-            self._flown_setpoint = setpoint
-        if self.profile.thrust_delay_s is not None:
-            if self.profile.thrust_delay_s > 0.0 and self.armed:
-                self._pending_thrust.append((self.t + self.profile.thrust_delay_s, setpoint.thrust))
-            else:
-                self._pending_thrust.clear()
-                self._flown_thrust = setpoint.thrust
-            self._activate_pending()
+        self._setpoints.receive(self.t, setpoint, delayed=self.armed)
         self._update_modes()
-
-    def _activate_pending(self) -> None:
-        """Put into effect the delayed setpoints (and thrusts, with a thrust delay of their own) whose time has
-        come."""
-        while self._pending and self._pending[0][0] <= self.t + 1e-12:
-            self._flown_setpoint = self._pending.popleft()[1]
-        while self._pending_thrust and self._pending_thrust[0][0] <= self.t + 1e-12:
-            self._flown_thrust = self._pending_thrust.popleft()[1]
-        if self._flown_thrust is not None and self._flown_setpoint is not None:
-            self._flown_setpoint = replace(self._flown_setpoint, thrust=self._flown_thrust)
 
     def change_mode(self, nav: NavState, signal_ok: bool) -> bool:
         """PX4 UserModeIntention::change: always allowed while disarmed, else only if the mode can run."""
@@ -382,9 +342,9 @@ class Autopilot:
         """Integrate the world and run the autopilot up to physics time t_s (no-op if t_s <= t)."""
         if not self.armed and self.state.on_ground and self.t < t_s:
             self.t = t_s  # resting, disarmed: nothing moves (the common idle case, kept cheap)
-            self._activate_pending()
+            self._setpoints.activate(self.t)
         while self.t < t_s:
-            self._activate_pending()
+            self._setpoints.activate(self.t)
             self._update_modes()
             remaining = t_s - self.t
             dt = min(remaining, self._chunk_limit())
@@ -394,10 +354,10 @@ class Autopilot:
             actuation = self._actuation()
             self.applied = actuation
             self.state, end_actuation = advance(self.state, actuation, dt, self.physics)
-            sp = self._flown_setpoint
+            sp = self._setpoints.flown
             if self.nav == NavState.OFFBOARD and self.armed and sp is not None and sp.body_rates_radps is not None:
                 # the rate integration continues from where it got to
-                self._flown_setpoint = replace(sp, attitude_q=end_actuation.attitude_q)
+                self._setpoints.flown = replace(sp, attitude_q=end_actuation.attitude_q)
             self.t = t_s if dt >= remaining else self.t + dt
             if self.profile.hover_learning:
                 self._learn_hover_thrust(dt)
@@ -419,7 +379,8 @@ class Autopilot:
     def _next_deadline(self) -> float | None:
         """Physics time of the next offboard-loss, auto-disarm or delayed-setpoint event, to end a chunk
         exactly there."""
-        deadlines = [queue[0][0] for queue in (self._pending, self._pending_thrust) if queue]
+        due = self._setpoints.next_due_s()
+        deadlines = [] if due is None else [due]
         if self.armed and not self.landed and self._landing_candidate_since is not None:
             deadlines.append(self._landing_candidate_since + self.params.get("LNDMC_TRIG_TIME"))
         if self.armed and self.user_mode == NavState.OFFBOARD and self.last_proof_t is not None:
@@ -521,7 +482,7 @@ class Autopilot:
         if not self.armed or self.nav == NavState.TERMINATION:
             return Actuation(self.state.attitude_q, 0.0)
         if self.nav == NavState.OFFBOARD:
-            sp = self._flown_setpoint
+            sp = self._setpoints.flown
             if sp is None:
                 return Actuation(self.navigator.level_attitude(), 0.0)
             thrust = offboard_thrust(sp.thrust, self.state, self.profile, self.params, self.physics)

@@ -17,11 +17,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.vehicle import ardupilot
 from sim.vehicle.modes import NavState
+from sim.vehicle.ports import VehicleNodePort
 from sim.vehicle.telemetry import STREAM_DEFAULT_HZ, default_interval_s
 
 if TYPE_CHECKING:
     from sim.vehicle.links import Address, Link
-    from sim.vehicle.node import VehicleNode
 
 MAV = mavlink2  # enum and message constants of the common dialect
 
@@ -38,7 +38,7 @@ QGC_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER: PX4 tells QGroundControl w
 class CommandRequest:
     """One command as a handler sees it."""
 
-    node: VehicleNode
+    node: VehicleNodePort
     """The vehicle (its autopilot, links and telemetry)."""
     link: Link
     """The link it arrived on."""

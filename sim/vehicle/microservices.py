@@ -16,10 +16,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.vehicle import ardupilot
 from sim.vehicle.params import ParamRefused
+from sim.vehicle.ports import VehicleNodePort
 
 if TYPE_CHECKING:
     from sim.vehicle.links import Address, Link
-    from sim.vehicle.node import VehicleNode
 
 logger = logging.getLogger(__name__)
 
@@ -29,7 +29,7 @@ MAV = mavlink2  # enum and message constants of the common dialect
 # ---------------------------------------------------------------- parameters
 
 
-def _send_param(node: VehicleNode, link: Link, addr: Address, name: str, by_name: bool = False) -> None:
+def _send_param(node: VehicleNodePort, link: Link, addr: Address, name: str, by_name: bool = False) -> None:
     store = node.autopilot.params
     value, ptype = store.wire_value(name)
     index = store.index(name)
@@ -45,12 +45,12 @@ def _param_name(raw: Any) -> str:
     return str(raw).rstrip("\x00")
 
 
-def _on_param_request_list(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_param_request_list(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     for name in node.autopilot.params.names:
         _send_param(node, link, addr, name)
 
 
-def _on_param_request_read(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_param_request_read(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     store = node.autopilot.params
     index = int(msg.param_index)
     if index >= 0:
@@ -67,7 +67,7 @@ def _on_param_request_read(node: VehicleNode, link: Link, msg: Any, addr: Addres
     _send_param(node, link, addr, name, by_name=index < 0)
 
 
-def _on_param_set(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_param_set(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     store = node.autopilot.params
     name = _param_name(msg.param_id)
     try:
@@ -89,7 +89,7 @@ def _on_param_set(node: VehicleNode, link: Link, msg: Any, addr: Address) -> Non
 # ---------------------------------------------------------------- ArduPilot's stream requests
 
 
-def _on_request_data_stream(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_request_data_stream(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     """REQUEST_DATA_STREAM (ArduPilot): start (at req_message_rate Hz) or stop a group of messages on this link;
     PX4 does not implement it (counted, ignored)."""
     if not node.speaks_ardupilot:
@@ -110,20 +110,20 @@ def _on_request_data_stream(node: VehicleNode, link: Link, msg: Any, addr: Addre
 # ---------------------------------------------------------------- mission (always empty)
 
 
-def _on_mission_request_list(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_mission_request_list(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     mission_type = int(getattr(msg, "mission_type", 0))
     reply = link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mission_type)
     node.send(link, reply, [addr])
 
 
-def _on_mission_count(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_mission_count(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     mission_type = int(getattr(msg, "mission_type", 0))
     result = MAV.MAV_MISSION_ACCEPTED if int(msg.count) == 0 else MAV.MAV_MISSION_UNSUPPORTED
     reply = link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type)
     node.send(link, reply, [addr])
 
 
-def _on_mission_clear_all(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_mission_clear_all(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     mission_type = int(getattr(msg, "mission_type", 0))
     reply = link.mav.mission_ack_encode(
         msg.get_srcSystem(), msg.get_srcComponent(), MAV.MAV_MISSION_ACCEPTED, mission_type
@@ -134,19 +134,19 @@ def _on_mission_clear_all(node: VehicleNode, link: Link, msg: Any, addr: Address
 # ---------------------------------------------------------------- time sync, ping
 
 
-def _on_timesync(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_timesync(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     if int(msg.tc1) == 0:  # a request: answer with our time in ns, echoing theirs
         now_ns = int(node.now_s() * 1e9)
         node.send(link, link.mav.timesync_encode(now_ns, int(msg.ts1)), [addr])
 
 
-def _on_ping(node: VehicleNode, link: Link, msg: Any, addr: Address) -> None:
+def _on_ping(node: VehicleNodePort, link: Link, msg: Any, addr: Address) -> None:
     if int(msg.target_system) == 0 and int(msg.target_component) == 0:
         reply = link.mav.ping_encode(int(msg.time_usec), int(msg.seq), msg.get_srcSystem(), msg.get_srcComponent())
         node.send(link, reply, [addr])
 
 
-MESSAGE_HANDLERS: dict[str, Callable[[VehicleNode, Link, Any, Address], None]] = {
+MESSAGE_HANDLERS: dict[str, Callable[[VehicleNodePort, Link, Any, Address], None]] = {
     "PARAM_REQUEST_LIST": _on_param_request_list,
     "PARAM_REQUEST_READ": _on_param_request_read,
     "PARAM_SET": _on_param_set,

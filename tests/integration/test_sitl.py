@@ -5,7 +5,8 @@ says how to build them; CI has none). Each test starts one instance with ``swarm
 one-vehicle field template with ``swarm up --vehicles external`` and checks the bounds a short run can show
 (issue 18's targets): it lifts off within 5 s of t = 0, tilts at most 15 deg until 0.5 m above its take-off
 point, never goes 0.3 m below that point nor 2 m above the leader's highest, breaches no envelope, has no
-fallback run longer than 2 s after t = 10 s, and is handed to the autopilot's hold at the end. The tracking
+fallback run longer than 2 s after t = 10 s, and is handed to the autopilot's hold at the end; also with the
+resting estimator's altitude forced 1 m off (``sim.sitl.rest_offset``), up and down. The tracking
 figures themselves come from ``python -m bench.sitl_tracking`` (longer runs).
 """
 
@@ -22,6 +23,7 @@ from agents.scenario import load_scenario, resolve_scenario
 from bench.sitl_tracking.metrics import follower_figures
 from sim.cli.process import t0_from_output
 from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, resolve_build
+from sim.sitl.rest_offset import offset_rest_altitude
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 
@@ -40,13 +42,16 @@ def _build_or_skip(autopilot: str) -> Path:
         pytest.skip(f"no {autopilot} SITL build: {exc}")
 
 
-@pytest.mark.parametrize("autopilot", sorted(CASES))
-def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(autopilot: str,
-                                                                              tmp_path: Path) -> None:
+@pytest.mark.parametrize(("autopilot", "rest_offset_m"), [
+    ("px4", 0.0), ("ardupilot", 0.0), ("px4", 1.0), ("ardupilot", -1.0)])
+def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(
+        autopilot: str, rest_offset_m: float, tmp_path: Path) -> None:
     build = _build_or_skip(autopilot)
     template, hold, start_timeout = CASES[autopilot]
     out = tmp_path / "run"
-    with SitlFleet(AUTOPILOTS[autopilot], build, 1, workroot=tmp_path / "sitl"):
+    with SitlFleet(AUTOPILOTS[autopilot], build, 1, workroot=tmp_path / "sitl") as fleet:
+        if rest_offset_m:
+            offset_rest_altitude(fleet.autopilot, 1, rest_offset_m)
         done = subprocess.run(
             [sys.executable, "-m", "sim.cli", "up", template, "--vehicles", "external", "--duration", "16",
              "--start-timeout", repr(start_timeout), "--out", str(out)],
@@ -55,6 +60,10 @@ def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(a
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     [f] = follower_figures(out, load_scenario(resolve_scenario(template)), from_s=10.0,
                            t0_unix=t0_from_output(done.stdout))
+    if rest_offset_m:
+        # the take-off point is where the vehicle said it rested: the offset, give or take PX4 SIH's wander at
+        # rest (-0.7 to +0.5 m measured; ArduCopter's is ~0.01 m)
+        assert f.take_off_altitude_m * rest_offset_m > 0.4, f
     assert f.lift_off_s is not None and f.lift_off_s <= 5.0, f
     assert f.max_tilt_until_lift_off_deg is not None and f.max_tilt_until_lift_off_deg <= 15.0, f
     assert f.lowest_below_take_off_m <= 0.3 and f.highest_above_leader_m <= 2.0, f
