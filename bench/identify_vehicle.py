@@ -582,8 +582,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             delay = fits[3].delay_s
         if rec.flown:
-            own_delay, own_rms = thrust_delay(rec)
-            at_attitude = thrust_delay(rec, np.array([delay]))[1]
+            (own_delay, own_rms), at_attitude = thrust_delay(rec), thrust_delay(rec, np.array([delay]))[1]
             print(f"  thrust delay {own_delay * 1e3:.0f} ms (vertical acceleration fit rms {own_rms:.4f} m/s^2, "
                   f"{at_attitude:.4f} at the attitude's {delay * 1e3:.0f} ms): [mpc] thrust_delay_s")
             hover = hover_thrust(rec, delay)
