@@ -156,7 +156,9 @@ def lift_off_ok(f: FollowerFigures) -> bool:
 def main(argv: list[str] | None = None) -> int:
     """Fly the cases; print their tables and the lift-off counts; write sitl_tracking.json."""
     p = argparse.ArgumentParser(prog="python -m bench.sitl_tracking", description=__doc__.split("\n")[0])
-    p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    p.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
+    p.add_argument("--start-autopilots", nargs="*", choices=sorted(AUTOPILOTS),
+                   help="the autopilots started --starts times (default: those of --cases)")
     p.add_argument("--px4-build")
     p.add_argument("--ardupilot-build")
     p.add_argument("--duration", type=float, default=40.0)
@@ -194,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
             fly_simulated(case, sim_dir, args.duration, args.from_s, fly=not args.report)
         print_case(case, real, sim)
         results["cases"][name] = {"real": [f.as_dict() for f in real], "sim": [f.as_dict() for f in sim]}  # type: ignore[index]
-    for autopilot in sorted({CASES[n].autopilot for n in args.cases}):
+    start_autopilots = args.start_autopilots if args.start_autopilots is not None else \
+        sorted({CASES[n].autopilot for n in args.cases})
+    for autopilot in start_autopilots:
         build = None if args.report else builds[autopilot]
         if args.starts <= 0 or isinstance(build, str):
             continue

@@ -214,8 +214,10 @@ class SitlFleet:
         source = self._ardupilot_source(binary)
         defaults = [source / "Tools/autotest/default_params/copter.parm"]
         extra = workdir / "fleet.parm"
-        # System id i + 1 as PX4 instance i has, so one ground station on 14550 tells the vehicles apart.
-        lines = [f"SYSID_THISMAV {number + 1}", *(f"{name} {value:g}" for name, value in self.params)]
+        # System id i + 1 as PX4 instance i has, so one ground station on 14550 tells the vehicles apart
+        # (MAV_SYSID since ArduPilot 4.7, SYSID_THISMAV before: the name a build does not know is ignored).
+        lines = [f"MAV_SYSID {number + 1}", f"SYSID_THISMAV {number + 1}",
+                 *(f"{name} {value:g}" for name, value in self.params)]
         extra.write_text("\n".join(lines) + "\n")
         defaults.append(extra)
         argv = [str(binary), "--model", "quad", "--defaults", ",".join(str(d) for d in defaults),
