@@ -28,10 +28,11 @@ PASSTHROUGH = {
     "vehicle": "sim.vehicle.cli:main",
     "bench": "sim.cli.bench:main",
     "sitl": "sim.cli.sitl:main",
+    "export": "sim.cli.export:main",
 }
 """Commands whose own module parses the rest of the command line (module:function)."""
 
-TAKES_LOG_LEVEL = frozenset({"up", "agent", "leader", "proxy", "recorder", "vehicle", "sitl"})
+TAKES_LOG_LEVEL = frozenset({"up", "agent", "leader", "proxy", "recorder", "vehicle", "sitl", "view"})
 """Pass-through commands that accept ``--log-level`` (the global one is handed on to them)."""
 
 
