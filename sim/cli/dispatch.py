@@ -28,6 +28,7 @@ PASSTHROUGH = {
     "vehicle": "sim.vehicle.cli:main",
     "bench": "sim.cli.bench:main",
     "sitl": "sim.cli.sitl:main",
+    "view": "sim.cli.view:main",
     "export": "sim.cli.export:main",
 }
 """Commands whose own module parses the rest of the command line (module:function)."""

@@ -44,6 +44,7 @@ from sim.cli.common import add_run_arguments, print_summary
 from sim.cli.plan import EXTERNAL_START_TIMEOUT_S, FAULT_STATE_FILE, Plan, Role, RunConfig, plan_run
 from sim.cli.process import T0_LINE, Child, external_vehicle_url
 from sim.cli.supervisor import Supervisor
+from sim.cli.view import start_viewer, stop_viewer
 from sim.network.acl import RUN_FILE, write_run_secrets
 from sim.results.completeness import launcher_verdict
 from sim.results.journal import backlog_key
@@ -369,6 +370,7 @@ def up(args: argparse.Namespace, stop: StopSignal) -> int:
     plan = plan_run(config, secrets, now=time.monotonic())
     launch = Launch(plan, stop, quiet=args.quiet)
     registered = None
+    viewer = None
     bus: Bus | None = None
     code = 130
     try:
@@ -380,12 +382,14 @@ def up(args: argparse.Namespace, stop: StopSignal) -> int:
             launch.listen(bus)
             launch.supervisor.start(*plan.names(Role.RECORDER, Role.VEHICLE, Role.LEADER, Role.FOLLOWER))
             announce(config)
+            viewer = start_viewer(config.out, config.scenario_path) if args.view else None
             code = launch.supervise(bus)
     except SwarmError as exc:
         launch.stop_reason = str(exc)
         raise
     finally:
         launch.stop_reason = launch.stop_reason or stop.reason or "the launcher failed"
+        stop_viewer(viewer)
         launch.stop_all()
         if bus is not None:
             bus.close()
@@ -419,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{EXTERNAL_START_TIMEOUT_S:g} with --vehicles external: ArduCopter SITL needs ~41 s)")
     p.add_argument("--no-gcs", action="store_true", help="simulated vehicles open no GCS link (UDP 14550)")
     p.add_argument("--quiet", action="store_true", help="no live table")
+    p.add_argument("--view", action="store_true", help="also serve the run's page (`swarm view`) on 127.0.0.1")
     p.add_argument("--insecure", action="store_true",
                    help="debugging only: no per-node logins, no access control in the embedded router, no MAVLink "
                         "signing (any local process can then publish on the swarm's keys and command the vehicles)")
