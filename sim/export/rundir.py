@@ -1,7 +1,7 @@
 """A finished run read back from its directory: log.csv's rows grouped by MPC instant, events.jsonl, the scenario.
 
 Used by `swarm export mcap` and by `swarm view RUN_DIR` (the replay). Positions are in the paper's world frame
-(NWU: x North, y West, z Up, docs/architecture.md "Frames"): a follower's state x_i (r*n,) holds n position
+(NWU: x North, y West, z Up; docs/architecture.md, "Frames and thrust"): a follower's state x_i (r*n,) holds n position
 components then their derivatives (eq. 1), so the position is x_i[:n] with n = len(x_i) / r and
 r = len(lambda_i) + 1 (the sliding variable's order, eq. 16b); n < 3 is padded with zeros. Its slot is
 xi_0 + Delta_i (the formation it must hold, eq. 5), the virtual leader's position xi_0[:n].

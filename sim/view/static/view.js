@@ -3,7 +3,7 @@
 "use strict";
 
 const TOKEN = new URLSearchParams(location.hash.slice(1)).get("token");
-const TRAIL_S = 10, WINDOW_S = 30, POLL_MS = 100, STALE_S = 3, SILENT_S = 1;
+const TRAIL_S = 10, WINDOW_S = 30, POLL_MS = 150, PLOT_MS = 500, STALE_S = 3, SILENT_S = 1;
 const SVG = "http://www.w3.org/2000/svg";
 const KNOBS = ["drop", "delay_ms", "jitter_ms", "weight_scale", "cut_s", "duplicate", "reorder", "corrupt"];
 const ERROR_TITLES = ["formation error |x_i - xi_0 - Delta_i|", "leader state error |xi_hat_i - xi_0|",
@@ -18,6 +18,32 @@ function el(tag, attrs, parent) {
   for (const [k, v] of Object.entries(attrs || {})) node.setAttribute(k, String(v));
   if (parent) parent.appendChild(node);
   return node;
+}
+
+// A keyed set of an SVG's children, updated in place frame to frame (rebuilding them at every update costs the
+// browser several times the CPU: style, layout and paint of every node again).
+function scene(svg) {
+  if (!svg.keyed) svg.keyed = new Map();
+  const seen = new Set();
+  return {
+    put(key, tag, attrs, text, parent) {
+      let node = svg.keyed.get(key);
+      if (!node) { node = document.createElementNS(SVG, tag); (parent || svg).appendChild(node); svg.keyed.set(key, node); }
+      for (const [k, v] of Object.entries(attrs)) { const value = String(v); if (node.getAttribute(k) !== value) node.setAttribute(k, value); }
+      if (text !== undefined && node.textContent !== text) node.textContent = text;
+      seen.add(key);
+      return node;
+    },
+    done() { for (const [key, node] of svg.keyed) if (!seen.has(key)) { node.remove(); svg.keyed.delete(key); } },
+  };
+}
+
+function setText(node, text) { if (node.textContent !== text) node.textContent = text; }
+
+function firstAtOrAfter(list, t) {
+  let lo = 0, hi = list.length;
+  while (lo < hi) { const mid = (lo + hi) >> 1; if (list[mid].t < t) lo = mid + 1; else hi = mid; }
+  return lo;
 }
 
 function fmt(v, digits) {
@@ -57,11 +83,12 @@ function buildPlots() {
 }
 
 function drawPlots(t0, t1, cursor) {
-  const series = (pick) => [...byAgent.entries()].map(([agent, list]) => ({ agent, points: list.map((s) => [s.t, pick(s)]) }));
+  const windows = [...byAgent.entries()].map(([agent, list]) => [agent, list.slice(firstAtOrAfter(list, t0), firstAtOrAfter(list, t1 + 1e-9))]);
+  const series = (pick) => windows.map(([agent, list]) => ({ agent, points: list.map((s) => [s.t, pick(s)]) }));
   plots.errors.forEach((p, k) => p.draw(series((s) => s.err[k]), t0, t1, cursor));
   plots.inputs.forEach((p, j) => p.draw(series((s) => s.u[j]), t0, t1, cursor));
   const marks = [];
-  for (const list of byAgent.values()) for (const s of list) if (s.fallback) marks.push({ t: s.t, v: s.solve_ms || 0 });
+  for (const [, list] of windows) for (const s of list) if (s.fallback) marks.push({ t: s.t, v: s.solve_ms || 0 });
   plots.solve.draw(series((s) => s.solve_ms), t0, t1, cursor, marks);
 }
 
@@ -80,40 +107,41 @@ function fitter(points, width, height, margin) {  // equal-aspect map of world (
 
 function drawFormation(id, project, cursor) {
   const svg = document.getElementById(id);
-  svg.replaceChildren();
+  const sc = scene(svg);
   const now = [], all = [];
   for (const [agent, list] of byAgent.entries()) {
     const s = at(list, cursor);
     if (!s) continue;
-    const trail = list.filter((q) => q.t >= cursor - TRAIL_S && q.t <= cursor);
+    const trail = list.slice(firstAtOrAfter(list, cursor - TRAIL_S), firstAtOrAfter(list, cursor + 1e-9));
     now.push({ agent, s, trail });
     for (const q of trail) { all.push(project(q.pos)); all.push(project(q.slot)); }
     all.push(project(s.leader));
   }
   const m = fitter(all, 400, 300, 24);
-  const grid = el("g", { class: "grid" }, svg);
-  el("text", { x: 6, y: 292, "font-size": 10, fill: "#7b8794" }, grid).textContent = `1 m = ${m.scale.toFixed(0)} px`;
+  sc.put("scale", "text", { x: 6, y: 292, "font-size": 10, fill: "#7b8794" }, `1 m = ${m.scale.toFixed(0)} px`);
   for (const { agent, trail } of now) {
     const pts = trail.map((q) => project(q.pos)).filter(([a, b]) => Number.isFinite(a) && Number.isFinite(b))
       .map(([a, b]) => `${m.x(a).toFixed(1)},${m.y(b).toFixed(1)}`).join(" ");
-    el("polyline", { class: "trail", "data-agent": agent, points: pts, fill: "none", stroke: colorOf(agent),
-      "stroke-opacity": 0.45, "stroke-width": 1.5 }, svg);
+    sc.put(`trail${agent}`, "polyline", { class: "trail", "data-agent": agent, points: pts, fill: "none", stroke: colorOf(agent),
+      "stroke-opacity": 0.45, "stroke-width": 1.5 });
   }
-  let leaderDrawn = false;
   for (const { agent, s } of now) {
     const [pa, pb] = project(s.pos), [sa, sb] = project(s.slot);
-    el("line", { x1: m.x(pa), y1: m.y(pb), x2: m.x(sa), y2: m.y(sb), stroke: colorOf(agent), "stroke-opacity": 0.6 }, svg);
-    el("rect", { class: "slot", "data-agent": agent, x: m.x(sa) - 5, y: m.y(sb) - 5, width: 10, height: 10,
-      fill: "none", stroke: colorOf(agent), "stroke-width": 1.5 }, svg);
-    el("circle", { class: "follower", "data-agent": agent, cx: m.x(pa), cy: m.y(pb), r: 6, fill: colorOf(agent) }, svg);
-    el("text", { class: "follower-label", x: m.x(pa) + 8, y: m.y(pb) - 6, fill: colorOf(agent) }, svg).textContent = String(agent);
-    if (!leaderDrawn) {
-      const [la, lb] = project(s.leader);
-      const x = m.x(la), y = m.y(lb);
-      el("path", { class: "leader", d: `M${x},${y - 7} L${x + 6},${y} L${x},${y + 7} L${x - 6},${y} Z`, fill: "#111" }, svg);
-      leaderDrawn = true;
-    }
+    const px = m.x(pa).toFixed(1), py = m.y(pb).toFixed(1), qx = m.x(sa).toFixed(1), qy = m.y(sb).toFixed(1);
+    sc.put(`link${agent}`, "line", { x1: px, y1: py, x2: qx, y2: qy, stroke: colorOf(agent), "stroke-opacity": 0.6 });
+    sc.put(`slot${agent}`, "rect", { class: "slot", "data-agent": agent, x: (qx - 5).toFixed(1), y: (qy - 5).toFixed(1),
+      width: 10, height: 10, fill: "none", stroke: colorOf(agent), "stroke-width": 1.5 });
+    sc.put(`follower${agent}`, "circle", { class: "follower", "data-agent": agent, cx: px, cy: py, r: 6, fill: colorOf(agent) });
+    sc.put(`label${agent}`, "text", { class: "follower-label", x: (Number(px) + 8).toFixed(1), y: (Number(py) - 6).toFixed(1),
+      fill: colorOf(agent) }, String(agent));
   }
+  if (now.length) {
+    const [la, lb] = project(now[0].s.leader);
+    const x = m.x(la), y = m.y(lb);
+    sc.put("leader", "path", { class: "leader", d: `M${x.toFixed(1)},${(y - 7).toFixed(1)} L${(x + 6).toFixed(1)},${y.toFixed(1)} ` +
+      `L${x.toFixed(1)},${(y + 7).toFixed(1)} L${(x - 6).toFixed(1)},${y.toFixed(1)} Z`, fill: "#111" });
+  }
+  sc.done();
   svg.dataset.followers = String(now.length);
 }
 
@@ -138,10 +166,10 @@ function agentRows() {
 
 function drawGraph(cursor) {
   const svg = document.getElementById("graph");
-  svg.replaceChildren();
-  const defs = el("defs", {}, svg);
-  const marker = el("marker", { id: "arrow", viewBox: "0 0 10 10", refX: 18, refY: 5, markerWidth: 6, markerHeight: 6, orient: "auto" }, defs);
-  el("path", { d: "M0,0 L10,5 L0,10 z", fill: "#52606d" }, marker);
+  const sc = scene(svg);
+  const defs = sc.put("defs", "defs", {});
+  const marker = sc.put("marker", "marker", { id: "arrow", viewBox: "0 0 10 10", refX: 18, refY: 5, markerWidth: 6, markerHeight: 6, orient: "auto" }, undefined, defs);
+  sc.put("arrowhead", "path", { d: "M0,0 L10,5 L0,10 z", fill: "#52606d" }, undefined, marker);
   const ids = [0, ...meta.followers.map((f) => f.id)];
   const pos = new Map();
   ids.forEach((id, k) => {
@@ -160,12 +188,13 @@ function drawGraph(cursor) {
     const faults = edgeFaults(proxy);
     const silent = meta.source === "live" && head && head.silent_s !== null && head.silent_s > SILENT_S;
     const sourceDown = e.source !== 0 && rows.has(e.source) && rows.get(e.source).state !== "live";
-    const stale = silent || sourceDown || faults.includes("cut");
-    const g = el("g", { class: "edge" + (faults.length ? " faulty" : "") + (stale ? " stale" : ""), "data-edge": e.name,
-      "data-weight": weight === null || weight === undefined ? "" : weight, "data-fault": faults.join(","), "data-stale": stale ? "1" : "0" }, svg);
-    el("line", { x1, y1, x2, y2, "marker-end": "url(#arrow)" }, g);
+    const stale = Boolean(silent || sourceDown || faults.includes("cut"));
+    const g = sc.put(`edge${e.name}`, "g", { class: "edge" + (faults.length ? " faulty" : "") + (stale ? " stale" : ""), "data-edge": e.name,
+      "data-weight": weight === null || weight === undefined ? "" : weight, "data-fault": faults.join(","), "data-stale": stale ? "1" : "0" });
+    sc.put(`edge${e.name}/line`, "line", { x1, y1, x2, y2, "marker-end": "url(#arrow)" }, undefined, g);
     const tx = x1 + (x2 - x1) * 0.45, ty = y1 + (y2 - y1) * 0.45 - 3;
-    el("text", { x: tx, y: ty }, g).textContent = `${fmt(weight, 2)}${faults.length ? " " + faults.join(" ") : ""}${stale ? " stale" : ""}`;
+    sc.put(`edge${e.name}/text`, "text", { x: tx.toFixed(1), y: ty.toFixed(1) },
+      `${fmt(weight, 2)}${faults.length ? " " + faults.join(" ") : ""}${stale ? " stale" : ""}`, g);
   }
   for (const id of ids) {
     const [x, y] = pos.get(id);
@@ -173,35 +202,41 @@ function drawGraph(cursor) {
     let down = false, label = id === 0 ? "leader" : "";
     if (id === 0 && state && state.launcher && state.launcher.processes && state.launcher.processes.leader) down = !state.launcher.processes.leader.running;
     if (row) { down = row.state !== "live" && row.state !== "starting"; label = row.vehicle || ""; }
-    const g = el("g", { class: "node" + (down ? " down" : ""), "data-node": id, "data-state": row ? row.state : "" }, svg);
-    el("circle", { cx: x, cy: y, r: 13, fill: id === 0 ? "#cbd2d9" : colorOf(id) }, g);
-    el("text", { x, y: y + 4 }, g).textContent = String(id);
-    el("text", { x, y: y + 26, "font-size": 9 }, g).textContent = label.length > 34 ? label.slice(0, 34) + "..." : label;
+    const g = sc.put(`node${id}`, "g", { class: "node" + (down ? " down" : ""), "data-node": id, "data-state": row ? row.state : "" });
+    sc.put(`node${id}/c`, "circle", { cx: x.toFixed(1), cy: y.toFixed(1), r: 13, fill: id === 0 ? "#cbd2d9" : colorOf(id) }, undefined, g);
+    sc.put(`node${id}/id`, "text", { x: x.toFixed(1), y: (y + 4).toFixed(1) }, String(id), g);
+    sc.put(`node${id}/mode`, "text", { x: x.toFixed(1), y: (y + 26).toFixed(1), "font-size": 9 },
+      label.length > 34 ? label.slice(0, 34) + "..." : label, g);
   }
+  sc.done();
 }
+
+const TABLE_COLUMNS = ["id", "state", "vehicle", "t", "ferr", "lerr", "derr", "perr", "solve", "fallbacks"];
 
 function drawTable(cursor) {
   const body = document.querySelector("#agents tbody");
   const rows = agentRows();
-  body.replaceChildren();
   for (const f of meta.followers) {
+    let tr = body.querySelector(`tr[data-agent="${f.id}"]`);
+    if (!tr) {
+      tr = document.createElement("tr");
+      tr.dataset.agent = String(f.id);
+      for (const name of TABLE_COLUMNS) { const td = document.createElement("td"); td.className = name; tr.appendChild(td); }
+      body.appendChild(tr);
+    }
     const list = byAgent.get(f.id) || [];
     const s = at(list, cursor);
     const row = rows.get(f.id) || {};
-    const fallbacks = list.filter((q) => q.t <= cursor && q.fallback).length;
-    const tr = document.createElement("tr");
-    tr.dataset.agent = String(f.id);
+    let fallbacks = 0;
+    for (let k = 0, end = firstAtOrAfter(list, cursor + 1e-9); k < end; k += 1) if (list[k].fallback) fallbacks += 1;
     const cells = [f.id, row.state || (meta.source === "replay" ? "logged" : "-"), row.vehicle || "-",
       s ? s.t.toFixed(2) : "-", ...(s ? s.err.map((v) => fmt(v)) : ["-", "-", "-", "-"]),
       s ? fmt(s.solve_ms, 2) : "-", String(fallbacks)];
-    const names = ["id", "state", "vehicle", "t", "ferr", "lerr", "derr", "perr", "solve", "fallbacks"];
     cells.forEach((text, k) => {
-      const td = document.createElement("td");
-      td.className = names[k] + (k === 1 ? " state-" + String(text).split(" ")[0] : "");
-      td.textContent = String(text);
-      tr.appendChild(td);
+      const td = tr.children[k];
+      setText(td, String(text));
+      if (k === 1) { const cls = "state state-" + String(text).split(" ")[0]; if (td.className !== cls) td.className = cls; }
     });
-    body.appendChild(tr);
   }
 }
 
@@ -227,10 +262,13 @@ function missing() {
   return out;
 }
 
+let lastRender = 0, lastPlot = 0;
+
 function render() {
+  lastRender = performance.now();
   const cursor = cursorT();
   const clock = document.getElementById("clock");
-  clock.textContent = `t = ${cursor.toFixed(2)} s`;
+  setText(clock, `t = ${cursor.toFixed(2)} s`);
   clock.dataset.t = cursor.toFixed(3);
   if (state && state.launcher && state.launcher.mode) document.getElementById("mode").textContent = state.launcher.mode;
   drawFormation("top", (p) => [-p[1], p[0]], cursor);
@@ -239,18 +277,26 @@ function render() {
   drawTable(cursor);
   const t0 = meta.source === "replay" ? 0 : Math.max(0, cursor - WINDOW_S);
   const t1 = meta.source === "replay" ? Math.max(endT, 1e-3) : Math.max(cursor, t0 + 1);
-  drawPlots(t0, t1, meta.source === "replay" ? cursor : null);
+  // The time plots are redrawn at most every PLOT_MS (live): nine software-rastered canvases are most of what the
+  // page costs the machine (docs/view.md, "What a viewer costs"); the numbers above them update at every poll.
+  if (meta.source === "replay" || performance.now() - lastPlot >= PLOT_MS) {
+    lastPlot = performance.now();
+    drawPlots(t0, t1, meta.source === "replay" ? cursor : null);
+  }
   const lost = missing();
   const box = document.getElementById("missing");
   box.dataset.count = String(lost.length);
-  box.textContent = lost.length ? "missing: " + lost.join("; ") : "";
+  setText(box, lost.length ? "missing: " + lost.join("; ") : "");
+  const shown = ((state && state.events) || []).filter((e) => meta.source !== "replay" || e.t_s <= cursor);
   const events = document.getElementById("events");
-  events.replaceChildren();
-  for (const e of (state && state.events) || []) {
-    if (meta.source === "replay" && e.t_s > cursor) continue;
-    const li = document.createElement("li");
-    li.textContent = `t=${Number(e.t_s).toFixed(2)} s ${e.op} ${(e.edges || []).join(",")} ${JSON.stringify(e.changes || {})}`;
-    events.appendChild(li);
+  if (events.dataset.shown !== String(shown.length)) {
+    events.replaceChildren();
+    for (const e of shown) {
+      const li = document.createElement("li");
+      li.textContent = `t=${Number(e.t_s).toFixed(2)} s ${e.op} ${(e.edges || []).join(",")} ${JSON.stringify(e.changes || {})}`;
+      events.appendChild(li);
+    }
+    events.dataset.shown = String(shown.length);
   }
 }
 
@@ -273,7 +319,8 @@ async function poll() {
     seq = data.seq;
     state = data.state;
     if (data.samples.length) noteUpdate();
-    render();
+    // Nothing new: once a second; a hidden tab draws nothing (it costs the machine only the poll).
+    if (!document.hidden && (data.samples.length || performance.now() - lastRender > 1000)) render();
     if (meta.source === "replay" && data.samples.length) return poll();  // page on until everything is here
   } catch (err) {
     state = null;
