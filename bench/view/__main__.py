@@ -68,21 +68,26 @@ def _watch_page(out: Path, process: subprocess.Popen[bytes], profile: Path) -> d
             "page_hz_p50": statistics.median(rates) if rates else None, "view_cpu_s": cpu}
 
 
-def one_run(out: Path, duration_s: float, view: bool) -> dict[str, Any]:
-    """One `swarm up` realtime Example 2 run, with or without a viewer; its figures."""
+VARIANTS = ("none", "view", "browser")
+"""No viewer; `swarm up --view` with no browser on the page; `--view` and headless Chromium showing the page."""
+
+
+def one_run(out: Path, duration_s: float, variant: str) -> dict[str, Any]:
+    """One `swarm up` realtime Example 2 run as ``variant`` (``VARIANTS``); its figures."""
+    view = variant != "none"
     argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(duration_s),
             "--listen", f"tcp/127.0.0.1:{free_port()}", "--out", str(out), "--quiet", "--no-gcs"]
     started = time.monotonic()
     load = os.getloadavg()[0]
     process = subprocess.Popen([*argv, *(["--view"] if view else [])], cwd=ROOT, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
-    page = _watch_page(out, process, out.parent / f"{out.name}-profile") if view else {}
+    page = _watch_page(out, process, out.parent / f"{out.name}-profile") if variant == "browser" else {}
     code = process.wait()
     summary = json.loads((out / "summary.json").read_text())
     with (out / "log.csv").open() as handle:
         rows = sum(1 for _ in csv.DictReader(handle))
     missed = int(summary.get("realtime", {}).get("missed_deadlines", 0))
-    return {"view": view, "exit": code, "wall_s": round(time.monotonic() - started, 1), "load_1min": load,
+    return {"variant": variant, "exit": code, "wall_s": round(time.monotonic() - started, 1), "load_1min": load,
             "missed": missed, "decisions": rows + missed, "missed_pct": 100.0 * missed / max(1, rows + missed),
             "solve_p99_ms": max(a.get("mpc_solve_ms_p99", 0.0) for a in summary["agents"]), **page}
 
@@ -90,31 +95,35 @@ def one_run(out: Path, duration_s: float, view: bool) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Run the pairs, print the table, write view.json."""
     p = argparse.ArgumentParser(prog="python -m bench.view", description=__doc__)
-    p.add_argument("--runs", type=int, default=2, help="pairs of runs (without, with a viewer)")
+    p.add_argument("--runs", type=int, default=2, help="rounds (each runs every variant once, in turn)")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--duration", type=float, default=30.0, help="simulated = wall seconds per run")
     p.add_argument("--out", type=Path, help="where to keep the runs (default: a temporary directory)")
     args = p.parse_args(argv)
     base = args.out or Path(tempfile.mkdtemp(prefix="bench-view-"))
     results = []
+    variants = [v for v in args.variants.split(",") if v]
+    if not variants or any(v not in VARIANTS for v in variants):
+        p.error(f"--variants: of {', '.join(VARIANTS)}")
     for k in range(args.runs):
-        for view in (False, True):
-            result = one_run(base / f"{'view' if view else 'none'}{k}", args.duration, view)
+        for variant in variants:
+            result = one_run(base / f"{variant}{k}", args.duration, variant)
             results.append(result)
             print(json.dumps(result), flush=True)
-    print(f"\nrealtime Example 2, {args.duration:g} s, 5 followers; {args.runs} pair(s); runs in {base}")
-    print(f"{'viewer':>7} {'missed':>7} {'of':>6} {'%':>6} {'p99 ms':>8} {'load':>5} {'page Hz mean':>13} "
+    print(f"\nrealtime Example 2, {args.duration:g} s, 5 followers; {args.runs} round(s); runs in {base}")
+    print(f"{'variant':>7} {'missed':>7} {'of':>6} {'%':>6} {'p99 ms':>8} {'load':>5} {'page Hz mean':>13} "
           f"{'min':>5} {'view CPU s':>10}")
     def num(r: dict[str, Any], key: str, fmt: str) -> str:
         return format(r[key], fmt) if r.get(key) is not None else "-"
 
     for r in results:
-        print(f"{'yes' if r['view'] else 'no':>7} {r['missed']:>7} {r['decisions']:>6} {r['missed_pct']:>6.2f} "
+        print(f"{r['variant']:>7} {r['missed']:>7} {r['decisions']:>6} {r['missed_pct']:>6.2f} "
               f"{r['solve_p99_ms']:>8.1f} {r['load_1min']:>5.1f} {num(r, 'page_hz_mean', '13.1f')} "
               f"{num(r, 'page_hz_min', '5.1f')} {num(r, 'view_cpu_s', '10.2f')}")
-    for view in (False, True):
-        chosen = [r for r in results if r["view"] is view]
-        print(f"{'with' if view else 'without'} a viewer: missed {sum(r['missed'] for r in chosen)} of "
-              f"{sum(r['decisions'] for r in chosen)} decisions")
+    for variant in variants:
+        chosen = [r for r in results if r["variant"] == variant]
+        print(f"{variant}: missed {sum(r['missed'] for r in chosen)} of {sum(r['decisions'] for r in chosen)} "
+              "decisions")
     (base / "view.json").write_text(json.dumps(results, indent=2) + "\n")
     return 0
 
