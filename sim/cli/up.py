@@ -380,9 +380,10 @@ def up(args: argparse.Namespace, stop: StopSignal) -> int:
             bus = launcher_session(config, secrets)
             registered = register_run(run_record(config, secrets))
             launch.listen(bus)
+            # The view first: its start-up (imports, its session) then overlaps the followers' and not t >= 0.
+            viewer = start_viewer(config.out, config.scenario_path) if args.view else None
             launch.supervisor.start(*plan.names(Role.RECORDER, Role.VEHICLE, Role.LEADER, Role.FOLLOWER))
             announce(config)
-            viewer = start_viewer(config.out, config.scenario_path) if args.view else None
             code = launch.supervise(bus)
     except SwarmError as exc:
         launch.stop_reason = str(exc)

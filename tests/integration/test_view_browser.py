@@ -230,9 +230,16 @@ def test_the_finished_run_opens_with_a_time_slider(live: dict[str, Any]) -> None
         cleared = next(e["t_s"] for e in events if e["op"] == "clear" and e["edges"] == ["2-4"])
         shown = page.text_content("#events") or ""
         assert "set 2-4" in shown and ("clear 2-4" in shown) == (cleared <= 12.0)
+        # The fault on its edge while it was in force (halfway between the page's set and clear), gone after.
+        set_t = next(e["t_s"] for e in events if e["op"] == "set" and e["edges"] == ["2-4"])
+        page.evaluate(f"() => {{ const s = document.getElementById('slider'); s.value = '{(set_t + cleared) / 2}';"
+                      " s.dispatchEvent(new Event('input')); }")
+        edge = "svg#graph g.edge[data-edge='2-4']"
+        assert "drop=0.3" in (page.get_attribute(edge, "data-fault") or ""), (set_t, cleared)
         page.evaluate("() => { const s = document.getElementById('slider'); s.value = s.max;"
                       " s.dispatchEvent(new Event('input')); }")
         assert "clear 2-4" in (page.text_content("#events") or "")
+        assert page.get_attribute(edge, "data-fault") == ""
         _screenshot(page, live["tmp"], "replay")
         page.close()
     finally:

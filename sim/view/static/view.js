@@ -157,6 +157,27 @@ function edgeFaults(edge) {  // the proxy's description of an edge -> a short te
   return parts;
 }
 
+// A finished run: the runtime faults in force at t, replayed from its fault events (set merges into what the edge
+// has, clear removes it, "all" is every edge, a cut lasts cut_s from its event).
+function replayedFaults(t) {
+  const byEdge = new Map();
+  for (const e of (state && state.events) || []) {
+    if (!(Number(e.t_s) <= t) || !Array.isArray(e.edges)) continue;
+    for (const name of e.edges) {
+      if (e.op === "clear") byEdge.delete(name);
+      else if (e.op === "set") byEdge.set(name, { ...(byEdge.get(name) || {}), ...(e.changes || {}), since: Number(e.t_s) });
+    }
+  }
+  const out = new Map();
+  for (const [name, c] of byEdge) {
+    const net = {};
+    for (const k of KNOBS) if (k !== "weight_scale" && k !== "cut_s" && c[k] !== undefined) net[k] = c[k];
+    if (c.cut_s !== undefined && t < c.since + c.cut_s) net.cut = true;
+    out.set(name, { runtime_weight_scale: c.weight_scale === undefined ? 1 : c.weight_scale, network_now: net });
+  }
+  return out;
+}
+
 function agentRows() {
   const rows = new Map();
   const launcher = state && state.launcher;
@@ -178,6 +199,7 @@ function drawGraph(cursor) {
   });
   const proxyEdges = new Map();
   if (state && state.faults && Array.isArray(state.faults.edges)) for (const e of state.faults.edges) proxyEdges.set(e.edge, e);
+  const replayed = meta.source === "replay" ? replayedFaults(cursor) : null;
   const rows = agentRows();
   for (const e of meta.edges) {
     const [x1, y1] = pos.get(e.source), [x2, y2] = pos.get(e.target);
@@ -185,7 +207,7 @@ function drawGraph(cursor) {
     const proxy = proxyEdges.get(e.name);
     let weight = head && head.weights ? head.weights[e.name] : null;
     if (meta.source === "live" && proxy) weight = proxy.weight_now;
-    const faults = edgeFaults(proxy);
+    const faults = edgeFaults(replayed ? replayed.get(e.name) : proxy);
     const silent = meta.source === "live" && head && head.silent_s !== null && head.silent_s > SILENT_S;
     const sourceDown = e.source !== 0 && rows.has(e.source) && rows.get(e.source).state !== "live";
     const stale = Boolean(silent || sourceDown || faults.includes("cut"));
@@ -337,6 +359,9 @@ function finishReplay() {
   slider.max = String(endT);
   slider.step = String(meta.mpc_period_s);
   slider.value = String(endT);
+  let count = 0;
+  for (const list of byAgent.values()) count += list.length;
+  setText(document.getElementById("updates"), `${count} samples`);
   render();
 }
 
