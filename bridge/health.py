@@ -12,17 +12,23 @@ Rules (pure: time is an argument; everything runs under the link's lock):
   accepted command (realtime: in a background worker; lockstep: within that command's tick, which the
   simulated world waits for, so it costs no simulated time). Nothing else takes it back.
 - A breach of the safety envelope is final for the link: no command, no re-engage.
+- Automatic re-engage gives up after ``MAX_REENGAGES`` within ``REENGAGE_WINDOW_S``: a vehicle whose mode flaps
+  (a failing autopilot, a pilot or GCS that keeps taking it) is left to its autopilot, said once (``gave_up``).
 """
 
 from __future__ import annotations
 
 import logging
+from collections import deque
 
 import numpy as np
 
 from bridge.telemetry import Telemetry, VehicleView
 
 _REENGAGE_BACKOFF_S = 2.0
+MAX_REENGAGES = 3
+"""Automatic re-engagements allowed within ``REENGAGE_WINDOW_S``; one more wanted is given up."""
+REENGAGE_WINDOW_S = 60.0
 
 
 class LinkHealth:
@@ -49,6 +55,9 @@ class LinkHealth:
         self.breach: str | None = None
         """Why the safety envelope was breached (None: it was not)."""
         self._next_reengage_s = 0.0
+        self._reengaged_s: deque[float] = deque(maxlen=MAX_REENGAGES)  # when the last re-engagements succeeded
+        self.gave_up: str | None = None
+        """Why automatic re-engage was given up (None: it was not)."""
 
     def engage(self, position_nwu_m: np.ndarray | None) -> None:
         """The link now flies the vehicle; the take-off point is where it is (kept from a first engage)."""
@@ -119,9 +128,22 @@ class LinkHealth:
             self._log.info("vehicle %s: fresh telemetry and a new command; streaming resumes", system)
         return True
 
+    def reengaged(self, now_s: float) -> None:
+        """A re-engage succeeded at ``now_s``."""
+        self._reengaged_s.append(now_s)
+
     def want_auto_reengage(self, now_s: float, worker_running: bool) -> bool:
-        """True if an accepted command should start an automatic re-engage now (at most every 2 s)."""
+        """True if an accepted command should start an automatic re-engage now (at most every 2 s, and not after
+        ``MAX_REENGAGES`` within ``REENGAGE_WINDOW_S``: then it gives up, once and for the link)."""
         if not (self.needs_reengage and self._auto_reengage and not worker_running and now_s >= self._next_reengage_s):
+            return False
+        if self.gave_up is not None:
+            return False
+        if len(self._reengaged_s) == MAX_REENGAGES and now_s - self._reengaged_s[0] <= REENGAGE_WINDOW_S:
+            self.gave_up = (f"it left {self._control_mode_name} again after {MAX_REENGAGES} re-engagements within "
+                            f"{now_s - self._reengaged_s[0]:.0f} s")
+            self._log.error("automatic re-engage given up: %s; the autopilot keeps the vehicle (in %s)",
+                            self.gave_up, self.failsafe_mode)
             return False
         self._next_reengage_s = now_s + _REENGAGE_BACKOFF_S
         return True

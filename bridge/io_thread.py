@@ -146,7 +146,17 @@ class LinkIO:
         src_system, src_component = msg.get_srcSystem(), msg.get_srcComponent()
         if msg_type == "HEARTBEAT":
             if p.vehicle.is_autopilot_heartbeat(msg, src_system, src_component, p.settings.target_component):
-                self._handle_heartbeat_locked(msg, src_system)
+                change = p.vehicle.identity_change(msg)
+                if change is None:
+                    self._handle_heartbeat_locked(msg, src_system)
+                else:
+                    # Not taken as our vehicle's: if only such heartbeats come, the vehicle is lost and the
+                    # setpoint stream stops (the autopilot's own failsafe takes over).
+                    p.counts["identity_changed"] += 1
+                    if p.counts["identity_changed"] in (1, 10, 100, 1000):
+                        p.log.error("a heartbeat of system %d says another vehicle (%s): ignored (%d so far); "
+                                    "without our vehicle's own the link declares it lost", src_system, change,
+                                    p.counts["identity_changed"])
             return None
         if p.vehicle.system_id is None or src_system != p.vehicle.system_id:
             return None

@@ -361,7 +361,7 @@ class MavlinkVehicleLink:
                 "lost": health.lost,
                 "ready": self._ready,
                 "engaged": health.engaged and in_mode and v.armed and not health.lost,
-                "needs_reengage": health.needs_reengage,
+                "needs_reengage": health.needs_reengage, "reengage_gave_up": health.gave_up,
                 "awaiting_fresh_command": health.awaiting_fresh_command,
                 "failsafe_mode": health.failsafe_mode,
                 "envelope_breach": health.breach,

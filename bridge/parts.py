@@ -54,4 +54,5 @@ class LinkParts:
             "commands_dropped": counts["commands_dropped"],
             "send_errors": transport["send_errors"],
             "io_errors": counts["io_errors"],
+            "identity_changed": counts["identity_changed"],
         }

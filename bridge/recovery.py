@@ -61,6 +61,7 @@ class Recovery:
             self._setup.arm(deadline)
             with p.sync.lock:
                 health.engage(p.telemetry.state_nwu)
+                health.reengaged(time.monotonic())
             p.log.warning("vehicle %s re-engaged", p.vehicle.system_id)
         finally:
             with p.sync.lock:

@@ -21,6 +21,11 @@ from bridge.sample_time import SampleClock, state_at
 
 _MAV = mavutil.mavlink
 
+MAX_LOCAL_POSITION_M = 100_000.0
+"""A local position farther than this from the estimator's origin (per axis) is not a multicopter's."""
+MAX_SPEED_MPS = 100.0
+"""Nor a speed above this (the fastest racing quads fly ~50 m/s)."""
+
 _NOT_A_VEHICLE_TYPES = frozenset(
     {_MAV.MAV_TYPE_GCS, _MAV.MAV_TYPE_ONBOARD_CONTROLLER, _MAV.MAV_TYPE_GIMBAL, _MAV.MAV_TYPE_ADSB}
 )
@@ -49,6 +54,14 @@ class VehicleView:
         if msg.type in _NOT_A_VEHICLE_TYPES:
             return False
         return self.system_id is None or src_system == self.system_id
+
+    def identity_change(self, msg: Any) -> str | None:
+        """How this heartbeat's autopilot or vehicle type differs from what the vehicle said it was; None: the same
+        (or nothing known yet). A vehicle does not turn into another mid-flight: such a heartbeat is a forgery, a
+        second vehicle on the system id, or a reflashed autopilot, and it is not ours to fly."""
+        if self.autopilot_type is None or (msg.autopilot, msg.type) == (self.autopilot_type, self.mav_type):
+            return None
+        return (f"MAV_AUTOPILOT {self.autopilot_type} -> {msg.autopilot}, MAV_TYPE {self.mav_type} -> {msg.type}")
 
     def update(self, msg: Any, now_s: float) -> None:
         """Take one of our autopilot's heartbeats, received at ``now_s``."""
@@ -94,9 +107,13 @@ class Telemetry:
         """The velocity's bias estimate, or None when the velocity is handed over as reported."""
 
     def on_local_position(self, msg: Any, now_s: float) -> bool:
-        """Take a LOCAL_POSITION_NED received at ``now_s``; False if it is not finite (dropped)."""
+        """Take a LOCAL_POSITION_NED received at ``now_s``; False if it is not finite or not plausible for a
+        multicopter (beyond ``MAX_LOCAL_POSITION_M`` or ``MAX_SPEED_MPS``): dropped, so no absurd value reaches
+        the follower, its log or its status (a position of 1e9 m once showed as a formation error)."""
         state = frames.follower_state_nwu_from_local_position_ned(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
         if not np.all(np.isfinite(state)):
+            return False
+        if np.max(np.abs(state[:3])) > MAX_LOCAL_POSITION_M or np.linalg.norm(state[3:]) > MAX_SPEED_MPS:
             return False
         stamp_ms = int(msg.time_boot_ms)
         state[:3] += self.frame_offset_nwu
