@@ -139,6 +139,17 @@ SINGLE_THREAD_TX_QUEUE = 16
 """Batches in a one-thread session's data queue (Zenoh's default is 2; its maximum 16)."""
 
 
+ROUTER_LIMITS: dict[str, int] = {
+    "transport/unicast/accept_timeout": 2000,
+    "transport/unicast/accept_pending": 10000,
+    "transport/unicast/max_links": 1,
+}
+"""A router's bounds on connections that never finish their handshake (Zenoh's defaults: 10 s, 100): with 100
+pending at most, 2000 held-open TCP connections (no login needed) kept every new session out, `swarm status`
+and restarted followers included; with these, measured on this machine, new sessions still get in (most at
+once, the slowest in 9 s). A local run's router is not reachable by TCP at all (``sim.cli.rundir``)."""
+
+
 def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False,
                 config_file: str | os.PathLike[str] | None = None) -> zenoh.Config:
     """A Zenoh config: ``mode`` 'router' listens on endpoint, 'client' connects to it; no multicast scouting.
@@ -168,6 +179,8 @@ def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = Fa
     if mode == "router":
         # Zenoh's default, made explicit: a config file must not turn off the stamps the ages are measured by.
         conf.insert_json5("timestamping/enabled", "true")
+        for key, value in ROUTER_LIMITS.items():
+            conf.insert_json5(key, json.dumps(value))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     else:

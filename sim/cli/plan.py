@@ -24,9 +24,11 @@ from pathlib import Path
 from agents.bus import KeySpace
 from agents.runtime import EPOCH_FROM_LAUNCHER
 from agents.scenario import LEADER_ID, AgentSpec, Scenario
+from agents.scenario.model import Runtime
 from bridge.frames import local_position_ned_from_follower_state_nwu
 from sim.cli.common import resolve_run
 from sim.cli.process import external_vehicle_url, free_port, mpc_phase, ready_timeout_s, safe_output_dir
+from sim.cli.rundir import local_router_endpoint
 from sim.network.acl import node_user
 from sim.network.proxy import FAULT_STATE_ENV
 
@@ -114,12 +116,16 @@ class RunConfig:
         vehicles = (args.vehicles or scenario.vehicles.kind) if uav else "plant"
         if start_timeout is None and vehicles == "external":
             start_timeout = EXTERNAL_START_TIMEOUT_S
+        out = safe_output_dir(args.out, Path("runs") / f"{scenario.name}-{options.mode}-seed{options.seed}")
+        run_id = options.run or f"{scenario.name}-{os.getpid()}-{int(time.time()) % 100000}"
+        # A local run (no --listen, the scenario's listen left at its loopback default): a Unix socket in the run's
+        # private directory, which no other user of the host can connect to (sim.cli.rundir).
+        local = scenario.runtime.listen == Runtime.listen
+        endpoint = args.router or args.listen or (local_router_endpoint(out, run_id) if local else
+                                                  scenario.runtime.listen)
         return cls(
             scenario=scenario, scenario_path=options.scenario_path, seed=options.seed, mode=options.mode,
-            duration_s=options.duration_s,
-            out=safe_output_dir(args.out, Path("runs") / f"{scenario.name}-{options.mode}-seed{options.seed}"),
-            run_id=options.run or f"{scenario.name}-{os.getpid()}-{int(time.time()) % 100000}",
-            prefix=options.prefix, endpoint=args.router or args.listen or scenario.runtime.listen,
+            duration_s=options.duration_s, out=out, run_id=run_id, prefix=options.prefix, endpoint=endpoint,
             external_router=args.router, vehicles=vehicles,
             vehicle_profile=args.vehicle_profile or scenario.vehicles.profile, secure=not args.insecure,
             no_gcs=args.no_gcs, log_level=args.log_level, start_timeout_s=start_timeout,

@@ -43,6 +43,7 @@ from sim.cli.admin import register_run, unregister_run
 from sim.cli.common import add_run_arguments, print_summary
 from sim.cli.plan import EXTERNAL_START_TIMEOUT_S, FAULT_STATE_FILE, Plan, Role, RunConfig, plan_run
 from sim.cli.process import T0_LINE, Child, external_vehicle_url
+from sim.cli.rundir import PRIVATE_UMASK, check_private, claim_run_dir, prepare_socket, unix_accepts, unix_socket_path
 from sim.cli.supervisor import Supervisor
 from sim.network.acl import RUN_FILE, write_run_secrets
 from sim.results.completeness import launcher_verdict
@@ -62,11 +63,12 @@ ROUTER_START_TIMEOUT_S = 15.0
 
 # ----------------------------------------------------------------------------------------- the steps
 def prepare_output(config: RunConfig) -> None:
-    """The results directory, without a previous run's results, plants' checkpoints or runtime faults."""
+    """The results directory, without a previous run's results, plants' checkpoints or runtime faults.
+
+    Called once the directory is claimed (``sim.cli.rundir.claim_run_dir``: this user's, private, locked).
+    """
     out = config.out
-    out.mkdir(mode=0o700, parents=True, exist_ok=True)
-    if out.stat().st_uid != os.getuid():
-        raise SwarmError(f"results directory {out} belongs to another user: give --out a directory of your own")
+    check_private(out, "results directory")
     os.chmod(out, 0o700)  # logs, tlogs (signed setpoints) and secrets: private to the user who ran it
     for name in ("log.csv", "summary.json", FAULT_STATE_FILE):
         (out / name).unlink(missing_ok=True)
@@ -75,7 +77,10 @@ def prepare_output(config: RunConfig) -> None:
 
 
 def router_accepts(endpoint: str, timeout_s: float) -> bool:
-    """Whether something accepts TCP connections on ``endpoint`` (tcp/HOST:PORT) now."""
+    """Whether something accepts connections on ``endpoint`` (tcp/HOST:PORT, unixsock-stream/PATH) now."""
+    socket_path = unix_socket_path(endpoint)
+    if socket_path is not None:
+        return unix_accepts(socket_path, timeout_s)
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
@@ -362,8 +367,20 @@ class StopSignal(threading.Event):
 
 def up(args: argparse.Namespace, stop: StopSignal) -> int:
     """`swarm up`'s pipeline (module docstring); ``stop`` set (a signal) stops the run."""
+    os.umask(PRIVATE_UMASK)  # every file of the run 0600, every directory 0700, in this process and its children
     config = RunConfig.from_args(args)  # a bad scenario or flag: SwarmError, one line
+    claim = claim_run_dir(config.out)  # refused if not private or in use, before anything in it is touched
+    try:
+        return _up(config, args, stop)
+    finally:
+        claim.release()
+
+
+def _up(config: RunConfig, args: argparse.Namespace, stop: StopSignal) -> int:
+    """``up`` once the run directory is claimed."""
     prepare_output(config)
+    if not config.external_router:
+        prepare_socket(config.endpoint)
     check_listen_free(config)
     secrets = write_secrets(config)
     plan = plan_run(config, secrets, now=time.monotonic())

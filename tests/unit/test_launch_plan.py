@@ -22,6 +22,7 @@ from sim.cli.plan import (
     plan_run,
 )
 from sim.cli.process import mpc_phase, ready_timeout_s
+from sim.cli.rundir import local_router_endpoint
 from sim.network.proxy import FAULT_STATE_ENV
 
 NOW = 1000.0
@@ -69,7 +70,10 @@ def test_ex2_by_default_is_a_secure_lockstep_run_of_five_followers_on_simulated_
     assert plan.child("vehicle1").zenoh_roles == () and plan.child("vehicle1").zenoh_config is None  # no Zenoh
     proxy = plan.child("proxy")
     assert proxy.role is Role.PROXY and proxy.zenoh_config == Path("/secrets/router")
-    assert _flag(proxy.argv, "--listen") == "tcp/127.0.0.1:7447" and "--router" not in proxy.argv
+    # A local run: the router on a Unix socket in the private run directory (no other user can connect), or,
+    # for a path too long for a socket, in this user's private directory under the temporary one.
+    assert _flag(proxy.argv, "--listen") == local_router_endpoint(tmp_path / "run", plan.config.run_id)
+    assert _flag(proxy.argv, "--listen").startswith("unixsock-stream/") and "--router" not in proxy.argv
     assert proxy.environment == {FAULT_STATE_ENV: str((tmp_path / "run").resolve() / FAULT_STATE_FILE)}
     assert _flag(proxy.argv, "--await") == "recorder"
     assert not (tmp_path / "run").exists()  # planned, nothing written
