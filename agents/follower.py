@@ -46,7 +46,15 @@ from agents.realtime import (
     ticks_behind,
     undecided_until,
 )
-from agents.runtime import ARM_LEAD_S, ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
+from agents.runtime import (
+    ARM_LEAD_S,
+    ClockDriven,
+    RealtimeOrder,
+    RunSettings,
+    StopFlag,
+    incarnation,
+    realtime_epoch,
+)
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
 
@@ -79,6 +87,10 @@ class Follower:
         self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
         """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
         self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.step_s)
+        self.order = RealtimeOrder(core.step_s) if settings.mode == "realtime" else None
+        """Realtime: sequence numbers follow time, and so do the bounds on the neighbours' (``RealtimeOrder``)."""
+        if self.order is not None:
+            self.order.apply(self.decoder)
         self._max_lead_s = (self.step_s + core.scenario.mpc.time_budget_s) if settings.links == "direct" else math.inf
         """How long before the router's timestamp a neighbour's stamp may be (``message_age_s``): direct links,
         its loop's step and MPC budget between stamping and publishing; through the proxy, unbounded."""
@@ -98,8 +110,11 @@ class Follower:
         if settings.mode == "realtime" and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
         self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
-        self._latest: dict[int, tuple[bytes, Arrival]] = {}
+        self._latest: dict[int, tuple[wire.WireEstimate, float, Arrival]] = {}
+        """Realtime: the newest *validated* delivery per in-neighbour (estimate, weight), filled on Zenoh's thread."""
         self._latest_lock = threading.Lock()
+        self._inbox_counts: dict[str | None, int] = {}
+        """Realtime: what the callback saw since the loop last looked, counted (None: accepted, else by reason)."""
         self._alive: set[str] = set()
         self._last_heard: float | None = None
         """Monotonic time of the last accepted in-neighbour estimate (realtime)."""
@@ -109,23 +124,29 @@ class Follower:
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def _take(self, source: int, payload: bytes, arrival: Arrival | None = None) -> None:
-        """Validate a delivery from ``source`` and hold it for the observer (realtime: with the instant of its
-        router timestamp on this run's clock, ``agents.observer.message_age_s``)."""
+    def _validate(self, source: int, payload: bytes) -> tuple[wire.WireEstimate, float]:
+        """A delivery from ``source`` decoded and validated: (estimate, edge weight); raises WireError."""
+        if self.settings.links == "direct":
+            weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
+            return self.decoder.decode(payload, source), weight
+        delivery = wire.decode_delivery(payload, self.decoder, source, self.id, self.plausibility.weight_bound)
+        return delivery.estimate, delivery.weight
+
+    def _take(self, source: int, payload: bytes) -> None:
+        """Lockstep: validate a delivery from ``source`` and hold it for the observer."""
         self.received += 1
         try:
-            if self.settings.links == "direct":
-                message = self.decoder.decode(payload, source)
-                weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
-            else:
-                delivery = wire.decode_delivery(payload, self.decoder, source, self.id,
-                                                self.plausibility.weight_bound)
-                message, weight = delivery.estimate, delivery.weight
+            message, weight = self._validate(source, payload)
         except WireError as exc:
             self._reject(exc.reason)
             return
-        stamped = None if arrival is None or arrival.stamped_monotonic_s is None else \
-            arrival.stamped_monotonic_s - self.settings.epoch
+        self._hold(source, message, weight, None)
+
+    def _hold(self, source: int, message: wire.WireEstimate, weight: float, arrival: Arrival | None) -> None:
+        """Hold a validated estimate for the observer (realtime: with the instant of its router timestamp on this
+        run's clock, ``agents.observer.message_age_s``)."""
+        stamped = None if arrival is None or arrival.stamped_monotonic_s is None or self.settings.epoch is None \
+            else arrival.stamped_monotonic_s - self.settings.epoch
         self.held[source] = (message.estimate, weight, stamped)
         self._last_heard = time.monotonic()
         if self._silent:
@@ -146,7 +167,8 @@ class Follower:
                 for source in self.core.in_sources if source in self.held]
 
     def _publish(self, tick: int, t_s: float) -> None:
-        self.sequence += 1
+        self.sequence = self.sequence + 1 if self.order is None else self.order.sequence(self.incarnation,
+                                                                                          self.sequence)
         payload = wire.encode_estimate(self.core.own_estimate(t_s), self.incarnation, self.sequence, tick)
         self.bus.put(self.keys.tx(self.id), payload)
 
@@ -325,12 +347,24 @@ class Follower:
 
     def _run_realtime(self) -> str:
         def on_delivery(key: str, payload: bytes, arrival: Arrival) -> None:
+            # Validated before it may take the slot: a replayed or forged delivery arriving after a genuine one
+            # must not displace it (it did: "NO ESTIMATE for 2.0 s"); only a valid, newer one replaces it.
             tail = key.rsplit("/", 1)[1]
-            if tail.isdigit():
-                with self._latest_lock:
-                    if int(tail) in self._latest:
-                        self.superseded += 1  # a newer message came before the loop read this one: not an error
-                    self._latest[int(tail)] = (payload, arrival)
+            source = int(tail) if tail.isdigit() else None
+            with self._latest_lock:
+                if source not in self.core.in_sources:
+                    if source != self.id:
+                        self._inbox_counts["source"] = self._inbox_counts.get("source", 0) + 1
+                    return
+                try:
+                    message, weight = self._validate(source, payload)
+                except WireError as exc:
+                    self._inbox_counts[exc.reason] = self._inbox_counts.get(exc.reason, 0) + 1
+                    return
+                self._inbox_counts[None] = self._inbox_counts.get(None, 0) + 1
+                if source in self._latest:
+                    self.superseded += 1  # a newer message came before the loop read this one: not an error
+                self._latest[source] = (message, weight, arrival)
 
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe_timed(pattern, on_delivery)
@@ -357,11 +391,13 @@ class Follower:
                 break
             with self._latest_lock:
                 fresh, self._latest = self._latest, {}
-            for source, (payload, arrival) in fresh.items():
-                if source in self.core.in_sources:
-                    self._take(source, payload, arrival)
-                elif source != self.id:
-                    self._reject("source")
+                counts, self._inbox_counts = self._inbox_counts, {}
+            for reason, count in counts.items():
+                self.received += count
+                if reason is not None:
+                    self.rejected[reason] = self.rejected.get(reason, 0) + count
+            for source, (message, weight, arrival) in fresh.items():
+                self._hold(source, message, weight, arrival)
             if last_stepped is not None:
                 # Cover the time since the last step so the observers' time stays the wall clock's (neighbours
                 # held over it), with bounded work when late: more work when already late is positive feedback.

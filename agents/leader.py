@@ -15,7 +15,7 @@ from agents.bus import Bus
 from agents.errors import WireError
 from agents.leader_core import VirtualLeader
 from agents.realtime import last_tick, ticks_behind
-from agents.runtime import ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
+from agents.runtime import ClockDriven, RealtimeOrder, RunSettings, StopFlag, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID, Scenario
 
 
@@ -28,13 +28,15 @@ def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFl
     h = scenario.timing.observer_step_s
     leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, h)
     keys = settings.keys
-    inc, seq = incarnation(), 0
+    inc, seq, published = incarnation(), 0, 0
+    order = RealtimeOrder(h) if settings.mode == "realtime" else None  # realtime sequences follow time
     bus.token(keys.alive(LEADER_ID))
     stop.in_setup = False
 
     def publish(tick: int) -> None:
-        nonlocal seq
-        seq += 1
+        nonlocal seq, published
+        seq = seq + 1 if order is None else order.sequence(inc, seq)
+        published += 1
         bus.put(keys.tx(LEADER_ID), wire.encode_estimate(leader.estimate(leader.tick * h), inc, seq, tick))
 
     def seek(tick: int) -> None:
@@ -69,7 +71,7 @@ def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFl
 
     def report(t_s: float, final: bool = False) -> None:
         # The leader's status: its real-time counters (it has no decision to log).
-        body = {"agent": LEADER_ID, "t": t_s, "pid": os.getpid(), "final": final, "published": seq,
+        body = {"agent": LEADER_ID, "t": t_s, "pid": os.getpid(), "final": final, "published": published,
                 "late_ticks": late_ticks}
         bus.put(keys.status(LEADER_ID), wire.encode_report("counters", wire.LEADER_COUNTER_FIELDS, body))
 

@@ -28,6 +28,7 @@ from agents.errors import SwarmError
 
 if TYPE_CHECKING:
     from agents.bus import Bus
+    from agents.wire import EstimateDecoder
 
 log = logging.getLogger(__name__)
 
@@ -157,8 +158,65 @@ class ClockDriven:
 
 
 def incarnation() -> int:
-    """A number that grows across restarts of a process (wall-clock ns at start, pid to break ties)."""
+    """A number that grows across restarts of a process (wall-clock us at start, x 100, pid to break ties)."""
     return (time.time_ns() // 1000) * 100 + os.getpid() % 100  # < 2**63 until the year 2262
+
+
+def incarnation_start_s(value: int) -> float:
+    """The wall-clock time (s) at which ``incarnation()`` gave ``value``."""
+    return value / 1e8
+
+
+ORDER_MAX_AGE_S = 5.0
+"""How old, by its sequence, a realtime estimate may be when it arrives (network delays are well under it): an
+older one is a replay, refused whatever the receiver remembers."""
+ORDER_SLACK_S = 2.0
+"""How far ahead of its time a realtime sender's order may be (``RealtimeOrder``): the hosts' wall clocks are
+synchronised (chrony, PTP) to well within it, and it is what a flood with a stolen login can keep ahead of the
+genuine sender, so at most this long after a flood stops the genuine sender is heard again."""
+
+
+@dataclass(frozen=True)
+class RealtimeOrder:
+    """A realtime sender's sequence numbers follow time, and a receiver bounds them by it.
+
+    The sender numbers its estimate ``max(last + 1, floor((now - start) / h))``, ``start`` its incarnation's
+    wall-clock time (``sequence``); a receiver refuses an incarnation that starts more than ``slack_s`` in its
+    future, a sequence beyond ``(now - start + slack_s) / h`` and one more than ``max_age_s`` behind the time
+    (a replay) (``__call__``, the decoder's ``order_bound``). A static bound (4 per tick of the whole run) let
+    360k forged messages at 6000/s push node 1's remembered order so far ahead that its genuine estimates were
+    refused as stale for 200 s; under this one a forger can be at most ``slack_s`` ahead, and the genuine
+    sender is heard again that long after the flood. Lockstep keeps its counts (its ticks are not the wall
+    clock's).
+    """
+
+    step_s: float
+    slack_s: float = ORDER_SLACK_S
+    max_age_s: float = ORDER_MAX_AGE_S
+    wall_clock_s: Callable[[], float] = time.time
+
+    def apply(self, decoder: EstimateDecoder) -> None:
+        """Bound ``decoder``'s orders by time instead of by a count; a remembered order that nothing has advanced
+        for ``slack_s`` (a forger's incarnation that stopped, a sender that died) gives way to the live one."""
+        decoder.max_sequence, decoder.order_bound, decoder.stale_after_s = None, self, self.slack_s
+
+    def sequence(self, incarnation_value: int, last: int) -> int:
+        """The sender's next sequence number after ``last``."""
+        elapsed_s = self.wall_clock_s() - incarnation_start_s(incarnation_value)
+        return max(last + 1, math.floor(elapsed_s / self.step_s))
+
+    def __call__(self, incarnation_value: int, sequence: int) -> str | None:
+        """Why (incarnation, sequence) cannot be a genuine sender's now (None if it can)."""
+        ahead_s = incarnation_start_s(incarnation_value) - self.wall_clock_s()
+        if ahead_s > self.slack_s:
+            return f"incarnation starting {ahead_s:.1f} s in the future"
+        most = math.floor((self.slack_s - ahead_s) / self.step_s)
+        if sequence > most:
+            return f"sequence {sequence} ahead of time (at most {most}: one per step since its incarnation started)"
+        least = math.floor((-ahead_s - self.max_age_s) / self.step_s)
+        if sequence < least:
+            return f"sequence {sequence} older than {self.max_age_s:g} s (at least {least}): a replay"
+        return None
 
 
 EPOCH_HELP = ("realtime: the run's time origin: a wall-clock time with its zone, e.g. 2026-12-13T17:30:00Z (every "

@@ -23,6 +23,7 @@ Message kinds:
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -291,12 +292,23 @@ class EstimateDecoder:
     """
 
     def __init__(self, state_dim: int, *, plausible: Callable[[Estimate], str | None] | None = None,
-                 max_incarnation: int | None = None, max_sequence: int | None = None) -> None:
+                 max_incarnation: int | None = None, max_sequence: int | None = None,
+                 order_bound: Callable[[int, int], str | None] | None = None) -> None:
         self.state_dim = state_dim
         self.plausible = plausible
         self.max_incarnation = max_incarnation
         self.max_sequence = max_sequence
+        self.order_bound = order_bound
+        """Why an (incarnation, sequence) cannot be a sender's now (None if it can): realtime senders count their
+        sequence in steps of time since their incarnation started (``agents.runtime.RealtimeOrder``), so one
+        flooding with a stolen login cannot push the remembered order beyond where the genuine sender will be
+        a moment later, and the genuine one is accepted again as soon as the flood stops."""
+        self.stale_after_s: float | None = None
+        """If set, an order not after the remembered one is accepted once nothing has advanced that one for this
+        long (receiver's monotonic clock): its sender is gone, or was a forger with a newer incarnation, and the
+        live sender must be heard again. Safe with an ``order_bound`` that refuses orders too old for the time."""
         self._last: dict[int, tuple[int, int]] = {}
+        self._accepted_at: dict[int, float] = {}
 
     def decode(self, data: bytes, expected_source: int, *, obj: dict[str, Any] | None = None) -> WireEstimate:
         """Decode an ``est`` message that arrived on the key of ``expected_source``; raises WireError."""
@@ -314,15 +326,22 @@ class EstimateDecoder:
             raise WireError("range", f"incarnation {incarnation} outside 0..{self.max_incarnation}")
         if self.max_sequence is not None and not 0 <= sequence <= self.max_sequence:
             raise WireError("range", f"sequence {sequence} outside 0..{self.max_sequence}")
+        if self.order_bound is not None:
+            why = self.order_bound(incarnation, sequence)
+            if why is not None:
+                raise WireError("range", why)
         order = (incarnation, sequence)
         last = self._last.get(source)
-        if last is not None and order <= last:
+        now = time.monotonic() if self.stale_after_s is not None else 0.0
+        if last is not None and order <= last and (
+                self.stale_after_s is None or now - self._accepted_at[source] < self.stale_after_s):
             raise WireError("stale", f"sequence {order} not after {last}")
         estimate = Estimate(source, stamp, xi, s_hat, delta)
         why = self.plausible(estimate) if self.plausible is not None else None
         if why is not None:
             raise WireError("range", why)
         self._last[source] = order
+        self._accepted_at[source] = now
         return WireEstimate(estimate, incarnation, sequence, tick)
 
 

@@ -41,6 +41,7 @@ from sim.network.admin import FaultAdmin, describe_edges
 from sim.network.fate import CORRUPTION_STREAM, IDEAL_FATE, corrupt_bytes, due_tick, edge_rng, fate
 from sim.network.faults import FaultRequestError, LinkFaults
 from sim.network.lockstep import ClockTick, LockstepClock, Output
+from sim.network.ratelimit import realtime_admission
 
 log = logging.getLogger("swarm.proxy")
 
@@ -149,6 +150,7 @@ class Proxy:
         # The same bounds as the followers': a well-formed absurd estimate is refused before it is forwarded.
         self.decoder = estimate_decoder(Plausibility(scenario, max(duration_s, scenario.timing.duration_s)),
                                         duration_s, self.step_s)
+        self.rate_limit = realtime_admission(self.decoder, self.step_s) if mode == "realtime" else None
         self.participants = set(range(0, scenario.num_followers + 1))
         self._mode_refused: set[int] = set()
         """Nodes refused for running in the other mode (reported once each)."""
@@ -277,8 +279,9 @@ class Proxy:
         except ValueError:
             self._reject("source")
             return None
-        if node not in self.participants:
-            self._reject("source")
+        limited = self.rate_limit is not None and node in self.participants  # realtime: per-node rate limit
+        if node not in self.participants or (limited and not self.rate_limit.check(node, time.monotonic())):
+            self._reject("rate" if limited else "source")
             return None
         try:
             kind, obj = wire.peek_kind(payload)
