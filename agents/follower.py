@@ -37,6 +37,8 @@ from agents.ground import ground_at
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.realtime import (
+    CLOCK_OFFSET_BOUND_S,
+    ClockOffset,
     catch_up_steps,
     deadline_missed,
     first_mpc_instant,
@@ -104,6 +106,8 @@ class Follower:
         self.superseded = 0
         self.late_ticks = 0
         self.fallbacks = 0
+        self.clock_corrections = 0
+        """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
         self.last_run_tick = last_tick(settings.duration_s, self.step_s)
@@ -113,6 +117,8 @@ class Follower:
         self._latest: dict[int, tuple[wire.WireEstimate, float, Arrival]] = {}
         """Realtime: the newest *validated* delivery per in-neighbour (estimate, weight), filled on Zenoh's thread."""
         self._latest_lock = threading.Lock()
+        self._clock = ClockOffset()
+        """Realtime: this process's run clock against the proxy's forwarding times (``agents.realtime``)."""
         self._inbox_counts: dict[str | None, int] = {}
         """Realtime: what the callback saw since the loop last looked, counted (None: accepted, else by reason)."""
         self._alive: set[str] = set()
@@ -124,19 +130,20 @@ class Follower:
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def _validate(self, source: int, payload: bytes) -> tuple[wire.WireEstimate, float]:
-        """A delivery from ``source`` decoded and validated: (estimate, edge weight); raises WireError."""
+    def _validate(self, source: int, payload: bytes) -> tuple[wire.WireEstimate, float, float | None]:
+        """A delivery from ``source`` decoded and validated: (estimate, edge weight, the proxy's forwarding time on
+        the run's clock, None over direct links); raises WireError."""
         if self.settings.links == "direct":
             weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
-            return self.decoder.decode(payload, source), weight
+            return self.decoder.decode(payload, source), weight, None
         delivery = wire.decode_delivery(payload, self.decoder, source, self.id, self.plausibility.weight_bound)
-        return delivery.estimate, delivery.weight
+        return delivery.estimate, delivery.weight, delivery.forward_s
 
     def _take(self, source: int, payload: bytes) -> None:
         """Lockstep: validate a delivery from ``source`` and hold it for the observer."""
         self.received += 1
         try:
-            message, weight = self._validate(source, payload)
+            message, weight, _ = self._validate(source, payload)
         except WireError as exc:
             self._reject(exc.reason)
             return
@@ -357,7 +364,7 @@ class Follower:
                         self._inbox_counts["source"] = self._inbox_counts.get("source", 0) + 1
                     return
                 try:
-                    message, weight = self._validate(source, payload)
+                    message, weight, forward_s = self._validate(source, payload)
                 except WireError as exc:
                     self._inbox_counts[exc.reason] = self._inbox_counts.get(exc.reason, 0) + 1
                     return
@@ -365,6 +372,8 @@ class Follower:
                 if source in self._latest:
                     self.superseded += 1  # a newer message came before the loop read this one: not an error
                 self._latest[source] = (message, weight, arrival)
+                if forward_s is not None and self.settings.epoch is not None:
+                    self._clock.add(arrival.monotonic_s - self.settings.epoch, forward_s)
 
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe_timed(pattern, on_delivery)
@@ -398,6 +407,14 @@ class Follower:
                     self.rejected[reason] = self.rejected.get(reason, 0) + count
             for source, (message, weight, arrival) in fresh.items():
                 self._hold(source, message, weight, arrival)
+            shift_s = self._clock_correction()
+            if shift_s is not None:
+                # On the run's clock from here: t = 0 moved by the offset, the loop goes on from the run's now.
+                epoch += shift_s
+                self.settings = replace(self.settings, epoch=epoch)
+                tick = last_stepped = max(0, math.floor((time.monotonic() - epoch) / h))
+                next_instant = first_mpc_instant(tick - phase, per_mpc)
+                continue
             if last_stepped is not None:
                 # Cover the time since the last step so the observers' time stays the wall clock's (neighbours
                 # held over it), with bounded work when late: more work when already late is positive feedback.
@@ -422,6 +439,21 @@ class Follower:
                 self.late_ticks += behind
         self._report_counters(min(t_s, end_s))
         return self.stop.reason
+
+    def _clock_correction(self) -> float | None:
+        """Realtime: the correction of this process's t = 0 if its run clock is off the run's (the proxy's) by
+        more than ``CLOCK_OFFSET_BOUND_S`` (said loudly), else None."""
+        with self._latest_lock:
+            offset_s = self._clock.offset_s()
+        if offset_s is None or abs(offset_s) <= CLOCK_OFFSET_BOUND_S:
+            return None
+        self.clock_corrections += 1
+        log.error("CLOCK OFFSET: this process's run clock is %.3f s %s the run's (the proxy's forwarding times; "
+                  "bound %.2f s): correcting its t = 0 by it (synchronise this host's clock: chrony, PTP)",
+                  abs(offset_s), "ahead of" if offset_s > 0 else "behind", CLOCK_OFFSET_BOUND_S)
+        with self._latest_lock:
+            self._clock = ClockOffset()  # deliveries measured on the old clock
+        return offset_s
 
     def _report_counters(self, t_s: float) -> None:
         """The final counters (``counters`` on status/<i>): what changed after the last status reaches the recorder."""

@@ -84,7 +84,49 @@ def ticks_behind(next_tick: int, elapsed_s: float, step_s: float) -> int:
     return max(0, math.floor(elapsed_s / step_s) - next_tick)
 
 
+CLOCK_OFFSET_BOUND_S = 0.05
+"""How far a process's run clock may be from the run's (the proxy's) before it is corrected: beyond what loopback
+and a LAN's transit plus chrony's synchronisation leave, far below what the formation notices (a 3 s offset flew
+a follower 2.7 m off while its own log said 1.8 mm)."""
+CLOCK_SAMPLES = 20
+"""Deliveries a clock-offset estimate needs (0.4 s of one in-neighbour at 50 Hz)."""
+
+
+class ClockOffset:
+    """How far this process's run clock is ahead of the run's, from the proxy's forwarding times: pure.
+
+    Each delivery carries ``ft``, the run time at which the proxy forwarded it (the run's clock: the proxy's).
+    ``lag = (this process's run time at receipt) - ft`` is this clock's offset plus the transit (>= 0); the
+    minimum over ``CLOCK_SAMPLES`` deliveries is the offset plus the least transit (well under a millisecond on
+    loopback). ``offset_s`` gives it once enough deliveries are in, then starts a new estimate.
+    """
+
+    def __init__(self, samples: int = CLOCK_SAMPLES) -> None:
+        self.samples = samples
+        self._lags: list[float] = []
+
+    def add(self, received_run_s: float, forwarded_run_s: float) -> None:
+        """One delivery: when it arrived on this clock, when the proxy forwarded it on the run's."""
+        self._lags.append(received_run_s - forwarded_run_s)
+
+    def offset_s(self) -> float | None:
+        """This clock's offset from the run's (s, > 0: ahead) once ``samples`` deliveries are in, else None."""
+        if len(self._lags) < self.samples:
+            return None
+        offset, self._lags = min(self._lags), []
+        return offset
+
+
 __all__ = [
-    "CATCH_UP_STEPS", "MpcDue", "catch_up_steps", "deadline_missed", "first_mpc_instant", "instant_time",
-    "mpc_due", "ticks_behind", "undecided_until",
+    "CATCH_UP_STEPS",
+    "CLOCK_OFFSET_BOUND_S",
+    "ClockOffset",
+    "MpcDue",
+    "catch_up_steps",
+    "deadline_missed",
+    "first_mpc_instant",
+    "instant_time",
+    "mpc_due",
+    "ticks_behind",
+    "undecided_until",
 ]

@@ -298,6 +298,10 @@ def _epoch_of(payload: bytes, now: float | None = None) -> tuple[bool, float | N
     return True, float(value)
 
 
+epoch_of = _epoch_of
+"""The launcher's epoch answer parsed and bounded: (well-formed, epoch or None)."""
+
+
 def await_epoch(bus: Bus, keys: KeySpace, stop: threading.Event, *, silence_s: float = 15.0,
                 poll_s: float = 0.5) -> float | None:
     """Wait for the launcher to fix the realtime epoch; returns it, or None if ``stop`` was set first.

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from agents.bus import Bus, KeySpace
-from agents.runtime import StopFlag
+from agents.runtime import StopFlag, epoch_of
 from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
 from sim.network.proxy import REALTIME_END_GRACE_S
 from sim.results.figures import preload as preload_figures
@@ -41,19 +41,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class RunEpoch:
+    """Realtime: the run's t = 0 on this host's monotonic clock, given (``--epoch``) or heard from the launcher,
+    so that a status from a clock ahead of the run's is refused (``Recorder.take``)."""
+
+    def __init__(self, value: float | None) -> None:
+        self.value = value
+
+    def on_sample(self, _key: str, payload: bytes) -> None:
+        """The launcher's publication on ``KeySpace.epoch`` (the first well-formed one is kept)."""
+        ok, value = epoch_of(payload)
+        if ok and value is not None and self.value is None:
+            self.value = value
+
+    def run_time(self, monotonic_s: float) -> float | None:
+        """``monotonic_s`` as run time, None while t = 0 is not known."""
+        return None if self.value is None else monotonic_s - self.value
+
+
 def _run(args: argparse.Namespace) -> int:
     configure_logging(args.log_level, "recorder")
     options = resolve_run(args)
     keys = KeySpace(options.prefix, options.run or DEFAULT_RUN)
     stop = StopFlag().install()
     recorder = Recorder(options.scenario, options.seed, options.mode, options.duration_s)
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
+    epoch = RunEpoch(args.epoch if options.mode == "realtime" and isinstance(args.epoch, float) else None)
     journal = Journal(args.out / JOURNAL_NAME)
     header = {"run": keys.root, "scenario": options.scenario.name, "seed": options.seed, "mode": options.mode,
               "duration_s": options.duration_s}
     with Bus(options.router) as bus:
-        bus.subscribe_queue(f"{keys.root}/status/*", inbox)
-        bus.subscribe_queue(keys.events, inbox)
+        for key in (f"{keys.root}/status/*", keys.events):
+            bus.subscribe(key, lambda k, p: inbox.put((k, p, time.monotonic())))
+        if options.mode == "realtime" and epoch.value is None:
+            bus.subscribe(keys.epoch, epoch.on_sample)  # the launcher's t = 0 (swarm up), to check statuses' times
         # Subscribed first, then the launcher's backlog: together they miss nothing (overlaps are dropped).
         pages = iter_backlog(bus.query, backlog_key(keys))
         first = next(pages, None)
@@ -85,15 +106,16 @@ def _run(args: argparse.Namespace) -> int:
                 stop.set("end of run")
                 break
             try:
-                key, payload = inbox.get(timeout=0.2)
+                key, payload, received_s = inbox.get(timeout=0.2)
             except queue.Empty:
                 journal.flush()  # idle: everything so far is on disk
                 continue
-            recorder.take(key, payload)
+            recorder.take(key, payload, epoch.run_time(received_s))
             journal.flush_due(time.monotonic())
         time.sleep(0.3)  # the last statuses in flight
         while not inbox.empty():
-            recorder.take(*inbox.get_nowait())
+            key, payload, received_s = inbox.get_nowait()
+            recorder.take(key, payload, epoch.run_time(received_s))
         journal.close()
     summary = recorder.write(args.out, options.duration_s)
     if summary and not args.no_figures:

@@ -29,6 +29,7 @@ from agents import wire
 from agents.errors import WireError
 from agents.leader_core import VirtualLeader
 from agents.observer import expm
+from agents.realtime import CLOCK_OFFSET_BOUND_S
 from agents.scenario import Scenario
 from sim.results.completeness import run_completeness
 from sim.results.journal import KIND_MESSAGE, KIND_REJECTION, Journal, Record
@@ -149,16 +150,19 @@ class Recorder:
         self.journal: Journal | None = None
         self._seen: set[bytes] = set()
         self._last_rejection = ""
+        self._received_run_s: float | None = None
         self.assembly = {"incarnation": 1, "resumed_records": 0, "recovered_from_launcher": 0, "duplicates": 0,
                          "torn_bytes": 0}
         """How this log was put together (summary.json: ``recorder``)."""
 
-    def take(self, key: str, payload: bytes) -> bool:
-        """Take one message as it arrived on ``key``; False if it was refused or already taken."""
+    def take(self, key: str, payload: bytes, received_run_s: float | None = None) -> bool:
+        """Take one message as it arrived on ``key`` (at run time ``received_run_s`` on the run's clock if known:
+        realtime, live); False if it was refused or already taken."""
         digest = hashlib.blake2b(key.encode() + b"\0" + payload, digest_size=16).digest()
         if digest in self._seen:
             self.assembly["duplicates"] += 1  # the launcher's backlog overlaps what this recorder has
             return False
+        self._received_run_s = received_run_s
         accepted = self._take(key, payload)
         if accepted:
             self._seen.add(digest)
@@ -207,6 +211,9 @@ class Recorder:
         elif kind == "status":
             if not valid_status(self.scenario, key, obj, self.duration_s):
                 return self._reject("shape")
+            if self._received_run_s is not None and obj["t"] > self._received_run_s + CLOCK_OFFSET_BOUND_S:
+                # From a clock ahead of the run's: its error would be logged at a time other than the run's.
+                return self._reject("clock")
             self.statuses.append(obj)
             self.last_by_agent[int(obj["agent"])] = obj
             latest = self.counters.setdefault(int(obj["agent"]), {})

@@ -1,7 +1,10 @@
-"""Realtime sequence numbers follow time (``agents.runtime.RealtimeOrder``) and senders are rate-limited
-(``sim.network.ratelimit``): pure, the clocks are arguments."""
+"""Realtime sequence numbers follow time (``agents.runtime.RealtimeOrder``), senders are rate-limited
+(``sim.network.ratelimit``), a clock offset is measured (``agents.realtime.ClockOffset``) and a status from the
+run's future is not logged: pure, the clocks are arguments."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,8 +12,11 @@ import pytest
 from agents import wire
 from agents.errors import WireError
 from agents.estimate import Estimate
+from agents.realtime import ClockOffset
 from agents.runtime import RealtimeOrder, incarnation_start_s
+from agents.scenario import load_scenario
 from sim.network.ratelimit import NodeRateLimit
+from sim.results.recorder import Recorder, report_shape
 
 H = 0.02
 START = 1_700_000_000.0
@@ -81,3 +87,28 @@ def test_the_rate_limit_admits_the_nominal_rate_and_drops_a_flood() -> None:
     assert 390 <= admitted <= 410  # the burst and one second of the sustained rate
     assert limit.admit(1, 20.0)  # another node is not affected
     assert limit.report(2, 31.0) == 6000 - admitted and limit.report(2, 32.0) is None
+
+
+def test_a_clock_offset_is_the_least_lag_of_the_proxys_forwarding_times() -> None:
+    meter = ClockOffset(samples=4)
+    for transit_s in (0.004, 0.0006, 0.030, 0.002):  # a clock 3 s ahead, deliveries 0.6-30 ms in transit
+        assert meter.offset_s() is None
+        meter.add(10.0 + 3.0 + transit_s, 10.0)
+    assert meter.offset_s() == pytest.approx(3.0006)
+    assert meter.offset_s() is None  # a new estimate starts
+
+
+def test_the_recorder_refuses_a_status_from_a_clock_ahead_of_the_runs() -> None:
+    scenario = load_scenario(Path(__file__).resolve().parents[2] / "deploy" / "scenarios" / "ex1.toml")
+    recorder = Recorder(scenario, 1, "realtime", 10.0)
+    status = {name: None for name in wire.STATUS_FIELDS}
+    shape = report_shape(scenario, 1)
+    status.update(agent=1, t=5.0, tick=250, pid=1, instant=5.0, x=[0.0] * shape.state_dim,
+                  xi=[0.0] * shape.state_dim, S=[0.0] * shape.state_dim ** 2, D=[0.0] * shape.state_dim,
+                  u=[0.0] * shape.input_dim, source="mpc", lift_off=False, solve_ms=1.0, solve_cpu_ms=1.0,
+                  sliding=0.0, feasible=True, cS=1.0, cD=1.0, weights={}, received=0, rejected={}, fallbacks=0,
+                  missed_deadlines=0, late_ticks=0, superseded=0, silent_s=0.0, vehicle={})
+    payload = wire.encode_report("status", wire.STATUS_FIELDS, status)
+    assert not recorder.take("swarm/r/status/1", payload, received_run_s=2.0)  # 3 s in the run's future
+    assert recorder.rejected == {"clock": 1}
+    assert recorder.take("swarm/r/status/1", payload, received_run_s=5.01)  # 10 ms after its instant
