@@ -28,6 +28,7 @@ Usage (from the repository root):
     python -m bench.chaos --quick            # ~25 min on this 2-core machine (full: ~30 min)
     python -m bench.chaos --only kill-proxy,cut-0-1
     python -m bench.chaos --only attacks     # the attack rows (and the baseline)
+    python -m bench.chaos --only host        # a shared host's attacks (bench.host_attacks) and the baseline
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from typing import Any
 
 from agents.bus import Bus, KeySpace
 from bench.attacks import ATTACKS, Sender, Target
+from bench.host_attacks import HOST_ATTACKS
 from bench.swarm.runs import admin_login
 from sim.cli.process import free_port
 
@@ -58,6 +60,8 @@ THRESHOLD_M = 0.05
 """Recovered: the largest formation error is below this again (25x the converged realtime floor, ~2e-3 m)."""
 EDGES = ("0-1", "1-2", "1-3", "2-4", "3-4", "3-5", "4-5")
 QUICK_EDGES = ("0-1", "3-5")
+HIDDEN_REPORT_KEYS = ("rounds", "captured", "accepted", "error")
+"""An attack's report keys the table leaves out (or shows its own way); the others it shows as they are."""
 
 
 @dataclass(frozen=True)
@@ -115,10 +119,11 @@ def _attack(name: str, sender: Sender, insecure: bool) -> Case:
     return Case(f"attack-{name}" + ("-insecure" if insecure else ""), act, insecure)
 
 
-def attack_cases() -> list[Case]:
+def attack_cases(attacks: dict[str, tuple[Sender, bool]] | None = None) -> list[Case]:
     """One case per attack in a secure swarm, then the insecure ones where the run's security is the defence."""
-    secure = [_attack(name, sender, False) for name, (sender, _) in ATTACKS.items()]
-    return secure + [_attack(name, sender, True) for name, (sender, both) in ATTACKS.items() if both]
+    attacks = {**ATTACKS, **HOST_ATTACKS} if attacks is None else attacks
+    secure = [_attack(name, sender, False) for name, (sender, _) in attacks.items()]
+    return secure + [_attack(name, sender, True) for name, (sender, both) in attacks.items() if both]
 
 
 def cases(quick: bool) -> list[Case]:
@@ -263,6 +268,7 @@ def table(results: list[dict[str, Any]]) -> str:
             refused += f"; fault sets accepted: {attack['accepted']}"
         if attack.get("error"):
             refused += f"; attack failed: {attack['error']}"
+        refused += "".join(f"; {k}: {v}" for k, v in attack.items() if k not in HIDDEN_REPORT_KEYS)
         lines.append(f"| {r['case']} | {_fmt(r.get('acted_at_s'), '.1f')} | {_fmt(r.get('recovered_s'), '')} | "
                      f"{_fmt(r.get('longest_gap_s'), '.1f')} | {_fmt(r.get('peak_error_m'), '.2g')} | "
                      f"{_fmt(r.get('final_error_m'), '.2g')} | "
@@ -297,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         names = set(cfg.only.split(","))
         if "attacks" in names:
             names |= {"baseline", *(c.name for c in attack_cases())}
+        if "host" in names:  # the shared host's attacks (bench.host_attacks) and the baseline
+            names |= {"baseline", *(c.name for c in attack_cases(HOST_ATTACKS))}
         chosen = [c for c in cases(False) if c.name in names]
     cfg.out.mkdir(parents=True, exist_ok=True)
     results = []
