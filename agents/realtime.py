@@ -84,12 +84,14 @@ def ticks_behind(next_tick: int, elapsed_s: float, step_s: float) -> int:
     return max(0, math.floor(elapsed_s / step_s) - next_tick)
 
 
-CLOCK_OFFSET_BOUND_S = 0.05
-"""How far a process's run clock may be from the run's (the proxy's) before it is corrected: beyond what loopback
-and a LAN's transit plus chrony's synchronisation leave, far below what the formation notices (a 3 s offset flew
-a follower 2.7 m off while its own log said 1.8 mm)."""
-CLOCK_SAMPLES = 20
-"""Deliveries a clock-offset estimate needs (0.4 s of one in-neighbour at 50 Hz)."""
+CLOCK_OFFSET_BOUND_S = 0.25
+"""How far a process's run clock may be from the run's (the proxy's) before it is corrected: beyond what a LAN's
+transit plus chrony's synchronisation leave, and beyond the least transit of ``CLOCK_SAMPLES`` deliveries on
+this 2-core machine under a load average of 35 (with 50 ms and 20 deliveries, a follower there took 90 ms of
+queueing for an offset), far below what the formation notices (a 3 s offset flew a follower 2.7 m off while
+its own log said 1.8 mm)."""
+CLOCK_SAMPLES = 100
+"""Deliveries a clock-offset estimate needs (2 s of one in-neighbour at 50 Hz)."""
 
 
 class ClockOffset:

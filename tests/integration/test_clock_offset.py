@@ -8,7 +8,7 @@ No test hook is involved: the follower's only view of the run's clock is the pro
 delivery. On main it flew 3 s ahead of the run, and its rows, carrying its own time, hid it. Now:
 
 - the follower measures its offset from the deliveries and moves its t = 0 onto the run's clock (said in its log,
-  with the offset, to within 50 ms);
+  with the offset, to within 50 ms, after 100 deliveries);
 - the recorder, which knows the run's t = 0, refuses every status from the future (``clock``): no row of
   follower 1 is logged at a time the run had not reached.
 """
