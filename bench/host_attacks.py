@@ -136,9 +136,10 @@ def replay_displace(target: Target, stop: threading.Event) -> dict[str, Any]:
 
 
 def _digests(target: Target) -> str:
+    """The run's credentials and keys, and its saved faults (not the bridges' signing timestamps: they move)."""
     digest = hashlib.sha256()
     for path in sorted((target.out / "secrets").rglob("*")):
-        if path.is_file():
+        if path.is_file() and path.suffix != ".timestamp":
             digest.update(path.read_bytes())
     with contextlib.suppress(OSError):
         digest.update((target.out / "proxy-faults.json").read_bytes())
