@@ -16,7 +16,9 @@ damage:
                   query without the admin login, MAVLink from an unknown system, spoofed LOCAL_POSITION_NED),
                   against the default (secure) swarm; ``attack-<name>-insecure`` the same against
                   ``swarm up --insecure`` where the logins, the access control or MAVLink signing are what
-                  refuses it (what the defence buys).
+                  refuses it (what the defence buys); and a shared host's attacks (``bench.host_attacks``:
+                  2000 held router connections, a flood with a stolen login, a replayed delivery, a second
+                  ``swarm up`` on the running swarm's ``--out``; ``--only host``).
 
 For each case it prints the time to recover (from the damage until the largest formation error over the
 followers is back below ``THRESHOLD_M`` for good; 0 if it never left; "no" if it had not come back by the end),
