@@ -360,7 +360,7 @@ class Follower:
             source = int(tail) if tail.isdigit() else None
             with self._latest_lock:
                 if source not in self.core.in_sources:
-                    if source != self.id:
+                    if source is not None and source != self.id:
                         self._inbox_counts["source"] = self._inbox_counts.get("source", 0) + 1
                     return
                 try:
