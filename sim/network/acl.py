@@ -37,6 +37,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from agents.bus import ROUTER_LIMITS
+
 SHIPPED_DICTIONARY = "/etc/ado-swarm/zenoh-users.txt"
 """Where the shipped per-role config expects its users file."""
 
@@ -151,7 +153,9 @@ def router_config(dictionary_file: str, prefix: str = "swarm", nodes: Sequence[i
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        # Bounded handshakes (agents.bus.ROUTER_LIMITS): held-open connections must not lock the sessions out.
+        "transport": {"unicast": {key.rsplit("/", 1)[1]: value for key, value in ROUTER_LIMITS.items()},
+                      "auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
         "access_control": access_control(prefix, nodes, run),
     }
 
