@@ -140,14 +140,16 @@ SINGLE_THREAD_TX_QUEUE = 16
 
 
 ROUTER_LIMITS: dict[str, int] = {
-    "transport/unicast/accept_timeout": 2000,
+    "transport/unicast/accept_timeout": 10000,
     "transport/unicast/accept_pending": 10000,
     "transport/unicast/max_links": 1,
 }
-"""A router's bounds on connections that never finish their handshake (Zenoh's defaults: 10 s, 100): with 100
-pending at most, 2000 held-open TCP connections (no login needed) kept every new session out, `swarm status`
-and restarted followers included; with these, measured on this machine, new sessions still get in (most at
-once, the slowest in 9 s). A local run's router is not reachable by TCP at all (``sim.cli.rundir``)."""
+"""A router's bounds on connections that never finish their handshake. With Zenoh's default of 100 pending at
+most, 2000 TCP connections held open (no login needed) kept every new session out, `swarm status` and restarted
+followers included. With 10000, measured here with 2000 held and those the router closes opened again: 30 of 30
+sessions got in within 3 s with Zenoh's 10 s handshake timeout (kept, explicit), 27 of 30 with 2 s (each
+timeout's burst of 2000 reconnections overflows the kernel's accept backlog and delays a genuine SYN by 1-3 s).
+A local run's router is not reachable by TCP at all (``sim.cli.rundir``)."""
 
 
 def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False,
