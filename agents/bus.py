@@ -139,6 +139,19 @@ SINGLE_THREAD_TX_QUEUE = 16
 """Batches in a one-thread session's data queue (Zenoh's default is 2; its maximum 16)."""
 
 
+ROUTER_LIMITS: dict[str, int] = {
+    "transport/unicast/accept_timeout": 10000,
+    "transport/unicast/accept_pending": 10000,
+    "transport/unicast/max_links": 1,
+}
+"""A router's bounds on connections that never finish their handshake. With Zenoh's default of 100 pending at
+most, 2000 TCP connections held open (no login needed) kept every new session out, `swarm status` and restarted
+followers included. With 10000, measured here with 2000 held and those the router closes opened again: 30 of 30
+sessions got in within 3 s with Zenoh's 10 s handshake timeout (kept, explicit), 27 of 30 with 2 s (each
+timeout's burst of 2000 reconnections overflows the kernel's accept backlog and delays a genuine SYN by 1-3 s).
+A local run's router is not reachable by TCP at all (``sim.cli.rundir``)."""
+
+
 def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = False,
                 config_file: str | os.PathLike[str] | None = None) -> zenoh.Config:
     """A Zenoh config: ``mode`` 'router' listens on endpoint, 'client' connects to it; no multicast scouting.
@@ -168,6 +181,8 @@ def make_config(mode: str, endpoint: str, listen: bool, single_thread: bool = Fa
     if mode == "router":
         # Zenoh's default, made explicit: a config file must not turn off the stamps the ages are measured by.
         conf.insert_json5("timestamping/enabled", "true")
+        for key, value in ROUTER_LIMITS.items():
+            conf.insert_json5(key, json.dumps(value))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     else:

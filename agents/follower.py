@@ -37,6 +37,8 @@ from agents.ground import ground_at
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.realtime import (
+    CLOCK_OFFSET_BOUND_S,
+    ClockOffset,
     catch_up_steps,
     deadline_missed,
     first_mpc_instant,
@@ -46,7 +48,15 @@ from agents.realtime import (
     ticks_behind,
     undecided_until,
 )
-from agents.runtime import ARM_LEAD_S, ClockDriven, RunSettings, StopFlag, incarnation, realtime_epoch
+from agents.runtime import (
+    ARM_LEAD_S,
+    ClockDriven,
+    RealtimeOrder,
+    RunSettings,
+    StopFlag,
+    incarnation,
+    realtime_epoch,
+)
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
 
@@ -79,6 +89,10 @@ class Follower:
         self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
         """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
         self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.step_s)
+        self.order = RealtimeOrder(core.step_s) if settings.mode == "realtime" else None
+        """Realtime: sequence numbers follow time, and so do the bounds on the neighbours' (``RealtimeOrder``)."""
+        if self.order is not None:
+            self.order.apply(self.decoder)
         self._max_lead_s = (self.step_s + core.scenario.mpc.time_budget_s) if settings.links == "direct" else math.inf
         """How long before the router's timestamp a neighbour's stamp may be (``message_age_s``): direct links,
         its loop's step and MPC budget between stamping and publishing; through the proxy, unbounded."""
@@ -92,14 +106,21 @@ class Follower:
         self.superseded = 0
         self.late_ticks = 0
         self.fallbacks = 0
+        self.clock_corrections = 0
+        """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
         self.last_run_tick = last_tick(settings.duration_s, self.step_s)
         if settings.mode == "realtime" and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
         self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
-        self._latest: dict[int, tuple[bytes, Arrival]] = {}
+        self._latest: dict[int, tuple[wire.WireEstimate, float, Arrival]] = {}
+        """Realtime: the newest *validated* delivery per in-neighbour (estimate, weight), filled on Zenoh's thread."""
         self._latest_lock = threading.Lock()
+        self._clock = ClockOffset()
+        """Realtime: this process's run clock against the proxy's forwarding times (``agents.realtime``)."""
+        self._inbox_counts: dict[str | None, int] = {}
+        """Realtime: what the callback saw since the loop last looked, counted (None: accepted, else by reason)."""
         self._alive: set[str] = set()
         self._last_heard: float | None = None
         """Monotonic time of the last accepted in-neighbour estimate (realtime)."""
@@ -109,23 +130,30 @@ class Follower:
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def _take(self, source: int, payload: bytes, arrival: Arrival | None = None) -> None:
-        """Validate a delivery from ``source`` and hold it for the observer (realtime: with the instant of its
-        router timestamp on this run's clock, ``agents.observer.message_age_s``)."""
+    def _validate(self, source: int, payload: bytes) -> tuple[wire.WireEstimate, float, float | None]:
+        """A delivery from ``source`` decoded and validated: (estimate, edge weight, the proxy's forwarding time on
+        the run's clock, None over direct links); raises WireError."""
+        if self.settings.links == "direct":
+            weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
+            return self.decoder.decode(payload, source), weight, None
+        delivery = wire.decode_delivery(payload, self.decoder, source, self.id, self.plausibility.weight_bound)
+        return delivery.estimate, delivery.weight, delivery.forward_s
+
+    def _take(self, source: int, payload: bytes) -> None:
+        """Lockstep: validate a delivery from ``source`` and hold it for the observer."""
         self.received += 1
         try:
-            if self.settings.links == "direct":
-                message = self.decoder.decode(payload, source)
-                weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
-            else:
-                delivery = wire.decode_delivery(payload, self.decoder, source, self.id,
-                                                self.plausibility.weight_bound)
-                message, weight = delivery.estimate, delivery.weight
+            message, weight, _ = self._validate(source, payload)
         except WireError as exc:
             self._reject(exc.reason)
             return
-        stamped = None if arrival is None or arrival.stamped_monotonic_s is None else \
-            arrival.stamped_monotonic_s - self.settings.epoch
+        self._hold(source, message, weight, None)
+
+    def _hold(self, source: int, message: wire.WireEstimate, weight: float, arrival: Arrival | None) -> None:
+        """Hold a validated estimate for the observer (realtime: with the instant of its router timestamp on this
+        run's clock, ``agents.observer.message_age_s``)."""
+        stamped = None if arrival is None or arrival.stamped_monotonic_s is None or self.settings.epoch is None \
+            else arrival.stamped_monotonic_s - self.settings.epoch
         self.held[source] = (message.estimate, weight, stamped)
         self._last_heard = time.monotonic()
         if self._silent:
@@ -146,7 +174,8 @@ class Follower:
                 for source in self.core.in_sources if source in self.held]
 
     def _publish(self, tick: int, t_s: float) -> None:
-        self.sequence += 1
+        self.sequence = self.sequence + 1 if self.order is None else self.order.sequence(self.incarnation,
+                                                                                          self.sequence)
         payload = wire.encode_estimate(self.core.own_estimate(t_s), self.incarnation, self.sequence, tick)
         self.bus.put(self.keys.tx(self.id), payload)
 
@@ -325,12 +354,26 @@ class Follower:
 
     def _run_realtime(self) -> str:
         def on_delivery(key: str, payload: bytes, arrival: Arrival) -> None:
+            # Validated before it may take the slot: a replayed or forged delivery arriving after a genuine one
+            # must not displace it (it did: "NO ESTIMATE for 2.0 s"); only a valid, newer one replaces it.
             tail = key.rsplit("/", 1)[1]
-            if tail.isdigit():
-                with self._latest_lock:
-                    if int(tail) in self._latest:
-                        self.superseded += 1  # a newer message came before the loop read this one: not an error
-                    self._latest[int(tail)] = (payload, arrival)
+            source = int(tail) if tail.isdigit() else None
+            with self._latest_lock:
+                if source not in self.core.in_sources:
+                    if source is not None and source != self.id:
+                        self._inbox_counts["source"] = self._inbox_counts.get("source", 0) + 1
+                    return
+                try:
+                    message, weight, forward_s = self._validate(source, payload)
+                except WireError as exc:
+                    self._inbox_counts[exc.reason] = self._inbox_counts.get(exc.reason, 0) + 1
+                    return
+                self._inbox_counts[None] = self._inbox_counts.get(None, 0) + 1
+                if source in self._latest:
+                    self.superseded += 1  # a newer message came before the loop read this one: not an error
+                self._latest[source] = (message, weight, arrival)
+                if forward_s is not None and self.settings.epoch is not None:
+                    self._clock.add(arrival.monotonic_s - self.settings.epoch, forward_s)
 
         pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe_timed(pattern, on_delivery)
@@ -357,11 +400,21 @@ class Follower:
                 break
             with self._latest_lock:
                 fresh, self._latest = self._latest, {}
-            for source, (payload, arrival) in fresh.items():
-                if source in self.core.in_sources:
-                    self._take(source, payload, arrival)
-                elif source != self.id:
-                    self._reject("source")
+                counts, self._inbox_counts = self._inbox_counts, {}
+            for reason, count in counts.items():
+                self.received += count
+                if reason is not None:
+                    self.rejected[reason] = self.rejected.get(reason, 0) + count
+            for source, (message, weight, arrival) in fresh.items():
+                self._hold(source, message, weight, arrival)
+            shift_s = self._clock_correction()
+            if shift_s is not None:
+                # On the run's clock from here: t = 0 moved by the offset, the loop goes on from the run's now.
+                epoch += shift_s
+                self.settings = replace(self.settings, epoch=epoch)
+                tick = last_stepped = max(0, math.floor((time.monotonic() - epoch) / h))
+                next_instant = first_mpc_instant(tick - phase, per_mpc)
+                continue
             if last_stepped is not None:
                 # Cover the time since the last step so the observers' time stays the wall clock's (neighbours
                 # held over it), with bounded work when late: more work when already late is positive feedback.
@@ -386,6 +439,21 @@ class Follower:
                 self.late_ticks += behind
         self._report_counters(min(t_s, end_s))
         return self.stop.reason
+
+    def _clock_correction(self) -> float | None:
+        """Realtime: the correction of this process's t = 0 if its run clock is off the run's (the proxy's) by
+        more than ``CLOCK_OFFSET_BOUND_S`` (said loudly), else None."""
+        with self._latest_lock:
+            offset_s = self._clock.offset_s()
+        if offset_s is None or abs(offset_s) <= CLOCK_OFFSET_BOUND_S:
+            return None
+        self.clock_corrections += 1
+        log.error("CLOCK OFFSET: this process's run clock is %.3f s %s the run's (the proxy's forwarding times; "
+                  "bound %.2f s): correcting its t = 0 by it (synchronise this host's clock: chrony, PTP)",
+                  abs(offset_s), "ahead of" if offset_s > 0 else "behind", CLOCK_OFFSET_BOUND_S)
+        with self._latest_lock:
+            self._clock = ClockOffset()  # deliveries measured on the old clock
+        return offset_s
 
     def _report_counters(self, t_s: float) -> None:
         """The final counters (``counters`` on status/<i>): what changed after the last status reaches the recorder."""
