@@ -22,21 +22,86 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import os
 import signal
 import subprocess
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
+from agents.bus import CONFIG_ENV, role_environment
 from sim.cli.common import VEHICLE_REFUSED_EXIT_CODE
-from sim.cli.plan import Plan, Role
-from sim.cli.process import Child
+from sim.cli.plan import ChildSpec, Plan, Role
+from sim.cli.process import with_epoch
+from sim.sitl.fleet import die_with_parent
 
 log = logging.getLogger("swarm.up")
 
 MAX_RESTARTS = 8
 FINISH_GRACE_S = {"realtime": 60.0, "lockstep": 600.0}
 """How long after the epoch + duration the participants may take to finish (lockstep runs at its own pace)."""
+
+
+
+@dataclass
+class Child:
+    """One supervised process of the plan: its spec, its current process and its history."""
+
+    spec: ChildSpec
+    process: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    """Monotonic time of its next (re)start, once it has died and is to be restarted."""
+    finished: bool = False
+    """It ended the run normally (exit 0)."""
+    gave_up: str | None = None
+    """Why the launcher gave up on it (it is never started again), or None."""
+    exit_codes: list[int] = field(default_factory=list)
+    epoch: float | None = None
+    """The run's epoch once fixed (realtime): what replaces ``--epoch launcher`` from then on."""
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def log_path(self) -> Path:
+        return self.spec.log_path
+
+    @property
+    def argv(self) -> list[str]:
+        """Its command line now: a process (re)started after the epoch was fixed is given it."""
+        argv = list(self.spec.argv)
+        return argv if self.epoch is None else with_epoch(argv, self.epoch)
+
+    def environment(self) -> dict[str, str]:
+        """The launcher's environment with its Zenoh identity and the plan's additions."""
+        spec = self.spec
+        env = role_environment(spec.zenoh_roles) if spec.zenoh_roles else dict(os.environ)
+        if spec.zenoh_config is not None:
+            env[CONFIG_ENV] = str(spec.zenoh_config)
+        elif not spec.zenoh_roles:
+            env.pop(CONFIG_ENV, None)  # no Zenoh: no credentials either (the launcher's own are not its)
+        env.update(spec.environment)
+        return env
+
+    def start(self) -> None:
+        """Start it (again), its output appended to its log."""
+        self.log_path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        descriptor = os.open(self.log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        os.fchmod(descriptor, 0o600)  # a log names the run's keys and ports: its user's only
+        with os.fdopen(descriptor, "ab") as handle:
+            self.process = subprocess.Popen(self.argv, stdout=handle, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, preexec_fn=die_with_parent,
+                                            env=self.environment())
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None and self.process.poll() is None else None
+
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
 
 
 class Action(enum.Enum):

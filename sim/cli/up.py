@@ -42,9 +42,9 @@ from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.admin import register_run, unregister_run
 from sim.cli.common import add_run_arguments, print_summary
 from sim.cli.plan import EXTERNAL_START_TIMEOUT_S, FAULT_STATE_FILE, Plan, Role, RunConfig, plan_run
-from sim.cli.process import T0_LINE, Child, external_vehicle_url
+from sim.cli.process import T0_LINE, external_vehicle_url
 from sim.cli.rundir import PRIVATE_UMASK, check_private, claim_run_dir, prepare_socket, unix_accepts, unix_socket_path
-from sim.cli.supervisor import Supervisor
+from sim.cli.supervisor import Child, Supervisor
 from sim.cli.view import start_viewer, stop_viewer
 from sim.network.acl import RUN_FILE, write_run_secrets
 from sim.results.completeness import launcher_verdict

@@ -93,3 +93,62 @@ def test_the_folder_rules_see_imports_inside_functions(tmp_path: Path) -> None:
     probe = tmp_path / "probe.py"
     probe.write_text("def f():\n    from sim.cli.up import Launcher\n    import bridge.link\n")
     assert {"sim.cli.up", "sim.cli.up.Launcher", "bridge.link"} <= _imported_modules(probe)
+
+
+def _module_name(path: Path, root: Path) -> str:
+    name = ".".join(path.relative_to(root).with_suffix("").parts)
+    return name.removesuffix(".__init__")
+
+
+def import_cycles(paths: list[Path], root: Path = ROOT) -> list[list[str]]:
+    """The import circles among ``paths``' modules (Tarjan's strongly connected components of the graph of every
+    import statement, those under ``if TYPE_CHECKING:`` included: a circle hidden there is still one)."""
+    modules = {_module_name(p, root): p for p in paths}
+    graph = {m: sorted(n for n in _imported_modules(p) if n in modules and n != m) for m, p in modules.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for module in modules:
+        if module not in index:
+            visit(module)
+    return cycles
+
+
+def test_no_production_module_imports_itself_back() -> None:
+    paths = [p for folder in ("agents", "bridge", "sim") for p in _files(folder)]
+    assert len(paths) > 100
+    assert import_cycles(paths) == []
+
+
+def test_the_circle_finder_finds_one_behind_type_checking(tmp_path: Path) -> None:
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "a.py").write_text("from pkg.b import B\n")
+    (package / "b.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.a import A\n")
+    (package / "c.py").write_text("import pkg.a\n")
+    assert import_cycles(sorted(package.glob("*.py")), tmp_path) == [["pkg.a", "pkg.b"]]
