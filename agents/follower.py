@@ -181,7 +181,8 @@ class Follower:
             "sliding": decision.sliding_norm, "feasible": decision.lyapunov_feasible,
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
             "weights": {f"{source}-{self.id}": held[1] for source, held in self.held.items()},
-            "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
+            "received": self.received, "rejected": {**self.rejected, **self.core.insider.counts()},
+            "fallbacks": self.fallbacks,
             "missed_deadlines": self.missed_deadlines, "late_ticks": self.late_ticks, "superseded": self.superseded,
             "silent_s": self._silent_s(self.settings.epoch) if realtime else 0.0,
             "vehicle": _jsonable(self.link.status()),
@@ -391,7 +392,8 @@ class Follower:
         """The final counters (``counters`` on status/<i>): what changed after the last status reaches the recorder."""
         counters = {
             "agent": self.id, "t": t_s, "pid": os.getpid(), "final": True, "received": self.received,
-            "rejected": dict(self.rejected), "fallbacks": self.fallbacks, "missed_deadlines": self.missed_deadlines,
+            "rejected": {**self.rejected, **self.core.insider.counts()}, "fallbacks": self.fallbacks,
+            "missed_deadlines": self.missed_deadlines,
             "late_ticks": self.late_ticks, "superseded": self.superseded,
         }
         self.bus.put(self.keys.status(self.id), wire.encode_report("counters", wire.COUNTER_FIELDS, counters))

@@ -3,18 +3,21 @@
 The reference simulation (``sim/world/reference.py``) and the follower process (``agents/follower.py``) both drive
 this class, so the distributed run computes exactly what the reference computes. It knows only what the paper
 lets follower i know: its own state, its in-neighbours' messages, and, if pinned, the leader's messages and its
-own displacement Delta_i; otherwise the relative displacements Delta_ij to its in-neighbours.
+own displacement Delta_i; otherwise the relative displacements Delta_ij to its in-neighbours. Beyond the paper, it
+checks what its in-neighbours send against the scenario and leaves a liar out (``agents.insider``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 
 import numpy as np
 
 from agents.estimate import Estimate
 from agents.ground import Ground, hold_altitude_input, lift_off_input
+from agents.insider import Detection, InsiderMonitor, resilient_neighbours
 from agents.models import UavTranslationalModel
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, message_age_s, observer_step
@@ -27,6 +30,8 @@ cannot fly a tilt (PX4 SIH freezes tilted; a real airframe tips)."""
 
 LONG_STEP_SUBSTEPS = 4
 """Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
+
+log = logging.getLogger(__name__)
 
 class FollowerCore:
     """Observers (eqs. 9-15) and MPC (problem 16) of follower i.
@@ -57,6 +62,12 @@ class FollowerCore:
             self.state_dim, self.spec.initial_dynamics_gain, self.spec.initial_displacement_gain
         )
         self.step_s = scenario.timing.observer_step_s
+        self.insider = InsiderMonitor(scenario, agent_id)
+        """The checks of the in-neighbours' messages and who is no longer trusted (``agents.insider``)."""
+        self.detections: list[Detection] = []
+        """New detections since the caller last took them (``take_detections``)."""
+        self.holding = False
+        """The last observer step had no trusted in-neighbour left (the safe hold, ``agents.insider``)."""
         self.observer_guards = 0
         """Observer steps whose result was not finite and was discarded (the estimates held instead)."""
         self.time_s = 0.0
@@ -112,8 +123,27 @@ class FollowerCore:
         else:
             target = message.displacement_estimate + self._relative_displacement[message.source]
         age_s = message_age_s(now_s, message.stamp_s, stamped_s, max_lead_s=max_lead_s)
+        detection = self.insider.check(message, now_s)
+        if detection is not None:
+            log.warning("INSIDER: follower %d: %s", self.id, detection.text())
+            self.detections.append(detection)
         return NeighbourEstimate(weight, message.leader_state_estimate, message.dynamics_matrix_estimate, target,
-                                 age_s=age_s)
+                                 age_s=age_s, source=message.source)
+
+    def take_detections(self) -> list[Detection]:
+        """The detections since the last call (for the process to report once)."""
+        taken, self.detections = self.detections, []
+        return taken
+
+    def _trusted(self, neighbours: list[NeighbourEstimate]) -> list[NeighbourEstimate]:
+        """The neighbour values the observers use: distrusted ones left out, the rest W-MSR-trimmed with what
+        is left of F (a detected liar uses one up); no trusted one left is the safe hold (``agents.insider``)."""
+        if not self.insider.distrusted and self.scenario.insider.trimmed_neighbours == 0:
+            return neighbours  # the paper's sums, untouched
+        kept = self.insider.leave_out(neighbours)
+        self.holding = bool(neighbours) and not kept
+        most = self.scenario.insider.trimmed_neighbours - len(self.insider.distrusted)
+        return resilient_neighbours(self.observer, kept, most, self.scenario.observer.delay_compensation)
 
     def step_observer(self, neighbours: list[NeighbourEstimate], step_s: float | None = None) -> None:
         """Advance the observers by h (or by ``step_s``) with the given held neighbour values.
@@ -130,13 +160,15 @@ class FollowerCore:
             length, long = step_s, True
             substeps *= max(1, min(LONG_STEP_SUBSTEPS, math.ceil(step_s / self.step_s - 1e-9)))
         stepped = observer_step(
-            self.observer, neighbours, self.spec.leader_state_gain, length,
+            self.observer, self._trusted(neighbours), self.spec.leader_state_gain, length,
             substeps=substeps,
             delay_compensation=self.scenario.observer.delay_compensation,
             adaptive_gains=self.scenario.observer.adaptive_gains,
             exact_leader_state=long,
         )
         self.time_s += length
+        if self.holding:
+            stepped = self.insider.held_state(stepped, self.time_s)
         if stepped.is_finite():
             self.observer = stepped
         else:

@@ -76,6 +76,8 @@ class NeighbourEstimate:
     displacement_target: np.ndarray
     age_s: float = 0.0
     """How old the leader-state estimate is at the start of the step (used by delay compensation)."""
+    source: int = -1
+    """The in-neighbour j it came from (0: the leader; -1: not said), for the insider checks (``agents.insider``)."""
 
 
 def message_age_s(now_s: float, stamp_s: float, stamped_s: float | None = None, *,

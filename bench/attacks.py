@@ -28,6 +28,11 @@ from an unknown system to vehicle 3, or posing as vehicle 3 to follower 3's brid
                         link (its API link when the run has no GCS links)
     mavlink-port-steal  binds follower 3's and vehicle 3's UDP ports beside them (SO_REUSEADDR, SO_REUSEPORT)
                         and reads what arrives
+
+The insider's lies (``INSIDER_ATTACKS``, ``bench.insider``; not chaos rows): follower 1's own login sends its own
+genuine estimates, in-bounds and well-formed, changed by one lie of ``bench.insider.lies`` (a leader-state
+bias, a displacement bias, a dynamics-matrix drift), each a little ahead in sequence so the genuine stream is
+superseded while it lasts. Only the receivers' consistency checks (``agents/insider.py``) can see them.
 """
 
 from __future__ import annotations
@@ -71,9 +76,9 @@ class Target:
 Sender = Callable[[Target, threading.Event], dict[str, Any]]
 
 
-def _session(target: Target) -> Bus:
-    """Secure: follower 1's own login (a compromised node); insecure: anonymous."""
-    credentials = target.out / "secrets" / "clients" / "node1.json5" if target.secure else None
+def _session(target: Target, node: int = 1) -> Bus:
+    """Secure: follower ``node``'s own login (a compromised node); insecure: anonymous."""
+    credentials = target.out / "secrets" / "clients" / f"node{node}.json5" if target.secure else None
     return Bus(target.endpoint, connect_timeout_s=10.0, config_file=credentials)
 
 
@@ -119,6 +124,52 @@ def forged_estimate(target: Target, stop: threading.Event) -> dict[str, Any]:
             bus.put(f"{target.root}/tx/1", msgpack.packb(obj, use_bin_type=True))
 
         return {"rounds": _rounds(stop, one_round), "captured": bool(genuine)}
+
+
+INSIDER_SEQUENCE_LEAD = 50
+"""The insider's messages carry the genuine sequence number plus this (1 s of the genuine stream at h = 20 ms):
+every genuine message is older than the lie last sent, so only the lie is heard."""
+
+
+def insider_lie(kind: str, size: float, duration_s: float = ATTACK_S, liar: int = 1) -> Sender:
+    """A sender of node ``liar``'s genuine estimates with lie ``kind`` of ``size`` (``bench.insider.lies``) for
+    ``duration_s`` from its start, one lie per genuine message, with the liar's own login."""
+    from bench.insider.lies import lied  # bench.insider imports the simulation: only when an insider is run
+
+    def sender(target: Target, stop: threading.Event) -> dict[str, Any]:
+        with _session(target, liar) as bus:
+            key = f"{target.root}/tx/{liar}"
+            ours: set[int] = set()
+            newest: list[dict[str, Any]] = []
+
+            def take(_key: str, payload: bytes) -> None:
+                with contextlib.suppress(Exception):
+                    obj = msgpack.unpackb(payload)
+                    if isinstance(obj, dict) and obj.get("k") == "est" and obj.get("seq") not in ours:
+                        newest[:] = [obj]
+
+            bus.subscribe(key, take)
+            started = time.monotonic()
+            end = started + duration_s
+            sent, last = 0, None
+            while time.monotonic() < end and not stop.is_set():
+                genuine = newest[0] if newest else None
+                if genuine is not None and genuine.get("seq") != last:
+                    last = genuine["seq"]
+                    arrays = [np.frombuffer(genuine[name][1], dtype="<f8").reshape(genuine[name][0])
+                              for name in ("xi", "S", "D")]
+                    obj = dict(genuine)
+                    for name, value in zip(("xi", "S", "D"), lied(kind, size, time.monotonic() - started, *arrays),
+                                           strict=True):
+                        obj[name] = [list(value.shape), np.ascontiguousarray(value, dtype="<f8").tobytes()]
+                    obj["seq"] = int(genuine["seq"]) + INSIDER_SEQUENCE_LEAD
+                    ours.add(obj["seq"])
+                    bus.put(key, msgpack.packb(obj, use_bin_type=True))
+                    sent += 1
+                stop.wait(0.002)
+            return {"lies": sent, "kind": kind, "size": size, "liar": liar, "lasted_s": time.monotonic() - started}
+
+    return sender
 
 
 def forged_status(target: Target, stop: threading.Event) -> dict[str, Any]:
@@ -377,3 +428,10 @@ ATTACKS: dict[str, tuple[Sender, bool]] = {
 }
 """name -> (sender, also run ``--insecure``: where the logins, the access control or MAVLink signing are the
 defence; the others are refused by the wire's own checks either way)."""
+
+INSIDER_ATTACKS: dict[str, tuple[str, float]] = {
+    "insider-leader-state": ("leader-state", 10.0),
+    "insider-displacement": ("displacement", 5.0),
+    "insider-dynamics": ("dynamics", 0.02),
+}
+"""name -> the lie of ``bench.insider.lies`` and its size (the issue's): ``insider_lie(*INSIDER_ATTACKS[name])``."""

@@ -11,6 +11,7 @@ from agents.scenario.model import (
     VEHICLE_PROFILES,
     AgentSpec,
     Edge,
+    InsiderOptions,
     MpcOptions,
     NetworkFault,
     Scenario,
@@ -20,7 +21,7 @@ from agents.scenario.model import (
 from agents.scenario.parse import parse_scenario
 
 __all__ = [
-    "BUILTIN_SCENARIO_DIR", "LEADER_ID", "VEHICLE_KINDS", "VEHICLE_PROFILES", "AgentSpec", "Edge", "MpcOptions",
-    "NetworkFault", "Scenario", "Timing", "WeightFault", "builtin_scenarios", "load_scenario", "parse_scenario",
-    "resolve_scenario",
+    "BUILTIN_SCENARIO_DIR", "LEADER_ID", "VEHICLE_KINDS", "VEHICLE_PROFILES", "AgentSpec", "Edge", "InsiderOptions",
+    "MpcOptions", "NetworkFault", "Scenario", "Timing", "WeightFault", "builtin_scenarios", "load_scenario",
+    "parse_scenario", "resolve_scenario",
 ]

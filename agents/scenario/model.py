@@ -163,6 +163,27 @@ class ObserverOptions:
 
 
 @dataclass(frozen=True)
+class InsiderOptions:
+    """Insider detection and containment (beyond the paper, which assumes honest neighbours: docs/resilience.md,
+    "Insiders"). Tolerances are in the units of the estimates they bound (state units, per entry)."""
+
+    detect: bool = False
+    """Check every in-neighbour's estimates against the scenario (``agents.insider``) and stop trusting a liar."""
+    trimmed_neighbours: int = 0
+    """F of the W-MSR trimming: per entry, up to F neighbour values above and F below the follower's own are left
+    out of the local errors (8), (10), (13a). 0: none (the paper's sums); F > 0 needs 2F+1 in-neighbours each."""
+    leader_state_tolerance: float = 1.0
+    """Once settled, a neighbour's xi_hat_j may be this far (max entry) from the leader's trajectory."""
+    dynamics_tolerance: float = 0.02
+    """Once settled, a neighbour's S_hat_j may be this far (max entry) from S_0."""
+    displacement_tolerance: float = 0.5
+    """Once settled, a neighbour's Delta_hat_j may be this far (max entry) from its Delta_j."""
+    settle_s: float = 30.0
+    """By this run time (and this long after a neighbour restarts) every neighbour's estimates must be within their
+    tolerances; until they settle (within half of it, or at this time) only the scenario's envelopes bound them."""
+
+
+@dataclass(frozen=True)
 class MpcOptions:
     """Solver and fallback settings of problem (16) and Lemma 1."""
 
@@ -263,6 +284,7 @@ class Scenario:
     weight_faults: tuple[WeightFault, ...] = ()
     network_faults: tuple[NetworkFault, ...] = ()
     observer: ObserverOptions = field(default_factory=ObserverOptions)
+    insider: InsiderOptions = field(default_factory=InsiderOptions)
     mpc: MpcOptions = field(default_factory=MpcOptions)
     runtime: Runtime = field(default_factory=Runtime)
     vehicles: Vehicles = field(default_factory=Vehicles)

@@ -28,6 +28,7 @@ from agents.scenario.model import (
     VEHICLE_PROFILES,
     AgentSpec,
     Edge,
+    InsiderOptions,
     MpcOptions,
     NetworkFault,
     ObserverOptions,
@@ -95,6 +96,7 @@ def parse_scenario(data: dict[str, Any], source_path: str = "") -> Scenario:
     faults_table.finish()
 
     observer = _parse_observer(root.table("observer", {}))
+    insider = _parse_insider(root.table("insider", {}), edges, len(agents))
     mpc = _parse_mpc(root.table("mpc", {}))
     runtime = _parse_runtime(root.table("runtime", {}))
     vehicles = _parse_vehicles(root.table("vehicles", {}))
@@ -104,7 +106,7 @@ def parse_scenario(data: dict[str, Any], source_path: str = "") -> Scenario:
         name=name, description=description, seed=seed, timing=timing,
         leader_dynamics_matrix=leader_dynamics_matrix, leader_initial_state=leader_initial_state,
         agents=agents, edges=edges, weight_faults=weight_faults, network_faults=network_faults,
-        observer=observer, mpc=mpc, runtime=runtime, vehicles=vehicles, source_path=source_path,
+        observer=observer, insider=insider, mpc=mpc, runtime=runtime, vehicles=vehicles, source_path=source_path,
     )
 
 
@@ -352,6 +354,31 @@ def _parse_observer(o: _Table) -> ObserverOptions:
         adaptive_gains=o.boolean("adaptive_gains", ObserverOptions.adaptive_gains),
     )
     o.finish()
+    return options
+
+
+def _parse_insider(t: _Table, edges: tuple[Edge, ...], num_followers: int) -> InsiderOptions:
+    """[insider]: the detection's tolerances and the trimming's F, with the graph redundancy F needs."""
+    d = InsiderOptions()
+    options = InsiderOptions(
+        detect=t.boolean("detect", d.detect),
+        trimmed_neighbours=t.integer("trimmed_neighbours", d.trimmed_neighbours, minimum=0, maximum=num_followers),
+        leader_state_tolerance=t.number("leader_state_tolerance", d.leader_state_tolerance, positive=True),
+        dynamics_tolerance=t.number("dynamics_tolerance", d.dynamics_tolerance, positive=True),
+        displacement_tolerance=t.number("displacement_tolerance", d.displacement_tolerance, positive=True),
+        settle_s=t.number("settle_s", d.settle_s, positive=True),
+    )
+    t.finish()
+    f = options.trimmed_neighbours
+    if f > 0:
+        # W-MSR leaves out up to 2F values per entry: with fewer than 2F+1 in-neighbours nothing may remain.
+        for i in range(1, num_followers + 1):
+            count = sum(1 for e in edges if e.target == i)
+            if count < 2 * f + 1:
+                raise ScenarioError(t.key("trimmed_neighbours"),
+                                    f"W-MSR trimming of F = {f} needs at least 2F+1 = {2 * f + 1} in-neighbours per "
+                                    f"follower; follower {i} has {count} (a graph without that redundancy can only "
+                                    f"detect and hold: trimmed_neighbours = 0)")
     return options
 
 

@@ -340,7 +340,8 @@ class Launch:
         print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
         print_summary(summary, c.out)
         if problems and end_of_run:
-            raise SwarmError(f"results incomplete ({summary_path}: completeness): {'; '.join(problems)}")
+            verdict = "compromised" if summary["completeness"].get("compromised") else "incomplete"  # agents.insider
+            raise SwarmError(f"results {verdict} ({summary_path}: completeness): {'; '.join(problems)}")
 
 
 class StopSignal(threading.Event):

@@ -17,6 +17,10 @@ explained by what the statuses around it say:
 the tolerance (``tolerance_rows``: 0 in lockstep, which is deterministic; in realtime 1 % of the expected rows,
 rounded up: a loaded machine can make a follower hear the realtime epoch late and miss its first instant).
 Pure: it takes the accepted statuses and health reports as values.
+
+An insider (``agents.insider``) is a verdict of its own: a follower that stopped trusting an in-neighbour says so
+in its status's ``rejected`` counts (``insider-<j>``); ``insider_summary`` collects who and from when, and
+``launcher_verdict`` calls such a run ``compromised`` (a problem: `swarm up` exits non-zero).
 """
 
 from __future__ import annotations
@@ -30,6 +34,36 @@ from agents.scenario import Scenario
 UNACCOUNTED_CAUSES = ("lost", "start", "end")
 REALTIME_TOLERANCE = 0.01
 """Realtime: the fraction of a follower's expected rows that may be missing without a recorded cause."""
+
+
+INSIDER_PREFIX = "insider-"
+"""A follower's ``rejected`` count under ``insider-<j>``: the steps it left in-neighbour j's messages out."""
+
+
+def suspects(rejected: Mapping[str, Any]) -> list[int]:
+    """The in-neighbours a follower's ``rejected`` counts say it no longer trusts."""
+    return sorted(int(k[len(INSIDER_PREFIX):]) for k in rejected
+                  if isinstance(k, str) and k.startswith(INSIDER_PREFIX) and k[len(INSIDER_PREFIX):].isdigit())
+
+
+def insider_summary(statuses: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """summary.json's ``insider``: each (follower, distrusted neighbour) with the run time of the first status
+    that said so (within one MPC period of the detection), and every node so accused."""
+    first: dict[tuple[int, int], float] = {}
+    for s in statuses:
+        for j in suspects(s.get("rejected", {})):
+            key = (int(s["agent"]), j)
+            first[key] = min(first.get(key, math.inf), float(s["t"]))
+    detections = [{"follower": i, "neighbour": j, "reported_at_s": round(t, 3)}
+                  for (i, j), t in sorted(first.items(), key=lambda item: (item[1], item[0]))]
+    return {"detected": bool(detections), "accused": sorted({j for _, j in first}), "detections": detections}
+
+
+def insider_events(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The detections as events for events.jsonl (beside the proxy's fault events)."""
+    return [{"k": "insider", "t": d["reported_at_s"], "follower": d["follower"], "neighbour": d["neighbour"],
+             "text": f"follower {d['follower']} no longer trusts node {d['neighbour']}"}
+            for d in summary.get("detections", [])]
 
 
 def _key(t_s: float) -> int:
@@ -170,6 +204,12 @@ def launcher_verdict(summary: dict[str, Any], processes: dict[str, dict[str, Any
                  for name, p in processes.items() if p.get("gave_up")]
     if stop_reason != "end of run":
         problems.append(f"the run did not end normally: {stop_reason}")
+    insider = summary.get("insider", {})
+    if insider.get("detected"):
+        completeness["compromised"] = True
+        first = insider["detections"][0]
+        problems.append(f"compromised: an insider was detected (nodes {insider['accused']} distrusted; first: "
+                        f"follower {first['follower']} at t = {first['reported_at_s']:g} s)")
     completeness["problems"] = problems
     completeness["complete"] = not problems
     return problems

@@ -30,7 +30,7 @@ from agents.errors import WireError
 from agents.leader_core import VirtualLeader
 from agents.observer import expm
 from agents.scenario import Scenario
-from sim.results.completeness import run_completeness
+from sim.results.completeness import insider_events, insider_summary, run_completeness
 from sim.results.journal import KIND_MESSAGE, KIND_REJECTION, Journal, Record
 from sim.results.runlog import RunLog
 
@@ -280,7 +280,7 @@ class Recorder:
     def write(self, out: Path, duration_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         out.mkdir(parents=True, exist_ok=True)
         with (out / "events.jsonl").open("w") as handle:
-            for event in self.events:
+            for event in self.events + insider_events(insider_summary(self.statuses)):
                 handle.write(json.dumps({k: v for k, v in event.items() if k != "v"}) + "\n")
         info = self.summary_extra()
         info.update(extra or {})
@@ -290,6 +290,7 @@ class Recorder:
         """What summary.json has beyond the reference's: messages, fault events, realtime counters (realtime)."""
         info: dict[str, Any] = {"messages": self.messages(), "fault_events": [
             {k: v for k, v in e.items() if k not in ("v", "k")} for e in self.events]}
+        info["insider"] = insider_summary(self.statuses)  # agents.insider: who stopped trusting whom, when
         info["completeness"] = run_completeness(self.scenario, self.mode, self.duration_s, self.statuses,
                                                 self.health_times)
         info["recorder"] = dict(self.assembly)

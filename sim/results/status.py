@@ -19,6 +19,7 @@ import numpy as np
 from agents import wire
 from agents.errors import WireError
 from agents.scenario import Scenario
+from sim.results.completeness import suspects
 from sim.results.journal import Backlog
 from sim.results.recorder import LeaderTruth, health_agent, valid_counters, valid_status
 
@@ -131,6 +132,7 @@ class StatusBoard:
                         "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
                         "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
                         "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
+                        "distrusts": suspects(s["rejected"]),  # agents.insider: in-neighbours it left out
                         "weights": s.get("weights", {}),
                     })
                 out.append(row)
@@ -162,7 +164,7 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
     """The live status table."""
     lines = [header, f"{'agent':>5} {'state':>11} {'pid':>7} {'rst':>3} {'t [s]':>7} {'formation':>10} "
                      f"{'leader':>10} {'dynamics':>10} {'displace':>10} {'solve ms':>8} {'fallbk':>6} "
-                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6}  vehicle"]
+                     f"{'msgs in':>7} {'dropped':>7} {'reject':>6} {'distrust':>8}  vehicle"]
     def num(r: dict[str, Any], key: str, fmt: str) -> str:
         v = r.get(key)
         if isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
@@ -175,9 +177,17 @@ def format_table(rows: list[dict[str, Any]], header: str) -> str:
             f"{num(r, 't_s', '7.2f')} {num(r, 'formation_error', '10.3e')} {num(r, 'leader_state_error', '10.3e')} "
             f"{num(r, 'dynamics_error', '10.3e')} {num(r, 'displacement_error', '10.3e')} {num(r, 'solve_ms', '8.3f')} "
             f"{num(r, 'fallbacks', '6d')} {num(r, 'messages_in', '7d')} {num(r, 'dropped', '7d')} "
-            f"{num(r, 'rejected', '6d')}  {r.get('vehicle', '-')}"
+            f"{num(r, 'rejected', '6d')} {_distrust_text(r):>8}  {r.get('vehicle', '-')}"
         )
     return "\n".join(lines)
+
+
+def _distrust_text(row: dict[str, Any]) -> str:
+    """The in-neighbours a follower no longer trusts (``agents.insider``), ``-`` for none: ``!1,3``."""
+    nodes = row.get("distrusts")
+    if not isinstance(nodes, list) or not nodes:
+        return "-"
+    return "!" + ",".join(str(j) for j in nodes)[:7]
 
 
 def _state_text(row: dict[str, Any]) -> str:

@@ -1,0 +1,253 @@
+"""The insider checks, W-MSR trimming and containment of agents/insider.py, and their scenario options and verdict.
+
+The lies are those of issue 19, item 5 (bench.insider.lies): on today's main a 10 m leader-state bias moved
+Example 2's followers 2-5 by 7.8-8.8 m with no warning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agents.errors import ScenarioError
+from agents.estimate import Estimate
+from agents.insider import InsiderMonitor, LeaderTrajectory, resilient_neighbours, trimmed
+from agents.leader_core import VirtualLeader
+from agents.observer import NeighbourEstimate, ObserverState
+from agents.scenario import Scenario, load_scenario, parse_scenario
+from bench.insider.lies import Lie
+from bench.insider.sweep import run_lie
+from sim.results.completeness import insider_summary, launcher_verdict, suspects
+from sim.results.status import format_table
+from sim.world.reference import ClosedLoop
+from tests.conftest import SCENARIOS
+
+
+@pytest.fixture(scope="module")
+def redundant() -> Scenario:
+    return load_scenario(SCENARIOS / "ex2_redundant.toml")
+
+
+# ------------------------------------------------------------------------------------------------ W-MSR trimming
+def test_trimming_leaves_out_the_largest_above_and_the_smallest_below_own() -> None:
+    own = np.array([1.5, 0.0])
+    values = np.array([[5.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    # Column 0: above own are 5 and 2 (5 is the largest: out), below is 1 (out); column 1: all equal own, kept.
+    np.testing.assert_array_equal(trimmed(own, values, 1), [[1.5, 0.0], [1.5, 0.0], [2.0, 0.0]])
+    assert trimmed(own, values, 0) is values  # F = 0: the paper's sums, untouched
+
+
+def test_trimming_keeps_every_value_within_the_honest_ones_whatever_one_liar_sends() -> None:
+    """The W-MSR property (LeBlanc et al. 2013): with at most F liars among >= 2F+1 values, every value kept lies
+    in the hull of the honest values and the own one. Exact comparisons: trimming only moves values."""
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        honest = rng.normal(size=(3, 4))
+        own = rng.normal(size=4)
+        lie = rng.normal(scale=100.0, size=(1, 4))
+        values = np.concatenate([honest[:2], lie]) if rng.random() < 0.5 else np.concatenate([lie, honest[:2]])
+        kept = trimmed(own, values, 1)
+        low = np.minimum(honest[:2].min(axis=0), own)
+        high = np.maximum(honest[:2].max(axis=0), own)
+        assert np.all(kept >= low) and np.all(kept <= high)
+
+
+def test_resilient_neighbours_never_trim_the_leader_and_replace_a_liar_by_the_own_value() -> None:
+    own = ObserverState(np.ones(2), np.zeros((2, 2)), np.zeros(2), 1.0, 1.0)
+    leader = NeighbourEstimate(1.0, np.full(2, 50.0), np.eye(2), np.zeros(2), source=0)
+    honest = [NeighbourEstimate(1.0, np.full(2, v), np.zeros((2, 2)), np.zeros(2), source=s)
+              for s, v in ((1, 1.2), (2, 0.9))]
+    liar = NeighbourEstimate(1.0, np.full(2, 1e3), np.zeros((2, 2)), np.zeros(2), source=3)
+    out = resilient_neighbours(own, [leader, *honest, liar], 1, delay_compensation=False)
+    assert out[0] is leader  # 50 is the most extreme value, but the b_i term is never trimmed
+    by_source = {nb.source: nb for nb in out}
+    np.testing.assert_array_equal(by_source[3].leader_state_estimate, own.leader_state_estimate)
+    np.testing.assert_array_equal(by_source[1].leader_state_estimate, [1.2, 1.2])  # 1.2 < 1e3: kept
+    np.testing.assert_array_equal(by_source[2].leader_state_estimate, own.leader_state_estimate)  # lowest below
+
+
+# ------------------------------------------------------------------------------------------------ the checks
+def _message(source: int, t_s: float, xi: np.ndarray, s: np.ndarray, d: np.ndarray) -> Estimate:
+    return Estimate(source, t_s, xi, s, d)
+
+
+def test_the_leader_trajectory_is_the_leader_process_own(ex2: Scenario) -> None:
+    """The follower's prediction of xi_0(t) is what the leader publishes: the same recursion, so equal to the
+    bit on the tick grid; half-way between two ticks the flow is within 1e-3 of their midpoint (this leader moves
+    at most ~3 m/s, curving slowly: the midpoint's error over 20 ms is ~1e-4)."""
+    trajectory = LeaderTrajectory(ex2)
+    leader = VirtualLeader(ex2.leader_dynamics_matrix, ex2.leader_initial_state, ex2.timing.observer_step_s)
+    for _ in range(1234):
+        leader.advance()
+    np.testing.assert_array_equal(trajectory.at(1234 * ex2.timing.observer_step_s), leader.state)
+    between = trajectory.at(1234.5 * ex2.timing.observer_step_s)
+    leader.advance()
+    assert np.max(np.abs(between - 0.5 * (leader.state + trajectory.at(1234 * 0.02)))) < 1e-3  # on the way
+
+
+def test_a_settled_neighbour_that_jumps_is_distrusted_at_once(ex2: Scenario) -> None:
+    monitor = InsiderMonitor(ex2, 2)
+    trajectory = LeaderTrajectory(ex2)
+    d1 = ex2.agent(1).displacement
+    for k in range(200):  # 4 s of an honest, converged follower 1: everything settles (2 s dwell)
+        t = 0.02 * k
+        assert monitor.check(_message(1, t, trajectory.at(t), ex2.leader_dynamics_matrix, d1), t) is None
+    t = 4.0
+    lie = trajectory.at(t) + np.array([10.0, 0, 0, 0, 0, 0])
+    detection = monitor.check(_message(1, t, lie, ex2.leader_dynamics_matrix, d1), t)
+    assert detection is not None and detection.neighbour == 1 and detection.t_s == t
+    assert detection.check == "leader state beyond tolerance" and detection.residual == pytest.approx(10.0)
+    assert not monitor.trusts(1) and monitor.counts() == {"insider-1": 1}
+
+
+def test_before_settling_only_the_scenario_envelopes_bound_a_neighbour(ex2: Scenario) -> None:
+    monitor = InsiderMonitor(ex2, 2)
+    zero = np.zeros(6)
+    # An honest start (zero estimates) is inside every envelope.
+    assert monitor.check(_message(1, 0.0, zero, np.zeros((6, 6)), zero), 0.0) is None
+    # S_0's (0, 3) entry is 1: an S_hat_j entry of 1.5 is outside [0 - tol, 1 + tol] (eq. 11 from zero).
+    s = np.zeros((6, 6))
+    s[0, 3] = 1.5
+    detection = monitor.check(_message(1, 0.02, zero, s, zero), 0.02)
+    assert detection is not None and detection.check == "dynamics matrix outside the scenario's envelope"
+
+
+def test_a_neighbour_displacement_beyond_the_formation_extent_is_refused(ex2: Scenario) -> None:
+    monitor = InsiderMonitor(ex2, 2)
+    # Delta_hat_1 - Delta_1 must lie in the hull of 0 and every -Delta_k, widened by 0.5: x in [-2.0, 2.0].
+    d = ex2.agent(1).displacement + np.array([5.0, 0, 0, 0, 0, 0])
+    detection = monitor.check(_message(1, 0.0, np.zeros(6), np.zeros((6, 6)), d), 0.0)
+    assert detection is not None and detection.check == "displacement outside the scenario's envelope"
+
+
+def test_a_neighbour_that_never_settles_is_distrusted_at_settle_s(ex2: Scenario) -> None:
+    monitor = InsiderMonitor(ex2, 2)
+    d1 = ex2.agent(1).displacement
+    t = ex2.insider.settle_s
+    xi = LeaderTrajectory(ex2).at(t) + 0.9 * 2  # 1.8 > the 1.0 tolerance, well inside the reachable set
+    assert monitor.check(_message(1, t - 1.0, xi, ex2.leader_dynamics_matrix, d1), t - 1.0) is None
+    detection = monitor.check(_message(1, t, xi, ex2.leader_dynamics_matrix, d1), t)
+    assert detection is not None and detection.check == "leader state did not settle by 30 s"
+
+
+def test_a_restarted_neighbour_settles_again(ex2: Scenario) -> None:
+    """A restarted follower sends zero estimates again (its observers start over): not a lie."""
+    monitor = InsiderMonitor(ex2, 2)
+    trajectory = LeaderTrajectory(ex2)
+    d1 = ex2.agent(1).displacement
+    for k in range(200):
+        t = 0.02 * k
+        monitor.check(_message(1, t, trajectory.at(t), ex2.leader_dynamics_matrix, d1), t)
+    zero = np.zeros(6)
+    assert monitor.check(_message(1, 4.0, zero, np.zeros((6, 6)), zero), 4.0) is None
+    assert monitor.trusts(1)
+
+
+def test_a_lying_leader_login_is_caught_too(ex2: Scenario) -> None:
+    monitor = InsiderMonitor(ex2, 1)
+    xi = LeaderTrajectory(ex2).at(0.0)
+    assert monitor.check(_message(0, 0.0, xi, ex2.leader_dynamics_matrix, np.zeros(6)), 0.0) is None
+    detection = monitor.check(_message(0, 0.02, xi + 2.0, ex2.leader_dynamics_matrix, np.zeros(6)), 0.02)
+    assert detection is not None and detection.neighbour == 0
+
+
+# ------------------------------------------------------------------------------------------------ scenario options
+def _ex2_data(ex2: Scenario, **insider: object) -> dict:
+    import tomllib
+
+    data = tomllib.loads((SCENARIOS / "ex2.toml").read_text())
+    data["insider"] = {**data["insider"], **insider}
+    return data
+
+
+def test_trimming_without_the_graph_redundancy_fails_at_load_with_the_key_and_the_rule(ex2: Scenario) -> None:
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_ex2_data(ex2, trimmed_neighbours=1))
+    assert err.value.key == "insider.trimmed_neighbours"
+    assert "2F+1 = 3 in-neighbours" in err.value.rule and "follower 1 has 1" in err.value.rule
+
+
+@pytest.mark.parametrize(("key", "value", "rule"), [
+    ("leader_state_tolerance", 0.0, "must be positive"),
+    ("settle_s", -1.0, "must be positive"),
+    ("trimmed_neighbours", -1, ">= 0"),
+    ("trimmed_neighbours", 1.5, "must be an integer"),
+    ("tolerance", 1.0, "unknown key"),
+])
+def test_bad_insider_values_fail_at_load(ex2: Scenario, key: str, value: object, rule: str) -> None:
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_ex2_data(ex2, **{key: value}))
+    assert err.value.key == f"insider.{key}" and rule in err.value.rule
+
+
+def test_the_redundant_scenario_is_ex2_on_another_graph(ex2: Scenario, redundant: Scenario) -> None:
+    assert redundant.insider.trimmed_neighbours == 1 and redundant.insider.detect
+    assert all(len(redundant.in_edges(a.id)) >= 3 for a in redundant.agents)
+    for a, b in zip(ex2.agents, redundant.agents, strict=True):
+        np.testing.assert_array_equal(a.displacement, b.displacement)
+        np.testing.assert_array_equal(a.initial_state, b.initial_state)
+    np.testing.assert_array_equal(ex2.leader_dynamics_matrix, redundant.leader_dynamics_matrix)
+    assert [f.edge for f in ex2.weight_faults] == [f.edge for f in redundant.weight_faults]
+
+
+# ------------------------------------------------------------------------------------------------ closed loop
+def test_honest_neighbours_change_no_number_of_example_2(ex2: Scenario) -> None:
+    """Detection on (as shipped) and off give the same observers bit for bit: it only ever leaves a liar out."""
+    off = dataclasses.replace(ex2, insider=dataclasses.replace(ex2.insider, detect=False))
+    loops = [ClosedLoop(sc, seed=1, closed_loop=False) for sc in (ex2, off)]
+    for loop in loops:
+        loop.start()
+        for _ in range(500):
+            loop.step()
+    for on_f, off_f in zip(loops[0].followers, loops[1].followers, strict=True):
+        assert not on_f.insider.distrusted
+        for name in ("leader_state_estimate", "dynamics_matrix_estimate", "displacement_estimate"):
+            np.testing.assert_array_equal(getattr(on_f.observer, name), getattr(off_f.observer, name))
+
+
+@pytest.mark.parametrize(("kind", "size"), [("leader-state", 10.0), ("displacement", 5.0), ("dynamics", 0.02)])
+def test_the_issue_lies_are_caught_within_2_s_and_contained(kind: str, size: float, ex2: Scenario,
+                                                            redundant: Scenario) -> None:
+    """Issue 19 item 5's lies from follower 1 at t = 23 s, reference closed loop. On the redundant graph the honest
+    followers stay within 0.5 m of formation (the target); on ex2 (no redundancy: detection and hold) too."""
+    for scenario in (ex2, redundant):
+        result = run_lie(scenario, Lie(kind, size), end_s=29.0)
+        assert result["detected"] and result["time_to_detect_s"] <= 2.0, result
+        assert result["all_out_neighbours_s"] <= 2.0, result
+        assert result["false_alarms"] == [], result
+        assert result["honest_max_error_m"] < 0.5, result
+
+
+def test_a_lie_within_the_tolerances_is_trimmed_on_the_redundant_graph(redundant: Scenario, ex2: Scenario) -> None:
+    """A 0.5 m leader-state bias is within the 1 m tolerance: not detected. W-MSR trims it where the graph allows
+    (honest error stays at the converged floor, < 0.05 m); on ex2 it goes through (> 0.3 m): what trimming buys."""
+    lie = Lie("leader-state", 0.5)
+    trimmed_run = run_lie(redundant, lie, end_s=31.0)
+    assert not trimmed_run["detected"] and trimmed_run["honest_max_error_m"] < 0.05, trimmed_run
+    through = run_lie(ex2, lie, end_s=31.0)
+    assert not through["detected"] and through["honest_max_error_m"] > 0.3, through
+
+
+# ------------------------------------------------------------------------------------------------ reporting
+def test_the_verdict_of_a_run_with_a_detection_is_compromised() -> None:
+    statuses = [{"agent": 2, "t": 23.8, "rejected": {"insider-1": 3, "stale": 1}},
+                {"agent": 3, "t": 23.6, "rejected": {"insider-1": 1}},
+                {"agent": 4, "t": 23.6, "rejected": {"stale": 2}}]
+    summary = {"insider": insider_summary(statuses), "completeness": {"rows_complete": True, "problems": []}}
+    assert summary["insider"]["accused"] == [1]
+    assert summary["insider"]["detections"][0] == {"follower": 3, "neighbour": 1, "reported_at_s": 23.6}
+    problems = launcher_verdict(summary, {}, "end of run", [])
+    assert summary["completeness"]["compromised"] and not summary["completeness"]["complete"]
+    assert problems and problems[0].startswith("compromised")
+    honest = {"insider": insider_summary(statuses[2:]), "completeness": {"rows_complete": True, "problems": []}}
+    assert launcher_verdict(honest, {}, "end of run", []) == [] and honest["completeness"]["complete"]
+
+
+def test_the_status_table_shows_whom_a_follower_distrusts() -> None:
+    assert suspects({"insider-1": 4, "insider-12": 1, "insider-x": 1, "stale": 3}) == [1, 12]
+    row = {"agent": 2, "state": "live", "restarts": 0, "distrusts": [1], "vehicle": "-"}
+    table = format_table([row, {**row, "agent": 3, "distrusts": []}], "header")
+    assert "distrust" in table.splitlines()[1]
+    assert " !1 " in table.splitlines()[2] and " !1 " not in table.splitlines()[3]
