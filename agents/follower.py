@@ -124,6 +124,7 @@ class Follower:
         except WireError as exc:
             self._reject(exc.reason)
             return
+        self.core.insider.incarnation(source, message.incarnation, message.estimate.stamp_s)  # a restart settles again
         stamped = None if arrival is None or arrival.stamped_monotonic_s is None else \
             arrival.stamped_monotonic_s - self.settings.epoch
         self.held[source] = (message.estimate, weight, stamped)

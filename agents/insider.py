@@ -17,12 +17,12 @@ So per neighbour and message, the residuals (largest entry, in the estimate's ow
 at the message's stamp t_j. Until a residual has settled (stayed below half its tolerance for 2 s) the envelopes
 alone bound it: the leader's reachable set (within 2 max_t |xi_0(t)| + tolerance of its trajectory) and the hulls
 above widened by the tolerance. Once settled it must stay within its tolerance, and by ``settle_s`` it must be
-within its tolerance (and is settled from then on); again after the neighbour restarts (its estimates are back
-at zero). The leader's own message must match xi_0(t_0) and S_0 from the start. A neighbour that breaks a bound
-is distrusted for the rest of the run: its terms leave the sums (8), (10), (13a), and a follower left with no
-trusted in-neighbour holds: its estimates become its own prediction from the scenario (xi_0(t), S_0, Delta_i),
-so nothing a liar put into them within the tolerances before it was caught stays, and its own out-neighbours
-see it consistent.
+within its tolerance (and is settled from then on); again after the neighbour restarts (a new incarnation on
+the wire: its estimates start again from zero). The leader's own message must match xi_0(t_0) and S_0 from the
+start. A neighbour that breaks a bound is distrusted for the rest of the run: its terms leave the sums (8),
+(10), (13a), and a follower left with no trusted in-neighbour holds: its estimates become its own prediction
+from the scenario (xi_0(t), S_0, Delta_i), so nothing a liar put into them within the tolerances before it was
+caught stays, and its own out-neighbours see it consistent.
 
 W-MSR trimming (LeBlanc, Zhang, Koutsoukos, Sundaram, "Resilient asymptotic consensus in robust networks",
 2013), for lies too small to be detected: per entry, among the trusted follower neighbours' values, the F
@@ -47,8 +47,8 @@ REACHABLE_SET_FACTOR = 2.0
 """Before it settles, a neighbour's xi_hat_j may be this many times the leader's largest state entry (plus the
 tolerance) from the leader's trajectory: it starts at zero, one such distance away, and may overshoot."""
 MAX_RESTARTS = 3
-"""How many times a neighbour may come back with initial (zero) estimates and settle again (a restarted
-process); a liar faking restarts gains at most this many settling windows."""
+"""How many times a neighbour may come back as a new process (incarnation) and settle again; a liar faking
+restarts gains at most this many settling windows."""
 SETTLE_FRACTION = 0.5
 """A residual has settled once it is below this fraction of its tolerance (hysteresis: no honest flapping)..."""
 SETTLE_DWELL_S = 2.0
@@ -104,6 +104,7 @@ class _Neighbour:
     below_since: dict[str, float] = field(default_factory=dict)
     """Per quantity, since when its residual has stayed below half its tolerance (not yet settled)."""
     restarts: int = 0
+    incarnation: int | None = None
     last_stamp_s: float | None = None
     left_out: int = 0
     """Steps its (distrusted) message was left out of the observers."""
@@ -127,6 +128,18 @@ class InsiderMonitor:
         self._neighbours: dict[int, _Neighbour] = {}
         self.distrusted: dict[int, Detection] = {}
         """In-neighbour -> why it is no longer trusted (in order of detection)."""
+
+    def incarnation(self, source: int, incarnation: int, t_s: float) -> None:
+        """A message of ``source``'s process ``incarnation`` (the wire's: its start time) arrived at run time
+        ``t_s``: a new one is a restarted process, whose observers start again from zero, so its estimates
+        settle again from ``t_s`` (at most ``MAX_RESTARTS`` times: the liar has the login and could fake it)."""
+        nb = self._neighbours.setdefault(source, _Neighbour())
+        if nb.incarnation is not None and incarnation != nb.incarnation and nb.restarts < MAX_RESTARTS:
+            nb.restarts += 1
+            nb.settled.clear()
+            nb.below_since.clear()
+            nb.window_start_s = t_s
+        nb.incarnation = incarnation
 
     def trusts(self, source: int) -> bool:
         return source not in self.distrusted
@@ -161,12 +174,6 @@ class InsiderMonitor:
                 if residual > bound:
                     return f"{name} of the leader beyond tolerance", residual, bound
             return None
-        if (nb.settled and nb.restarts < MAX_RESTARTS and not message.dynamics_matrix_estimate.any()
-                and not message.displacement_estimate.any()):
-            nb.restarts += 1  # initial estimates again: a restarted process settles again
-            nb.settled.clear()
-            nb.below_since.clear()
-            nb.window_start_s = now_s
         d_error = message.displacement_estimate - self.displacements[message.source]
         d_residual = float(np.max(np.abs(d_error)))
         tolerances = (o.leader_state_tolerance, o.dynamics_tolerance, o.displacement_tolerance)

@@ -8,6 +8,7 @@ after the onset: max over t >= onset of |p_i - p_0 - Delta_i| (positions, m), th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any
@@ -78,7 +79,7 @@ def run_faults(scenario: Scenario, case: Case, seed: int) -> dict[str, Any]:
     """The resilience benchmark's run of ``case`` (its own configuration and link faults), honest, with the
     scenario's insider detection: every detection is a false alarm."""
     started = time.perf_counter()
-    sc = configure(scenario, case, ADAPTIVE)
+    sc = dataclasses.replace(configure(scenario, case, ADAPTIVE), insider=scenario.insider)  # checks back on
     loop = ClosedLoop(sc, seed=seed, closed_loop=case.closed_loop, edge_faults=edge_faults(sc, scenario, case, seed))
     loop.start()
     worst = 0.0

@@ -39,7 +39,8 @@ MPC_TIME_BUDGET_S = 0.5
 
 
 def configure(scenario: Scenario, case: Case, variant: ObserverVariant) -> Scenario:
-    """The scenario as this task runs it: observer step, observer options, initial (or fixed) gains."""
+    """The scenario as this task runs it: observer step, observer options, initial (or fixed) gains, no insider
+    checks (``agents.insider``)."""
     agents = tuple(
         dataclasses.replace(a, initial_dynamics_gain=variant.gain, initial_displacement_gain=variant.gain)
         for a in scenario.agents
@@ -53,6 +54,9 @@ def configure(scenario: Scenario, case: Case, variant: ObserverVariant) -> Scena
         weight_faults=scenario.weight_faults if case.paper_weights else (),
         network_faults=(),
         mpc=dataclasses.replace(scenario.mpc, time_budget_s=max(scenario.mpc.time_budget_s, MPC_TIME_BUDGET_S)),
+        # The paper's observers, compared as they are: no insider checks (their false alarms under these faults
+        # are bench.insider's measure; a slow fixed-gain variant can miss a settling deadline).
+        insider=dataclasses.replace(scenario.insider, detect=False, trimmed_neighbours=0),
     )
 
 

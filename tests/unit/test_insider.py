@@ -133,16 +133,21 @@ def test_a_neighbour_that_never_settles_is_distrusted_at_settle_s(ex2: Scenario)
 
 
 def test_a_restarted_neighbour_settles_again(ex2: Scenario) -> None:
-    """A restarted follower sends zero estimates again (its observers start over): not a lie."""
-    monitor = InsiderMonitor(ex2, 2)
+    """A restarted follower (a new incarnation on the wire) starts its observers from zero again: not a lie. The
+    same estimates from the same incarnation are one."""
+    monitors = [InsiderMonitor(ex2, 2), InsiderMonitor(ex2, 2)]
     trajectory = LeaderTrajectory(ex2)
     d1 = ex2.agent(1).displacement
-    for k in range(200):
-        t = 0.02 * k
-        monitor.check(_message(1, t, trajectory.at(t), ex2.leader_dynamics_matrix, d1), t)
+    for monitor in monitors:
+        monitor.incarnation(1, 100, 0.0)
+        for k in range(200):
+            t = 0.02 * k
+            monitor.check(_message(1, t, trajectory.at(t), ex2.leader_dynamics_matrix, d1), t)
+    monitors[0].incarnation(1, 200, 4.0)
     zero = np.zeros(6)
-    assert monitor.check(_message(1, 4.0, zero, np.zeros((6, 6)), zero), 4.0) is None
-    assert monitor.trusts(1)
+    detections = [m.check(_message(1, 4.0, zero, np.zeros((6, 6)), zero), 4.0) for m in monitors]
+    assert detections[0] is None and monitors[0].trusts(1)
+    assert detections[1] is not None and not monitors[1].trusts(1)
 
 
 def test_a_lying_leader_login_is_caught_too(ex2: Scenario) -> None:
@@ -210,10 +215,11 @@ def test_honest_neighbours_change_no_number_of_example_2(ex2: Scenario) -> None:
 @pytest.mark.parametrize(("kind", "size"), [("leader-state", 10.0), ("displacement", 5.0), ("dynamics", 0.02)])
 def test_the_issue_lies_are_caught_within_2_s_and_contained(kind: str, size: float, ex2: Scenario,
                                                             redundant: Scenario) -> None:
-    """Issue 19 item 5's lies from follower 1 at t = 23 s, reference closed loop. On the redundant graph the honest
-    followers stay within 0.5 m of formation (the target); on ex2 (no redundancy: detection and hold) too."""
+    """Issue 19 item 5's lies from follower 1 once converged (t = 12 s), reference closed loop, 3 s of them (the
+    detection is due within 2). On the redundant graph the honest followers stay within 0.5 m of formation (the
+    issue's target); on ex2 (no redundancy: detection and hold) too."""
     for scenario in (ex2, redundant):
-        result = run_lie(scenario, Lie(kind, size), end_s=29.0)
+        result = run_lie(scenario, Lie(kind, size, onset_s=12.0), end_s=15.0)
         assert result["detected"] and result["time_to_detect_s"] <= 2.0, result
         assert result["all_out_neighbours_s"] <= 2.0, result
         assert result["false_alarms"] == [], result
@@ -223,10 +229,10 @@ def test_the_issue_lies_are_caught_within_2_s_and_contained(kind: str, size: flo
 def test_a_lie_within_the_tolerances_is_trimmed_on_the_redundant_graph(redundant: Scenario, ex2: Scenario) -> None:
     """A 0.5 m leader-state bias is within the 1 m tolerance: not detected. W-MSR trims it where the graph allows
     (honest error stays at the converged floor, < 0.05 m); on ex2 it goes through (> 0.3 m): what trimming buys."""
-    lie = Lie("leader-state", 0.5)
-    trimmed_run = run_lie(redundant, lie, end_s=31.0)
+    lie = Lie("leader-state", 0.5, onset_s=12.0)
+    trimmed_run = run_lie(redundant, lie, end_s=18.0)
     assert not trimmed_run["detected"] and trimmed_run["honest_max_error_m"] < 0.05, trimmed_run
-    through = run_lie(ex2, lie, end_s=31.0)
+    through = run_lie(ex2, lie, end_s=18.0)
     assert not through["detected"] and through["honest_max_error_m"] > 0.3, through
 
 
