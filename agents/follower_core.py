@@ -17,7 +17,7 @@ import numpy as np
 
 from agents.estimate import Estimate
 from agents.ground import Ground, hold_altitude_input, lift_off_input
-from agents.insider import Detection, InsiderMonitor, resilient_neighbours
+from agents.insider import InsiderMonitor, resilient_neighbours
 from agents.models import UavTranslationalModel
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, message_age_s, observer_step
@@ -32,6 +32,7 @@ LONG_STEP_SUBSTEPS = 4
 """Substeps of an observer step longer than h (``FollowerCore.step_observer``): its work stays bounded."""
 
 log = logging.getLogger(__name__)
+
 
 class FollowerCore:
     """Observers (eqs. 9-15) and MPC (problem 16) of follower i.
@@ -64,8 +65,6 @@ class FollowerCore:
         self.step_s = scenario.timing.observer_step_s
         self.insider = InsiderMonitor(scenario, agent_id)
         """The checks of the in-neighbours' messages and who is no longer trusted (``agents.insider``)."""
-        self.detections: list[Detection] = []
-        """New detections since the caller last took them (``take_detections``)."""
         self.holding = False
         """The last observer step had no trusted in-neighbour left (the safe hold, ``agents.insider``)."""
         self.observer_guards = 0
@@ -124,16 +123,10 @@ class FollowerCore:
             target = message.displacement_estimate + self._relative_displacement[message.source]
         age_s = message_age_s(now_s, message.stamp_s, stamped_s, max_lead_s=max_lead_s)
         detection = self.insider.check(message, now_s)
-        if detection is not None:
+        if detection is not None:  # reported by the process in its status (``InsiderMonitor.counts``)
             log.warning("INSIDER: follower %d: %s", self.id, detection.text())
-            self.detections.append(detection)
         return NeighbourEstimate(weight, message.leader_state_estimate, message.dynamics_matrix_estimate, target,
                                  age_s=age_s, source=message.source)
-
-    def take_detections(self) -> list[Detection]:
-        """The detections since the last call (for the process to report once)."""
-        taken, self.detections = self.detections, []
-        return taken
 
     def _trusted(self, neighbours: list[NeighbourEstimate]) -> list[NeighbourEstimate]:
         """The neighbour values the observers use: distrusted ones left out, the rest W-MSR-trimmed with what

@@ -105,7 +105,8 @@ class _Neighbour:
     """Per quantity, since when its residual has stayed below half its tolerance (not yet settled)."""
     restarts: int = 0
     incarnation: int | None = None
-    last_stamp_s: float | None = None
+    last_message: Estimate | None = None
+    """The last message checked (the same held message comes every step)."""
     left_out: int = 0
     """Steps its (distrusted) message was left out of the observers."""
 
@@ -147,15 +148,16 @@ class InsiderMonitor:
     def check(self, message: Estimate, now_s: float) -> Detection | None:
         """Check a held message at run time ``now_s``; the new detection if it breaks a bound, else None.
 
-        Each message is checked once (the same held message is passed every step); a distrusted neighbour's
-        later messages are not checked again.
+        Each message is checked once (the same held message object is passed every step); a distrusted
+        neighbour's later messages are not checked again.
         """
         if self.leader is None or message.source in self.distrusted:
             return None
         nb = self._neighbours.setdefault(message.source, _Neighbour())
-        if nb.last_stamp_s is not None and message.stamp_s == nb.last_stamp_s:
+        if message is nb.last_message:
             return None
-        nb.last_stamp_s = message.stamp_s
+        # By identity, not by stamp: a liar's message may carry the stamp of the genuine one it replaces.
+        nb.last_message = message
         found = self._breach(message, nb, now_s)
         if found is None:
             return None

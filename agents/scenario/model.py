@@ -174,7 +174,7 @@ class InsiderOptions:
     out of the local errors (8), (10), (13a). 0: none (the paper's sums); F > 0 needs 2F+1 in-neighbours each."""
     leader_state_tolerance: float = 1.0
     """Once settled, a neighbour's xi_hat_j may be this far (max entry) from the leader's trajectory."""
-    dynamics_tolerance: float = 0.02
+    dynamics_tolerance: float = 0.002
     """Once settled, a neighbour's S_hat_j may be this far (max entry) from S_0."""
     displacement_tolerance: float = 0.5
     """Once settled, a neighbour's Delta_hat_j may be this far (max entry) from its Delta_j."""

@@ -1,4 +1,4 @@
-"""``python -m bench.insider [--quick] [--no-swarm] [--out DIR]``: the insider benchmark (``bench.insider``).
+"""``python -m bench.insider [--quick] [--no-swarm | --swarm-only] [--out DIR]``: the insider benchmark.
 
 Prints three tables and writes them as JSON to ``DIR/insider.json`` (default ``runs/bench-insider``):
   lies         per scenario and lie (``bench.insider.lies``: the issue's sizes and ones within the tolerances),
@@ -101,21 +101,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.insider", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the issue's sizes only, fewer fault cases, 1 seed")
     parser.add_argument("--no-swarm", action="store_true", help="skip the real swarm up runs")
+    parser.add_argument("--swarm-only", action="store_true", help="only the real swarm up runs")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-insider"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    results: dict[str, Any] = {"lies": lie_table(args.quick)}
-    print("Lies (reference closed loop, liar = follower 1 from t = 23 s, 12 s after):")
-    print(format_lies(results["lies"]), flush=True)
-    results["false_alarms"] = false_alarm_table(args.quick, (1,) if args.quick else (1, 2))
-    print("\nFalse alarms (no liar; the resilience benchmark's faults, closed loop, 40 s):")
-    print(format_false_alarms(results["false_alarms"]), flush=True)
+    results: dict[str, Any] = {"lies": [], "false_alarms": []}
+    if not args.swarm_only:
+        results["lies"] = lie_table(args.quick)
+        print("Lies (reference closed loop, liar = follower 1 from t = 23 s, 12 s after):")
+        print(format_lies(results["lies"]), flush=True)
+        results["false_alarms"] = false_alarm_table(args.quick, (1,) if args.quick else (1, 2))
+        print("\nFalse alarms (no liar; the resilience benchmark's faults, closed loop, 40 s):")
+        print(format_false_alarms(results["false_alarms"]), flush=True)
     if not args.no_swarm:
         results["swarm"] = swarm_table(args.out)
         print("\nReal swarms (swarm up, realtime, MAVLink vehicles, secure; follower 1's own login from t = 23 s):")
         print(format_swarm(results["swarm"]), flush=True)
     (args.out / "insider.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     alarms = sum(len(r["false_alarms"]) for r in results["lies"] + results["false_alarms"])
+    alarms += sum(1 for r in results.get("swarm", []) if r.get("accused") != [1])  # an honest node accused
     return 1 if alarms else 0
 
 

@@ -102,6 +102,22 @@ def test_a_settled_neighbour_that_jumps_is_distrusted_at_once(ex2: Scenario) -> 
     assert not monitor.trusts(1) and monitor.counts() == {"insider-1": 1}
 
 
+def test_a_lie_with_the_stamp_of_the_genuine_message_it_replaces_is_checked(ex2: Scenario) -> None:
+    """The insider's messages carry the genuine ones' stamps (bench.attacks.insider_lie): each message object is
+    checked, whatever its stamp (a lie once slipped through one step this way, and moved Delta_hat_3 2.6 m)."""
+    monitor = InsiderMonitor(ex2, 2)
+    trajectory = LeaderTrajectory(ex2)
+    d1 = ex2.agent(1).displacement
+    for k in range(201):
+        t = 0.02 * k
+        genuine = _message(1, t, trajectory.at(t), ex2.leader_dynamics_matrix, d1)
+        assert monitor.check(genuine, t) is None
+        assert monitor.check(genuine, t) is None  # held: the same object again
+    lie = dataclasses.replace(genuine, displacement_estimate=d1 + 5.0)
+    detection = monitor.check(lie, genuine.stamp_s)
+    assert detection is not None and detection.check == "displacement beyond tolerance"
+
+
 def test_before_settling_only_the_scenario_envelopes_bound_a_neighbour(ex2: Scenario) -> None:
     monitor = InsiderMonitor(ex2, 2)
     zero = np.zeros(6)
@@ -224,6 +240,8 @@ def test_the_issue_lies_are_caught_within_2_s_and_contained(kind: str, size: flo
         assert result["all_out_neighbours_s"] <= 2.0, result
         assert result["false_alarms"] == [], result
         assert result["honest_max_error_m"] < 0.5, result
+        # ex2's followers 2 and 3 hear follower 1 only: they hold; on the redundant graph nobody needs to.
+        assert result["holding"] == ([2, 3] if scenario is ex2 else []), result
 
 
 def test_a_lie_within_the_tolerances_is_trimmed_on_the_redundant_graph(redundant: Scenario, ex2: Scenario) -> None:
