@@ -151,7 +151,7 @@ def insider_lie(kind: str, size: float, duration_s: float = ATTACK_S, liar: int 
             bus.subscribe(key, take)
             started = time.monotonic()
             end = started + duration_s
-            sent, last = 0, None
+            sent, last, first_t_s = 0, None, None
             while time.monotonic() < end and not stop.is_set():
                 genuine = newest[0] if newest else None
                 if genuine is not None and genuine.get("seq") != last:
@@ -166,8 +166,11 @@ def insider_lie(kind: str, size: float, duration_s: float = ATTACK_S, liar: int 
                     ours.add(obj["seq"])
                     bus.put(key, msgpack.packb(obj, use_bin_type=True))
                     sent += 1
+                    if first_t_s is None:
+                        first_t_s = float(genuine["t"])  # the run time the first lie is stamped with
                 stop.wait(0.002)
-            return {"lies": sent, "kind": kind, "size": size, "liar": liar, "lasted_s": time.monotonic() - started}
+            return {"lies": sent, "kind": kind, "size": size, "liar": liar, "first_lie_t_s": first_t_s,
+                    "lasted_s": time.monotonic() - started}
 
     return sender
 

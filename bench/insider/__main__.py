@@ -86,14 +86,16 @@ def format_false_alarms(rows: list[dict[str, Any]]) -> str:
 
 def format_swarm(rows: list[dict[str, Any]]) -> str:
     lines = [f"{'scenario':<14} {'lie':<18} {'exit':>4} {'verdict':>11} {'detect s':>8} {'accused':>7} "
-             f"{'events':>6} {'honest before m':>15} {'honest after m':>14} {'target shift m':>14}"]
+             f"{'events':>6} {'error before m':>14} {'error after m':>13} {'shift before m':>14} "
+             f"{'shift after m':>13}"]
     for r in rows:
         verdict = "compromised" if r.get("compromised") else ("complete" if r.get("complete") else "incomplete")
         lines.append(f"{r['scenario']:<14} {r['lie']:<18} {r['exit_code']:>4} {verdict:>11} "
                      f"{_num(r.get('time_to_detect_s')):>8} {','.join(map(str, r.get('accused', []))) or '-':>7} "
-                     f"{r.get('insider_events', 0):>6} {_num(r.get('honest_error_before_m'), '.3f'):>15} "
-                     f"{_num(r.get('honest_max_error_m'), '.3f'):>14} "
-                     f"{_num(r.get('honest_target_shift_m'), '.3f'):>14}")
+                     f"{r.get('insider_events', 0):>6} {_num(r.get('honest_error_before_m'), '.3f'):>14} "
+                     f"{_num(r.get('honest_max_error_m'), '.3f'):>13} "
+                     f"{_num(r.get('honest_target_shift_before_m'), '.3f'):>14} "
+                     f"{_num(r.get('honest_target_shift_m'), '.3f'):>13}")
     return "\n".join(lines)
 
 

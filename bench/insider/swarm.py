@@ -2,7 +2,7 @@
 own login from the damage time (``bench.attacks.insider_lie``); judged from the run's own results.
 
 Per run: the launcher's exit code and verdict, when summary.json's ``insider`` first reports the liar (from the
-damage time; status resolution, one MPC period), whom it accuses, and the honest followers' largest formation
+first lie; status resolution, one MPC period), whom it accuses, and the honest followers' largest formation
 error in log.csv after the damage (the follower's own measured state: its vehicle's telemetry), and how far the
 lie moved their formation targets (``target_shift_m``).
 """
@@ -64,19 +64,22 @@ def run_swarm_lie(scenario: str, kind: str, size: float, out: Path, *, at_s: flo
                     up.kill()
     result: dict[str, Any] = {"scenario": scenario, "lie": f"{kind} {size:g}", "exit_code": code,
                               "acted_at_s": acted_at, "attack": reports, "wall_s": round(time.monotonic() - started, 1)}
-    result.update(judge(out, acted_at if acted_at is not None else at_s, liar=1))
+    result.update(judge(out, acted_at if acted_at is not None else at_s, liar=1,
+                        first_lie_s=reports.get("first_lie_t_s")))
     return result
 
 
-def judge(out: Path, acted_at_s: float, liar: int) -> dict[str, Any]:
-    """Detection and honest displacement from a run's summary.json and log.csv."""
+def judge(out: Path, acted_at_s: float, liar: int, first_lie_s: float | None = None) -> dict[str, Any]:
+    """Detection and honest displacement from a run's summary.json and log.csv. Time to detect: from the run time
+    the first lie is stamped with (``first_lie_s``; the attacker's own session takes a moment to log in and
+    hear a genuine message on a loaded machine), else from the damage time."""
     summary_path, log_path = out / "summary.json", out / "log.csv"
     if not summary_path.exists() or not log_path.exists():
         return {"detected": False, "note": "no results"}
     summary = json.loads(summary_path.read_text())
     insider = summary.get("insider", {})
     of_liar = [d["reported_at_s"] for d in insider.get("detections", []) if d["neighbour"] == liar]
-    before, after, shift = 0.0, 0.0, 0.0
+    before, after, shift, shift_before = 0.0, 0.0, 0.0, 0.0
     with log_path.open() as handle:
         for row in csv.DictReader(handle):
             if int(row["agent"]) == liar:
@@ -84,6 +87,7 @@ def judge(out: Path, acted_at_s: float, liar: int) -> dict[str, Any]:
             t, error = float(row["t_s"]), float(row["formation_error"])
             if acted_at_s - 5.0 <= t < acted_at_s:
                 before = max(before, error)
+                shift_before = max(shift_before, target_shift_m(row))
             elif t >= acted_at_s:
                 after = max(after, error)
                 shift = max(shift, target_shift_m(row))
@@ -91,11 +95,14 @@ def judge(out: Path, acted_at_s: float, liar: int) -> dict[str, Any]:
     events = (out / "events.jsonl").read_text().splitlines() if (out / "events.jsonl").exists() else []
     return {
         "detected": bool(of_liar),
-        "time_to_detect_s": round(min(of_liar) - acted_at_s, 2) if of_liar else math.nan,
+        "time_to_detect_s": round(min(of_liar) - (acted_at_s if first_lie_s is None else first_lie_s), 2)
+        if of_liar else math.nan,
+        "from_damage_s": round(min(of_liar) - acted_at_s, 2) if of_liar else math.nan,
         "accused": insider.get("accused", []),
         "insider_events": sum(1 for line in events if '"insider"' in line),
         "compromised": bool(completeness.get("compromised")), "complete": completeness.get("complete"),
         "honest_error_before_m": before, "honest_max_error_m": after, "honest_target_shift_m": shift,
+        "honest_target_shift_before_m": shift_before,
     }
 
 
