@@ -24,6 +24,8 @@ from bench.insider.lies import ISSUE_SIZES, KINDS, SMALL_SIZES, Lie
 from bench.insider.sweep import fault_cases, run_faults, run_lie
 
 SCENARIOS = ("ex2", "ex2_redundant")
+FALSE_ALARM_SCENARIOS = ("ex1", *SCENARIOS)
+"""Example 1 too: its [insider] has its own tolerances (its lies would need other sizes)."""
 
 
 def _num(value: Any, fmt: str = ".2f") -> str:
@@ -44,7 +46,7 @@ def lie_table(quick: bool) -> list[dict[str, Any]]:
 
 def false_alarm_table(quick: bool, seeds: tuple[int, ...]) -> list[dict[str, Any]]:
     rows = []
-    for name in SCENARIOS:
+    for name in FALSE_ALARM_SCENARIOS:
         scenario = load_scenario(resolve_scenario(name))
         for case in fault_cases(name, quick):
             for seed in seeds:

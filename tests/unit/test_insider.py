@@ -214,10 +214,13 @@ def test_the_redundant_scenario_is_ex2_on_another_graph(ex2: Scenario, redundant
 
 
 # ------------------------------------------------------------------------------------------------ closed loop
-def test_honest_neighbours_change_no_number_of_example_2(ex2: Scenario) -> None:
+@pytest.mark.parametrize("example", ["ex1", "ex2"])
+def test_honest_neighbours_change_no_number_of_the_paper_examples(example: str) -> None:
     """Detection on (as shipped) and off give the same observers bit for bit: it only ever leaves a liar out."""
-    off = dataclasses.replace(ex2, insider=dataclasses.replace(ex2.insider, detect=False))
-    loops = [ClosedLoop(sc, seed=1, closed_loop=False) for sc in (ex2, off)]
+    shipped = load_scenario(SCENARIOS / f"{example}.toml")
+    assert shipped.insider.detect
+    off = dataclasses.replace(shipped, insider=dataclasses.replace(shipped.insider, detect=False))
+    loops = [ClosedLoop(sc, seed=1, closed_loop=False) for sc in (shipped, off)]
     for loop in loops:
         loop.start()
         for _ in range(500):
