@@ -231,6 +231,7 @@ def test_honest_neighbours_change_no_number_of_the_paper_examples(example: str) 
             np.testing.assert_array_equal(getattr(on_f.observer, name), getattr(off_f.observer, name))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("kind", "size"), [("leader-state", 10.0), ("displacement", 5.0), ("dynamics", 0.02)])
 def test_the_issue_lies_are_caught_within_2_s_and_contained(kind: str, size: float, ex2: Scenario,
                                                             redundant: Scenario) -> None:
@@ -247,6 +248,7 @@ def test_the_issue_lies_are_caught_within_2_s_and_contained(kind: str, size: flo
         assert result["holding"] == ([2, 3] if scenario is ex2 else []), result
 
 
+@pytest.mark.slow
 def test_a_lie_within_the_tolerances_is_trimmed_on_the_redundant_graph(redundant: Scenario, ex2: Scenario) -> None:
     """A 0.5 m leader-state bias is within the 1 m tolerance: not detected. W-MSR trims it where the graph allows
     (honest error stays at the converged floor, < 0.05 m); on ex2 it goes through (> 0.3 m): what trimming buys."""
