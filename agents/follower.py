@@ -152,6 +152,7 @@ class Follower:
     def _hold(self, source: int, message: wire.WireEstimate, weight: float, arrival: Arrival | None) -> None:
         """Hold a validated estimate for the observer (realtime: with the instant of its router timestamp on this
         run's clock, ``agents.observer.message_age_s``)."""
+        self.core.insider.incarnation(source, message.incarnation, message.estimate.stamp_s)  # a restart settles again
         stamped = None if arrival is None or arrival.stamped_monotonic_s is None or self.settings.epoch is None \
             else arrival.stamped_monotonic_s - self.settings.epoch
         self.held[source] = (message.estimate, weight, stamped)
@@ -210,7 +211,8 @@ class Follower:
             "sliding": decision.sliding_norm, "feasible": decision.lyapunov_feasible,
             "cS": o.dynamics_gain, "cD": o.displacement_gain,
             "weights": {f"{source}-{self.id}": held[1] for source, held in self.held.items()},
-            "received": self.received, "rejected": dict(self.rejected), "fallbacks": self.fallbacks,
+            "received": self.received, "rejected": {**self.rejected, **self.core.insider.counts()},
+            "fallbacks": self.fallbacks,
             "missed_deadlines": self.missed_deadlines, "late_ticks": self.late_ticks, "superseded": self.superseded,
             "silent_s": self._silent_s(self.settings.epoch) if realtime else 0.0,
             "vehicle": _jsonable(self.link.status()),
@@ -459,7 +461,8 @@ class Follower:
         """The final counters (``counters`` on status/<i>): what changed after the last status reaches the recorder."""
         counters = {
             "agent": self.id, "t": t_s, "pid": os.getpid(), "final": True, "received": self.received,
-            "rejected": dict(self.rejected), "fallbacks": self.fallbacks, "missed_deadlines": self.missed_deadlines,
+            "rejected": {**self.rejected, **self.core.insider.counts()}, "fallbacks": self.fallbacks,
+            "missed_deadlines": self.missed_deadlines,
             "late_ticks": self.late_ticks, "superseded": self.superseded,
         }
         self.bus.put(self.keys.status(self.id), wire.encode_report("counters", wire.COUNTER_FIELDS, counters))
