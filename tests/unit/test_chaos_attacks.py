@@ -4,15 +4,19 @@ from __future__ import annotations
 
 from bench.attacks import ATTACKS
 from bench.chaos import attack_cases, cases, table
+from bench.host_attacks import HOST_ATTACKS
 
 
 def test_every_attack_is_a_row_and_the_insecure_ones_run_without_the_runs_security() -> None:
     rows = attack_cases()
     names = [c.name for c in rows]
     assert len(set(names)) == len(names)
-    assert {f"attack-{a}" for a in ATTACKS} <= set(names)
+    every = {**ATTACKS, **HOST_ATTACKS}  # the shared host's attacks are rows too
+    assert {f"attack-{a}" for a in every} <= set(names)
     insecure = {c.name for c in rows if c.insecure}
-    assert insecure == {f"attack-{a}-insecure" for a, (_, both) in ATTACKS.items() if both}
+    assert insecure == {f"attack-{a}-insecure" for a, (_, both) in every.items() if both}
+    for attack in ("router-hold", "login-flood", "replay-displace", "shared-out"):
+        assert f"attack-{attack}" in names
     # The attacks the tests send (test_hostile.py, test_secure_swarm.py) and the ones asked for, each a row.
     for attack in ("forged-estimate", "forged-status", "proxy-status", "future-status", "epoch-forgery",
                    "clock-forgery", "wildcard-puts", "fault-query", "mavlink-sysid", "mavlink-position"):
