@@ -138,6 +138,16 @@ def cases(quick: bool) -> list[Case]:
     return out + attack_cases()
 
 
+def stop_swarm_up(up: subprocess.Popen[bytes]) -> None:
+    """A ``swarm up`` still running (a case that went wrong): SIGTERM, as Ctrl-C would, then SIGKILL after 20 s."""
+    if up.poll() is None:
+        up.send_signal(signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            up.wait(timeout=20)
+        if up.poll() is None:
+            up.kill()
+
+
 def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     """One ``swarm up`` with ``case`` applied at ``cfg.at``; the figures of the result."""
     port = free_port()
@@ -157,12 +167,7 @@ def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
             for thread in threads:
                 thread.join(timeout=30)
         finally:
-            if up.poll() is None:
-                up.send_signal(signal.SIGTERM)
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    up.wait(timeout=20)
-                if up.poll() is None:
-                    up.kill()
+            stop_swarm_up(up)
     result: dict[str, Any] = {"case": case.name, "exit_code": code, "acted_at_s": acted_at,
                               "wall_s": round(time.monotonic() - started, 1)}
     if reports:

@@ -44,6 +44,31 @@ def _swarm(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[s
                           timeout=timeout_s)
 
 
+def refill_held(held: list[socket.socket], address: tuple[str, int], count: int) -> tuple[list[socket.socket], int]:
+    """The TCP connections of ``held`` the far side has not closed, topped up to ``count`` new ones (no handshake
+    sent on any: a held-open, half-done connection); returns them and how many were opened."""
+    alive = []
+    for connection in held:
+        try:
+            closed = connection.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+        except BlockingIOError:
+            closed = False
+        except OSError:
+            closed = True
+        if closed:
+            connection.close()
+        else:
+            alive.append(connection)
+    opened = 0
+    while len(alive) < count:
+        try:
+            alive.append(socket.create_connection(address, timeout=2))
+            opened += 1
+        except OSError:
+            break
+    return alive, opened
+
+
 def router_hold(target: Target, stop: threading.Event) -> dict[str, Any]:
     if unix_socket_path(target.endpoint) is not None:
         return {"skipped": "the router is a Unix socket in the run's private directory"}
@@ -60,22 +85,8 @@ def router_hold(target: Target, stop: threading.Event) -> dict[str, Any]:
     end = time.monotonic() + ATTACK_S
     try:
         while time.monotonic() < end or asker.is_alive():
-            alive = []
-            for connection in held:
-                try:
-                    closed = connection.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
-                except BlockingIOError:
-                    closed = False
-                except OSError:
-                    closed = True
-                (connection.close() if closed else alive.append(connection))
-            held = alive
-            while len(held) < HELD_CONNECTIONS:
-                try:
-                    held.append(socket.create_connection((host, int(port)), timeout=2))
-                    opened += 1
-                except OSError:
-                    break
+            held, new = refill_held(held, (host, int(port)), HELD_CONNECTIONS)
+            opened += new
             if not asker.is_alive() and not answered:
                 asker.start()
             stop.wait(0.2)

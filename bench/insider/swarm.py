@@ -10,12 +10,10 @@ lie moved their formation targets (``target_shift_m``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -24,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.attacks import insider_lie
-from bench.chaos import ROOT, _act_when_due, _attack
+from bench.chaos import ROOT, _act_when_due, _attack, stop_swarm_up
 from sim.cli.process import free_port
 
 AT_S = 23.0
@@ -56,12 +54,7 @@ def run_swarm_lie(scenario: str, kind: str, size: float, out: Path, *, at_s: flo
             for thread in threads:
                 thread.join(timeout=30)
         finally:
-            if up.poll() is None:
-                up.send_signal(signal.SIGTERM)
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    up.wait(timeout=20)
-                if up.poll() is None:
-                    up.kill()
+            stop_swarm_up(up)
     result: dict[str, Any] = {"scenario": scenario, "lie": f"{kind} {size:g}", "exit_code": code,
                               "acted_at_s": acted_at, "attack": reports, "wall_s": round(time.monotonic() - started, 1)}
     result.update(judge(out, acted_at if acted_at is not None else at_s, liar=1,

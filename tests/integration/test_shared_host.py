@@ -26,6 +26,7 @@ from pathlib import Path
 
 import pytest
 
+from bench.host_attacks import refill_held
 from sim.cli.process import free_port
 from tests.integration.swarm_helpers import ROOT, Swarm, swarm_cmd
 
@@ -158,25 +159,8 @@ def _hold_connections(port: int, count: int, stop: threading.Event, opened: list
     held: list[socket.socket] = []
     try:
         while not stop.is_set():
-            alive = []
-            for connection in held:
-                try:
-                    closed = connection.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
-                except BlockingIOError:
-                    closed = False
-                except OSError:
-                    closed = True
-                if closed:
-                    connection.close()
-                else:
-                    alive.append(connection)
-            held = alive
-            while len(held) < count and not stop.is_set():
-                try:
-                    held.append(socket.create_connection(("127.0.0.1", port), timeout=2))
-                    opened[0] += 1
-                except OSError:
-                    break
+            held, new = refill_held(held, ("127.0.0.1", port), count)
+            opened[0] += new
             stop.wait(0.2)
     finally:
         for connection in held:

@@ -147,6 +147,19 @@ def test_disturbance_samples_beyond_the_bound_or_across_a_gap_are_not_taken(ex2:
     assert tracker.samples == samples
 
 
+def _peak_disturbance(model: FollowerModel, settings: TrackingSettings, plant: AutopilotLikePlant,
+                      inputs: list[np.ndarray]) -> float:
+    """The largest |w| component the tracker estimates while ``plant`` flies ``inputs``, one per 0.2 s period."""
+    tracker = DisturbanceTracker(model, settings, 0.2)
+    peak = 0.0
+    for k, u in enumerate(inputs):
+        tracker.plan(0.2 * k, plant.state)
+        peak = max(peak, float(np.abs(tracker.disturbance).max()))
+        tracker.sent(0.2 * k, u)
+        plant.advance(u, 0.2)
+    return peak
+
+
 def test_delay_estimated_without_compensation_is_mistaken_for_a_disturbance(ex2: Scenario) -> None:
     """Against a plant whose setpoints act 160 ms late, the samples are exact only when the delay is modelled.
 
@@ -160,15 +173,8 @@ def test_delay_estimated_without_compensation_is_mistaken_for_a_disturbance(ex2:
     for delay in (0.0, 0.16):
         settings = TrackingSettings(bias_estimation=True, bias_time_constant_s=0.2, bias_limit=5.0, delay_s=delay,
                                     lag_s=0.0)
-        tracker = DisturbanceTracker(model, settings, 0.2)
-        plant = AutopilotLikePlant(np.zeros(6), 0.16, 0.0, 1.0)
-        peak = 0.0
-        for k, u in enumerate(inputs):
-            tracker.plan(0.2 * k, plant.state)
-            peak = max(peak, float(np.abs(tracker.disturbance).max()))
-            tracker.sent(0.2 * k, u)
-            plant.advance(u, 0.2)
-        estimates[delay] = peak
+        estimates[delay] = _peak_disturbance(model, settings, AutopilotLikePlant(np.zeros(6), 0.16, 0.0, 1.0),
+                                             inputs)
     assert estimates[0.16] < 1e-9
     assert estimates[0.0] > 1e-2
 
@@ -185,15 +191,8 @@ def test_a_thrust_that_acts_before_the_attitude_is_no_disturbance_once_its_own_d
     for direct_delay in (None, 0.0):
         settings = TrackingSettings(bias_estimation=True, bias_time_constant_s=0.2, bias_limit=5.0, delay_s=0.08,
                                     lag_s=0.135, direct_delay_s=direct_delay)
-        tracker = DisturbanceTracker(model, settings, 0.2)
         plant = AutopilotLikePlant(np.zeros(6), 0.08, 0.135, 1.0, dt_s=0.001, thrust_delay_s=0.0)
-        peak = 0.0
-        for k, u in enumerate(inputs):
-            tracker.plan(0.2 * k, plant.state)
-            peak = max(peak, float(np.abs(tracker.disturbance).max()))
-            tracker.sent(0.2 * k, u)
-            plant.advance(u, 0.2)
-        peaks[direct_delay] = peak
+        peaks[direct_delay] = _peak_disturbance(model, settings, plant, inputs)
     assert peaks[0.0] < 1e-5
     assert peaks[None] > 1e-2
 
