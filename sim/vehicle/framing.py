@@ -25,6 +25,10 @@ UNSIGNED_ALLOWED_MSG_IDS = frozenset({MAV.MAVLINK_MSG_ID_HEARTBEAT, MAV.MAVLINK_
 MAX_DATAGRAM_BYTES = 1400  # frames sent in one tick share a datagram up to this size (below the Ethernet MTU)
 TICKS_PER_S = 100_000  # signing timestamps count 10 us
 NEW_STREAM_MAX_AGE_TICKS = 60 * TICKS_PER_S  # the spec: a new stream may start at most a minute behind us
+MAX_LATE_TICKS = 10 * TICKS_PER_S
+"""A frame that arrives this much later than its stream's quickest (against our wall clock) waited in a queue:
+a stalled vehicle's backlog of commands 16-20 s old was executed once. Beyond the spec, which only asks that the
+timestamps increase; relative to the stream's own least lag, so a sender's clock offset does not count."""
 _WARNING_PERIOD_S = 5.0  # refusals are logged at most this often (a flood is counted, not logged per frame)
 
 logger = logging.getLogger(__name__)
@@ -119,8 +123,9 @@ class SignatureChecker:
     unless the signature verifies. Replay protection follows the MAVLink 2 spec: per stream (the signature's
     link_id, sysid, compid) the timestamp must increase; a new stream may be at most ``max_new_stream_age``
     ticks behind ``own_timestamp()``. The streams belong to the key, not to a socket: a signed frame taken
-    from one link (or its tlog) and sent to another is the replay it is. ``now_s()`` only rate-limits the
-    warnings.
+    from one link (or its tlog) and sent to another is the replay it is. With ``wall_timestamp`` (our wall clock
+    in signing ticks), a frame more than ``MAX_LATE_TICKS`` later than its stream's least lag is refused as late.
+    ``now_s()`` only rate-limits the warnings.
     """
 
     def __init__(
@@ -129,12 +134,15 @@ class SignatureChecker:
         own_timestamp: Callable[[], int],
         now_s: Callable[[], float],
         max_new_stream_age: int = NEW_STREAM_MAX_AGE_TICKS,
+        wall_timestamp: Callable[[], int] | None = None,
     ) -> None:
         self._key = key
         self._own_timestamp = own_timestamp
         self._now_s = now_s
         self._max_age = max_new_stream_age
+        self._wall_timestamp = wall_timestamp
         self._streams: dict[tuple[int, int, int], int] = {}
+        self._least_lag: dict[tuple[int, int, int], int] = {}  # per stream: min(wall - timestamp) accepted
         self._newest_seen = 0
         self._refused = 0
         self._warn_after_s = float("-inf")
@@ -146,8 +154,8 @@ class SignatureChecker:
 
     def check(self, frame: bytes, sysid: int, compid: int, where: str = "") -> str | None:
         """None if the signed frame is authentic and fresh, else the counter name of the rejection
-        (``bad_signature``, ``signature_replayed``, ``signature_too_old``); ``where`` names the link and
-        sender in the warning."""
+        (``bad_signature``, ``signature_replayed``, ``signature_too_old``, ``signature_late``); ``where`` names
+        the link and sender in the warning."""
         expected = hashlib.sha256(self._key + frame[:-6]).digest()[:6]
         if not hmac.compare_digest(expected, frame[-6:]):
             return self._refuse("bad_signature", where)
@@ -158,6 +166,13 @@ class SignatureChecker:
             return self._refuse("signature_replayed", where, f"{timestamp} <= {last} on stream {stream}")
         if last is None and timestamp + self._max_age < self._own_timestamp():
             return self._refuse("signature_too_old", where, f"new stream {stream} at {timestamp}")
+        if self._wall_timestamp is not None:
+            lag = self._wall_timestamp() - timestamp
+            least = min(lag, self._least_lag.get(stream, lag))
+            if lag > least + MAX_LATE_TICKS:
+                return self._refuse("signature_late", where,
+                                    f"{(lag - least) / TICKS_PER_S:.1f} s late on stream {stream}")
+            self._least_lag[stream] = least
         self._streams[stream] = timestamp
         self._newest_seen = max(self._newest_seen, timestamp)
         return None

@@ -23,6 +23,7 @@ from sim.vehicle.framing import (
     ClockedSigning,
     SignatureChecker,
     pack_datagrams,
+    signing_timestamp_at,
     split_frames,
 )
 from sim.vehicle.telemetry import Stream
@@ -135,7 +136,8 @@ class LinkSet:
         if self._checker is None:
             # One replay state for the key, shared by every link: a frame accepted on one link is refused
             # as a replay on the other. Its own timestamp: any link's (they share the clock and the floor).
-            self._checker = SignatureChecker(key, lambda: signing.timestamp, self._now_s)
+            self._checker = SignatureChecker(key, lambda: signing.timestamp, self._now_s,
+                                             wall_timestamp=lambda: signing_timestamp_at(self._wall_clock_s()))
         checker = self._checker
         # MAVLink 2: our next timestamp is at least the newest authentic one seen (the checker's floor).
         signing = ClockedSigning(self._wall_clock_s, lambda: checker.newest_authentic_timestamp)
