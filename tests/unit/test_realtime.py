@@ -20,6 +20,7 @@ from agents import wire
 from agents.bus import KeySpace
 from agents.estimate import Estimate
 from agents.follower import Follower
+from agents.insider import InsiderMonitor
 from agents.leader import run_leader
 from agents.mpc import ControlDecision
 from agents.observer import ObserverState
@@ -225,6 +226,7 @@ class FakeCore:
         self.decisions = 0
         self.spec = scenario.agent(1)
         self.ground: Any = None
+        self.insider = InsiderMonitor(scenario, self.id)  # the real checks: nothing is ever delivered here
 
     def set_ground(self, ground: Any) -> None:
         self.ground = ground
