@@ -28,7 +28,7 @@ off unless the scenario's ``[mpc]`` turns them on:
   ArduCopter's thrust acts at once, its attitude 80 ms later); every prediction then switches each input at its
   own time (``acting_schedule``). Modelled as acting d_a late, a thrust that acts at once is 80 ms early every
   period: the disturbance samples take the difference for a disturbance, and the vertical loop rang at 2.5 Hz
-  on ArduCopter SITL (0.3-1 N of thrust change per period against 0.01 N on the simulated vehicle).
+  on ArduCopter SITL (0.3-0.6 N of thrust change per period against 0.01 N on the simulated vehicle).
 
 Time is an argument (the MPC instant t_k, in the run's seconds).
 """
