@@ -74,7 +74,11 @@ def offset_rest_altitude(autopilot: SitlAutopilot, instance: int, offset_m: floa
         raise ValueError(f"rest altitude offset must be within +-{MAX_OFFSET_M:g} m, got {offset_m!r}")
     deadline = time.monotonic() + timeout_s
     system = instance + 1
-    link = mavutil.mavlink_connection(f"udpin:127.0.0.1:{GCS_PORT}", source_system=250)
+    try:
+        link = mavutil.mavlink_connection(f"udpin:127.0.0.1:{GCS_PORT}", source_system=250)
+    except OSError as exc:
+        raise SitlError(f"cannot listen on the ground-station port UDP {GCS_PORT} to set the offset "
+                        f"({exc.strerror}): close the ground station until the instances are up") from None
     try:
         _wait(link, ["HEARTBEAT"], system, deadline)
         link.mav.request_data_stream_send(system, 1, mavutil.mavlink.MAV_DATA_STREAM_POSITION, 10, 1)
