@@ -118,6 +118,8 @@ class MavlinkVehicleLink:
             ),
         )
         p = self._p
+        if settings.local_origin_nwu_m is not None:
+            p.telemetry.frame_offset_nwu = np.array(settings.local_origin_nwu_m, dtype=float)
         self._log, self._lock, self._sync = log, sync.lock, sync
         self._vehicle, self._telemetry, self._stream, self._health = vehicle, p.telemetry, p.stream, p.health
         self._setup = VehicleSetup(

@@ -155,6 +155,9 @@ class LinkSettings:
     common_origin: tuple[float, float, float] | None = None
     """The common frame's origin (lat, lon deg, alt AMSL m): start() reads the vehicle's GPS_GLOBAL_ORIGIN and
     moves every position into that frame (several real vehicles, one frame); None: the vehicle's own frame."""
+    local_origin_nwu_m: tuple[float, float, float] | None = None
+    """Where the vehicle's local origin lies in the scenario frame (NWU, m), given rather than read from GPS
+    (``[vehicles] placement``): added to every position; None: at the scenario's origin (or by common_origin)."""
     hold_on_close: bool = True
     """Realtime: close() first hands a vehicle this link flies to the autopilot's hold (PX4 Hold, ArduCopter
     BRAKE; ``bridge.recovery``), instead of leaving it to the stream-loss failsafe."""
@@ -202,6 +205,11 @@ class LinkSettings:
             "max_tilt_deg",
             "must be in (0, 90] degrees or None",
         )
+        placed = self.local_origin_nwu_m
+        need(placed is None or (len(placed) == 3 and all(math.isfinite(v) and abs(v) <= 1e5 for v in placed)),
+             "local_origin_nwu_m", "must be 3 finite coordinates within 100 km, or None")
+        need(placed is None or self.common_origin is None, "local_origin_nwu_m",
+             "a given local origin and a common GPS origin place the vehicle twice: set one")
         for name in ("signing_key_path", "signing_timestamp_path", "tlog_path"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):

@@ -19,6 +19,7 @@ from agents.models import FollowerModel, build_model
 
 LEADER_ID = 0
 VEHICLE_KINDS = ("sim", "plant", "external")
+VEHICLE_PLACEMENTS = ("local", "initial_state")
 """``[vehicles] kind`` and `swarm up --vehicles`."""
 VEHICLE_PROFILES = ("ideal", "px4", "ardupilot")
 """``[vehicles] profile``: the simulated vehicles' response (the vehicle's own ``--profile``)."""
@@ -266,7 +267,20 @@ class Vehicles:
     """External vehicles: the common frame's origin (latitude, longitude [deg], altitude AMSL [m]). Each follower's
     link reads its vehicle's EKF origin (GPS_GLOBAL_ORIGIN) and moves its positions into this frame, so vehicles
     with different local origins share one frame; None: every vehicle's local frame is taken as the common one
-    (SITL instances with one home)."""
+    (SITL instances with one home), or placed by ``placement``."""
+    placement: str = "local"
+    """Where each vehicle's local origin (where its estimator started: its power-on point) lies in the scenario
+    frame, without ``origin``: 'local' (at the scenario's origin: every vehicle's local frame is the scenario's)
+    or 'initial_state' (at its agent's initial position, horizontally: vehicles switched on where the scenario
+    starts them, e.g. SITL instances that all boot at one home). The altitude is always the vehicle's own."""
+
+    def local_origin_nwu_m(self, initial_state: np.ndarray) -> np.ndarray | None:
+        """Where a vehicle whose agent starts at ``initial_state`` has its local origin in the scenario frame
+        (NWU, m, (3,)), by ``placement``; None where it is not placed so (the scenario's origin, or ``origin``'s
+        GPS frame)."""
+        if self.placement != "initial_state":
+            return None
+        return np.array([float(initial_state[0]), float(initial_state[1]), 0.0])
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,6 +25,7 @@ from agents.scenario.limits import (
 from agents.scenario.model import (
     LEADER_ID,
     VEHICLE_KINDS,
+    VEHICLE_PLACEMENTS,
     VEHICLE_PROFILES,
     AgentSpec,
     Edge,
@@ -442,8 +443,12 @@ def _parse_vehicles(v: _Table) -> Vehicles:
         max_distance_m=v.number("max_distance_m", positive=True) if v.has("max_distance_m") else None,
         max_tilt_deg=v.number("max_tilt_deg", positive=True) if v.has("max_tilt_deg") else None,
         origin=_origin(v) if v.has("origin") else None,
+        placement=v.string("placement", Vehicles.placement, choices=VEHICLE_PLACEMENTS),
     )
     v.finish()
+    if vehicles.placement != "local" and vehicles.origin is not None:
+        raise ScenarioError(v.key("placement"), f"{vehicles.placement!r} places each vehicle by its agent's "
+                                                f"initial state, `origin` by its GPS origin: set one of them")
     if vehicles.max_tilt_deg is not None and vehicles.max_tilt_deg > 90.0:
         raise ScenarioError(v.key("max_tilt_deg"), f"a tilt limit lies in (0, 90] deg, got {vehicles.max_tilt_deg}")
     if vehicles.hover_thrust >= 1.0:

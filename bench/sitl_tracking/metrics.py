@@ -155,7 +155,9 @@ def follower_figures(run: Path, scenario: Scenario, *, from_s: float = 20.0, t0_
         )
         tlog = run / f"follower{spec.id}.tlog"
         if t0_unix is not None and tlog.exists():
-            _autopilot_errors(figures, tlog, scenario, spec.displacement[:3], t0_unix, from_s, t[-1])
+            placed = scenario.vehicles.local_origin_nwu_m(spec.initial_state)
+            _autopilot_errors(figures, tlog, scenario, spec.displacement[:3],
+                              np.zeros(3) if placed is None else placed, t0_unix, from_s, t[-1])
             modes, tilts = _tlog_modes_and_tilts(tlog, t0_unix)
             figures.mode_changes = modes
             until = lift_off_s if lift_off_s is not None else t[-1]
@@ -166,14 +168,15 @@ def follower_figures(run: Path, scenario: Scenario, *, from_s: float = 20.0, t0_
 
 
 def _autopilot_errors(figures: FollowerFigures, tlog: Path, scenario: Scenario, displacement: np.ndarray,
-                      t0_unix: float, from_s: float, end_s: float) -> None:
+                      local_origin_nwu: np.ndarray, t0_unix: float, from_s: float, end_s: float) -> None:
+    # The tlog has the vehicle's own frame; ``local_origin_nwu`` is where [vehicles] placement puts its origin.
     sample_times, states = read_follower_states(tlog)
     run_times = sample_times - t0_unix
     keep = (run_times >= from_s) & (run_times <= end_s)
     if not keep.any():
         return
     times = run_times[keep][:: max(1, int(keep.sum() // 400))]  # ~400 samples: the leader's exp is per sample
-    positions = states[keep][:: max(1, int(keep.sum() // 400))][:, :3]
+    positions = states[keep][:: max(1, int(keep.sum() // 400))][:, :3] + local_origin_nwu
     wanted = leader_positions(scenario, times) + displacement
     errors = np.linalg.norm(positions - wanted, axis=1)
     figures.median_error_autopilot_m = float(np.median(errors))

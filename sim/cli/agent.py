@@ -66,6 +66,8 @@ def vehicle_link(args: argparse.Namespace, scenario: Scenario, spec: AgentSpec, 
             lockstep=mode == "lockstep", tlog_path=str(args.tlog) if args.tlog else None,
             signing_key_path=str(args.signing_key) if args.signing_key else None,
             auto_reengage=args.auto_reengage, common_origin=scenario.vehicles.origin,
+            local_origin_nwu_m=None if (placed := scenario.vehicles.local_origin_nwu_m(spec.initial_state)) is None
+            else tuple(float(v) for v in placed),
             # The scenario's safety envelope where it sets one (else the link's defaults).
             **{name: value for name in ("max_altitude_m", "max_distance_m", "max_tilt_deg")
                if (value := getattr(scenario.vehicles, name)) is not None},

@@ -272,6 +272,8 @@ def _simulated_vehicle(c: RunConfig, spec: AgentSpec, secrets: Mapping[str, Path
     """Follower ``spec``'s simulated MAVLink vehicle, and the UDP port its follower listens on."""
     api_port, api_local, gcs_local = port(socket.SOCK_DGRAM), port(socket.SOCK_DGRAM), port(socket.SOCK_DGRAM)
     ned = local_position_ned_from_follower_state_nwu(spec.initial_state)
+    if c.scenario.vehicles.local_origin_nwu_m(spec.initial_state) is not None:
+        ned = (0.0, 0.0, *ned[2:])  # as a real one, its local frame starts where it is; its link places it there
     argv = [
         "--instance", str(spec.id), "--sysid", str(spec.id), "--api-remote-port", str(api_port),
         "--api-local-port", str(api_local), "--gcs-local-port", str(gcs_local),

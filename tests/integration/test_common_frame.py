@@ -17,6 +17,7 @@ from agents.scenario import load_scenario, resolve_scenario
 from agents.scenario.parse import parse_scenario
 from bridge.frames import EARTH_RADIUS_M, ned_offset_m
 from bridge.link import MavlinkVehicleLink
+from bridge.settings import LinkConfigError
 from tests.integration.test_bridge import MASS_KG, _start_simulated_vehicle
 
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home, the sim vehicle's too
@@ -41,6 +42,7 @@ def test_a_bad_origin_is_refused_at_load_with_the_key() -> None:
     import tomllib
 
     data = tomllib.loads(Path(resolve_scenario("field_one")).read_text())
+    del data["vehicles"]["placement"]  # the template places by initial state; a GPS origin is the other way
     for bad, rule in (([91.0, 0.0, 0.0], "latitude"), ([0.0, 0.0, 1e6], "altitude"), ([1.0, 2.0], "length|3")):
         data["vehicles"]["origin"] = bad
         with pytest.raises(ScenarioError, match=rule) as raised:
@@ -48,7 +50,7 @@ def test_a_bad_origin_is_refused_at_load_with_the_key() -> None:
         assert "vehicles.origin" in str(raised.value)
     data["vehicles"]["origin"] = list(HOME)
     assert parse_scenario(data).vehicles.origin == HOME
-    assert load_scenario(resolve_scenario("field")).vehicles.origin is None  # SITL: one home, one frame
+    assert load_scenario(resolve_scenario("field")).vehicles.origin is None  # SITL: one home, placed by state
 
 
 @pytest.mark.slow
@@ -79,3 +81,25 @@ def test_a_vehicle_whose_ekf_origin_is_elsewhere_is_placed_in_the_common_frame(
     time.sleep(0.3)
     state = own.state()
     assert state is not None and np.linalg.norm(state[:3]) < 0.01
+
+
+@pytest.mark.slow
+def test_a_vehicle_given_its_local_origin_is_placed_there_and_not_also_by_gps(
+        closer: contextlib.ExitStack, tmp_path: Path) -> None:
+    # [vehicles] placement = "initial_state": the vehicle rests at its own origin; its link is told that origin
+    # lies at NWU (10, 1.5, 0) of the scenario's frame, so that is where the follower sees it (float32: 1 cm).
+    port = _start_simulated_vehicle(closer, tmp_path / "v.log", "--estimator-noise-scale", "0")
+    placed = MavlinkVehicleLink(url=f"udpin:127.0.0.1:{port}", autopilot="px4", mass_kg=MASS_KG, pre_stream_s=0.3,
+                                local_origin_nwu_m=(10.0, 1.5, 0.0))
+    closer.callback(placed.close)
+    placed.start(timeout_s=20.0)
+    time.sleep(0.3)
+    state = placed.state()
+    assert state is not None
+    np.testing.assert_allclose(state[:3], [10.0, 1.5, 0.0], atol=0.01)
+    with pytest.raises(LinkConfigError, match=r"local_origin_nwu_m.*set one"):
+        MavlinkVehicleLink(url="udpin:127.0.0.1:1", autopilot="px4", mass_kg=MASS_KG,
+                           local_origin_nwu_m=(10.0, 1.5, 0.0), common_origin=HOME)
+    with pytest.raises(LinkConfigError, match="local_origin_nwu_m"):
+        MavlinkVehicleLink(url="udpin:127.0.0.1:1", autopilot="px4", mass_kg=MASS_KG,
+                           local_origin_nwu_m=(math.nan, 0.0, 0.0))

@@ -42,14 +42,8 @@ def _build_or_skip(autopilot: str) -> Path:
         pytest.skip(f"no {autopilot} SITL build: {exc}")
 
 
-@pytest.mark.parametrize(("autopilot", "rest_offset_m"), [
-    ("px4", 0.0), ("ardupilot", 0.0),
-    # Known to miss (issue 18, open): resting 1 m "high", PX4 SIH's follower stays in Lemma 1's fallback for
-    # 4.8 s after t = 10 s (twice) while it catches up with a leader that starts 10 m away (the field template's
-    # Example 2 leader); lift-off, tilt, altitudes and the hold are within the bounds.
-    pytest.param("px4", 1.0, marks=pytest.mark.xfail(reason="issue 18: catch-up fallback beyond 2 s with a +1 m "
-                                                              "rest offset on PX4 SIH", strict=False)),
-    ("ardupilot", -1.0)])
+@pytest.mark.parametrize(("autopilot", "rest_offset_m"), [("px4", 0.0), ("ardupilot", 0.0), ("px4", 1.0),
+                                                         ("ardupilot", -1.0)])
 def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(
         autopilot: str, rest_offset_m: float, tmp_path: Path) -> None:
     build = _build_or_skip(autopilot)

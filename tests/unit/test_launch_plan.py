@@ -149,3 +149,20 @@ def test_the_banner_says_what_a_secure_run_with_external_vehicles_does_not_prote
         assert ("NOT protected" in out) == unprotected, out
         if unprotected:
             assert "udpin:0.0.0.0:14541" in out and "udpin:0.0.0.0:14545" in out
+
+
+def test_placed_vehicles_start_their_own_frame_where_they_are_and_their_followers_place_them(tmp_path: Path) -> None:
+    # field's [vehicles] placement = "initial_state": a simulated vehicle reports from where it starts, as a real
+    # one does (its local origin), and its follower's link adds its agent's initial x, y (sim/cli/agent.py).
+    field = _plan(tmp_path, "field", "--vehicles", "sim", "--mode", "realtime")
+    scenario = field.config.scenario
+    for spec in scenario.agents:
+        north, east, down = (float(v) for v in _flag(field.child(f"vehicle{spec.id}").argv, "--init-ned").split(","))
+        assert (north, east) == (0.0, 0.0) and down == -float(spec.initial_state[2])
+        assert list(scenario.vehicles.local_origin_nwu_m(spec.initial_state)) == [*spec.initial_state[:2], 0.0]
+    assert {float(_flag(field.child(f"vehicle{i}").argv, "--init-ned").split(",")[0]) for i in range(1, 6)} == {0.0}
+    # ex2 (placement "local"): each vehicle starts at its agent's initial state in the one frame.
+    ex2 = _plan(tmp_path, "ex2")
+    assert ex2.config.scenario.vehicles.local_origin_nwu_m(ex2.config.scenario.agent(3).initial_state) is None
+    assert _flag(ex2.child("vehicle3").argv, "--init-ned").split(",")[0] == repr(
+        float(ex2.config.scenario.agent(3).initial_state[0]))

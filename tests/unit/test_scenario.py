@@ -148,3 +148,13 @@ def test_missing_file_and_bad_toml(tmp_path: Path) -> None:
     bad.write_text("name = [unclosed")
     with pytest.raises(ScenarioError, match="not valid TOML"):
         load_scenario(bad)
+
+
+def test_a_vehicle_placement_is_one_of_the_known_and_not_beside_a_gps_origin(ex2_doc: dict[str, Any]) -> None:
+    ex2_doc.setdefault("vehicles", {})["placement"] = "launch_point"
+    _fails(ex2_doc, "vehicles.placement", "one of")
+    ex2_doc["vehicles"]["placement"] = "initial_state"
+    placed = parse_scenario(copy.deepcopy(ex2_doc))
+    assert list(placed.vehicles.local_origin_nwu_m(placed.agent(2).initial_state)) == [7.0, 0.0, 0.0]
+    ex2_doc["vehicles"]["origin"] = [47.397742, 8.545594, 488.0]
+    _fails(ex2_doc, "vehicles.placement", "set one")
