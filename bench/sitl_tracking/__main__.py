@@ -36,7 +36,7 @@ from agents.scenario import load_scenario, resolve_scenario
 from bench.sitl_tracking.metrics import FollowerFigures, follower_figures
 from sim.cli.process import t0_from_output
 from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, parse_params, resolve_build
-from sim.sitl.rest_offset import offset_rest_altitude
+from sim.sitl.rest_offset import offset_fleet_rest_altitude
 
 SWARM = [sys.executable, "-m", "sim.cli"]
 TILT_LIMIT_DEG = 15.0
@@ -94,9 +94,7 @@ def fly_real(case: Case, build: Path | None, params: list[tuple[str, float]], ou
     (``--report``)."""
     if build is not None:
         with SitlFleet(AUTOPILOTS[case.autopilot], build, case.count, params=params) as fleet:
-            if rest_offset_m != 0.0:
-                for instance in fleet.instances:
-                    offset_rest_altitude(fleet.autopilot, instance.number, rest_offset_m)
+            offset_fleet_rest_altitude(fleet, rest_offset_m)
             code, _ = _swarm_up(case.scenario, out, duration_s,
                                 ["--vehicles", "external", "--start-timeout", repr(case.start_timeout_s)])
         if code not in (0, 2):

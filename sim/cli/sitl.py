@@ -19,7 +19,7 @@ from agents.errors import SwarmError
 from agents.runtime import StopFlag
 from sim.cli.common import configure_logging, run_command
 from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, parse_params, resolve_build
-from sim.sitl.rest_offset import offset_rest_altitude
+from sim.sitl.rest_offset import offset_fleet_rest_altitude
 
 log = logging.getLogger("swarm.sitl")
 
@@ -60,9 +60,7 @@ def _run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     try:
         fleet.start(ready_timeout_s=args.ready_timeout)
-        if args.rest_altitude_offset_m != 0.0:
-            for instance in fleet.instances:
-                offset_rest_altitude(autopilot, instance.number, args.rest_altitude_offset_m)
+        offset_fleet_rest_altitude(fleet, args.rest_altitude_offset_m)
     except (SitlError, ValueError) as exc:
         fleet.stop()
         raise SwarmError(str(exc)) from None

@@ -24,7 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink's mavutil is importe
 
 from pymavlink import mavutil
 
-from sim.sitl.fleet import GCS_PORT, PX4, SitlError
+from sim.sitl.fleet import GCS_PORT, PX4, SitlError, SitlFleet
 from sim.sitl.fleet import Autopilot as SitlAutopilot
 
 log = logging.getLogger("swarm.sitl")
@@ -103,3 +103,12 @@ def offset_rest_altitude(autopilot: SitlAutopilot, instance: int, offset_m: floa
         return after
     finally:
         link.close()
+
+
+def offset_fleet_rest_altitude(fleet: SitlFleet, offset_m: float, *, timeout_s: float = 120.0) -> list[float]:
+    """``offset_rest_altitude`` for every instance of a started fleet, in turn (one ground-station port); returns
+    the altitudes they read afterwards. An offset of 0 sets nothing."""
+    if offset_m == 0.0:
+        return []
+    return [offset_rest_altitude(fleet.autopilot, instance.number, offset_m, timeout_s=timeout_s)
+            for instance in fleet.instances]

@@ -23,7 +23,7 @@ from agents.scenario import load_scenario, resolve_scenario
 from bench.sitl_tracking.metrics import follower_figures
 from sim.cli.process import t0_from_output
 from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, resolve_build
-from sim.sitl.rest_offset import offset_rest_altitude
+from sim.sitl.rest_offset import offset_fleet_rest_altitude
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 
@@ -50,8 +50,7 @@ def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(
     template, hold, start_timeout = CASES[autopilot]
     out = tmp_path / "run"
     with SitlFleet(AUTOPILOTS[autopilot], build, 1, workroot=tmp_path / "sitl") as fleet:
-        if rest_offset_m:
-            offset_rest_altitude(fleet.autopilot, 1, rest_offset_m)
+        offset_fleet_rest_altitude(fleet, rest_offset_m)
         done = subprocess.run(
             [sys.executable, "-m", "sim.cli", "up", template, "--vehicles", "external", "--duration", "16",
              "--start-timeout", repr(start_timeout), "--out", str(out)],
