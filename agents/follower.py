@@ -5,7 +5,8 @@ t_{k-1} to t_k with what its in-neighbours sent in tick k - 1 (delivered before 
 vehicle to t_k, decides a new input at MPC instants, and publishes its tick-k estimate on ``tx/<i>``, which
 is also its acknowledgement of the tick; the tick runs in the clock's Zenoh callback (``ClockDriven``).
 Realtime: the same steps on the monotonic clock every h, reading the newest delivery of each in-neighbour; a
-missing or late message means the observer keeps what it last had.
+missing or late message means the observer keeps what it last had. How it keeps time in either mode is the
+participant skeleton it shares with the leader (``agents/participant.py``); this module is what it does per tick.
 A late realtime loop does bounded work to catch up (``agents/realtime.py``): one decision for the latest due MPC
 instant (the skipped ones count as missed deadlines), at most ``CATCH_UP_STEPS`` + 1 observer steps.
 
@@ -36,6 +37,7 @@ from agents.follower_core import FollowerCore
 from agents.ground import ground_at
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
+from agents.participant import LockstepParticipant, RealtimeTicker
 from agents.realtime import (
     CLOCK_OFFSET_BOUND_S,
     ClockOffset,
@@ -43,20 +45,10 @@ from agents.realtime import (
     deadline_missed,
     first_mpc_instant,
     instant_time,
-    last_tick,
     mpc_due,
-    ticks_behind,
     undecided_until,
 )
-from agents.runtime import (
-    ARM_LEAD_S,
-    ClockDriven,
-    RealtimeOrder,
-    RunSettings,
-    StopFlag,
-    incarnation,
-    realtime_epoch,
-)
+from agents.runtime import ARM_LEAD_S, RealtimeOrder, RunSettings, StopFlag, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
 
@@ -104,16 +96,18 @@ class Follower:
         self.rejected: dict[str, int] = {}
         self.missed_deadlines = 0
         self.superseded = 0
-        self.late_ticks = 0
         self.fallbacks = 0
         self.clock_corrections = 0
         """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
-        self.last_run_tick = last_tick(settings.duration_s, self.step_s)
         if settings.mode == "realtime" and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
-        self._lockstep = ClockDriven(stop)  # lockstep: ticks run in the clock's callback
+        self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.step_s, stop,
+                                             reject=self._reject, no_clock_warning_s=NO_CLOCK_WARNING_S)
+        """Lockstep: the proxy's clock paces the ticks, which run in its callback (``agents.participant``)."""
+        self._ticker: RealtimeTicker | None = None
+        """Realtime: the tick grid once the epoch is known (``agents.participant``)."""
         self._latest: dict[int, tuple[wire.WireEstimate, float, Arrival]] = {}
         """Realtime: the newest *validated* delivery per in-neighbour (estimate, weight), filled on Zenoh's thread."""
         self._latest_lock = threading.Lock()
@@ -125,6 +119,11 @@ class Follower:
         self._last_heard: float | None = None
         """Monotonic time of the last accepted in-neighbour estimate (realtime)."""
         self._silent = False
+
+    @property
+    def late_ticks(self) -> int:
+        """Realtime: ticks the loop skipped because it came back after they were due (the ticker counts them)."""
+        return 0 if self._ticker is None else self._ticker.late_ticks
 
     # ----------------------------------------------------------------------------------------- receive
     def _reject(self, reason: str) -> None:
@@ -294,59 +293,36 @@ class Follower:
                       list(self.core.in_sources), silent)
 
     def _run_lockstep(self) -> str:
-        driver = self._lockstep
-        self.bus.subscribe(self.keys.rx(self.id, "*"), driver.callback(self._on_lockstep_sample))
-        joining_since = time.monotonic()
-        warned = False
+        return self._lockstep.run(self._lockstep_tick, take=self._take_clock_deliveries,
+                                  subscription=self.keys.rx(self.id, "*"), other=self._unexpected)
 
-        def announce() -> None:
-            nonlocal warned
-            if not warned and time.monotonic() - joining_since > NO_CLOCK_WARNING_S:
-                warned = True
-                log.error("no lockstep clock %.0f s after joining: is the proxy up on this router, and in lockstep "
-                          "(every process of a run needs the same --mode)?", NO_CLOCK_WARNING_S)
-            self.bus.put(self.keys.tx(self.id), wire.encode_join(self.id, self.incarnation))
+    def _unexpected(self, _key: str, _payload: bytes) -> None:
+        """Lockstep: a sample on ``rx/<i>/<j>``: the proxy delivers inside the clock message, so it is not from it."""
+        self.received += 1
+        self._reject("unexpected")
 
-        return driver.serve(announce)
-
-    def _on_lockstep_sample(self, key: str, payload: bytes) -> None:
-        """One lockstep tick, on Zenoh's thread (``agents.runtime.ClockDriven``): the proxy's clock k with the
-        deliveries of tick k - 1 inside it."""
-        if not key.endswith("/clock"):
-            # In lockstep the proxy delivers inside the clock message: anything else is not from it.
-            self.received += 1
-            self._reject("unexpected")
-            return
-        try:
-            clock = wire.decode_clock(payload, self.last_run_tick)
-        except WireError as exc:
-            self._reject(exc.reason)
-            return
-        if clock.incarnation != self.incarnation:
-            self._reject("source")  # not the proxy's answer to this process's join
-            return
-        tick, end = clock.tick, clock.end
+    def _take_clock_deliveries(self, clock: wire.Clock) -> None:
+        """Lockstep: the deliveries inside the proxy's clock k (what the in-neighbours sent in tick k - 1)."""
         for source_text, deliveries in clock.deliveries.items():
             source = self._source_of(f"/{source_text}")
             if source is None:
                 continue
             for delivery in deliveries:
                 self._take(source, delivery)
-        if end:
-            self.stop.set("end of run")
-            return
+
+    def _lockstep_tick(self, tick: int, first: bool) -> None:
+        """One lockstep tick, on Zenoh's thread (``agents.participant.LockstepParticipant``); ``first``: the clock
+        that answered this process's join."""
         if tick <= self.last_tick:
             return  # a resynchronisation clock for someone else's join
-        joined = self._lockstep.joined.is_set()
-        if joined and tick != self.last_tick + 1:
+        if not first and tick != self.last_tick + 1:
             self._reject("sequence")  # the proxy's clock only ever moves by one tick
             return
         t_s = tick * self.step_s
-        if joined and tick > 0:
+        if not first and tick > 0:
             self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
         elif tick > 0:
             log.warning("joined the run at tick %d (t = %.2f s) with fresh estimates", tick, t_s)
-        self._lockstep.joined.set()
         if tick % self.ticks_per_mpc == 0 or self.last_decision is None:
             # The input is held over delta (eq. 18): the vehicle only needs to reach t_k when it is measured.
             self.link.tick(t_s)
@@ -385,21 +361,11 @@ class Follower:
         self.settings = replace(self.settings, epoch=epoch)
         h, per_mpc = self.step_s, self.ticks_per_mpc
         phase = self.settings.mpc_phase_ticks  # MPC instants at ticks m P + phase (RunSettings)
-        tick = max(0, math.floor((time.monotonic() - epoch) / h))
+        ticker = self._ticker = RealtimeTicker(epoch, h, self.settings.duration_s, self.stop)  # joins at now's tick
         last_stepped: int | None = None
-        next_instant = first_mpc_instant(tick - phase, per_mpc)  # instants before this one: decided (or skipped)
-        end_s = self.settings.duration_s
-        t_s = tick * h
-        while not self.stop.stopped:
-            t_s = tick * h
-            if t_s > end_s + 1e-9:
-                # Instants up to the end that the late loop jumped over are missed too.
-                self.missed_deadlines += undecided_until(math.floor(end_s / h + 1e-9) - phase, next_instant, per_mpc)
-                self.stop.set("end of run")
-                break
-            wait = epoch + t_s - time.monotonic()
-            if self.stop.sleep(wait):
-                break
+        next_instant = first_mpc_instant(ticker.tick - phase, per_mpc)  # instants before it: decided (or skipped)
+        for tick in ticker:
+            t_s = ticker.t_s
             with self._latest_lock:
                 fresh, self._latest = self._latest, {}
                 counts, self._inbox_counts = self._inbox_counts, {}
@@ -412,10 +378,9 @@ class Follower:
             shift_s = self._clock_correction()
             if shift_s is not None:
                 # On the run's clock from here: t = 0 moved by the offset, the loop goes on from the run's now.
-                epoch += shift_s
-                self.settings = replace(self.settings, epoch=epoch)
-                tick = last_stepped = max(0, math.floor((time.monotonic() - epoch) / h))
-                next_instant = first_mpc_instant(tick - phase, per_mpc)
+                last_stepped = ticker.rebase(shift_s)
+                self.settings = replace(self.settings, epoch=ticker.epoch)
+                next_instant = first_mpc_instant(last_stepped - phase, per_mpc)
                 continue
             if last_stepped is not None:
                 # Cover the time since the last step so the observers' time stays the wall clock's (neighbours
@@ -425,7 +390,7 @@ class Follower:
                     self.core.step_observer(self._neighbours(past * h), steps * h if steps > 1 else None)
                     past += steps
             last_stepped = tick
-            self._watch_silence(epoch)
+            self._watch_silence(ticker.epoch)
             self.link.tick(t_s)
             due = mpc_due(tick - phase, next_instant, per_mpc)
             if due.instant is not None:
@@ -433,13 +398,10 @@ class Follower:
                 self._control(tick, t_s, instant_time(due.instant, per_mpc, h, phase))
                 next_instant = due.instant + 1
             self._publish(-1, t_s)
-            tick += 1
-            behind = ticks_behind(tick, time.monotonic() - epoch, h)
-            if behind > 0:
-                # Late: go on from now (the observers catch up above); counted, it is a real-time miss.
-                tick += behind
-                self.late_ticks += behind
-        self._report_counters(min(t_s, end_s))
+        if ticker.ended:
+            # Instants up to the end that the late loop jumped over are missed too.
+            self.missed_deadlines += undecided_until(ticker.end_tick - phase, next_instant, per_mpc)
+        self._report_counters(min(ticker.t_s, self.settings.duration_s))
         return self.stop.reason
 
     def _clock_correction(self) -> float | None:

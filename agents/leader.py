@@ -1,29 +1,28 @@
 """The virtual leader's process (node 0): publishes xi_0 and S_0 on tx/0 every tick.
 
 The math is ``agents.leader_core.VirtualLeader``; this is its shell, as ``agents.follower`` is the follower's.
-Lockstep: one estimate per proxy clock; realtime: one per tick of the run's epoch, skipping ahead when late.
+Lockstep: one estimate per proxy clock; realtime: one per tick of the run's epoch, skipping ahead when late
+(both from ``agents.participant``).
 """
 
 from __future__ import annotations
 
-import math
 import os
-import time
 
 from agents import wire
 from agents.bus import Bus
-from agents.errors import WireError
 from agents.leader_core import VirtualLeader
-from agents.realtime import last_tick, ticks_behind
-from agents.runtime import ClockDriven, RealtimeOrder, RunSettings, StopFlag, incarnation, realtime_epoch
+from agents.participant import LockstepParticipant, RealtimeTicker
+from agents.runtime import RealtimeOrder, RunSettings, StopFlag, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID, Scenario
 
 
 def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFlag) -> str:
     """The leader process: publish xi_0 and S_0 on tx/0 every tick (the proxy forwards them to pinned followers).
 
-    Realtime: it also reports its counters (``counters`` on status/0: late ticks, messages published) at every
-    MPC instant and once at the end.
+    Its time is the participant skeleton's (``agents.participant``): the proxy's clock in lockstep, the tick grid
+    of the run's epoch in realtime. Realtime: it also reports its counters (``counters`` on status/0: late ticks,
+    messages published) at every MPC instant and once at the end.
     """
     h = scenario.timing.observer_step_s
     leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, h)
@@ -37,63 +36,31 @@ def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFl
         nonlocal seq, published
         seq = seq + 1 if order is None else order.sequence(inc, seq)
         published += 1
-        bus.put(keys.tx(LEADER_ID), wire.encode_estimate(leader.estimate(leader.tick * h), inc, seq, tick))
-
-    def seek(tick: int) -> None:
-        while leader.tick < tick:
-            leader.advance()
+        bus.put(keys.tx(LEADER_ID), wire.encode_estimate(leader.estimate(), inc, seq, tick))
 
     if settings.mode == "lockstep":
-        driver = ClockDriven(stop)
-        final_tick = last_tick(settings.duration_s, h)  # a clock beyond it would make seek() loop for ever
+        participant = LockstepParticipant(bus, settings, LEADER_ID, inc, h, stop)
 
-        def on_clock(_key: str, payload: bytes) -> None:
-            try:
-                clock = wire.decode_clock(payload, final_tick)
-            except WireError:
-                return
-            if clock.incarnation != inc:
-                return  # not the proxy's answer to this process's join
-            if clock.end:
-                stop.set("end of run")
-                return
-            tick = clock.tick
-            driver.joined.set()
-            seek(tick)
+        def on_tick(tick: int, _first: bool) -> None:
+            leader.seek(tick)  # xi_0 is exact at any tick: a (re)joining leader starts where the clock is
             publish(tick)
 
-        bus.subscribe(keys.rx_clock(LEADER_ID), driver.callback(on_clock))
-        return driver.serve(lambda: bus.put(keys.tx(LEADER_ID), wire.encode_join(LEADER_ID, inc)))
+        return participant.run(on_tick)
     epoch = realtime_epoch(settings, bus, stop)  # alive (ready): the launcher may now fix it
     if epoch is None:
         return stop.reason
-    late_ticks = 0
+    ticker = RealtimeTicker(epoch, h, settings.duration_s, stop)  # a restarted leader joins at the current tick
 
     def report(t_s: float, final: bool = False) -> None:
         # The leader's status: its real-time counters (it has no decision to log).
         body = {"agent": LEADER_ID, "t": t_s, "pid": os.getpid(), "final": final, "published": published,
-                "late_ticks": late_ticks}
+                "late_ticks": ticker.late_ticks}
         bus.put(keys.status(LEADER_ID), wire.encode_report("counters", wire.LEADER_COUNTER_FIELDS, body))
 
-    tick = max(0, math.floor((time.monotonic() - epoch) / h))  # a restarted leader joins at the current tick
-    t_s = tick * h
-    while not stop.stopped:
-        t_s = tick * h
-        if t_s > settings.duration_s + 1e-9:
-            stop.set("end of run")
-            break
-        wait = epoch + t_s - time.monotonic()
-        if stop.sleep(wait):
-            break
-        seek(tick)
+    for tick in ticker:
+        leader.seek(tick)  # late ticks are skipped: xi_0 is exact at any tick
         publish(-1)
         if tick % scenario.timing.ticks_per_mpc == 0:
-            report(t_s)
-        tick += 1
-        behind = ticks_behind(tick, time.monotonic() - epoch, h)
-        if behind > 0:
-            # Late: skip to now (xi_0 is exact at any tick), counted like a follower's late ticks.
-            tick += behind
-            late_ticks += behind
-    report(min(t_s, settings.duration_s), final=True)
+            report(ticker.t_s)
+    report(min(ticker.t_s, settings.duration_s), final=True)
     return stop.reason

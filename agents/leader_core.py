@@ -18,6 +18,7 @@ class VirtualLeader:
 
     def __init__(self, dynamics_matrix: np.ndarray, initial_state: np.ndarray, step_s: float) -> None:
         self.dynamics_matrix = np.asarray(dynamics_matrix, dtype=float)
+        self.step_s = step_s
         self._transition = expm(self.dynamics_matrix * step_s)
         self.tick = 0
         self.state = np.asarray(initial_state, dtype=float).copy()
@@ -27,6 +28,13 @@ class VirtualLeader:
         self.state = self._transition @ self.state
         self.tick += 1
 
-    def estimate(self, stamp_s: float) -> Estimate:
-        """The leader's message on tx/0 (its state, S_0, and a zero displacement: node 0 has none), stamped."""
-        return Estimate(LEADER_ID, stamp_s, self.state, self.dynamics_matrix, np.zeros_like(self.state))
+    def seek(self, tick: int) -> None:
+        """Move forward to ``tick`` (a late or (re)joining process skips ticks: xi_0 is exact at any of them)."""
+        while self.tick < tick:
+            self.advance()
+
+    def estimate(self) -> Estimate:
+        """The leader's message on tx/0 at its tick: its state, S_0 and a zero displacement (node 0 has none),
+        stamped t_k = k h. The one place it is built: the leader process, the reference and the benches use it."""
+        return Estimate(LEADER_ID, self.tick * self.step_s, self.state, self.dynamics_matrix,
+                        np.zeros_like(self.state))

@@ -2,8 +2,9 @@
 
 Time is counted in ticks (t_k = k h) and MPC instants (t_m = m delta + phase h, delta = P h with P ticks per MPC
 period, 0 <= phase < P), all integers, so the accounting has no rounding. The helpers below take ticks counted
-from the follower's phase (``tick - phase``); ``instant_time`` adds it back. The follower's loop
-(``agents/follower.py``) and the leader's use these; nothing here reads a clock.
+from the follower's phase (``tick - phase``); ``instant_time`` adds it back. The participant skeleton
+(``agents/participant.py``: the tick grid, late ticks) and the follower's loop (``agents/follower.py``: MPC
+instants, catch-up) use these; nothing here reads a clock.
 """
 
 from __future__ import annotations

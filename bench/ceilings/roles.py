@@ -233,13 +233,10 @@ def role_lean_participant(endpoint: str, ident: int, scenario_path: str) -> None
     done = threading.Event()
     if ident == LEADER_ID:
         leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, step_s)
-        zeros = np.zeros_like(leader.state)
 
         def own(tick: int) -> bytes:
-            while leader.tick < tick:
-                leader.advance()
-            estimate = Estimate(LEADER_ID, tick * step_s, leader.state, leader.dynamics_matrix, zeros)
-            return wire.encode_estimate(estimate, 1, tick + 1, tick)
+            leader.seek(tick)
+            return wire.encode_estimate(leader.estimate(), 1, tick + 1, tick)
 
         def take(_tick: int, _deliveries: dict[int, bytes]) -> None:
             return None

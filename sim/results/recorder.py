@@ -53,8 +53,7 @@ class LeaderTruth:
         tick = round(t_s / self.step_s)
         if tick < self._leader.tick:
             self._leader = VirtualLeader(self.matrix, self.initial, self.step_s)
-        while self._leader.tick < tick:
-            self._leader.advance()
+        self._leader.seek(tick)
         state = self._leader.state
         rest = t_s - tick * self.step_s
         return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state

@@ -120,7 +120,7 @@ class ClosedLoop:
 
     def _publish(self) -> None:
         t = self.t_s
-        messages = {LEADER_ID: self.leader.estimate(t)}
+        messages = {LEADER_ID: self.leader.estimate()}  # stamped at its tick: t
         for f in self.followers:
             messages[f.id] = f.own_estimate(t)
         for name, channel in self.channels.items():
