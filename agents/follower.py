@@ -35,6 +35,7 @@ from agents.errors import SwarmError, WireError
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
 from agents.ground import ground_at
+from agents.kinds import Mode
 from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.participant import LockstepParticipant, RealtimeTicker
@@ -81,7 +82,7 @@ class Follower:
         self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
         """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
         self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.step_s)
-        self.order = RealtimeOrder(core.step_s) if settings.mode == "realtime" else None
+        self.order = RealtimeOrder(core.step_s) if settings.mode == Mode.REALTIME else None
         """Realtime: sequence numbers follow time, and so do the bounds on the neighbours' (``RealtimeOrder``)."""
         if self.order is not None:
             self.order.apply(self.decoder)
@@ -101,7 +102,7 @@ class Follower:
         """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
         self.last_tick = -1
-        if settings.mode == "realtime" and wall_budget:
+        if settings.mode == Mode.REALTIME and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
         self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.step_s, stop,
                                              reject=self._reject, no_clock_warning_s=NO_CLOCK_WARNING_S)
@@ -183,7 +184,7 @@ class Follower:
         """Measure, decide, command, report. ``instant_s`` (realtime): the MPC instant this decision is due at;
         a decision issued later than it + delta counts as a missed deadline, in this decision's own status."""
         # Realtime: the state at t_k on this host's clock, not at whenever the last sample came (bridge/sample_time).
-        realtime = self.settings.mode == "realtime" and self.settings.epoch is not None
+        realtime = self.settings.mode == Mode.REALTIME and self.settings.epoch is not None
         state = self.link.state(self.settings.epoch + t_s if realtime else None)
         if state is None or not np.all(np.isfinite(state)):
             log.warning("t=%.2f: no fresh vehicle state: holding the last command", t_s)
@@ -223,7 +224,7 @@ class Follower:
         """Take part in the run; returns why it stopped."""
         self.stop.in_setup = False
         self.bus.watch_alive(self.keys.alive("*"), self._on_alive)
-        if self.settings.mode == "lockstep":
+        if self.settings.mode == Mode.LOCKSTEP:
             self.link.arm(ARM_TIMEOUT_S)  # the vehicle's time only moves with the ticks: nothing flies before them
             self._ground_from_vehicle()
             self.bus.token(self.keys.alive(self.id))

@@ -11,6 +11,7 @@ import os
 
 from agents import wire
 from agents.bus import Bus
+from agents.kinds import Mode
 from agents.leader_core import VirtualLeader
 from agents.participant import LockstepParticipant, RealtimeTicker
 from agents.runtime import RealtimeOrder, RunSettings, StopFlag, incarnation, realtime_epoch
@@ -28,7 +29,7 @@ def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFl
     leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, h)
     keys = settings.keys
     inc, seq, published = incarnation(), 0, 0
-    order = RealtimeOrder(h) if settings.mode == "realtime" else None  # realtime sequences follow time
+    order = RealtimeOrder(h) if settings.mode == Mode.REALTIME else None  # realtime sequences follow time
     bus.token(keys.alive(LEADER_ID))
     stop.in_setup = False
 
@@ -38,7 +39,7 @@ def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFl
         published += 1
         bus.put(keys.tx(LEADER_ID), wire.encode_estimate(leader.estimate(), inc, seq, tick))
 
-    if settings.mode == "lockstep":
+    if settings.mode == Mode.LOCKSTEP:
         participant = LockstepParticipant(bus, settings, LEADER_ID, inc, h, stop)
 
         def on_tick(tick: int, _first: bool) -> None:

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 from agents.bus import KeySpace
 from agents.errors import SwarmError
+from agents.kinds import Mode
 
 if TYPE_CHECKING:
     from agents.bus import Bus
@@ -46,8 +47,7 @@ class RunSettings:
     """How a process takes part in a run."""
 
     keys: KeySpace
-    mode: str
-    """'lockstep' or 'realtime'."""
+    mode: Mode
     duration_s: float
     epoch: float | None
     """The run's time origin on this host's monotonic clock (realtime); None: ask the launcher when ready."""

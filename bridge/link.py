@@ -70,7 +70,7 @@ class MavlinkVehicleLink:
 
     Construct with a `LinkSettings` or with its fields as keywords::
 
-        link = MavlinkVehicleLink(url="udpin:0.0.0.0:14541", autopilot="px4", mass_kg=2.618)
+        link = MavlinkVehicleLink(url="udpin:0.0.0.0:14541", autopilot=Autopilot.PX4, mass_kg=2.618)
         link.start(timeout_s=30.0)  # handshake: control mode selected, setpoints streaming, NOT armed
         link.arm(timeout_s=10.0)    # just before closed-loop control starts (t = 0)
         link.command(np.array([u_F_n, phi_rad, theta_rad, psi_rad]))

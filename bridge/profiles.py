@@ -16,6 +16,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from agents.kinds import Autopilot
 from bridge._mavlink import mavutil
 
 _MAV = mavutil.mavlink
@@ -76,7 +77,7 @@ class RequiredParamBits:
 class AutopilotProfile:
     """Everything the link does differently for one autopilot."""
 
-    name: str
+    name: Autopilot
     """The ``LinkSettings.autopilot`` value that selects this profile."""
     mav_autopilot: int
     """The MAV_AUTOPILOT the heartbeat must report (mode numbers and thrust semantics differ)."""
@@ -116,7 +117,7 @@ def _ardupilot_mode(name: str, number: int) -> FlightMode:
 
 
 PX4 = AutopilotProfile(
-    name="px4",
+    name=Autopilot.PX4,
     mav_autopilot=_MAV.MAV_AUTOPILOT_PX4,
     control_mode=_px4_mode("OFFBOARD", 6, None),
     hold_modes=(_px4_mode("LOITER", 4, 3), _px4_mode("LAND", 4, 6)),
@@ -129,7 +130,7 @@ GUID_OPTIONS_THRUST_AS_THRUST = 8
 """GUID_OPTIONS bit "SetAttitudeTarget interprets Thrust As Thrust" (else thrust is a climb-rate command)."""
 
 ARDUPILOT = AutopilotProfile(
-    name="ardupilot",
+    name=Autopilot.ARDUPILOT,
     mav_autopilot=_MAV.MAV_AUTOPILOT_ARDUPILOTMEGA,
     control_mode=_ardupilot_mode("GUIDED_NOGPS", 20),
     hold_modes=(_ardupilot_mode("BRAKE", 17), _ardupilot_mode("LAND", 9)),
@@ -144,12 +145,12 @@ ARDUPILOT = AutopilotProfile(
 )
 """ArduCopter: GUIDED_NOGPS with GUID_OPTIONS 8, hover MOT_THST_HOVER, streams only when asked."""
 
-PROFILES: dict[str, AutopilotProfile] = {p.name: p for p in (PX4, ARDUPILOT)}
+PROFILES: dict[Autopilot, AutopilotProfile] = {p.name: p for p in (PX4, ARDUPILOT)}
 """The profiles by ``LinkSettings.autopilot`` name."""
 
 
-def profile_for(autopilot: str) -> AutopilotProfile:
-    """The profile of ``autopilot`` (``"px4"`` or ``"ardupilot"``); KeyError for any other name."""
+def profile_for(autopilot: Autopilot | str) -> AutopilotProfile:
+    """The profile of ``autopilot`` (an ``Autopilot``, or its string); KeyError for any other name."""
     return PROFILES[autopilot]
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.errors import SwarmError, VehicleLost
+from agents.kinds import Autopilot
 from bridge.consistency import BANDWIDTH_RAD_S
 from bridge.profiles import PROFILES
 
@@ -76,8 +77,8 @@ class LinkSettings:
     url: str
     """pymavlink connection string: ``udpin:0.0.0.0:14540``, ``udpout:host:port``, ``tcp:host:port``, or a
     serial device such as ``/dev/ttyACM0`` (see ``baud``)."""
-    autopilot: str
-    """``"px4"`` or ``"ardupilot"``: selects mode numbers, parameters and thrust semantics."""
+    autopilot: Autopilot
+    """Selects mode numbers, parameters and thrust semantics (its string, ``"px4"``, is as good: a StrEnum)."""
     mass_kg: float
     """Vehicle mass m in kg (maps u_F in N to normalized thrust)."""
     gravity_mps2: float = 9.81
@@ -167,7 +168,7 @@ class LinkSettings:
                 raise LinkConfigError(name, rule)
 
         need(isinstance(self.url, str) and bool(self.url.strip()), "url", "must be a non-empty string")
-        need(self.autopilot in PROFILES, "autopilot", f"must be one of {sorted(PROFILES)}")
+        need(self.autopilot in PROFILES, "autopilot", f"must be one of {sorted(map(str, PROFILES))}")
         need(math.isfinite(self.mass_kg) and self.mass_kg > 0.0, "mass_kg", "must be a positive number")
         need(math.isfinite(self.gravity_mps2) and self.gravity_mps2 > 0.0, "gravity_mps2", "must be positive")
         need(1 <= self.source_system <= 255, "source_system", "must be in 1..255")

@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.kinds import Autopilot, Mode
 from agents.models import FollowerModel, build_model
 
 LEADER_ID = 0
 VEHICLE_KINDS = ("sim", "plant", "external")
 """``[vehicles] kind`` and `swarm up --vehicles`."""
-VEHICLE_PROFILES = ("ideal", "px4", "ardupilot")
+VEHICLE_PROFILES = ("ideal", Autopilot.PX4, Autopilot.ARDUPILOT)
 """``[vehicles] profile``: the simulated vehicles' response (the vehicle's own ``--profile``)."""
 
 
@@ -230,7 +231,7 @@ class MpcOptions:
 class Runtime:
     """How the distributed swarm runs."""
 
-    mode: str = "lockstep"
+    mode: Mode = Mode.LOCKSTEP
     links: str = "proxy"
     """'proxy' (through the fault-injecting router) or 'direct' (followers subscribe to tx/<j>)."""
     listen: str = "tcp/127.0.0.1:7447"
@@ -245,7 +246,7 @@ class Vehicles:
     kind: str = "sim"
     """What `swarm up` flies UAV followers on: 'sim' (a `swarm vehicle` MAVLink process per follower), 'plant'
     (in-process truth models) or 'external' (vehicles at each agent's ``vehicle_url``: SITL or real)."""
-    autopilot: str = "px4"
+    autopilot: Autopilot = Autopilot.PX4
     hover_thrust: float = 0.5
     """The autopilot's hover-thrust parameter the bridge expects (PX4 MPC_THR_HOVER, ArduPilot MOT_THST_HOVER):
     used if the vehicle does not answer the parameter read, and given to simulated vehicles as their parameter."""

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from agents.errors import ScenarioError
+from agents.kinds import Autopilot, Mode
 from agents.models import MODEL_NAMES, UavTranslationalModel, model_dims
 from agents.scenario.limits import (
     MAX_DURATION_S,
@@ -412,7 +413,7 @@ def _parse_mpc(m: _Table) -> MpcOptions:
 
 def _parse_runtime(r: _Table) -> Runtime:
     runtime = Runtime(
-        mode=r.string("mode", Runtime.mode, choices=("lockstep", "realtime")),
+        mode=Mode(r.string("mode", Runtime.mode, choices=tuple(Mode))),
         links=r.string("links", Runtime.links, choices=("proxy", "direct")),
         listen=r.string("listen", Runtime.listen),
         key_prefix=r.string("key_prefix", Runtime.key_prefix),
@@ -434,7 +435,7 @@ def _origin(v: _Table) -> tuple[float, float, float]:
 def _parse_vehicles(v: _Table) -> Vehicles:
     vehicles = Vehicles(
         kind=v.string("kind", Vehicles.kind, choices=VEHICLE_KINDS),
-        autopilot=v.string("autopilot", Vehicles.autopilot, choices=("px4", "ardupilot")),
+        autopilot=Autopilot(v.string("autopilot", Vehicles.autopilot, choices=tuple(Autopilot))),
         hover_thrust=v.number("hover_thrust", Vehicles.hover_thrust, positive=True),
         profile=v.string("profile", Vehicles.profile, choices=VEHICLE_PROFILES),
         attitude_lag_s=v.number("attitude_lag_s", minimum=0.0) if v.has("attitude_lag_s") else None,

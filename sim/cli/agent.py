@@ -11,6 +11,7 @@ from agents.bus import Bus, KeySpace
 from agents.errors import SwarmError
 from agents.follower import run_follower
 from agents.follower_core import FollowerCore
+from agents.kinds import Autopilot, Mode, words
 from agents.runtime import RunSettings, StopFlag, initial_epoch
 from agents.scenario import AgentSpec, Scenario
 from agents.vehicle_link import VehicleLink
@@ -30,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", help="MAVLink URL of the vehicle (udpin:0.0.0.0:14541, tcp:host:5760, /dev/ttyACM0);"
                                      " default: the scenario's agents[i].vehicle_url; with neither, the follower "
                                      "drives an in-process truth plant")
-    p.add_argument("--autopilot", choices=("px4", "ardupilot"),
+    p.add_argument("--autopilot", choices=words(Autopilot),
                    help="the vehicle's autopilot (default: the scenario's [vehicles] autopilot)")
     p.add_argument("--links", choices=("proxy", "direct"), help="default: the scenario's [runtime] links")
     p.add_argument("--start-timeout", type=float, default=DEFAULT_START_TIMEOUT_S, metavar="S",
@@ -47,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def vehicle_link(args: argparse.Namespace, scenario: Scenario, spec: AgentSpec, mode: str) -> VehicleLink:
+def vehicle_link(args: argparse.Namespace, scenario: Scenario, spec: AgentSpec, mode: Mode) -> VehicleLink:
     """The follower's vehicle: MAVLink at ``--vehicle`` (or the scenario's ``vehicle_url``), else a plant."""
     url = args.vehicle or spec.vehicle_url
     if url:
@@ -60,10 +61,10 @@ def vehicle_link(args: argparse.Namespace, scenario: Scenario, spec: AgentSpec, 
         return MavlinkVehicleLink(
             # The MPC's own model moves a telemetry sample to the MPC instant (bridge/sample_time.py).
             acceleration=lambda x, u: model.highest_derivative(x, u),
-            url=url, autopilot=args.autopilot or scenario.vehicles.autopilot,
+            url=url, autopilot=Autopilot(args.autopilot) if args.autopilot else scenario.vehicles.autopilot,
             mass_kg=float(spec.model_params["mass_kg"]), gravity_mps2=float(spec.model_params["gravity_mps2"]),
             source_system=200 + args.id, hover_thrust=scenario.vehicles.hover_thrust,
-            lockstep=mode == "lockstep", tlog_path=str(args.tlog) if args.tlog else None,
+            lockstep=mode == Mode.LOCKSTEP, tlog_path=str(args.tlog) if args.tlog else None,
             signing_key_path=str(args.signing_key) if args.signing_key else None,
             auto_reengage=args.auto_reengage, common_origin=scenario.vehicles.origin,
             # The scenario's safety envelope where it sets one (else the link's defaults).
@@ -73,7 +74,7 @@ def vehicle_link(args: argparse.Namespace, scenario: Scenario, spec: AgentSpec, 
     from sim.world.plant_link import PlantLink
 
     # Realtime: checkpoint at most once a second (it is on the control path); lockstep: at every command.
-    return PlantLink(spec, args.checkpoint, min_interval_s=1.0 if mode == "realtime" else 0.0)
+    return PlantLink(spec, args.checkpoint, min_interval_s=1.0 if mode == Mode.REALTIME else 0.0)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -19,13 +19,15 @@ from pathlib import Path
 from typing import Any
 
 from agents.errors import SwarmError
+from agents.kinds import Mode, words
 from agents.runtime import EPOCH_HELP, epoch_argument
 from agents.scenario import Scenario, builtin_scenarios, load_scenario, resolve_scenario
 
 DEFAULT_RUN = "default"
 """The run id of a process started by hand (``swarm up`` generates one per run and gives it to its children)."""
 
-MODES = ("lockstep", "realtime")
+MODES = words(Mode)
+"""``--mode``'s choices."""
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, *, scenario_positional: bool = False,
@@ -69,7 +71,7 @@ class RunOptions:
     """The endpoint a client connects to (the scenario's ``[runtime] listen`` unless ``--router``)."""
     router_given: bool
     """``--router`` was given (the proxy and ``swarm up`` then use an external router instead of embedding one)."""
-    mode: str
+    mode: Mode
     duration_s: float
     seed: int
 
@@ -88,7 +90,7 @@ def resolve_run(args: argparse.Namespace) -> RunOptions:
         prefix=args.prefix if args.prefix is not None else runtime.key_prefix,
         router=args.router if args.router is not None else runtime.listen,
         router_given=args.router is not None,
-        mode=args.mode if args.mode is not None else runtime.mode,
+        mode=Mode(args.mode) if args.mode is not None else runtime.mode,
         duration_s=float(duration), seed=seed if seed is not None else scenario.seed,
     )
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.bus import KeySpace
+from agents.kinds import Autopilot, Mode
 from agents.runtime import EPOCH_FROM_LAUNCHER
 from agents.scenario import LEADER_ID, AgentSpec, Scenario
 from agents.scenario.model import Runtime
@@ -89,7 +90,7 @@ class RunConfig:
     scenario: Scenario
     scenario_path: Path
     seed: int
-    mode: str
+    mode: Mode
     duration_s: float
     out: Path
     run_id: str
@@ -189,7 +190,7 @@ def plan_run(config: RunConfig, secrets: Mapping[str, Path], *, now: float,
     ``now``: the monotonic clock, from which the lockstep epoch is set.
     """
     c = config
-    if c.mode == "realtime":
+    if c.mode == Mode.REALTIME:
         epoch, epoch_arg = None, EPOCH_FROM_LAUNCHER  # fixed when everyone is ready (sim.cli.up: EpochGate)
     else:
         epoch = now + LOCKSTEP_STARTUP_S[c.vehicles]  # lockstep ignores it (the proxy's tick is the clock)
@@ -200,7 +201,7 @@ def plan_run(config: RunConfig, secrets: Mapping[str, Path], *, now: float,
     def login(user: str) -> Path | None:
         return secrets[user] if c.own_logins else None
 
-    realtime = c.mode == "realtime"
+    realtime = c.mode == Mode.REALTIME
     children = [_proxy(c, common, timing, login("router")), ChildSpec(
         "recorder", Role.RECORDER, _py("sim.cli.recorder", *common, "--router", c.endpoint, "--mode", c.mode,
                                        "--seed", str(c.seed), "--duration", str(c.duration_s), "--out", str(c.out)),
@@ -250,8 +251,8 @@ def _follower(c: RunConfig, spec: AgentSpec, common: tuple[str, ...], timing: tu
             args += ["--signing-key", str(secrets[f"vehicle{spec.id}"])]
         args += ["--vehicle", f"udpin:127.0.0.1:{api_port}", "--auto-reengage",
                  "--tlog", str(c.out / f"follower{spec.id}.tlog")]
-        if c.vehicle_profile == "ardupilot":  # that profile speaks as ArduCopter (docs/vehicle.md)
-            args += ["--autopilot", "ardupilot"]
+        if c.vehicle_profile == Autopilot.ARDUPILOT:  # named after ArduCopter, it speaks as it (docs/vehicle.md)
+            args += ["--autopilot", Autopilot.ARDUPILOT]
     elif c.vehicles == "external":
         # Vehicles this launcher does not own (PX4/ArduPilot SITL, real ones): never re-engaged by itself.
         args += ["--vehicle", external_vehicle_url(spec.vehicle_url, spec.id),
@@ -260,7 +261,7 @@ def _follower(c: RunConfig, spec: AgentSpec, common: tuple[str, ...], timing: tu
         args += ["--checkpoint", str(c.out / f"plant{spec.id}.json")]
     if c.start_timeout_s is not None:
         args += ["--start-timeout", repr(c.start_timeout_s)]
-    if c.mode == "realtime":
+    if c.mode == Mode.REALTIME:
         # Spread the followers' MPC instants over delta (tick phases 0..P-1 in turn): otherwise every solve
         # of the swarm lands on the same tick, and the last to run waits for all the others.
         args += ["--mpc-phase", str(mpc_phase(spec.id, c.scenario.timing.ticks_per_mpc))]
@@ -285,7 +286,7 @@ def _simulated_vehicle(c: RunConfig, spec: AgentSpec, secrets: Mapping[str, Path
         # Every vehicle starts on the ground, in every mode; its follower lifts off (agents.ground).
         "--ground-down-m", repr(float(ned[2])),
     ]
-    if c.mode == "lockstep":
+    if c.mode == Mode.LOCKSTEP:
         argv.append("--lockstep")
     if c.no_gcs:
         argv.append("--no-gcs")

@@ -13,6 +13,7 @@ import time
 from agents import wire
 from agents.bus import Bus, KeySpace
 from agents.errors import SwarmError
+from agents.kinds import Mode
 from agents.runtime import EPOCH_FROM_LAUNCHER, await_epoch
 from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
 from sim.network.proxy import Proxy
@@ -46,7 +47,7 @@ def _run(args: argparse.Namespace) -> int:
     with Bus(endpoint, router=embedded, single_thread=False) as bus:
         from_launcher = args.epoch == EPOCH_FROM_LAUNCHER
         epoch = args.epoch if isinstance(args.epoch, float) else time.monotonic()
-        if from_launcher and options.mode == "realtime":
+        if from_launcher and options.mode == Mode.REALTIME:
             early_stop = threading.Event()
             signal.signal(signal.SIGTERM, lambda _signum, _frame: early_stop.set())
             signal.signal(signal.SIGINT, lambda _signum, _frame: early_stop.set())
@@ -72,7 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         if proxy.stop_reason != "end of run" and not proxy.stop_event.is_set():
             log.error("proxy stopping: %s", proxy.stop_reason)
             return 1
-        if proxy.mode == "lockstep" and not proxy.stop_event.is_set():
+        if proxy.mode == Mode.LOCKSTEP and not proxy.stop_event.is_set():
             # Stay up (as the router) until the launcher stops us, so the others can finish and report.
             proxy.stop_event.wait()
         log.info("proxy stopping: %s; %s", proxy.stop_reason, json.dumps(proxy.stats.as_dict()))

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from agents.bus import Bus, KeySpace
+from agents.kinds import Mode
 from agents.runtime import StopFlag, epoch_of
 from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
 from sim.network.proxy import REALTIME_END_GRACE_S
@@ -66,14 +67,14 @@ def _run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     recorder = Recorder(options.scenario, options.seed, options.mode, options.duration_s)
     inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
-    epoch = RunEpoch(args.epoch if options.mode == "realtime" and isinstance(args.epoch, float) else None)
+    epoch = RunEpoch(args.epoch if options.mode == Mode.REALTIME and isinstance(args.epoch, float) else None)
     journal = Journal(args.out / JOURNAL_NAME)
     header = {"run": keys.root, "scenario": options.scenario.name, "seed": options.seed, "mode": options.mode,
               "duration_s": options.duration_s}
     with Bus(options.router) as bus:
         for key in (f"{keys.root}/status/*", keys.events):
             bus.subscribe(key, lambda k, p: inbox.put((k, p, time.monotonic())))
-        if options.mode == "realtime" and epoch.value is None:
+        if options.mode == Mode.REALTIME and epoch.value is None:
             bus.subscribe(keys.epoch, epoch.on_sample)  # the launcher's t = 0 (swarm up), to check statuses' times
         # Subscribed first, then the launcher's backlog: together they miss nothing (overlaps are dropped).
         pages = iter_backlog(bus.query, backlog_key(keys))
@@ -100,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         # A realtime run with a known t = 0 (a field run, every process given --epoch): end by itself after it,
         # once the proxy has ended too, and write the results (under `swarm up` the launcher stops it instead).
         end_at = (args.epoch + options.duration_s + RECORDER_END_GRACE_S
-                  if options.mode == "realtime" and isinstance(args.epoch, float) else None)
+                  if options.mode == Mode.REALTIME and isinstance(args.epoch, float) else None)
         while not stop.stopped:
             if end_at is not None and time.monotonic() > end_at:
                 stop.set("end of run")

@@ -27,7 +27,7 @@ log = logging.getLogger("swarm.sitl")
 def build_parser() -> argparse.ArgumentParser:
     """`swarm sitl`'s command line."""
     p = argparse.ArgumentParser(prog="swarm sitl", description=__doc__.split("\n")[0].split(": ", 1)[1])
-    p.add_argument("autopilot", choices=sorted(AUTOPILOTS), help="which SITL to start")
+    p.add_argument("autopilot", choices=sorted(map(str, AUTOPILOTS)), help="which SITL to start")
     p.add_argument("--count", type=int, default=1, help="number of instances (default 1)")
     p.add_argument("--first", type=int, default=1, help="first instance number = first follower id (default 1)")
     p.add_argument("--build", help="PX4: build/px4_sitl_default (or the source tree); ArduPilot: the source tree "

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.bus import CONFIG_ENV, role_environment
+from agents.kinds import Mode
 from sim.cli.common import VEHICLE_REFUSED_EXIT_CODE
 from sim.cli.plan import ChildSpec, Plan, Role
 from sim.cli.process import with_epoch
@@ -39,7 +40,7 @@ from sim.sitl.fleet import die_with_parent
 log = logging.getLogger("swarm.up")
 
 MAX_RESTARTS = 8
-FINISH_GRACE_S = {"realtime": 60.0, "lockstep": 600.0}
+FINISH_GRACE_S = {Mode.REALTIME: 60.0, Mode.LOCKSTEP: 600.0}
 """How long after the epoch + duration the participants may take to finish (lockstep runs at its own pace)."""
 
 
@@ -131,7 +132,7 @@ class Verdict:
 class ExitContext:
     """What the policy needs to know of the run when a child exits."""
 
-    mode: str
+    mode: Mode
     external_router: bool
     epoch_fixed: bool
     """Realtime: the epoch is fixed (always True in lockstep)."""
@@ -153,7 +154,7 @@ class RestartPolicy:
 
     def router_restarts(self, role: Role, run: ExitContext) -> bool:
         """The proxy, embedded router and not the clock, once the run has begun: restarted like the others."""
-        return role is Role.PROXY and run.mode == "realtime" and run.epoch_fixed and not run.external_router
+        return role is Role.PROXY and run.mode == Mode.REALTIME and run.epoch_fixed and not run.external_router
 
     def on_exit(self, role: Role, code: int, restarts: int, run: ExitContext) -> Verdict:
         """What to do about a child of ``role`` that exited with ``code`` after ``restarts`` restarts."""

@@ -36,6 +36,7 @@ from agents import wire
 from agents.bounds import Plausibility, estimate_decoder
 from agents.bus import Bus, KeySpace
 from agents.errors import WireError
+from agents.kinds import Mode
 from agents.scenario import Scenario
 from sim.network.admin import FaultAdmin, describe_edges
 from sim.network.fate import CORRUPTION_STREAM, IDEAL_FATE, corrupt_bytes, due_tick, edge_rng, fate
@@ -110,7 +111,7 @@ class Proxy:
     misses no status.
     """
 
-    def __init__(self, scenario: Scenario, bus: Bus, keys: KeySpace, *, mode: str, seed: int,
+    def __init__(self, scenario: Scenario, bus: Bus, keys: KeySpace, *, mode: Mode, seed: int,
                  duration_s: float, epoch: float, join_timeout_s: float = 120.0, tick_timeout_s: float = 10.0,
                  awaited: frozenset[str] = frozenset(), fault_state: str | os.PathLike[str] | None = None):
         self.scenario = scenario
@@ -150,7 +151,7 @@ class Proxy:
         # The same bounds as the followers': a well-formed absurd estimate is refused before it is forwarded.
         self.decoder = estimate_decoder(Plausibility(scenario, max(duration_s, scenario.timing.duration_s)),
                                         duration_s, self.step_s)
-        self.rate_limit = realtime_admission(self.decoder, self.step_s) if mode == "realtime" else None
+        self.rate_limit = realtime_admission(self.decoder, self.step_s) if mode == Mode.REALTIME else None
         self.participants = set(range(0, scenario.num_followers + 1))
         self._mode_refused: set[int] = set()
         """Nodes refused for running in the other mode (reported once each)."""
@@ -179,7 +180,7 @@ class Proxy:
     # ---------------------------------------------------------------------------------------------- time
     def now_s(self) -> float:
         """The run's time: the tick's time in lockstep, the shared monotonic clock in realtime."""
-        if self.mode == "lockstep":
+        if self.mode == Mode.LOCKSTEP:
             return max(0, self.tick) * self.step_s
         return time.monotonic() - self.epoch
 
@@ -222,7 +223,7 @@ class Proxy:
         """The proxy's status: every edge's faults, the recent fault events, the counters (at ``tick`` in
         lockstep, default the current one)."""
         tick = self.tick if tick is None else tick
-        now = max(0, tick) * self.step_s if self.mode == "lockstep" else self.now_s()
+        now = max(0, tick) * self.step_s if self.mode == Mode.LOCKSTEP else self.now_s()
         return {"t_s": now, "mode": self.mode, "tick": tick, "edges": describe_edges(self.faults, now),
                 "events": self.admin.events[-50:], "stats": self.stats.as_dict(),
                 "restored_faults": self.restored is not None}
@@ -248,7 +249,7 @@ class Proxy:
                 body = payload
             self.stats.duplicated += len(outcome.delays_s) - 1
             for delay_s in outcome.delays_s:
-                if self.mode == "lockstep":
+                if self.mode == Mode.LOCKSTEP:
                     # A participant out of the tick set gets no clock to carry it; restarted, it starts fresh.
                     if not self.clock.enqueue(self.edge_ends[name][1], due_tick(tick, delay_s, self.step_s),
                                               name, body):
@@ -295,13 +296,13 @@ class Proxy:
                 # (incarnation, sequence) order across joins, so a replayed join cannot reopen old sequences.
                 if incarnation < self.join_incarnation.get(node, -1):
                     raise WireError("stale", f"join of an older incarnation of node {node}")
-                if self.mode != "lockstep":
+                if self.mode != Mode.LOCKSTEP:
                     raise WireError("mode", f"node {node} joins as in lockstep; this run is {self.mode}")
                 self.join_incarnation[node] = incarnation
                 return "join", node, obj
             decoded = self.decoder.decode(payload, node, obj=obj)
-            if (decoded.tick >= 0) != (self.mode == "lockstep"):
-                raise WireError("mode", f"node {node} sends {'lockstep' if decoded.tick >= 0 else 'realtime'} "
+            if (decoded.tick >= 0) != (self.mode == Mode.LOCKSTEP):
+                raise WireError("mode", f"node {node} sends {Mode.LOCKSTEP if decoded.tick >= 0 else Mode.REALTIME} "
                                         f"estimates; this run is {self.mode}")
             return "est", node, decoded
         except WireError as exc:
@@ -320,7 +321,7 @@ class Proxy:
             self._restore_unpublished = False
             self._publish_event(self.restored)  # into the run's events.jsonl and summary.json fault_events
         if not name.isdigit():
-            if alive and self.mode == "lockstep" and name in self.clock.awaited:
+            if alive and self.mode == Mode.LOCKSTEP and name in self.clock.awaited:
                 with self.lock:
                     self._send(self.clock.token_up(name))
             return
@@ -328,7 +329,7 @@ class Proxy:
         if alive:
             return
         with self.lock:
-            if self.mode == "lockstep" and self.tick >= 0 and node in self.clock.active - self.clock.ended:
+            if self.mode == Mode.LOCKSTEP and self.tick >= 0 and node in self.clock.active - self.clock.ended:
                 log.warning("tick %d: participant %d is gone (liveliness): leaving it out",
                             self.clock.node_tick[node], node)
                 self._leave_out({node})
@@ -446,14 +447,14 @@ class Proxy:
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""
-        on_tx = self.on_tx_lockstep if self.mode == "lockstep" else self.on_tx_realtime
+        on_tx = self.on_tx_lockstep if self.mode == Mode.LOCKSTEP else self.on_tx_realtime
         self.bus.subscribe(f"{self.keys.root}/tx/*", on_tx)
         self.bus.watch_alive(f"{self.keys.root}/alive/*", self.on_alive)
         self.bus.serve(self.keys.faults, self.handle_admin)
         self.bus.token(self.keys.alive("proxy"))
         log.info("proxy up: mode %s, %d edges, endpoint %s, keys %s/**", self.mode, len(self.faults.edges),
                  self.bus.endpoint, self.keys.root)
-        if self.mode == "lockstep":
+        if self.mode == Mode.LOCKSTEP:
             self._watch_lockstep()
         else:
             self._run_realtime()

@@ -29,6 +29,7 @@ import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from agents.kinds import Mode
 from agents.scenario import Scenario
 
 UNACCOUNTED_CAUSES = ("lost", "start", "end")
@@ -77,19 +78,19 @@ def expected_instants(scenario: Scenario, duration_s: float, phase_s: float) -> 
     return [m * delta + phase_s for m in range(max(0, count))]
 
 
-def tolerance_rows(mode: str, expected: int) -> int:
+def tolerance_rows(mode: Mode, expected: int) -> int:
     """How many rows of a follower may be missing without a recorded cause (module docstring)."""
-    return 0 if mode == "lockstep" else math.ceil(REALTIME_TOLERANCE * expected - 1e-9)
+    return 0 if mode == Mode.LOCKSTEP else math.ceil(REALTIME_TOLERANCE * expected - 1e-9)
 
 
-def follower_completeness(scenario: Scenario, agent: int, mode: str, duration_s: float,
+def follower_completeness(scenario: Scenario, agent: int, mode: Mode, duration_s: float,
                           statuses: Iterable[Mapping[str, Any]], health_times: Iterable[float]) -> dict[str, Any]:
     """Rows expected, written, duplicated and missing of follower ``agent``, with every gap and its cause."""
     rows = sorted(statuses, key=lambda s: float(s["instant"]))
     h = scenario.timing.observer_step_s
     delta = scenario.timing.mpc_period_s
     phase_s = 0.0
-    if rows and mode == "realtime":
+    if rows and mode == Mode.REALTIME:
         phase_s = round((float(rows[0]["instant"]) % delta) / h) * h
         phase_s = 0.0 if abs(phase_s - delta) < 1e-9 else phase_s
     instants = expected_instants(scenario, duration_s, phase_s)
@@ -171,7 +172,7 @@ def explain_outages(completeness: dict[str, Any], outages: Iterable[tuple[float,
     completeness["rows_complete"] = not completeness["problems"]
 
 
-def run_completeness(scenario: Scenario, mode: str, duration_s: float, statuses: Iterable[Mapping[str, Any]],
+def run_completeness(scenario: Scenario, mode: Mode, duration_s: float, statuses: Iterable[Mapping[str, Any]],
                      health: Mapping[int, list[float]]) -> dict[str, Any]:
     """Per follower ``follower_completeness`` and whether every follower's unaccounted rows are within tolerance."""
     by_agent: dict[int, list[Mapping[str, Any]]] = {spec.id: [] for spec in scenario.agents}

@@ -27,6 +27,7 @@ import numpy as np
 
 from agents import wire
 from agents.errors import WireError
+from agents.kinds import Mode
 from agents.leader_core import VirtualLeader
 from agents.observer import expm
 from agents.realtime import CLOCK_OFFSET_BOUND_S
@@ -131,7 +132,7 @@ def _plain(value: Any, depth: int = 0) -> bool:
 class Recorder:
     """Collects statuses; ``write`` produces the run's results."""
 
-    def __init__(self, scenario: Scenario, seed: int, mode: str, duration_s: float | None = None) -> None:
+    def __init__(self, scenario: Scenario, seed: int, mode: Mode, duration_s: float | None = None) -> None:
         self.scenario = scenario
         self.seed = seed
         self.mode = mode
@@ -300,6 +301,6 @@ class Recorder:
         info["completeness"] = run_completeness(self.scenario, self.mode, self.duration_s, self.statuses,
                                                 self.health_times)
         info["recorder"] = dict(self.assembly)
-        if self.mode == "realtime":
+        if self.mode == Mode.REALTIME:
             info["realtime"] = self.realtime_counters()
         return info

@@ -34,6 +34,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents import kinds
+
 log = logging.getLogger("swarm.sitl")
 
 API_BASE_PORT = 14540
@@ -58,7 +60,7 @@ def die_with_parent() -> None:
 class Autopilot:
     """How to start one kind of SITL instance."""
 
-    name: str
+    name: kinds.Autopilot
     build_env: str
     """The environment variable that names the build when ``--build`` is not given."""
     find_binary: Callable[[Path], Path]
@@ -86,9 +88,9 @@ def _arducopter_binary(build: Path) -> Path:
                            "ArduCopter SITL binary")
 
 
-PX4 = Autopilot("px4", "PX4_SITL_BUILD", _px4_binary, "Ready for takeoff")
-ARDUPILOT = Autopilot("ardupilot", "ARDUPILOT_SITL_BUILD", _arducopter_binary, None)
-AUTOPILOTS: dict[str, Autopilot] = {a.name: a for a in (PX4, ARDUPILOT)}
+PX4 = Autopilot(kinds.Autopilot.PX4, "PX4_SITL_BUILD", _px4_binary, "Ready for takeoff")
+ARDUPILOT = Autopilot(kinds.Autopilot.ARDUPILOT, "ARDUPILOT_SITL_BUILD", _arducopter_binary, None)
+AUTOPILOTS: dict[kinds.Autopilot, Autopilot] = {a.name: a for a in (PX4, ARDUPILOT)}
 """The SITL kinds by name (``swarm sitl px4|ardupilot``)."""
 
 

@@ -40,6 +40,7 @@ from sim.vehicle.physics import (
 )
 from sim.vehicle.profiles import (
     IDEAL,
+    Dialect,
     ResponseProfile,
     angle_boost_factor,
     hover_learning_applies,
@@ -97,7 +98,8 @@ def offboard_thrust(
 ) -> float:
     """The thrust flown for an offboard setpoint's thrust: as is (PX4); ArduCopter: a climb-rate command unless
     GUID_OPTIONS has 8, then boosted by the *actual* tilt while ATC_ANGLE_BOOST is on."""
-    if profile.dialect == "ardupilot" and not int(params.get_or("GUID_OPTIONS", 8)) & GUID_OPTIONS_THRUST_AS_THRUST:
+    if (profile.dialect == Dialect.ARDUPILOT
+            and not int(params.get_or("GUID_OPTIONS", 8)) & GUID_OPTIONS_THRUST_AS_THRUST):
         thrust = climb_rate_thrust(
             thrust, -float(state.velocity_ned_mps[2]), physics.hover_thrust, physics.gravity_mps2
         )

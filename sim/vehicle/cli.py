@@ -23,7 +23,7 @@ from sim.vehicle.links import LinkConfig
 from sim.vehicle.node import NodeConfig, VehicleNode
 from sim.vehicle.params import PX4_PARAMS, ParamStore
 from sim.vehicle.physics import PhysicsParams, VehicleState
-from sim.vehicle.profiles import PROFILES
+from sim.vehicle.profiles import PROFILES, Dialect
 from sim.vehicle.telemetry import GeoOrigin
 
 logger = logging.getLogger(__name__)
@@ -184,7 +184,7 @@ def build_node(args: argparse.Namespace) -> VehicleNode:
         drag_per_s=profile.drag_per_s,
         fake_ground=profile.fake_ground,
     )
-    ardu = profile.dialect == "ardupilot"
+    ardu = profile.dialect == Dialect.ARDUPILOT
     params = ParamStore(
         {
             "MPC_THR_HOVER": hover_param,

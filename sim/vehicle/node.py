@@ -35,6 +35,7 @@ from sim.vehicle.microservices import MESSAGE_HANDLERS
 from sim.vehicle.modes import NavState
 from sim.vehicle.noise import EstimatorNoise, EstimatorNoiseModel
 from sim.vehicle.physics import quat_from_euler, quat_normalize
+from sim.vehicle.profiles import Dialect
 from sim.vehicle.telemetry import STREAM_DEFAULT_HZ, GeoOrigin, Stream, Telemetry, default_interval_s
 
 logger = logging.getLogger(__name__)
@@ -142,7 +143,7 @@ class VehicleNode:
     @property
     def speaks_ardupilot(self) -> bool:
         """True for the ArduCopter dialect (modes, parameters, streams)."""
-        return self.autopilot.profile.dialect == "ardupilot"
+        return self.autopilot.profile.dialect == Dialect.ARDUPILOT
 
     def position_valid(self) -> bool:
         """The position messages exist (ArduCopter: ``ekf_gps_delay_s`` after start, in wall time as SITL's)."""

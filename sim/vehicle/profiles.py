@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -41,6 +42,14 @@ HOVER_LEARN_TC_S = 10.0  # AP_MOTORS_THST_HOVER_TC: time constant of ArduPilot's
 HOVER_LEARN_RANGE = (0.125, 0.6875)  # AP_MOTORS_THST_HOVER_MIN / _MAX
 HOVER_LEARN_MAX_SPEED_MPS = 0.6  # learns only while the vertical speed is below 60 cm/s ...
 HOVER_LEARN_MAX_TILT_RAD = math.radians(5.0)  # ... and roll and pitch are within 5 deg
+
+
+class Dialect(StrEnum):
+    """The autopilot a simulated vehicle speaks as: the words of ``agents.kinds.Autopilot``, which the vehicle
+    cannot import (it imports no ``agents``); equal as strings, and a test keeps the two the same."""
+
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
 
 
 @dataclass(frozen=True)
@@ -69,7 +78,7 @@ class ResponseProfile:
     estimator_noise: EstimatorNoiseModel | None = None
     """The estimator's error processes (``sim.vehicle.noise``); None: what is reported is the truth (plus the
     white ``--noise-std``, if given)."""
-    dialect: str = "px4"
+    dialect: Dialect = Dialect.PX4
     """What the vehicle speaks: ``px4`` (PX4's modes, parameters and streams) or ``ardupilot`` (ArduCopter's)."""
     thrust_delay_s: float | None = None
     """Pure delay of the setpoint's thrust [s]; None: the attitude's (the whole setpoint acts at once)."""
@@ -90,7 +99,7 @@ class ResponseProfile:
             raise ValueError(f"hover_thrust_ratio must be > 0 or None, got {ratio!r}")
         if not (math.isfinite(self.drag_per_s) and 0.0 <= self.drag_per_s <= 100.0):
             raise ValueError(f"drag_per_s must be in [0, 100], got {self.drag_per_s!r}")
-        if self.dialect not in ("px4", "ardupilot"):
+        if self.dialect not in tuple(Dialect):
             raise ValueError(f"dialect must be 'px4' or 'ardupilot', got {self.dialect!r}")
         if not (math.isfinite(self.ground_unload_m) and 0.0 <= self.ground_unload_m <= 1.0):
             raise ValueError(f"ground_unload_m must be in [0, 1], got {self.ground_unload_m!r}")
@@ -174,7 +183,7 @@ ARDUPILOT = ResponseProfile(
     # ArduCopter SITL's quad drags too: 0.30-0.33 1/s horizontally (bench.identify_vehicle on arducopter-ex2_one;
     # 0.08 vertically): one coefficient, the horizontal one, as the field template's model has
     drag_per_s=0.3,
-    dialect="ardupilot",
+    dialect=Dialect.ARDUPILOT,
     # arducopter-ex2_one: armed at MOT_THST_HOVER on the ground, the EKF altitude rose to +0.12 m before
     # lift-off; arducopter-field1-liftoff-breach: +0.10-0.11 m at 0.95 of the weight. Its EKF is otherwise
     # nearly noiseless (v - dp/dt 0.01-0.03 m/s in flight): no estimator noise

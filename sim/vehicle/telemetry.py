@@ -31,7 +31,7 @@ from sim.vehicle.physics import (
     quat_multiply,
     quat_to_euler,
 )
-from sim.vehicle.profiles import ground_unload_height_m
+from sim.vehicle.profiles import Dialect, ground_unload_height_m
 
 MAV = mavlink2  # enum and message constants of the common dialect
 
@@ -276,7 +276,7 @@ def clamp_i32(value: float) -> int:
 
 def _encode_heartbeat(tm: Telemetry, mav: Any) -> Any:
     ap = tm.autopilot
-    if ap.profile.dialect == "ardupilot":
+    if ap.profile.dialect == Dialect.ARDUPILOT:
         number = ap.mode_number or 0
         return mav.heartbeat_encode(
             MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_ARDUPILOTMEGA, ardupilot.base_mode(number, ap.armed), number,
@@ -449,7 +449,7 @@ def _encode_autopilot_version(tm: Telemetry, mav: Any) -> Any:
         | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     )
     version = FLIGHT_SW_VERSION
-    if tm.autopilot.profile.dialect == "ardupilot":
+    if tm.autopilot.profile.dialect == Dialect.ARDUPILOT:
         caps |= MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
         version = ardupilot.FLIGHT_SW_VERSION
     uid = (0x53494D00 << 16) | (tm.sysid << 8) | (tm.instance & 0xFF)
