@@ -21,9 +21,7 @@ import numpy as np
 from agents.errors import ScenarioError, SwarmError
 from agents.scenario import Scenario, load_scenario, resolve_scenario
 from agents.scenario.model import AgentSpec
-
-ERROR_COLUMNS = ("formation_error", "leader_state_error", "dynamics_error", "displacement_error")
-"""The four error norms of log.csv (sim.results.runlog.errors)."""
+from sim.results.runlog import ERROR_COLUMNS  # the four error norms of log.csv (one definition)
 
 
 class RunDirError(SwarmError, ValueError):

@@ -34,7 +34,7 @@ from agents.realtime import CLOCK_OFFSET_BOUND_S
 from agents.scenario import Scenario
 from sim.results.completeness import insider_events, insider_summary, run_completeness
 from sim.results.journal import KIND_MESSAGE, KIND_REJECTION, Journal, Record
-from sim.results.runlog import RunLog
+from sim.results.runlog import FollowerStatus, RunLog
 
 COUNTERS = ("missed_deadlines", "late_ticks", "superseded")
 """The real-time counters a follower reports (the leader reports late_ticks)."""
@@ -251,21 +251,13 @@ class Recorder:
     def run_log(self) -> RunLog:
         run = RunLog(self.scenario, self.seed, self.mode)
         truth = LeaderTruth(self.scenario)
-        rn = self.scenario.leader_initial_state.shape[0]
-        ordered = sorted(self.statuses, key=lambda s: (round(float(s["t"]), 9), int(s["agent"])))
+        ordered = sorted((FollowerStatus.from_report(s) for s in self.statuses),
+                         key=lambda s: (round(s.t_s, 9), s.agent))
         weights_at: dict[float, dict[str, float]] = {}
         for s in ordered:
-            weights_at.setdefault(round(float(s["t"]), 9), {}).update(s.get("weights", {}))
+            weights_at.setdefault(round(s.t_s, 9), {}).update(s.weights)
         for s in ordered:
-            t = float(s["t"])
-            run.add_row(
-                t, int(s["agent"]), np.asarray(s["x"], dtype=float), truth.at(t), np.asarray(s["xi"], dtype=float),
-                np.asarray(s["S"], dtype=float).reshape(rn, rn), np.asarray(s["D"], dtype=float),
-                np.asarray(s["u"], dtype=float), str(s["source"]), float(s["solve_ms"]) / 1000.0,
-                float(s["sliding"]), bool(s["feasible"]), float(s["cS"]), float(s["cD"]), weights_at[round(t, 9)],
-                solve_cpu_s=float(s.get("solve_cpu_ms", math.nan)) / 1000.0,  # absent from older followers
-                lift_off=bool(s.get("lift_off", False)),
-            )
+            run.add_status(s, truth.at(s.t_s), weights_at[round(s.t_s, 9)])
         return run
 
     def messages(self) -> dict[str, Any]:

@@ -10,6 +10,7 @@ import csv
 import json
 import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,19 +26,83 @@ from sim.results.json_values import json_safe
 BOUND_SLACK = 1e-9
 
 
+ERROR_COLUMNS = ("formation_error", "leader_state_error", "dynamics_error", "displacement_error")
+"""The error norms ``errors`` computes, in the order of log.csv's columns (the status table and the view use it)."""
+
+
+def formation_error(displacement: np.ndarray, state: np.ndarray | None, leader_state: np.ndarray) -> float:
+    """||x_i - xi_0 - Delta_i|| over the full state (eq. 5); NaN without a state (an observers-only run)."""
+    return float(np.linalg.norm(state - leader_state - displacement)) if state is not None else math.nan
+
+
 def errors(scenario: Scenario, agent_id: int, state: np.ndarray | None, leader_state: np.ndarray,
            xi_hat: np.ndarray, s_hat: np.ndarray, delta_hat: np.ndarray) -> dict[str, float]:
-    """The four error norms of the log (formation error over the full state, eq. 5)."""
+    """The four error norms of the log: the one place they are computed (the reference's rows, the recorder's,
+    the live table's and the view's, the last three through ``FollowerStatus.errors``)."""
     spec = scenario.agent(agent_id)
     out = {
         "leader_state_error": float(np.linalg.norm(xi_hat - leader_state)),
         "dynamics_error": float(np.linalg.norm(s_hat - scenario.leader_dynamics_matrix)),
         "displacement_error": float(np.linalg.norm(delta_hat - spec.displacement)),
     }
-    out["formation_error"] = (
-        float(np.linalg.norm(state - leader_state - spec.displacement)) if state is not None else math.nan
-    )
+    out["formation_error"] = formation_error(spec.displacement, state, leader_state)
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class FollowerStatus:
+    """A follower's status at an MPC instant (``agents.wire.STATUS_FIELDS``) as typed values, read once.
+
+    Built from a report already checked (``sim.results.recorder.valid_status``: its fields have their kinds and
+    sizes); the recorder's rows, the launcher's table and the view read it instead of the message's keys, and its
+    error norms come from ``errors`` like the reference's.
+    """
+
+    agent: int
+    t_s: float
+    state: np.ndarray
+    """x_i(t) as the follower measured it."""
+    leader_state_estimate: np.ndarray
+    dynamics_matrix_estimate: np.ndarray
+    """S_hat_i, (n, n) (the message carries it flat)."""
+    displacement_estimate: np.ndarray
+    input: np.ndarray
+    source: str
+    solve_ms: float
+    solve_cpu_ms: float
+    """NaN from a follower that does not send it (an older one)."""
+    sliding_norm: float
+    feasible: bool
+    dynamics_gain: float
+    displacement_gain: float
+    lift_off: bool
+    weights: Mapping[str, float]
+    received: int
+    rejected: Mapping[str, int]
+    fallbacks: int
+    silent_s: float
+
+    @classmethod
+    def from_report(cls, obj: Mapping[str, Any]) -> FollowerStatus:
+        """The typed status of a checked ``status`` report."""
+        xi = np.asarray(obj["xi"], dtype=float)
+        rn = xi.shape[0]
+        return cls(
+            agent=int(obj["agent"]), t_s=float(obj["t"]), state=np.asarray(obj["x"], dtype=float),
+            leader_state_estimate=xi, dynamics_matrix_estimate=np.asarray(obj["S"], dtype=float).reshape(rn, rn),
+            displacement_estimate=np.asarray(obj["D"], dtype=float), input=np.asarray(obj["u"], dtype=float),
+            source=str(obj["source"]), solve_ms=float(obj["solve_ms"]),
+            solve_cpu_ms=float(obj.get("solve_cpu_ms", math.nan)), sliding_norm=float(obj["sliding"]),
+            feasible=bool(obj["feasible"]), dynamics_gain=float(obj["cS"]), displacement_gain=float(obj["cD"]),
+            lift_off=bool(obj.get("lift_off", False)), weights=obj.get("weights", {}),
+            received=int(obj["received"]), rejected=obj["rejected"], fallbacks=int(obj["fallbacks"]),
+            silent_s=float(obj.get("silent_s", 0.0)),
+        )
+
+    def errors(self, scenario: Scenario, leader_state: np.ndarray) -> dict[str, float]:
+        """The four error norms against the true xi_0 at this status's time (``errors``)."""
+        return errors(scenario, self.agent, self.state, leader_state, self.leader_state_estimate,
+                      self.dynamics_matrix_estimate, self.displacement_estimate)
 
 
 class RunLog:
@@ -52,7 +117,7 @@ class RunLog:
         m = scenario.agents[0].input_lower.shape[0]
         rn = scenario.leader_initial_state.shape[0]
         self.columns = (
-            ["t_s", "agent", "formation_error", "leader_state_error", "dynamics_error", "displacement_error"]
+            ["t_s", "agent", *ERROR_COLUMNS]
             + [f"u_{j}" for j in range(m)]
             + ["fallback", "lift_off", "source", "solve_ms", "solve_cpu_ms", "sliding_norm", "lyapunov_feasible",
                "c_S", "c_Delta"]
@@ -109,6 +174,15 @@ class RunLog:
         for name in self.edge_names:
             row[f"w_{name}"] = weights.get(name, math.nan)
         self.rows.append(row)
+
+    def add_status(self, status: FollowerStatus, leader_state: np.ndarray, weights: Mapping[str, float]) -> None:
+        """Append the row of a follower's status (`swarm up`'s recorder), with the weights in force at its time."""
+        self.add_row(
+            status.t_s, status.agent, status.state, leader_state, status.leader_state_estimate,
+            status.dynamics_matrix_estimate, status.displacement_estimate, status.input, status.source,
+            status.solve_ms / 1000.0, status.sliding_norm, status.feasible, status.dynamics_gain,
+            status.displacement_gain, weights, solve_cpu_s=status.solve_cpu_ms / 1000.0, lift_off=status.lift_off,
+        )
 
     # ------------------------------------------------------------------------------------------------
     def summary(self, duration_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:

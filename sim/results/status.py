@@ -14,14 +14,13 @@ import time
 from collections.abc import Collection, Mapping
 from typing import Any, Protocol
 
-import numpy as np
-
 from agents import wire
 from agents.errors import WireError
 from agents.scenario import Scenario
 from sim.results.completeness import suspects
 from sim.results.journal import Backlog
 from sim.results.recorder import LeaderTruth, health_agent, valid_counters, valid_status
+from sim.results.runlog import ERROR_COLUMNS, FollowerStatus
 
 STALE_AFTER_S = 3.0
 """A running follower's last report older than this (15 MPC periods of the shipped scenarios) is stale."""
@@ -121,19 +120,15 @@ class StatusBoard:
                     "vehicle": vehicle,
                 }
                 if s is not None:
-                    rn = self.scenario.leader_initial_state.shape[0]
-                    xi0 = self.truth.at(float(s["t"]))
+                    status = FollowerStatus.from_report(s)
+                    err = status.errors(self.scenario, self.truth.at(status.t_s))  # as the log's rows
                     row.update({
-                        "t_s": float(s["t"]),
-                        "formation_error": float(np.linalg.norm(np.asarray(s["x"]) - xi0 - spec.displacement)),
-                        "leader_state_error": float(np.linalg.norm(np.asarray(s["xi"]) - xi0)),
-                        "dynamics_error": float(np.linalg.norm(
-                            np.asarray(s["S"]).reshape(rn, rn) - self.scenario.leader_dynamics_matrix)),
-                        "displacement_error": float(np.linalg.norm(np.asarray(s["D"]) - spec.displacement)),
-                        "solve_ms": float(s["solve_ms"]), "fallbacks": int(s["fallbacks"]),
-                        "messages_in": int(s["received"]), "rejected": sum(s["rejected"].values()),
-                        "distrusts": suspects(s["rejected"]),  # agents.insider: in-neighbours it left out
-                        "weights": s.get("weights", {}),
+                        "t_s": status.t_s,
+                        **{name: err[name] for name in ERROR_COLUMNS},
+                        "solve_ms": status.solve_ms, "fallbacks": status.fallbacks,
+                        "messages_in": status.received, "rejected": sum(status.rejected.values()),
+                        "distrusts": suspects(status.rejected),  # agents.insider: in-neighbours it left out
+                        "weights": status.weights,
                     })
                 out.append(row)
         return out

@@ -14,12 +14,10 @@ import threading
 from collections import deque
 from typing import Any
 
-import numpy as np
-
 from agents.scenario import Scenario
 from sim.export.rundir import ERROR_COLUMNS, Row, position_dims, position_xyz
 from sim.results.recorder import LeaderTruth
-from sim.results.runlog import errors
+from sim.results.runlog import FollowerStatus
 
 MAX_SAMPLES = 60_000
 """Samples a live view keeps (5 followers at 5 Hz: 40 minutes), the oldest dropped first."""
@@ -61,23 +59,18 @@ def sample_from_row(scenario: Scenario, row: Row) -> dict[str, Any]:
 
 def sample_from_status(scenario: Scenario, truth: LeaderTruth, status: dict[str, Any]) -> dict[str, Any]:
     """A sample from a follower's status (already checked with ``sim.results.recorder.valid_status``)."""
-    agent = int(status["agent"])
-    spec = scenario.agent(agent)
-    t_s = float(status["t"])
-    leader = truth.at(t_s)
-    rn = leader.shape[0]
-    state = np.asarray(status["x"], dtype=float)
-    err = errors(scenario, agent, state, leader, np.asarray(status["xi"], dtype=float),
-                 np.asarray(status["S"], dtype=float).reshape(rn, rn), np.asarray(status["D"], dtype=float))
+    s = FollowerStatus.from_report(status)
+    spec = scenario.agent(s.agent)
+    leader = truth.at(s.t_s)
+    err = s.errors(scenario, leader)
     n = position_dims(spec)
-    source = str(status["source"])
     return {
-        "t": round(t_s, 6), "agent": agent, "pos": _xyz(position_xyz(state, n)),
+        "t": round(s.t_s, 6), "agent": s.agent, "pos": _xyz(position_xyz(s.state, n)),
         "slot": _xyz(position_xyz(leader + spec.displacement, n)), "leader": _xyz(position_xyz(leader, n)),
-        "err": [_finite(err[c]) for c in ERROR_COLUMNS], "u": [_finite(float(v)) for v in status["u"]],
-        "fallback": source not in ("mpc", ""), "source": source, "solve_ms": _finite(float(status["solve_ms"])),
-        "weights": {str(k): _finite(float(v)) for k, v in status.get("weights", {}).items()},
-        "silent_s": _finite(float(status.get("silent_s", 0.0))),
+        "err": [_finite(err[c]) for c in ERROR_COLUMNS], "u": [_finite(float(v)) for v in s.input],
+        "fallback": s.source not in ("mpc", ""), "source": s.source, "solve_ms": _finite(s.solve_ms),
+        "weights": {str(k): _finite(float(v)) for k, v in s.weights.items()},
+        "silent_s": _finite(s.silent_s),
     }
 
 
