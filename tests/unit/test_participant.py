@@ -17,6 +17,7 @@ import pytest
 
 from agents import wire
 from agents.bus import KeySpace
+from agents.kinds import Mode
 from agents.leader import run_leader
 from agents.leader_core import VirtualLeader
 from agents.participant import END_OF_RUN, LockstepParticipant, RealtimeTicker
@@ -281,3 +282,40 @@ def test_the_leaders_estimate_is_stamped_at_its_own_tick() -> None:
     message = leader.estimate()
     assert leader.tick == 3 and message.stamp_s == 3 * h and message.source == 0
     assert not message.displacement_estimate.any()
+
+
+# ---------------------------------------------------------------------------------- the follower in lockstep
+def test_the_lockstep_follower_rejoins_fresh_steps_once_per_tick_and_refuses_what_is_not_the_next_tick() -> None:
+    from agents.follower import Follower
+    from tests.unit.test_realtime import FakeClock as LinkClock
+    from tests.unit.test_realtime import FakeCore, FakeLink
+
+    ex1 = load_scenario(ROOT / "deploy" / "scenarios" / "ex1.toml")
+    h = ex1.timing.observer_step_s
+
+    def answer(inc: int) -> list[tuple[str, bytes]]:
+        def clock(k: int, *, end: bool = False) -> tuple[str, bytes]:
+            return KEYS.rx_clock(1), wire.encode_clock(k, k * h, inc, end=end)
+
+        return [(KEYS.rx(1, 0), b"outside the clock"),  # lockstep delivers only inside the clock: unexpected
+                clock(5),  # a restarted follower: it joins at tick 5 with fresh estimates (no observer step)
+                clock(6), clock(8),  # 8 is not the tick after 6: refused
+                clock(7), clock(7),  # the second 7: a resynchronisation clock for someone else's join
+                clock(8, end=True)]
+
+    class Bus(FakeProxyBus):
+        def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> None:
+            pass
+
+    bus = Bus(answer)
+    core = FakeCore(ex1)
+    settings = RunSettings(KEYS, Mode.LOCKSTEP, 1.0, None)
+    follower = Follower(core, bus, FakeLink(LinkClock(), {}, core.state_dim), settings, StopFlag())  # type: ignore[arg-type]
+    assert follower.run() == END_OF_RUN
+    published = [wire.peek_kind(p)[1]["tick"] for key, p in bus.puts if key == KEYS.tx(1)
+                 and wire.peek_kind(p)[0] == "est"]
+    assert published == [5, 6, 7]
+    assert core.steps == [None, None]  # ticks 6 and 7: one nominal observer step each, none for the join
+    assert core.decisions == 1  # tick 5 (no decision yet); 6 and 7 are no MPC instants
+    assert follower.rejected == {"unexpected": 1, "sequence": 1} and follower.received == 1
+    assert follower.late_ticks == 0  # lockstep has no ticker
