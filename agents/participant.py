@@ -72,7 +72,7 @@ class RealtimeTicker:
 
     @property
     def end_tick(self) -> int:
-        """The last tick of the run: t_k <= duration (the run's last tick, as ``agents.realtime.last_tick`` - 1)."""
+        """The run's last tick: the last k with t_k <= duration (the follower counts its undecided instants to it)."""
         return math.floor(self.duration_s / self.step_s + 1e-9)
 
     def rebase(self, shift_s: float) -> int:
@@ -87,6 +87,7 @@ class RealtimeTicker:
         return self.tick
 
     def __iter__(self) -> Iterator[int]:
+        """The ticks to run, each yielded at its time (class docstring)."""
         h = self.step_s
         while not self.stop.stopped:
             self.t_s = self.tick * h

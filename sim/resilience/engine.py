@@ -32,6 +32,7 @@ from sim.resilience.links import edge_faults
 from sim.resilience.metrics import DIVERGED_ERROR, ERROR_KINDS, RECORD_PERIOD_S, metrics
 from sim.resilience.plan import BIAS_EDGE, Case, ObserverVariant, Task
 from sim.resilience.results import BenchResult
+from sim.results.runlog import errors
 from sim.world.reference import ClosedLoop
 
 MPC_TIME_BUDGET_S = 0.5
@@ -90,18 +91,16 @@ def run_task(task: Task, scenario: Scenario) -> dict[str, Any]:
     def record(k: int) -> bool:
         times.append(round(k * h, 9))
         xi0 = loop.leader.state
-        errors = {
-            "leader_state": max(float(np.linalg.norm(f.observer.leader_state_estimate - xi0)) for f in followers),
-            "dynamics": max(float(np.linalg.norm(f.observer.dynamics_matrix_estimate - sc.leader_dynamics_matrix))
-                            for f in followers),
-            "displacement": max(float(np.linalg.norm(f.observer.displacement_estimate - f.spec.displacement))
-                                for f in followers),
-            "formation": max(float(np.linalg.norm(p.state - xi0 - f.spec.displacement))
-                             for p, f in zip(plants, followers, strict=True)) if plants else math.nan,
-        }
-        for key, value in errors.items():
+        # The log's norms (sim.results.runlog.errors), the worst follower's of each.
+        per_follower = [errors(sc, f.id, plants[index].state if plants else None, xi0, f.observer.leader_state_estimate,
+                               f.observer.dynamics_matrix_estimate, f.observer.displacement_estimate)
+                        for index, f in enumerate(followers)]
+        worst = {kind: max(e[f"{kind}_error"] for e in per_follower) for kind in (*ERROR_KINDS, "formation")}
+        if not plants:
+            worst["formation"] = math.nan  # observers alone: no state to be in formation
+        for key, value in worst.items():
             series[key].append(value)
-        return all(math.isfinite(errors[k]) and errors[k] < DIVERGED_ERROR for k in ERROR_KINDS)
+        return all(math.isfinite(worst[k]) and worst[k] < DIVERGED_ERROR for k in ERROR_KINDS)
 
     def count_fallbacks() -> None:
         nonlocal fallbacks
