@@ -108,7 +108,8 @@ class MavlinkVehicleLink:
         tilt = settings.max_tilt_deg
         self._p = LinkParts(
             settings=settings, profile=profile, log=log, sync=sync, transport=transport, vehicle=vehicle,
-            telemetry=Telemetry(None if settings.lockstep else settings.velocity_consistency_rad_s),
+            telemetry=Telemetry(None if settings.lockstep else settings.velocity_consistency_rad_s,
+                                settings.local_origin_nwu_m),
             stream=SetpointStream(settings, transport, sync.lock),
             health=LinkHealth(log, profile.control_mode.name, settings.auto_reengage),
             commands=CommandClient(transport, sync, settings, target),
@@ -118,8 +119,6 @@ class MavlinkVehicleLink:
             ),
         )
         p = self._p
-        if settings.local_origin_nwu_m is not None:
-            p.telemetry.frame_offset_nwu = np.array(settings.local_origin_nwu_m, dtype=float)
         self._log, self._lock, self._sync = log, sync.lock, sync
         self._vehicle, self._telemetry, self._stream, self._health = vehicle, p.telemetry, p.stream, p.health
         self._setup = VehicleSetup(

@@ -85,9 +85,11 @@ class VehicleView:
 class Telemetry:
     """The follower state from LOCAL_POSITION_NED (NWU) and the attitude, with when they were taken."""
 
-    def __init__(self, velocity_consistency_rad_s: float | None = None) -> None:
+    def __init__(self, velocity_consistency_rad_s: float | None = None,
+                 local_origin_nwu_m: tuple[float, float, float] | None = None) -> None:
         """``velocity_consistency_rad_s``: correct the reported velocity to integrate to the reported position
-        (``bridge.consistency``) with this bandwidth; None: the velocity as reported."""
+        (``bridge.consistency``) with this bandwidth; None: the velocity as reported. ``local_origin_nwu_m``: where
+        the vehicle's local origin lies in the scenario frame (``[vehicles] placement``); None: at its origin."""
         self.state_nwu: np.ndarray | None = None
         """(6,) [position (m); velocity (m/s)] in NWU, the last finite LOCAL_POSITION_NED; None once forgotten."""
         self.received_s: float | None = None
@@ -98,7 +100,7 @@ class Telemetry:
         self.attitude_paper_rad: tuple[float, float, float] | None = None
         """(phi, theta, psi) of the paper from ATTITUDE_QUATERNION / ATTITUDE."""
         self._sample_clock = SampleClock()  # the vehicle's time_boot_ms on our monotonic clock
-        self.frame_offset_nwu = np.zeros(3)
+        self.frame_offset_nwu = np.zeros(3) if local_origin_nwu_m is None else np.array(local_origin_nwu_m, float)
         """Added to every reported position: where the vehicle's local origin lies in the common frame (NWU)."""
         self.global_origin: tuple[float, float, float] | None = None
         """The vehicle's EKF origin (lat, lon deg, alt AMSL m) from its GPS_GLOBAL_ORIGIN, once it sent one."""
