@@ -50,7 +50,7 @@ def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(
     template, hold, start_timeout = CASES[autopilot]
     out = tmp_path / "run"
     with SitlFleet(AUTOPILOTS[autopilot], build, 1, workroot=tmp_path / "sitl") as fleet:
-        offset_fleet_rest_altitude(fleet, rest_offset_m)
+        rested = offset_fleet_rest_altitude(fleet, rest_offset_m)  # it raises if the estimator did not follow
         done = subprocess.run(
             [sys.executable, "-m", "sim.cli", "up", template, "--vehicles", "external", "--duration", "16",
              "--start-timeout", repr(start_timeout), "--out", str(out)],
@@ -59,10 +59,11 @@ def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     [f] = follower_figures(out, load_scenario(resolve_scenario(template)), from_s=10.0,
                            t0_unix=t0_from_output(done.stdout))
-    if rest_offset_m:
-        # the take-off point is where the vehicle said it rested: the offset, give or take PX4 SIH's wander at
-        # rest (-0.7 to +0.5 m measured; ArduCopter's is ~0.01 m)
-        assert f.take_off_altitude_m * rest_offset_m > 0.4, f
+    if rested:
+        # The flight starts where the vehicle said it rested once offset, give or take the estimator's wander in
+        # the ~15 s to arming (PX4 SIH: -0.07 and +0.16 m measured; ArduCopter ~0.01 m). Not a sign test against
+        # z = 0: SIH's own resting offset (-0.7 to +0.5 m) can cancel 1 m of forced offset.
+        assert abs(f.take_off_altitude_m - rested[0]) <= 0.4, (f, rested)
     assert f.lift_off_s is not None and f.lift_off_s <= 5.0, f
     assert f.max_tilt_until_lift_off_deg is not None and f.max_tilt_until_lift_off_deg <= 15.0, f
     assert f.lowest_below_take_off_m <= 0.3 and f.highest_above_leader_m <= 2.0, f
