@@ -107,6 +107,14 @@ VEHICLE_REFUSED_EXIT_CODE = 3
 armed in another mode, a breached envelope): starting it again would be refused again, so ``swarm up`` gives up
 on it at once instead of restarting it (docs/architecture.md, "The launcher: a plan and a supervisor")."""
 
+STORAGE_EXIT_CODE = 4
+"""Exit code of a recorder whose results directory refused a write (disk full, read-only, failing): it stopped
+recording on purpose, keeping what it had written; a restart would fail again, so ``swarm up`` does not restart
+it and the swarm flies on (``sim.cli.recorder``)."""
+
+RECORDING_STOPPED = "recording stopped"
+"""How the recorder's one line about it begins (the launcher repeats that line from the recorder's log)."""
+
 
 def run_command(prog: str, body: Callable[[], int]) -> int:
     """Run a command's body; a ``SwarmError`` (bad scenario, unreachable router, ...) is one line on stderr and

@@ -10,6 +10,7 @@ started by hand resumes a journal of the same run, scenario, seed, mode and dura
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import queue
 import sys
@@ -18,12 +19,23 @@ from pathlib import Path
 
 from agents.bus import Bus, KeySpace
 from agents.runtime import StopFlag, epoch_of
-from sim.cli.common import DEFAULT_RUN, add_run_arguments, configure_logging, resolve_run, run_command
+from sim.cli.common import (
+    DEFAULT_RUN,
+    RECORDING_STOPPED,
+    STORAGE_EXIT_CODE,
+    RunOptions,
+    add_run_arguments,
+    configure_logging,
+    resolve_run,
+    run_command,
+)
 from sim.network.proxy import REALTIME_END_GRACE_S
 from sim.results.figures import preload as preload_figures
 from sim.results.figures import write_figures
 from sim.results.journal import JOURNAL_NAME, Journal, backlog_key, iter_backlog
 from sim.results.recorder import Recorder
+from sim.results.runlog import RunLog, write_summary
+from sim.results.stream import StorageError, is_storage_error
 
 log = logging.getLogger("swarm.recorder")
 
@@ -64,64 +76,116 @@ def _run(args: argparse.Namespace) -> int:
     options = resolve_run(args)
     keys = KeySpace(options.prefix, options.run or DEFAULT_RUN)
     stop = StopFlag().install()
-    recorder = Recorder(options.scenario, options.seed, options.mode, options.duration_s)
-    inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
     epoch = RunEpoch(args.epoch if options.mode == "realtime" and isinstance(args.epoch, float) else None)
     journal = Journal(args.out / JOURNAL_NAME)
-    header = {"run": keys.root, "scenario": options.scenario.name, "seed": options.seed, "mode": options.mode,
-              "duration_s": options.duration_s}
-    with Bus(options.router) as bus:
-        for key in (f"{keys.root}/status/*", keys.events):
-            bus.subscribe(key, lambda k, p: inbox.put((k, p, time.monotonic())))
-        if options.mode == "realtime" and epoch.value is None:
-            bus.subscribe(keys.epoch, epoch.on_sample)  # the launcher's t = 0 (swarm up), to check statuses' times
-        # Subscribed first, then the launcher's backlog: together they miss nothing (overlaps are dropped).
-        pages = iter_backlog(bus.query, backlog_key(keys))
-        first = next(pages, None)
-        starts = first[0].get("recorder_starts", 0) if first is not None else 0
-        resume = starts != 1  # the launcher's first recorder starts afresh; a restart or a hand-started one resumes
-        recorder.resume(journal.open(header, resume=resume))
-        recorder.journal = journal
-        recorder.assembly.update(incarnation=max(1, int(starts)) if first is not None else 1,
-                                 torn_bytes=journal.torn_bytes)
-        for _, records in [first, *pages] if first is not None else []:
-            recorder.resume(records, from_launcher=True)
-        journal.flush()
-        if recorder.assembly["resumed_records"] or recorder.assembly["recovered_from_launcher"]:
-            log.warning("recorder resumed: %d records from its journal, %d more from the launcher's backlog",
-                        recorder.assembly["resumed_records"], recorder.assembly["recovered_from_launcher"])
-        # matplotlib's import (~0.35 s of CPU) while the swarm starts rather than after the run, and before the
-        # token: the realtime epoch and the lockstep tick 0 wait for it, so the burst never competes with the
-        # run (statuses already queue in the inbox).
-        if not args.no_figures:
-            preload_figures()
-        bus.token(keys.alive("recorder"))
-        stop.in_setup = False
-        # A realtime run with a known t = 0 (a field run, every process given --epoch): end by itself after it,
-        # once the proxy has ended too, and write the results (under `swarm up` the launcher stops it instead).
-        end_at = (args.epoch + options.duration_s + RECORDER_END_GRACE_S
-                  if options.mode == "realtime" and isinstance(args.epoch, float) else None)
-        while not stop.stopped:
-            if end_at is not None and time.monotonic() > end_at:
-                stop.set("end of run")
-                break
-            try:
-                key, payload, received_s = inbox.get(timeout=0.2)
-            except queue.Empty:
-                journal.flush()  # idle: everything so far is on disk
-                continue
-            recorder.take(key, payload, epoch.run_time(received_s))
-            journal.flush_due(time.monotonic())
-        time.sleep(0.3)  # the last statuses in flight
-        while not inbox.empty():
-            key, payload, received_s = inbox.get_nowait()
-            recorder.take(key, payload, epoch.run_time(received_s))
-        journal.close()
-    summary = recorder.write(args.out, options.duration_s)
+    recorder: Recorder | None = None
+    try:
+        recorder = Recorder(options.scenario, options.seed, options.mode, options.duration_s, out=args.out)
+        with Bus(options.router) as bus:
+            inbox = _start(args, options, keys, bus, recorder, journal, epoch)
+            stop.in_setup = False
+            _record(args, options, bus, recorder, journal, epoch, inbox, stop)
+        summary = recorder.write(args.out, options.duration_s)
+    except OSError as exc:
+        if not is_storage_error(exc):
+            raise
+        return _stop_recording(recorder, journal, args.out, exc, epoch)
     if summary and not args.no_figures:
         write_figures(recorder.run_log(), args.out / "figures")
-    log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, len(recorder.statuses), args.out)
+    log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, recorder.status_rows, args.out)
     return 0 if summary else 1
+
+
+def _start(args: argparse.Namespace, options: RunOptions, keys: KeySpace, bus: Bus, recorder: Recorder,
+           journal: Journal, epoch: RunEpoch) -> queue.Queue[tuple[str, bytes, float]]:
+    """Subscribe, resume the journal and the launcher's backlog, then say it is alive; its inbox."""
+    inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
+    header = {"run": keys.root, "scenario": options.scenario.name, "seed": options.seed, "mode": options.mode,
+              "duration_s": options.duration_s}
+    for key in (f"{keys.root}/status/*", keys.events):
+        bus.subscribe(key, lambda k, p: inbox.put((k, p, time.monotonic())))
+    if options.mode == "realtime" and epoch.value is None:
+        bus.subscribe(keys.epoch, epoch.on_sample)  # the launcher's t = 0 (swarm up), to check statuses' times
+    # Subscribed first, then the launcher's backlog: together they miss nothing (overlaps are dropped).
+    pages = iter_backlog(bus.query, backlog_key(keys))
+    first = next(pages, None)
+    starts = first[0].get("recorder_starts", 0) if first is not None else 0
+    resume = starts != 1  # the launcher's first recorder starts afresh; a restart or a hand-started one resumes
+    recorder.resume(journal.open(header, resume=resume))
+    recorder.journal = journal
+    recorder.assembly.update(incarnation=max(1, int(starts)) if first is not None else 1,
+                             torn_bytes=journal.torn_bytes)
+    for _, records in [first, *pages] if first is not None else []:
+        recorder.resume(records, from_launcher=True)
+    recorder.flush()
+    if recorder.assembly["resumed_records"] or recorder.assembly["recovered_from_launcher"]:
+        log.warning("recorder resumed: %d records from its journal, %d more from the launcher's backlog",
+                    recorder.assembly["resumed_records"], recorder.assembly["recovered_from_launcher"])
+    # matplotlib's import (~0.35 s of CPU) while the swarm starts rather than after the run, and before the
+    # token: the realtime epoch and the lockstep tick 0 wait for it, so the burst never competes with the
+    # run (statuses already queue in the inbox).
+    if not args.no_figures:
+        preload_figures()
+    bus.token(keys.alive("recorder"))
+    return inbox
+
+
+def _record(args: argparse.Namespace, options: RunOptions, bus: Bus, recorder: Recorder, journal: Journal,
+            epoch: RunEpoch, inbox: queue.Queue[tuple[str, bytes, float]], stop: StopFlag) -> None:
+    """Take what arrives until stopped (or, a realtime run with a known t = 0, until after its end)."""
+    # A realtime run with a known t = 0 (a field run, every process given --epoch): end by itself after it,
+    # once the proxy has ended too, and write the results (under `swarm up` the launcher stops it instead).
+    end_at = (args.epoch + options.duration_s + RECORDER_END_GRACE_S
+              if options.mode == "realtime" and isinstance(args.epoch, float) else None)
+    while not stop.stopped:
+        if end_at is not None and time.monotonic() > end_at:
+            stop.set("end of run")
+            break
+        try:
+            key, payload, received_s = inbox.get(timeout=0.2)
+        except queue.Empty:
+            recorder.flush()  # idle: everything so far is on disk
+            continue
+        recorder.take(key, payload, epoch.run_time(received_s))
+        recorder.flush_due(time.monotonic())
+    time.sleep(0.3)  # the last statuses in flight
+    while not inbox.empty():
+        key, payload, received_s = inbox.get_nowait()
+        recorder.take(key, payload, epoch.run_time(received_s))
+    journal.close()
+
+
+def _stop_recording(recorder: Recorder | None, journal: Journal, out: Path, exc: OSError, epoch: RunEpoch) -> int:
+    """The results directory refused a write (full, read-only, failing): stop recording on purpose.
+
+    The journal goes (only a restarted recorder would read it, and none is: ``STORAGE_EXIT_CODE``), which
+    makes room for the rows still held back for ordering and for summary.json; log.csv and events.jsonl keep
+    every row and event written before, whole. One line says so (here and, from it, the launcher's)."""
+    cause = exc.line() if isinstance(exc, StorageError) else StorageError(out, exc).line()
+    freed = journal.discard()
+    rows = events = 0
+    summary_note = "no summary.json"
+    if recorder is not None:
+        with contextlib.suppress(OSError):
+            recorder.stream.flush(everything=True)
+        with contextlib.suppress(OSError):
+            recorder.event_stream.flush()
+        rows, events = recorder.stream.rows_on_disk, recorder.event_stream.on_disk
+        if freed:
+            try:
+                info = recorder.summary_extra()
+                info["recorder"]["stopped"] = cause
+                write_summary(out, RunLog(recorder.scenario, recorder.seed, recorder.mode).summary(
+                    recorder.duration_s, info, stats=recorder.stream.stats))
+                summary_note = "summary.json of those rows"
+            except OSError:
+                pass
+    now = epoch.run_time(time.monotonic())
+    at = f" at t = {now:.1f} s" if now is not None else ""
+    line = (f"{RECORDING_STOPPED}{at}: {cause}; kept {rows} rows in log.csv, {events} events in events.jsonl, "
+            f"{summary_note}; the swarm flies on (the recorder is not restarted)")
+    log.error("%s", line)  # the launcher repeats this line (RECORDING_STOPPED)
+    return STORAGE_EXIT_CODE
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,7 +7,8 @@ faults and, for a local run, the embedded router's socket. So (docs/architecture
   else can write it (that user could have read or planted the files a run trusts), made 0700, and locked with
   ``flock`` on ``swarm.lock`` for as long as the launcher lives (the kernel drops the lock when it dies, even by
   SIGKILL); a second `swarm up` on the same directory is refused in one line naming the pid that holds it,
-  before it deletes or rewrites anything;
+  before it deletes or rewrites anything; and it must take a first write (``probe_writable``): a read-only,
+  full or failing directory is one line at start, before any process starts;
 - every file a run creates is 0600 and every directory 0700 whatever the caller's umask (``PRIVATE_UMASK``,
   set by `swarm up` for itself and, inherited, for every child);
 - a local run's embedded router listens on a Unix socket inside it (``local_router_endpoint``): no other user
@@ -83,6 +84,26 @@ def check_private(path: Path, what: str) -> os.stat_result:
     return info
 
 
+PROBE_BYTES = 64 * 1024
+"""``probe_writable`` writes this much: a directory that cannot take it cannot take a run's first rows."""
+
+
+def probe_writable(directory: Path) -> None:
+    """Write (and remove) a small file in ``directory``: ``OSError`` if it is read-only, full or failing."""
+    probe = directory / ".swarm-write-probe"
+    try:
+        descriptor = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC | os.O_NOFOLLOW, 0o600)
+        try:
+            view = memoryview(bytes(PROBE_BYTES))
+            while view:
+                view = view[os.write(descriptor, view):]
+            os.fsync(descriptor)  # a filesystem that only refuses at writeback says so now
+        finally:
+            os.close(descriptor)
+    finally:
+        probe.unlink(missing_ok=True)
+
+
 def claim_run_dir(directory: Path) -> RunDirLock:
     """Create (0700) or check ``directory`` and lock it for this process (module docstring); ``SwarmError``, one
     line, if another user owns it, anyone else can write it, or a running `swarm up` holds it."""
@@ -103,7 +124,11 @@ def claim_run_dir(directory: Path) -> RunDirLock:
                              f"{_holder(descriptor)}): stop it, or give this run another --out") from None
         os.fchmod(descriptor, 0o600)
         os.ftruncate(descriptor, 0)
-        os.pwrite(descriptor, f"{os.getpid()}\n".encode(), 0)
+        try:  # the first write of the run: a full disk is said here, before any process starts
+            os.pwrite(descriptor, f"{os.getpid()}\n".encode(), 0)
+            probe_writable(directory)
+        except OSError as exc:
+            raise SwarmError(f"results directory {directory} cannot be written: {exc.strerror or exc}") from None
     except BaseException:
         os.close(descriptor)
         raise

@@ -10,6 +10,9 @@ The restart policy (``RestartPolicy.on_exit``, pure) decides what an exit means,
 - a follower that exits with ``VEHICLE_REFUSED_EXIT_CODE`` (its vehicle refused it: a restart would be refused
   again, and 8 of them starved the machine of CPU) is given up on at once, and the rest of the run goes on;
   its results are then incomplete (``summary.json: completeness``).
+- a recorder that exits with ``STORAGE_EXIT_CODE`` (its results directory is full, read-only or failing: it
+  stopped recording on purpose, keeping what it had written) is given up on at once and the swarm flies on:
+  the vehicles are not the recorder's, and a restart would only fail again. The launcher repeats its one line.
 - any other exit is restarted after 0.5, 1, 2, 4, 8, 8, ... s, up to ``max_restarts`` (8) restarts; a child
   that keeps dying is broken, not unlucky: it is given up on and the run ends.
 
@@ -31,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.bus import CONFIG_ENV, role_environment
-from sim.cli.common import VEHICLE_REFUSED_EXIT_CODE
+from sim.cli.common import RECORDING_STOPPED, STORAGE_EXIT_CODE, VEHICLE_REFUSED_EXIT_CODE
 from sim.cli.plan import ChildSpec, Plan, Role
 from sim.cli.process import with_epoch
 from sim.sitl.fleet import die_with_parent
@@ -104,6 +107,18 @@ class Child:
         return self.process is not None and self.process.poll() is None
 
 
+def last_line_with(path: Path, text: str, tail_bytes: int = 8192) -> str | None:
+    """The last line of the log at ``path`` that contains ``text``, from ``text`` on (None if none)."""
+    try:
+        with path.open("rb") as handle:
+            handle.seek(max(0, path.stat().st_size - tail_bytes))
+            lines = handle.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    found = [line[line.index(text):] for line in lines if text in line]
+    return found[-1] if found else None
+
+
 class Action(enum.Enum):
     """What the supervisor does about a child that exited."""
 
@@ -165,6 +180,9 @@ class RestartPolicy:
             return Verdict(Action.END_RUN, f"exited with code {code}")
         if role is Role.FOLLOWER and code == VEHICLE_REFUSED_EXIT_CODE:
             return Verdict(Action.GIVE_UP, f"its vehicle refused it (exit code {code}): not restarted")
+        if role is Role.RECORDER and code == STORAGE_EXIT_CODE:
+            return Verdict(Action.GIVE_UP, f"its results directory refused a write (disk full or read-only; exit "
+                                           f"code {code}): recording stopped, not restarted")
         if restarts >= self.max_restarts:
             return Verdict(Action.END_RUN, f"died {restarts + 1} times", gave_up=True)
         return Verdict(Action.RESTART, f"exited with code {code}", delay_s=self.delay_s(restarts + 1))
@@ -258,10 +276,11 @@ class Supervisor:
             if verdict.action is Action.FINISHED:
                 child.finished = True
             elif verdict.action is Action.GIVE_UP:
-                child.gave_up = verdict.reason
+                said = last_line_with(child.log_path, RECORDING_STOPPED) if code == STORAGE_EXIT_CODE else None
+                child.gave_up = said or verdict.reason  # the recorder's own line: when, why, what it kept
                 child.process = None
-                log.error("%s %s; the run goes on without it (see %s)", name, verdict.reason, child.log_path)
-                print(f"swarm up: {name}: {verdict.reason}; given up on, the run goes on without it "
+                log.error("%s %s; the run goes on without it (see %s)", name, child.gave_up, child.log_path)
+                print(f"swarm up: {name}: {child.gave_up}; given up on, the run goes on without it "
                       f"(see {child.log_path})", flush=True)
             elif verdict.action is Action.END_RUN:
                 if verdict.gave_up:
@@ -295,8 +314,8 @@ class Supervisor:
         """End of run: a recorder that died, or is still starting after a restart, must be up to write the
         results (SIGTERM during its set-up would stop it with nothing written). Starts it if it is down."""
         child = self.children.get("recorder")
-        if child is None:
-            return False
+        if child is None or child.gave_up is not None:
+            return False  # given up on (its disk is full): starting it again would only fail again
         fresh_after = -math.inf
         if not child.running():
             fresh_after = time.monotonic()
@@ -331,7 +350,8 @@ class Supervisor:
             {"proxy": 0.6},
         ]
         for k, group in enumerate(groups):
-            if k == 1 and end_of_run and not self.ensure_recorder(recorder_alive_since, 60.0):
+            if (k == 1 and end_of_run and "recorder" not in self.gave_up
+                    and not self.ensure_recorder(recorder_alive_since, 60.0)):
                 log.error("the recorder did not come up to write the results (see %s)",
                           self.plan.config.out / "logs")
             started = time.monotonic()

@@ -49,6 +49,7 @@ from sim.cli.view import start_viewer, stop_viewer
 from sim.network.acl import RUN_FILE, write_run_secrets
 from sim.results.completeness import launcher_verdict
 from sim.results.journal import backlog_key
+from sim.results.runlog import write_summary
 from sim.results.status import StatusBoard, format_table
 
 log = logging.getLogger("swarm.up")
@@ -330,10 +331,12 @@ class Launch:
         summary_path = c.out / "summary.json"
         wall = time.monotonic() - self.started
         end_of_run = self.stop_reason == "end of run"
+        stopped = self.children["recorder"].gave_up if "recorder" in self.children else None
+        why = f"the recorder was given up on: {stopped}" if stopped else "the recorder wrote no summary.json"
         if not summary_path.exists():
-            print(f"swarm up: stopped ({self.stop_reason}); the recorder wrote no results (see {c.out}/logs)")
+            print(f"swarm up: stopped ({self.stop_reason}); {why} (see {c.out}/logs)")
             if end_of_run:
-                raise SwarmError(f"results incomplete: the recorder wrote no summary.json (see {c.out}/logs)")
+                raise SwarmError(f"results incomplete: {why} (see {c.out}/logs)")
             return
         summary = json.loads(summary_path.read_text())
         summary.update(mode=c.mode, wall_s=round(wall, 3), stop_reason=self.stop_reason, router=c.endpoint,
@@ -342,7 +345,10 @@ class Launch:
             agent["restarts"] = self.children[f"follower{agent['id']}"].restarts
         outages = self.supervisor.outages.closed(c.duration_s)
         problems = launcher_verdict(summary, self.supervisor.processes(), self.stop_reason, outages)
-        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        try:
+            write_summary(c.out, summary)
+        except OSError as exc:  # the disk the recorder filled: the verdict is still said, here
+            print(f"swarm up: could not complete {summary_path}: {exc.strerror or exc}", flush=True)
         print(f"swarm up: stopped ({self.stop_reason}) after {wall:.1f} s wall")
         print_summary(summary, c.out)
         if problems and end_of_run:

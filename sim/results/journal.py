@@ -15,6 +15,7 @@ through the same validation as live ones and its results cannot differ from an u
 
 from __future__ import annotations
 
+import contextlib
 import json
 import struct
 import threading
@@ -114,18 +115,38 @@ class Journal:
         """Buffer one record (written at the next ``flush``)."""
         self._buffer += encode_record(record)
 
+    def due(self, now_s: float) -> bool:
+        """Whether ``FLUSH_INTERVAL_S`` has passed since the last flush (``now_s``: monotonic time)."""
+        return now_s - self._flushed_at >= FLUSH_INTERVAL_S
+
     def flush_due(self, now_s: float) -> None:
-        """Flush if ``FLUSH_INTERVAL_S`` has passed since the last flush (``now_s``: monotonic time)."""
-        if now_s - self._flushed_at >= FLUSH_INTERVAL_S:
+        """Flush if ``due``."""
+        if self.due(now_s):
             self.flush(now_s)
 
     def flush(self, now_s: float | None = None) -> None:
         """Write the buffered records (one write: a SIGKILL leaves at most the last record torn)."""
+        self._flushed_at = time.monotonic() if now_s is None else now_s
         if self._handle is not None and self._buffer:
             self._handle.write(self._buffer)
             self._handle.flush()
             self._buffer.clear()
-        self._flushed_at = time.monotonic() if now_s is None else now_s
+
+    def discard(self) -> int:
+        """Recording has stopped for good (the disk is full): close and delete the journal, which only a
+        restarted recorder would read, to make room for the log's last rows and the summary; its size."""
+        size = 0
+        if self._handle is not None:
+            with contextlib.suppress(OSError):  # its unwritten tail may fail again: it is being deleted anyway
+                self._handle.close()
+            self._handle = None
+        self._buffer.clear()
+        try:
+            size = self.path.stat().st_size
+            self.path.unlink()
+        except OSError:
+            pass
+        return size
 
     def close(self) -> None:
         self.flush()

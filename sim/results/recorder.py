@@ -31,10 +31,13 @@ from agents.leader_core import VirtualLeader
 from agents.observer import expm
 from agents.realtime import CLOCK_OFFSET_BOUND_S
 from agents.scenario import Scenario
-from sim.results.completeness import insider_events, insider_summary, run_completeness
-from sim.results.journal import KIND_MESSAGE, KIND_REJECTION, Journal, Record
-from sim.results.runlog import RunLog
+from sim.results.completeness import INSIDER_PREFIX, insider_events, insider_summary, run_completeness, suspects
+from sim.results.journal import BACKLOG_WINDOW_S, KIND_MESSAGE, KIND_REJECTION, Journal, Record
+from sim.results.runlog import RunLog, write_summary
+from sim.results.stream import CompletenessRows, EventStream, LogStream, RecentDigests, read_log, sort_log
 
+DEDUP_WINDOW_S = BACKLOG_WINDOW_S + 60.0
+"""A taken message's digest is kept this long: what the launcher's backlog can repeat, and the start-up's margin."""
 COUNTERS = ("missed_deadlines", "late_ticks", "superseded")
 """The real-time counters a follower reports (the leader reports late_ticks)."""
 
@@ -130,14 +133,27 @@ def _plain(value: Any, depth: int = 0) -> bool:
 
 
 class Recorder:
-    """Collects statuses; ``write`` produces the run's results."""
+    """Takes statuses and events; log.csv and events.jsonl go to ``out`` as it runs (``sim.results.stream``:
+    bounded memory, whole files if the disk fills), ``write`` completes the run's results.
 
-    def __init__(self, scenario: Scenario, seed: int, mode: str, duration_s: float | None = None) -> None:
+    ``out`` None: the rows are kept in memory (``run_log``), nothing is written until ``write``.
+    """
+
+    def __init__(self, scenario: Scenario, seed: int, mode: str, duration_s: float | None = None,
+                 out: Path | None = None) -> None:
         self.scenario = scenario
         self.seed = seed
         self.mode = mode
         self.duration_s = scenario.timing.duration_s if duration_s is None else duration_s
-        self.statuses: list[dict[str, Any]] = []
+        self.out = out
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        self.stream = LogStream(scenario, seed, mode, LeaderTruth(scenario),
+                                out / "log.csv" if out is not None else None)
+        self.event_stream = EventStream(out / "events.jsonl" if out is not None else None)
+        self.completeness_rows = CompletenessRows()
+        """Per accepted status, its instant, pid and missed deadlines (not the status: it is on its way to disk)."""
+        self._insider_first: dict[tuple[int, int], float] = {}
         self.proxy: dict[str, Any] = {}
         self.events: list[dict[str, Any]] = []
         self.rejected: dict[str, int] = {}
@@ -148,7 +164,7 @@ class Recorder:
         self.health_times: dict[int, list[float]] = {}
         """Per follower, the times it reported no fresh vehicle state (``health``): the cause of a gap."""
         self.journal: Journal | None = None
-        self._seen: set[bytes] = set()
+        self._seen = RecentDigests(DEDUP_WINDOW_S)
         self._last_rejection = ""
         self._received_run_s: float | None = None
         self.assembly = {"incarnation": 1, "resumed_records": 0, "recovered_from_launcher": 0, "duplicates": 0,
@@ -198,6 +214,7 @@ class Recorder:
             if not _plain(obj):  # it goes to events.jsonl and summary.json as it is
                 return self._reject("shape")
             self.events.append(obj)
+            self.event_stream.add(obj)
         elif key.endswith("/status/proxy") and kind == "proxy":
             if not (_plain(obj) and isinstance(obj.get("stats"), dict)):
                 return self._reject("shape")
@@ -214,7 +231,11 @@ class Recorder:
             if self._received_run_s is not None and obj["t"] > self._received_run_s + CLOCK_OFFSET_BOUND_S:
                 # From a clock ahead of the run's: its error would be logged at a time other than the run's.
                 return self._reject("clock")
-            self.statuses.append(obj)
+            self.stream.add(obj)
+            self.completeness_rows.add(obj)
+            for j in suspects(obj.get("rejected", {})):  # agents.insider: the first report of each distrust
+                pair = (int(obj["agent"]), j)
+                self._insider_first[pair] = min(self._insider_first.get(pair, math.inf), float(obj["t"]))
             self.last_by_agent[int(obj["agent"])] = obj
             latest = self.counters.setdefault(int(obj["agent"]), {})
             if not latest.get(obj.get("pid"), {}).get("final"):
@@ -248,25 +269,37 @@ class Recorder:
             "followers": followers,
         }
 
+    @property
+    def status_rows(self) -> int:
+        """How many statuses were accepted (each is one row of log.csv)."""
+        return len(self.completeness_rows)
+
+    def flush(self) -> None:
+        """Write the journal's records and the rows and events that went out (``StorageError``: refused)."""
+        if self.journal is not None:
+            self.journal.flush()
+        self.stream.flush()
+        self.event_stream.flush()
+
+    def flush_due(self, now_s: float) -> None:
+        """``flush`` if the journal's ``FLUSH_INTERVAL_S`` has passed (``now_s``: monotonic)."""
+        if self.journal is None or self.journal.due(now_s):
+            self.flush()
+
     def run_log(self) -> RunLog:
-        run = RunLog(self.scenario, self.seed, self.mode)
-        truth = LeaderTruth(self.scenario)
-        rn = self.scenario.leader_initial_state.shape[0]
-        ordered = sorted(self.statuses, key=lambda s: (round(float(s["t"]), 9), int(s["agent"])))
-        weights_at: dict[float, dict[str, float]] = {}
-        for s in ordered:
-            weights_at.setdefault(round(float(s["t"]), 9), {}).update(s.get("weights", {}))
-        for s in ordered:
-            t = float(s["t"])
-            run.add_row(
-                t, int(s["agent"]), np.asarray(s["x"], dtype=float), truth.at(t), np.asarray(s["xi"], dtype=float),
-                np.asarray(s["S"], dtype=float).reshape(rn, rn), np.asarray(s["D"], dtype=float),
-                np.asarray(s["u"], dtype=float), str(s["source"]), float(s["solve_ms"]) / 1000.0,
-                float(s["sliding"]), bool(s["feasible"]), float(s["cS"]), float(s["cD"]), weights_at[round(t, 9)],
-                solve_cpu_s=float(s.get("solve_cpu_ms", math.nan)) / 1000.0,  # absent from older followers
-                lift_off=bool(s.get("lift_off", False)),
-            )
-        return run
+        """The whole log: in memory (no ``out``; every pending row goes out first), else read back from log.csv
+        (at the end, for the figures)."""
+        if self.out is None:
+            self.stream.flush(everything=True)
+            log = RunLog(self.scenario, self.seed, self.mode)
+            log.rows = list(self.stream.rows)
+            return log
+        return read_log(self.out / "log.csv", self.scenario, self.seed, self.mode)
+
+    def insider_statuses(self) -> list[dict[str, Any]]:
+        """The first status of each distrust, as ``insider_summary`` reads statuses."""
+        return [{"agent": i, "t": t, "rejected": {f"{INSIDER_PREFIX}{j}": 1}}
+                for (i, j), t in self._insider_first.items()]
 
     def messages(self) -> dict[str, Any]:
         stats = self.proxy.get("stats", {})
@@ -285,22 +318,36 @@ class Recorder:
         }
 
     def write(self, out: Path, duration_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Complete the results in ``out``: every row and event written, the insider events, summary.json."""
         out.mkdir(parents=True, exist_ok=True)
-        with (out / "events.jsonl").open("w") as handle:
-            for event in self.events + insider_events(insider_summary(self.statuses)):
-                handle.write(json.dumps({k: v for k, v in event.items() if k != "v"}) + "\n")
+        insider = insider_events(insider_summary(self.insider_statuses()))
+        if self.out is None:  # nothing streamed: the in-memory log, written as the reference writes it
+            with (out / "events.jsonl").open("w") as handle:
+                for event in self.events + insider:
+                    handle.write(json.dumps({k: v for k, v in event.items() if k != "v"}) + "\n")
+            info = self.summary_extra()
+            info.update(extra or {})
+            return self.run_log().write(out, duration_s, extra=info)
+        for event in insider:
+            self.event_stream.add(event)
+        self.stream.close()
+        self.event_stream.close()
+        if self.stream.out_of_order:
+            sort_log(out / "log.csv")  # late rows went where they arrived
         info = self.summary_extra()
         info.update(extra or {})
-        return self.run_log().write(out, duration_s, extra=info)
+        summary = RunLog(self.scenario, self.seed, self.mode).summary(duration_s, info, stats=self.stream.stats)
+        write_summary(out, summary)
+        return summary
 
     def summary_extra(self) -> dict[str, Any]:
         """What summary.json has beyond the reference's: messages, fault events, realtime counters (realtime)."""
         info: dict[str, Any] = {"messages": self.messages(), "fault_events": [
             {k: v for k, v in e.items() if k not in ("v", "k")} for e in self.events]}
-        info["insider"] = insider_summary(self.statuses)  # agents.insider: who stopped trusting whom, when
-        info["completeness"] = run_completeness(self.scenario, self.mode, self.duration_s, self.statuses,
-                                                self.health_times)
-        info["recorder"] = dict(self.assembly)
+        info["insider"] = insider_summary(self.insider_statuses())  # agents.insider: who stopped trusting whom, when
+        info["completeness"] = run_completeness(self.scenario, self.mode, self.duration_s,
+                                                self.completeness_rows.statuses(), self.health_times)
+        info["recorder"] = {**self.assembly, "rows_out_of_order": self.stream.out_of_order}
         if self.mode == "realtime":
             info["realtime"] = self.realtime_counters()
         return info

@@ -9,6 +9,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+from array import array
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -111,48 +113,17 @@ class RunLog:
         self.rows.append(row)
 
     # ------------------------------------------------------------------------------------------------
-    def summary(self, duration_s: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """summary.json's content."""
-        agents = []
-        for spec in self.scenario.agents:
-            rows = [r for r in self.rows if r["agent"] == spec.id]
-            if not rows:
-                agents.append({"id": spec.id, "rows": 0})
-                continue
-            last = rows[-1]
-            m = spec.input_lower.shape[0]
-            violations = sum(
-                1 for r in rows for j in range(m)
-                if not math.isnan(r[f"u_{j}"]) and not (
-                    spec.input_lower[j] - BOUND_SLACK <= r[f"u_{j}"] <= spec.input_upper[j] + BOUND_SLACK
-                )
-            )
-            solve_ms = [r["solve_ms"] for r in rows if r["source"] == "mpc"]
-            solve_cpu_ms = [r["solve_cpu_ms"] for r in rows if r["source"] == "mpc"]
-            sources: dict[str, int] = {}
-            for r in rows:
-                if r["source"]:
-                    sources[r["source"]] = sources.get(r["source"], 0) + 1
-            agents.append({
-                "id": spec.id,
-                "formation_error_final": last["formation_error"],
-                "leader_state_error_final": last["leader_state_error"],
-                "dynamics_error_final": last["dynamics_error"],
-                "displacement_error_final": last["displacement_error"],
-                "input_bound_violations": violations,
-                "mpc_solves": sum(1 for r in rows if r["source"] and r["source"] != "infeasible"),
-                "mpc_fallbacks": sum(r["fallback"] for r in rows),
-                "fallbacks_by_reason": {k: v for k, v in sources.items() if k != "mpc"},
-                "lyapunov_infeasible_instants": sources.get("infeasible", 0),
-                "lift_off_instants": sum(r.get("lift_off", 0) for r in rows),
-                "mpc_solve_ms_p50": float(np.percentile(solve_ms, 50)) if solve_ms else math.nan,
-                "mpc_solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms else math.nan,
-                # CPU time: what a solve costs, without the preemption its wall time includes under load.
-                "mpc_solve_cpu_ms_p50": float(np.percentile(solve_cpu_ms, 50)) if solve_cpu_ms else math.nan,
-                "mpc_solve_cpu_ms_p99": float(np.percentile(solve_cpu_ms, 99)) if solve_cpu_ms else math.nan,
-                "nan_values": sum(1 for r in rows for k in ("formation_error", "leader_state_error") if
-                                  isinstance(r[k], float) and math.isnan(r[k])),
-            })
+    def summary(self, duration_s: float, extra: Mapping[str, Any] | None = None,
+                stats: Mapping[int, AgentStats] | None = None) -> dict[str, Any]:
+        """summary.json's content, from the rows, or from ``stats`` accumulated as they were written (the
+        recorder's log streams to disk: ``sim.results.stream``)."""
+        if stats is None:
+            stats = {spec.id: AgentStats(spec) for spec in self.scenario.agents}
+            for r in self.rows:
+                if r["agent"] in stats:
+                    stats[r["agent"]].add(r)
+        agents = [stats[spec.id].result() if spec.id in stats else {"id": spec.id, "rows": 0}
+                  for spec in self.scenario.agents]
         out: dict[str, Any] = {
             "scenario": self.scenario.name, "seed": self.seed, "duration_s": duration_s, "mode": self.mode,
             "agents": agents,
@@ -168,13 +139,91 @@ class RunLog:
             writer = csv.DictWriter(handle, fieldnames=self.columns)
             writer.writeheader()
             for row in self.rows:
-                writer.writerow({k: _fmt(v) for k, v in row.items()})
+                writer.writerow({k: format_value(v) for k, v in row.items()})
         summary = self.summary(duration_s, extra)
-        (out_dir / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+        write_summary(out_dir, summary)
         return summary
 
 
-def _fmt(value: Any) -> Any:
+def write_summary(out_dir: Path, summary: Mapping[str, Any]) -> None:
+    """summary.json (whole or not at all: written beside it, then renamed, so a full disk leaves no torn one)."""
+    path, tmp = out_dir / "summary.json", out_dir / "summary.json.tmp"
+    try:
+        tmp.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def format_value(value: Any) -> Any:
+    """A log.csv cell: floats as their shortest round-trip text (the log keeps every bit)."""
     if isinstance(value, float):
-        return repr(value)  # shortest round-trip: the log keeps every bit
+        return repr(value)
     return value
+
+
+
+class AgentStats:
+    """One follower's summary figures, accumulated row by row in O(1) memory per row (two floats: the solve
+    times, for their percentiles), so that a log streamed to disk need not be held to be summarised."""
+
+    def __init__(self, spec: Any) -> None:
+        self.spec = spec
+        self.rows = 0
+        self.last: dict[str, Any] | None = None
+        self.violations = 0
+        self.solve_ms: array[float] = array("d")
+        self.solve_cpu_ms: array[float] = array("d")
+        self.sources: dict[str, int] = {}
+        self.mpc_solves = 0
+        self.fallbacks = 0
+        self.lift_off = 0
+        self.nan_values = 0
+
+    def add(self, r: Mapping[str, Any]) -> None:
+        """One row of this follower (in log order: the last one added at the latest time is the final one)."""
+        self.rows += 1
+        if self.last is None or r["t_s"] >= self.last["t_s"]:
+            self.last = {k: r[k] for k in ("t_s", "formation_error", "leader_state_error", "dynamics_error",
+                                           "displacement_error")}
+        spec = self.spec
+        for j in range(spec.input_lower.shape[0]):
+            u = r[f"u_{j}"]
+            if not math.isnan(u) and not (spec.input_lower[j] - BOUND_SLACK <= u <= spec.input_upper[j] + BOUND_SLACK):
+                self.violations += 1
+        source = r["source"]
+        if source == "mpc":
+            self.solve_ms.append(r["solve_ms"])
+            self.solve_cpu_ms.append(r["solve_cpu_ms"])
+        if source:
+            self.sources[source] = self.sources.get(source, 0) + 1
+            self.mpc_solves += source != "infeasible"
+        self.fallbacks += r["fallback"]
+        self.lift_off += r.get("lift_off", 0)
+        self.nan_values += sum(1 for k in ("formation_error", "leader_state_error")
+                               if isinstance(r[k], float) and math.isnan(r[k]))
+
+    def result(self) -> dict[str, Any]:
+        """summary.json's entry for this follower."""
+        if self.last is None:
+            return {"id": self.spec.id, "rows": 0}
+        last, solve_ms, solve_cpu_ms = self.last, self.solve_ms, self.solve_cpu_ms
+        return {
+            "id": self.spec.id,
+            "formation_error_final": last["formation_error"],
+            "leader_state_error_final": last["leader_state_error"],
+            "dynamics_error_final": last["dynamics_error"],
+            "displacement_error_final": last["displacement_error"],
+            "input_bound_violations": self.violations,
+            "mpc_solves": self.mpc_solves,
+            "mpc_fallbacks": self.fallbacks,
+            "fallbacks_by_reason": {k: v for k, v in self.sources.items() if k != "mpc"},
+            "lyapunov_infeasible_instants": self.sources.get("infeasible", 0),
+            "lift_off_instants": self.lift_off,
+            "mpc_solve_ms_p50": float(np.percentile(solve_ms, 50)) if solve_ms else math.nan,
+            "mpc_solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms else math.nan,
+            # CPU time: what a solve costs, without the preemption its wall time includes under load.
+            "mpc_solve_cpu_ms_p50": float(np.percentile(solve_cpu_ms, 50)) if solve_cpu_ms else math.nan,
+            "mpc_solve_cpu_ms_p99": float(np.percentile(solve_cpu_ms, 99)) if solve_cpu_ms else math.nan,
+            "nan_values": self.nan_values,
+        }

@@ -381,7 +381,7 @@ def test_the_recorder_reports_the_final_counters(ex1: Scenario) -> None:
     assert counters["leader"] == {"late_ticks": 5, "final": True, "incarnations": 1}
     assert counters["missed_deadlines"] == 5 and counters["late_ticks"] == 11
     assert recorder.rejected == {"shape": 2}
-    assert len(recorder.statuses) == 4  # counters are not log rows
+    assert recorder.status_rows == 4  # counters are not log rows
 
 
 def test_an_invalid_status_is_counted_once_under_its_reason(ex1: Scenario) -> None:
@@ -391,7 +391,7 @@ def test_an_invalid_status_is_counted_once_under_its_reason(ex1: Scenario) -> No
     recorder.take(KEYS.status(1), wire.encode_map("status", {k: v for k, v in bad.items() if k not in ("v", "k")}))
     recorder.take(KEYS.status(1), wire.encode_map("bogus", {"agent": 1}))
     assert recorder.rejected == {"shape": 1, "kind": 1}
-    assert recorder.statuses == []
+    assert recorder.status_rows == 0
 
 
 def test_a_restarted_followers_incarnations_are_summed(ex1: Scenario) -> None:

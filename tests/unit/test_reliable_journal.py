@@ -91,7 +91,8 @@ def test_a_restarted_recorder_has_what_an_undisturbed_one_has(ex1: Scenario, tmp
     restarted.resume(Journal(tmp_path / "recorder.journal").open(HEADER, resume=True))
     for _, records in iter_backlog(lambda key, payload, timeout_s: [(key, backlog.page(payload))], "b"):
         restarted.resume(records, from_launcher=True)
-    assert restarted.statuses == undisturbed.statuses and restarted.rejected == undisturbed.rejected == {"kind": 1}
+    assert restarted.status_rows == undisturbed.status_rows == 18
+    assert restarted.rejected == undisturbed.rejected == {"kind": 1}
     assert restarted.assembly["resumed_records"] == 9 and restarted.assembly["recovered_from_launcher"] == 9
     assert restarted.assembly["duplicates"] == 3  # the overlap of journal and backlog, dropped by digest
     assert restarted.run_log().rows == undisturbed.run_log().rows
