@@ -30,6 +30,7 @@ from sim.cli.common import (
     run_command,
 )
 from sim.network.proxy import REALTIME_END_GRACE_S
+from sim.results.completeness import explain_outages
 from sim.results.figures import preload as preload_figures
 from sim.results.figures import write_figures
 from sim.results.journal import JOURNAL_NAME, Journal, backlog_key, iter_backlog
@@ -175,6 +176,11 @@ def _stop_recording(recorder: Recorder | None, journal: Journal, out: Path, exc:
             try:
                 info = recorder.summary_extra()
                 info["recorder"]["stopped"] = cause
+                since = epoch.run_time(time.monotonic())
+                since = recorder.stream.latest_s if since is None else since  # lockstep: the last row's time
+                # What was not recorded after it is explained, not lost: the launcher's verdict names the cause.
+                explain_outages(info["completeness"], [(since - 1.0, recorder.duration_s)], RECORDING_STOPPED,
+                                replace=("lost", "end"))
                 write_summary(out, RunLog(recorder.scenario, recorder.seed, recorder.mode).summary(
                     recorder.duration_s, info, stats=recorder.stream.stats))
                 summary_note = "summary.json of those rows"
@@ -182,8 +188,9 @@ def _stop_recording(recorder: Recorder | None, journal: Journal, out: Path, exc:
                 pass
     now = epoch.run_time(time.monotonic())
     at = f" at t = {now:.1f} s" if now is not None else ""
-    line = (f"{RECORDING_STOPPED}{at}: {cause}; kept {rows} rows in log.csv, {events} events in events.jsonl, "
-            f"{summary_note}; the swarm flies on (the recorder is not restarted)")
+    kept = (f"kept {rows} rows in log.csv, {events} events in events.jsonl, {summary_note}" if recorder is not None
+            else "nothing recorded")
+    line = f"{RECORDING_STOPPED}{at}: {cause}; {kept}; the swarm flies on (the recorder is not restarted)"
     log.error("%s", line)  # the launcher repeats this line (RECORDING_STOPPED)
     return STORAGE_EXIT_CODE
 

@@ -279,7 +279,6 @@ class Supervisor:
                 said = last_line_with(child.log_path, RECORDING_STOPPED) if code == STORAGE_EXIT_CODE else None
                 child.gave_up = said or verdict.reason  # the recorder's own line: when, why, what it kept
                 child.process = None
-                log.error("%s %s; the run goes on without it (see %s)", name, child.gave_up, child.log_path)
                 print(f"swarm up: {name}: {child.gave_up}; given up on, the run goes on without it "
                       f"(see {child.log_path})", flush=True)
             elif verdict.action is Action.END_RUN:

@@ -11,6 +11,7 @@ explained by what the statuses around it say:
 - ``start`` / ``end``: no row before / after it (a follower that came late, or stopped early or for good), and
   no other cause.
 - ``router``: it lies inside an outage of the router that the launcher saw and repaired (``explain_outages``).
+- ``recording stopped``: after the recorder stopped recording on purpose (its disk full: ``sim.cli.recorder``).
 - ``lost``: none of these: produced and not recorded, or not produced for no recorded reason.
 
 ``unaccounted`` = rows in ``lost``, ``start`` and ``end`` gaps: the results are incomplete when it exceeds
@@ -154,13 +155,15 @@ def _problems(followers: Mapping[str, Mapping[str, Any]]) -> list[str]:
             f"(tolerance {f['tolerance']})" for a, f in followers.items() if f["unaccounted"] > f["tolerance"]]
 
 
-def explain_outages(completeness: dict[str, Any], outages: Iterable[tuple[float, float]], cause: str) -> None:
-    """Give ``cause`` to every ``lost`` gap lying inside one of ``outages`` ((from_s, to_s) run times), in place,
-    and recount what is unaccounted (the launcher knows when the router was down; the recorder cannot)."""
+def explain_outages(completeness: dict[str, Any], outages: Iterable[tuple[float, float]], cause: str,
+                    replace: tuple[str, ...] = ("lost",)) -> None:
+    """Give ``cause`` to every gap (of a cause in ``replace``) lying inside one of ``outages`` ((from_s, to_s) run
+    times), in place, and recount what is unaccounted (the launcher knows when the router was down, the recorder
+    when it stopped recording because its disk was full: ``replace`` then includes ``end``)."""
     spans = list(outages)
     for f in completeness.get("followers", {}).values():
         for gap in f["gaps"]:
-            if gap["cause"] == "lost" and any(a - 1e-9 <= gap["from_s"] and gap["to_s"] <= b + 1e-9 for a, b in spans):
+            if gap["cause"] in replace and any(a - 1e-9 <= gap["from_s"] and gap["to_s"] <= b + 1e-9 for a, b in spans):
                 gap["cause"] = cause
         by_cause: dict[str, int] = {}
         for gap in f["gaps"]:

@@ -196,6 +196,11 @@ class LogStream:
         return data
 
     @property
+    def latest_s(self) -> float:
+        """The latest row time seen (0 before any)."""
+        return max(0.0, self._latest)
+
+    @property
     def rows(self) -> list[dict[str, Any]]:
         """In memory (no ``path``): the rows that went out."""
         return self._log.rows
