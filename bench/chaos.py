@@ -20,14 +20,28 @@ damage:
                   2000 held router connections, a flood with a stolen login, a replayed delivery, a second
                   ``swarm up`` on the running swarm's ``--out``; ``--only host``).
 
+  kill-follower3-at-70, kill-follower3-at-300
+                  the same kill at t = 70 s and t = 300 s (runs of 100 s and 330 s): a follower restarted
+                  late must fly again (issue 19, item 2).
+  disk-full       the results directory on a 48 MB tmpfs, filled at ``--at`` (root only; otherwise the row says
+                  why it was skipped): the recorder stops recording in one line, keeps its rows, is not
+                  restarted; the swarm flies on; exit 2 with the cause (issue 19, item 10).
+  soak            one run of ``--soak-minutes`` (default 30) with the RSS of every process (the launcher and
+                  each child) sampled every 10 s from ``bench.chaos_long.SOAK_WARMUP_S`` (180 s) to 10 s before
+                  the end; flat if end / start is within 10 % for each (issue 19, item 11).
+
 For each case it prints the time to recover (from the damage until the largest formation error over the
 followers is back below ``THRESHOLD_M`` for good; 0 if it never left; "no" if it had not come back by the end),
 the peak error after the damage, the final formation error (the largest over the followers), the exit code of
 ``swarm up``, and what was lost: rows missing from log.csv per cause (``summary.json: completeness``), and
 whether the results were complete. The undisturbed case runs first as the baseline. Writes chaos.json.
 
+``--quick`` leaves out the soak and the kill at t = 300 s.
+
 Usage (from the repository root):
-    python -m bench.chaos --quick            # ~25 min on this 2-core machine (full: ~30 min)
+    python -m bench.chaos --quick            # ~25 min on this 2-core machine (full: ~75 min, the soak 32)
+    python -m bench.chaos --only soak --soak-minutes 8
+    python -m bench.chaos --only disk-full,kill-follower3-at-70
     python -m bench.chaos --only kill-proxy,cut-0-1
     python -m bench.chaos --only attacks     # the attack rows (and the baseline)
     python -m bench.chaos --only host        # a shared host's attacks (bench.host_attacks) and the baseline
@@ -40,6 +54,7 @@ import contextlib
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -52,6 +67,16 @@ from typing import Any
 
 from agents.bus import Bus, KeySpace
 from bench.attacks import ATTACKS, Sender, Target
+from bench.chaos_long import (
+    SOAK_STOP_BEFORE_END_S,
+    SOAK_WARMUP_S,
+    RssSampler,
+    fill,
+    memory_table,
+    mount_problem,
+    small_disk,
+    soak_pids,
+)
 from bench.host_attacks import HOST_ATTACKS
 from bench.swarm.runs import admin_login
 from sim.cli.process import free_port
@@ -76,6 +101,10 @@ class Damage:
     reports: dict[str, Any]
     """An attack's report, filled in by its thread (``attack``)."""
     threads: list[threading.Thread]
+    launcher_pid: int = 0
+    run_t: float = 0.0
+    """The run time the case acts at (the slowest follower's)."""
+    duration_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -85,6 +114,12 @@ class Case:
     name: str
     act: Callable[[Damage], None]
     insecure: bool = False
+    at_s: float | None = None
+    """Its own damage time (else ``--at``)."""
+    duration_s: float | None = None
+    """Its own run length (else ``--duration``)."""
+    disk: str | None = None
+    """Its results directory on a tmpfs of this size (``bench.chaos_long.small_disk``)."""
 
 
 def _kill(process: str) -> Case:
@@ -95,6 +130,40 @@ def _kill(process: str) -> Case:
         os.kill(pid, signal.SIGKILL)
 
     return Case(f"kill-{process}", act)
+
+
+def _kill_at(process: str, at_s: float) -> Case:
+    """``process`` killed once at ``at_s``, in a run that lasts 30 s beyond it."""
+    return Case(f"kill-{process}-at-{at_s:g}", _kill(process).act, at_s=at_s, duration_s=at_s + 30.0)
+
+
+def _fill_disk(damage: Damage) -> None:
+    damage.reports["filled_bytes"] = fill(damage.target.out.parent)
+
+
+def _soak(damage: Damage) -> None:
+    """Sample every process's RSS on a thread from now to shortly before the end (``bench.chaos_long``)."""
+    started, at = time.monotonic(), damage.run_t
+    sampler = RssSampler(soak_pids(damage.status, damage.launcher_pid), lambda: at + time.monotonic() - started,
+                         damage.duration_s - SOAK_STOP_BEFORE_END_S)
+
+    def sample() -> None:
+        sampler.run()
+        damage.reports["memory"] = sampler.verdict()
+
+    thread = threading.Thread(target=sample, name="soak-rss", daemon=True)
+    damage.threads.append(thread)
+    thread.start()
+
+
+def long_cases(quick: bool, soak_minutes: float) -> list[Case]:
+    """The late kills, the full disk and the soak (``--quick``: without the soak and the kill at 300 s)."""
+    soak_s = soak_minutes * 60.0
+    out = [_kill_at("follower3", 70.0)] + ([] if quick else [_kill_at("follower3", 300.0)])
+    out.append(Case("disk-full", _fill_disk, disk="48m"))
+    if not quick:
+        out.append(Case("soak", _soak, at_s=min(SOAK_WARMUP_S, soak_s / 3), duration_s=soak_s))
+    return out
 
 
 def _fault(name: str, *args: str) -> Case:
@@ -128,14 +197,14 @@ def attack_cases(attacks: dict[str, tuple[Sender, bool]] | None = None) -> list[
     return secure + [_attack(name, sender, True) for name, (sender, both) in attacks.items() if both]
 
 
-def cases(quick: bool) -> list[Case]:
+def cases(quick: bool, soak_minutes: float = 30.0) -> list[Case]:
     """Every case in order, the baseline first."""
     out = [Case("baseline", lambda _damage: None)]
     out += [_kill(p) for p in ("follower3", "leader", "recorder", "vehicle3", "proxy")]
     out += [_fault("loss-30", "--edge", "all", "--drop", "0.3"),
             _fault("delay-100", "--edge", "all", "--delay-ms", "100", "--jitter-ms", "30")]
     out += [_fault(f"cut-{e}", "--edge", e, "--cut-s", "5") for e in (QUICK_EDGES if quick else EDGES)]
-    return out + attack_cases()
+    return out + attack_cases() + long_cases(quick, soak_minutes)
 
 
 def stop_swarm_up(up: subprocess.Popen[bytes]) -> None:
@@ -149,36 +218,60 @@ def stop_swarm_up(up: subprocess.Popen[bytes]) -> None:
 
 
 def run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
-    """One ``swarm up`` with ``case`` applied at ``cfg.at``; the figures of the result."""
+    """One ``swarm up`` with ``case`` applied at its time; the figures of the result (a ``disk`` case on its
+    tmpfs, copied out afterwards)."""
+    if case.disk is None:
+        return _run_case(case, cfg, out)
+    problem = mount_problem()
+    if problem:
+        return {"case": case.name, "exit_code": None, "skipped": problem}
+    with small_disk(case.disk) as disk:
+        try:
+            return _run_case(case, cfg, disk / "run")
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+            shutil.copytree(disk / "run", out, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.tlog"))
+
+
+def _run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     port = free_port()
     endpoint, run_id = f"tcp/127.0.0.1:{port}", f"chaos-{case.name}-{os.getpid()}"
-    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(cfg.duration),
+    duration = case.duration_s if case.duration_s is not None else cfg.duration
+    at = case.at_s if case.at_s is not None else cfg.at
+    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(duration),
             "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs",
             *(["--insecure"] if case.insecure else [])]
     started = time.monotonic()
     reports: dict[str, Any] = {}
     threads: list[threading.Thread] = []
-    with (out.parent / f"{case.name}.out").open("w") as log:
+    log_path = cfg.out / f"{case.name}.out"
+    with log_path.open("w") as log:
         up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         acted_at: float | None = None
         try:
-            acted_at = _act_when_due(case, cfg, endpoint, run_id, up, out, reports, threads)
-            code = up.wait(timeout=cfg.duration + 180)
+            acted_at = _act_when_due(case, at, duration, endpoint, run_id, up, out, reports, threads)
+            code = up.wait(timeout=duration + 180)
             for thread in threads:
                 thread.join(timeout=30)
         finally:
             stop_swarm_up(up)
     result: dict[str, Any] = {"case": case.name, "exit_code": code, "acted_at_s": acted_at,
                               "wall_s": round(time.monotonic() - started, 1)}
+    if "memory" in reports:
+        result["memory"] = reports.pop("memory")
+    if case.disk is not None:  # what the launcher said about it, in its own words
+        said = [line for line in log_path.read_text().splitlines() if "recording stopped" in line]
+        reports["said"] = said[0][:160] if said else "nothing about the recording"
     if reports:
         result["attack"] = dict(reports)
-    result.update(_judge(out, acted_at if acted_at is not None else cfg.at))
+    result.update(_judge(out, acted_at if acted_at is not None else at))
     return result
 
 
-def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: str, up: subprocess.Popen[bytes],
-                  out: Path, reports: dict[str, Any], threads: list[threading.Thread]) -> float | None:
-    """Wait (querying the launcher's status) until every follower is at ``cfg.at``, then act; the run time."""
+def _act_when_due(case: Case, at: float, duration: float, endpoint: str, run_id: str,
+                  up: subprocess.Popen[bytes], out: Path, reports: dict[str, Any],
+                  threads: list[threading.Thread]) -> float | None:
+    """Wait (querying the launcher's status) until every follower is at ``at``, then act; the run time."""
     keys = KeySpace("swarm", run_id)
 
     def fault(*args: str) -> int:
@@ -186,7 +279,7 @@ def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: st
                                run_id], cwd=ROOT, capture_output=True, text=True, timeout=30)
         return done.returncode
 
-    deadline = time.monotonic() + 120 + cfg.at * 2
+    deadline = time.monotonic() + 120 + at * 2
     admin = None if case.insecure else admin_login(out, deadline)
     bus: Bus | None = None
     try:
@@ -201,9 +294,9 @@ def _act_when_due(case: Case, cfg: argparse.Namespace, endpoint: str, run_id: st
             if replies:
                 status = json.loads(replies[0][1])
                 times = [a.get("t_s", 0.0) for a in status["agents"]]
-                if times and min(times) >= cfg.at:
+                if times and min(times) >= at:
                     target = Target(endpoint, keys.root, out, not case.insecure, status)
-                    case.act(Damage(status, fault, target, reports, threads))
+                    case.act(Damage(status, fault, target, reports, threads, up.pid, float(min(times)), duration))
                     return float(min(times))
             time.sleep(0.25)
     finally:
@@ -267,6 +360,9 @@ def table(results: list[dict[str, Any]]) -> str:
     lines = ["| case | at t [s] | recovered after [s] | longest row gap [s] | peak error [m] | final error [m] | "
              "exit | rows missing (cause: rows) | complete | refused (where: reason n) |", "| --- " * 10 + "|"]
     for r in results:
+        if r.get("skipped"):
+            lines.append(f"| {r['case']} | - | - | - | - | - | - | - | skipped: {r['skipped']} | - |")
+            continue
         missing = ", ".join(f"{c}: {n}" for c, n in sorted(r.get("missing_rows", {}).items())) or "none"
         refused = "; ".join(f"{where}: " + ", ".join(f"{k} {n}" for k, n in sorted(reasons.items()))
                             for where, reasons in sorted(r.get("refused", {}).items())) or "-"
@@ -291,6 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
                                   " ...; attacks: the baseline and every attack row)")
     p.add_argument("--duration", type=float, help="simulated seconds of each run (default 45; --quick 40)")
     p.add_argument("--at", type=float, help="run time of the damage (default 24 s, --quick 23: converged)")
+    p.add_argument("--soak-minutes", type=float, default=30.0, help="the soak row's run length (default 30)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "chaos", help="runs and chaos.json")
     return p
 
@@ -305,22 +402,25 @@ def main(argv: list[str] | None = None) -> int:
         raise KeyboardInterrupt  # so the running case's `swarm up` is stopped (run_case's finally)
 
     signal.signal(signal.SIGTERM, interrupted)
-    chosen = cases(cfg.quick)
+    chosen = cases(cfg.quick, cfg.soak_minutes)
     if cfg.only:
         names = set(cfg.only.split(","))
         if "attacks" in names:
             names |= {"baseline", *(c.name for c in attack_cases())}
         if "host" in names:  # the shared host's attacks (bench.host_attacks) and the baseline
             names |= {"baseline", *(c.name for c in attack_cases(HOST_ATTACKS))}
-        chosen = [c for c in cases(False) if c.name in names]
+        chosen = [c for c in cases(False, cfg.soak_minutes) if c.name in names]
     cfg.out.mkdir(parents=True, exist_ok=True)
     results = []
     for case in chosen:
         result = run_case(case, cfg, cfg.out / case.name)
         results.append(result)
-        print(json.dumps({k: v for k, v in result.items() if k != "recorder"}), flush=True)
+        print(json.dumps({k: v for k, v in result.items() if k not in ("recorder", "memory")}), flush=True)
         (cfg.out / "chaos.json").write_text(json.dumps(results, indent=2) + "\n")
     print(table(results))
+    memory = memory_table(results)
+    if memory:
+        print("\n" + memory)
     return 0
 
 
