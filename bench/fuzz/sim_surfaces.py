@@ -94,7 +94,8 @@ def fuzz_recorder(rng: random.Random, n: int, report: SurfaceReport, batch: int 
     with tempfile.TemporaryDirectory(prefix="fuzz-recorder-") as tmp:
         out = Path(tmp)
         for start in range(0, n, batch):
-            recorder = Recorder(scenario, 1, rng.choice(("lockstep", "realtime")))
+            # Streamed to ``out`` as `swarm recorder` does (rows go out, and fail, as they are taken).
+            recorder = Recorder(scenario, 1, rng.choice(("lockstep", "realtime")), out=out)
             taken: list[tuple[str, bytes]] = []
             for k in range(min(batch, n - start)):
                 key, data = _results_input(rng, m, k * scenario.timing.duration_s / batch)
@@ -104,7 +105,7 @@ def fuzz_recorder(rng: random.Random, n: int, report: SurfaceReport, batch: int 
                 try:
                     recorder.take(key, data)
                 except Exception as exc:
-                    report.fail(f"Recorder(load_scenario('ex2'), 1, 'realtime').take({key!r}, "
+                    report.fail(f"Recorder(load_scenario('ex2'), 1, 'realtime', out=Path(tmp)).take({key!r}, "
                                 f"bytes.fromhex({data.hex()!r}))", exc)
                     continue
                 report.accepted += sum(recorder.rejected.values()) == refused  # (health reports count as taken)
@@ -115,7 +116,7 @@ def fuzz_recorder(rng: random.Random, n: int, report: SurfaceReport, batch: int 
                 json.loads((out / "summary.json").read_text())
             except Exception as exc:
                 takes = "; ".join(f"r.take({key!r}, bytes.fromhex({data.hex()!r}))" for key, data in taken)
-                report.fail(f"r = Recorder(load_scenario('ex2'), 1, {recorder.mode!r}); {takes}; "
+                report.fail(f"r = Recorder(load_scenario('ex2'), 1, {recorder.mode!r}, out=Path(tmp)); {takes}; "
                             f"r.write(Path(tmp), {scenario.timing.duration_s})", exc)
 
 

@@ -5,6 +5,11 @@ recorder continues the same log: after declaring its subscriptions it replays it
 launcher's backlog (``sim.results.journal``): what the dead one had not flushed and what was published while
 no recorder listened. The first recorder of a ``swarm up`` run (the launcher says so) starts a new journal; one
 started by hand resumes a journal of the same run, scenario, seed, mode and duration.
+
+log.csv and events.jsonl are written as the run goes (``sim.results.stream``). When the results directory
+refuses a write (disk full, read-only, failing) the recorder stops recording on purpose (``_stop_recording``):
+it keeps every row and event written before, whole, says so in one line and exits ``STORAGE_EXIT_CODE``, which
+`swarm up` does not restart; the swarm flies on (the vehicles are not the recorder's).
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The recorder: writes a distributed run's log from what crosses the network.
 
 It subscribes to every follower's ``status/<i>`` (one per MPC instant), the proxy's ``status/proxy`` and
-``proxy/events``, and on stop writes the same results as ``swarm reproduce`` (log.csv, summary.json)
+``proxy/events``, writes log.csv and events.jsonl as they arrive (``sim.results.stream``: in bounded memory),
+and on stop completes the same results as ``swarm reproduce`` (log.csv, summary.json)
 plus ``messages`` (sent, delivered, dropped by fault, rejected by reason) and ``events.jsonl`` (fault changes).
 In realtime, ``realtime`` holds each node's real-time counters (missed MPC deadlines, late ticks) as last
 reported by each of its incarnations (a restarted process counts from zero), summed: a follower's final

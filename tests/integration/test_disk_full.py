@@ -11,17 +11,16 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import errno
 import json
-import os
 import re
 import subprocess
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from bench import chaos_long
+from bench.chaos_long import fill
 from tests.integration.swarm_helpers import ROOT, Swarm, run_ids_alive, swarm_cmd
 
 pytestmark = pytest.mark.slow
@@ -30,35 +29,16 @@ EX1 = ROOT / "deploy" / "scenarios" / "ex1.toml"
 
 @contextlib.contextmanager
 def small_disk(size: str) -> Iterator[Path]:
-    """A tmpfs of ``size`` mounted for the test, unmounted afterwards whatever happens (skip where impossible)."""
-    if os.geteuid() != 0:
-        pytest.skip("needs root to mount a small tmpfs to fill")
-    mount = Path(tempfile.mkdtemp(prefix="swarm-disk-"))
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(mount)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        mount.rmdir()
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    """``bench.chaos_long.small_disk``, skipped with the reason where it cannot be mounted (not root, no tmpfs)."""
+    try:
+        disk = chaos_long.small_disk(size)
+        mount = disk.__enter__()
+    except OSError as exc:
+        pytest.skip(exc.strerror or str(exc))
     try:
         yield mount
     finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
-        mount.rmdir()
-
-
-def fill(directory: Path) -> int:
-    """Write a file in ``directory`` until its filesystem is full; the bytes written."""
-    written = 0
-    chunk = bytes(1 << 16)
-    with (directory / "filler").open("wb", buffering=0) as handle:
-        for size in (1 << 16, 1 << 12, 1 << 9, 1):  # ever smaller writes: every last byte taken
-            while True:
-                try:
-                    written += handle.write(chunk[:size])
-                except OSError as exc:
-                    assert exc.errno == errno.ENOSPC, exc
-                    break
-    return written
+        disk.__exit__(None, None, None)
 
 
 def test_a_disk_that_fills_mid_run_stops_the_recording_in_one_line_and_the_swarm_flies_on() -> None:
