@@ -204,7 +204,7 @@ def cases(quick: bool, soak_minutes: float = 30.0) -> list[Case]:
     out += [_fault("loss-30", "--edge", "all", "--drop", "0.3"),
             _fault("delay-100", "--edge", "all", "--delay-ms", "100", "--jitter-ms", "30")]
     out += [_fault(f"cut-{e}", "--edge", e, "--cut-s", "5") for e in (QUICK_EDGES if quick else EDGES)]
-    return out + attack_cases() + long_cases(quick, soak_minutes)
+    return out + long_cases(quick, soak_minutes) + attack_cases()
 
 
 def stop_swarm_up(up: subprocess.Popen[bytes]) -> None:
