@@ -205,6 +205,9 @@ def launcher_verdict(summary: dict[str, Any], processes: dict[str, dict[str, Any
     problems += [f"{name} was given up on after {p['restarts']} restarts"
                  + (f" ({p['gave_up_reason']})" if p.get("gave_up_reason") else "")
                  for name, p in processes.items() if p.get("gave_up")]
+    stopped = summary.get("recorder", {}).get("stopped")
+    if stopped and not processes.get("recorder", {}).get("gave_up"):  # (given up on: its line is said above)
+        problems.append(f"the recorder stopped recording: {stopped}")
     if stop_reason != "end of run":
         problems.append(f"the run did not end normally: {stop_reason}")
     insider = summary.get("insider", {})

@@ -309,11 +309,14 @@ def sort_log(path: Path) -> None:
         header = next(reader)
         rows = sorted(reader, key=lambda r: (float(r[0]), int(r[1])))
     tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(header)
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    try:  # beside it, then renamed: a disk that fills meanwhile leaves the unsorted (whole) log
+        with tmp.open("w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(header)
+            writer.writerows(rows)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def read_log(path: Path, scenario: Scenario, seed: int, mode: str) -> RunLog:

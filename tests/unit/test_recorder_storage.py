@@ -22,6 +22,7 @@ from sim.cli.common import STORAGE_EXIT_CODE
 from sim.cli.plan import Role
 from sim.cli.supervisor import Action, ExitContext, RestartPolicy, last_line_with
 from sim.results import stream
+from sim.results.completeness import launcher_verdict
 from sim.results.journal import Journal
 from sim.results.recorder import LeaderTruth, Recorder
 from sim.results.stream import LogStream, RecentDigests, StorageError
@@ -189,3 +190,16 @@ def test_the_digests_kept_against_duplicates_are_those_of_the_backlogs_window() 
         seen.add(n.to_bytes(16, "little"))
     assert len(seen) <= 180 * 25 + 1
     assert (99_999).to_bytes(16, "little") in seen and (0).to_bytes(16, "little") not in seen
+
+
+def test_a_recording_stopped_at_the_end_of_the_run_is_a_problem_of_the_verdict() -> None:
+    """A disk that fills as the results are written (the recorder was not given up on, it was stopping)."""
+    def summary() -> dict[str, Any]:
+        return {"completeness": {"rows_complete": True, "problems": []},
+                "recorder": {"stopped": "disk full: /r/summary.json: No space left on device"}}
+
+    processes: dict[str, dict[str, Any]] = {"recorder": {"restarts": 0, "exit_codes": [4], "gave_up": False}}
+    problems = launcher_verdict(summary(), processes, "end of run", [])
+    assert problems == ["the recorder stopped recording: disk full: /r/summary.json: No space left on device"]
+    given_up = {"recorder": {**processes["recorder"], "gave_up": True, "gave_up_reason": "recording stopped ..."}}
+    assert len(launcher_verdict(summary(), given_up, "end of run", [])) == 1  # said once, not twice
