@@ -50,6 +50,11 @@ RECORDER_END_GRACE_S = REALTIME_END_GRACE_S + 2.0
 it records)."""
 
 
+FIGURE_MAX_ROWS = 20_000
+"""The figures are drawn from at most about this many rows (every k-th of each follower): ~2.7 min of Example 2
+at full rate, more than a figure's width shows, and the recorder's memory at the end stays bounded too."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """`swarm recorder`'s command line (the run flags are ``sim.cli.common``'s)."""
     p = argparse.ArgumentParser(prog="swarm recorder", description="Record a running swarm's log.")
@@ -97,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
             raise
         return _stop_recording(recorder, journal, args.out, exc, epoch)
     if summary and not args.no_figures:
-        write_figures(recorder.run_log(), args.out / "figures")
+        write_figures(recorder.run_log(FIGURE_MAX_ROWS), args.out / "figures")
     log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, recorder.status_rows, args.out)
     return 0 if summary else 1
 

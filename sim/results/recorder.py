@@ -287,15 +287,15 @@ class Recorder:
         if self.journal is None or self.journal.due(now_s):
             self.flush()
 
-    def run_log(self) -> RunLog:
+    def run_log(self, max_rows: int | None = None) -> RunLog:
         """The whole log: in memory (no ``out``; every pending row goes out first), else read back from log.csv
-        (at the end, for the figures)."""
+        (at the end, for the figures; ``max_rows``: about that many, every k-th of each follower)."""
         if self.out is None:
             self.stream.flush(everything=True)
             log = RunLog(self.scenario, self.seed, self.mode)
             log.rows = list(self.stream.rows)
             return log
-        return read_log(self.out / "log.csv", self.scenario, self.seed, self.mode)
+        return read_log(self.out / "log.csv", self.scenario, self.seed, self.mode, max_rows)
 
     def insider_statuses(self) -> list[dict[str, Any]]:
         """The first status of each distrust, as ``insider_summary`` reads statuses."""

@@ -319,12 +319,23 @@ def sort_log(path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def read_log(path: Path, scenario: Scenario, seed: int, mode: str) -> RunLog:
-    """log.csv back as a ``RunLog`` (for the figures, at the end of a run: every row in memory, once)."""
+def read_log(path: Path, scenario: Scenario, seed: int, mode: str, max_rows: int | None = None) -> RunLog:
+    """log.csv back as a ``RunLog`` (for the figures, at the end of a run). ``max_rows``: keep every k-th row of
+    each follower so that at most about that many are held (a figure shows no more; a 30-minute run's 45k rows
+    as dicts took ~120 MB)."""
     ints = {"agent", "fallback", "lift_off", "lyapunov_feasible"}
+    step = 1
+    if max_rows is not None:
+        with path.open("rb") as handle:
+            total = sum(1 for _ in handle) - 1
+        step = max(1, -(-total // max_rows))
+    seen: dict[str, int] = {}
     log = RunLog(scenario, seed, mode)
     with path.open(newline="") as handle:
         for row in csv.DictReader(handle):
+            index = seen[row["agent"]] = seen.get(row["agent"], -1) + 1
+            if index % step:
+                continue
             log.rows.append({k: (v if k == "source" else int(v) if k in ints else float(v))
                              for k, v in row.items()})
     return log

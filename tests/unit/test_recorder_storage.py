@@ -203,3 +203,14 @@ def test_a_recording_stopped_at_the_end_of_the_run_is_a_problem_of_the_verdict()
     assert problems == ["the recorder stopped recording: disk full: /r/summary.json: No space left on device"]
     given_up = {"recorder": {**processes["recorder"], "gave_up": True, "gave_up_reason": "recording stopped ..."}}
     assert len(launcher_verdict(summary(), given_up, "end of run", [])) == 1  # said once, not twice
+
+
+def test_the_figures_read_back_at_most_about_max_rows(ex1: Scenario, tmp_path: Path) -> None:
+    recorder = Recorder(ex1, 1, "lockstep", 60.0, out=tmp_path)
+    for key, payload in _messages(300):  # 900 rows
+        recorder.take(key, payload)
+    recorder.write(tmp_path, 60.0)
+    assert len(recorder.run_log().rows) == 900
+    rows = recorder.run_log(max_rows=100).rows
+    assert len(rows) == 3 * 34 and {r["agent"] for r in rows} == {1, 2, 3}  # every 9th of each follower
+    assert [r["t_s"] for r in rows if r["agent"] == 1][:3] == [0.0, 1.8, 3.6]
