@@ -102,7 +102,12 @@ def _run(args: argparse.Namespace) -> int:
             raise
         return _stop_recording(recorder, journal, args.out, exc, epoch)
     if summary and not args.no_figures:
-        write_figures(recorder.run_log(FIGURE_MAX_ROWS), args.out / "figures")
+        try:
+            write_figures(recorder.run_log(FIGURE_MAX_ROWS), args.out / "figures")
+        except OSError as exc:  # the results are written; a disk that fills now costs only the figures
+            if not is_storage_error(exc):
+                raise
+            log.error("no figures: %s", StorageError(args.out / "figures", exc).line())
     log.info("recorder stopping: %s; %d status rows written to %s", stop.reason, recorder.status_rows, args.out)
     return 0 if summary else 1
 
