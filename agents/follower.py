@@ -117,6 +117,10 @@ class Follower:
         self._inbox_counts: dict[str | None, int] = {}
         """Realtime: what the callback saw since the loop last looked, counted (None: accepted, else by reason)."""
         self._alive: set[str] = set()
+        self._gone: set[str] = set()
+        """Participants whose alive token went away: one that comes back is a restarted process."""
+        self._restarted: set[int] = set()
+        """Realtime: followers seen restarting since the loop last looked (``_on_alive``), for the insider checks."""
         self._last_heard: float | None = None
         """Monotonic time of the last accepted in-neighbour estimate (realtime)."""
         self._silent = False
@@ -233,7 +237,12 @@ class Follower:
         return self._run_realtime()
 
     def _on_alive(self, key: str, alive: bool) -> None:
-        (self._alive.add if alive else self._alive.discard)(key.rsplit("/", 1)[1])
+        name = key.rsplit("/", 1)[1]
+        with self._latest_lock:
+            if alive and name in self._gone and name.isdigit() and int(name) != self.id:
+                self._restarted.add(int(name))  # a follower upstream may not be heard directly (insider checks)
+            (self._gone.discard if alive else self._gone.add)(name)
+            (self._alive.add if alive else self._alive.discard)(name)
 
     def _swarm_heard(self) -> bool:
         """Whether what this follower listens to exists: the proxy (links via the proxy), else an in-neighbour.
@@ -370,6 +379,9 @@ class Follower:
             with self._latest_lock:
                 fresh, self._latest = self._latest, {}
                 counts, self._inbox_counts = self._inbox_counts, {}
+                restarted, self._restarted = self._restarted, set()
+            for node in restarted:
+                self.core.insider.upstream_restarted(node, t_s)
             for reason, count in counts.items():
                 self.received += count
                 if reason is not None:

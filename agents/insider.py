@@ -18,7 +18,8 @@ at the message's stamp t_j. Until a residual has settled (stayed below half its 
 alone bound it: the leader's reachable set (within 2 max_t |xi_0(t)| + tolerance of its trajectory) and the hulls
 above widened by the tolerance. Once settled it must stay within its tolerance, and by ``settle_s`` it must be
 within its tolerance (and is settled from then on); again after the neighbour restarts (a new incarnation on
-the wire: its estimates start again from zero). The leader's own message must match xi_0(t_0) and S_0 from the
+the wire: its estimates start again from zero), or after a follower upstream of it in the graph does (which
+pulls it off its fixed point too). The leader's own message must match xi_0(t_0) and S_0 from the
 start. A neighbour that breaks a bound is distrusted for the rest of the run: its terms leave the sums (8),
 (10), (13a), and a follower left with no trusted in-neighbour holds: its estimates become its own prediction
 from the scenario (xi_0(t), S_0, Delta_i), so nothing a liar put into them within the tolerances before it was
@@ -110,6 +111,12 @@ class _Neighbour:
     left_out: int = 0
     """Steps its (distrusted) message was left out of the observers."""
 
+    def reopen(self, t_s: float) -> None:
+        """Its estimates settle again from run time ``t_s`` (within the envelopes until then)."""
+        self.settled.clear()
+        self.below_since.clear()
+        self.window_start_s = t_s
+
 
 class InsiderMonitor:
     """Follower i's checks of its in-neighbours' messages (module docstring) and who it no longer trusts."""
@@ -127,6 +134,7 @@ class InsiderMonitor:
         self._displacement_low = every.min(axis=0)
         self._displacement_high = every.max(axis=0)
         self._neighbours: dict[int, _Neighbour] = {}
+        self._downstream = _downstream(scenario)
         self.distrusted: dict[int, Detection] = {}
         """In-neighbour -> why it is no longer trusted (in order of detection)."""
 
@@ -137,10 +145,20 @@ class InsiderMonitor:
         nb = self._neighbours.setdefault(source, _Neighbour())
         if nb.incarnation is not None and incarnation != nb.incarnation and nb.restarts < MAX_RESTARTS:
             nb.restarts += 1
-            nb.settled.clear()
-            nb.below_since.clear()
-            nb.window_start_s = t_s
+            nb.reopen(t_s)
+            self.upstream_restarted(source, t_s)
         nb.incarnation = incarnation
+
+    def upstream_restarted(self, node: int, t_s: float) -> None:
+        """Follower ``node`` restarted at run time ``t_s`` (seen as its new incarnation, or its alive token coming
+        back): its observers start again from zero and pull every follower downstream of it in the graph off its
+        fixed point for a while, so those in-neighbours settle again from ``t_s`` (an honest follower two hops
+        from a restart was accused 11 s after it). ``node`` itself is not reopened here (its own restarts are
+        counted in ``incarnation``), so a liar gains nothing for itself by restarting."""
+        for j in self._downstream.get(node, frozenset()):
+            nb = self._neighbours.get(j)
+            if j != node and nb is not None and j not in self.distrusted:
+                nb.reopen(t_s)
 
     def trusts(self, source: int) -> bool:
         return source not in self.distrusted
@@ -225,6 +243,25 @@ class InsiderMonitor:
     def counts(self) -> dict[str, int]:
         """Per distrusted neighbour j, ``insider-j``: the steps its messages were left out (status ``rejected``)."""
         return {f"insider-{j}": max(1, self._neighbours[j].left_out) for j in self.distrusted}
+
+
+def _downstream(scenario: Scenario) -> dict[int, frozenset[int]]:
+    """Per follower k, the followers its estimates reach along the graph's edges (k -> j -> ...)."""
+    out_of: dict[int, set[int]] = {}
+    for edge in scenario.edges:
+        if edge.source != LEADER_ID:
+            out_of.setdefault(edge.source, set()).add(edge.target)
+    reach: dict[int, frozenset[int]] = {}
+    for start in out_of:
+        seen: set[int] = set()
+        todo = list(out_of[start])
+        while todo:
+            j = todo.pop()
+            if j not in seen:
+                seen.add(j)
+                todo.extend(out_of.get(j, ()))
+        reach[start] = frozenset(seen)
+    return reach
 
 
 def _hull_margin(values: np.ndarray, low: np.ndarray, high: np.ndarray, tolerance: float) -> float:

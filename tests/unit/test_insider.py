@@ -166,6 +166,39 @@ def test_a_restarted_neighbour_settles_again(ex2: Scenario) -> None:
     assert detections[1] is not None and not monitors[1].trusts(1)
 
 
+def test_a_follower_downstream_of_a_restart_settles_again_without_being_accused(ex2: Scenario) -> None:
+    """Follower 3 restarts: follower 4, which hears it, is pulled off its fixed point for a while (here 2 m of
+    leader state, inside the reachable set); follower 5 hears both. It accused follower 4 11 s after such a
+    restart (bench.chaos, kill-follower3): a restart upstream reopens the settling of every in-neighbour it
+    reaches, seen as follower 3's new incarnation or, where follower 3 is not heard, as its alive token coming
+    back (``upstream_restarted``). A jump of follower 4 with no restart upstream is still a lie."""
+    trajectory = LeaderTrajectory(ex2)
+    d3, d4 = ex2.agent(3).displacement, ex2.agent(4).displacement
+    S0 = ex2.leader_dynamics_matrix
+    monitors = [InsiderMonitor(ex2, 5) for _ in range(3)]
+    for monitor in monitors:
+        monitor.incarnation(3, 100, 0.0)
+        monitor.incarnation(4, 100, 0.0)
+        for k in range(200):  # 4 s honest and converged: both settle
+            t = 0.02 * k
+            monitor.check(_message(3, t, trajectory.at(t), S0, d3), t)
+            monitor.check(_message(4, t, trajectory.at(t), S0, d4), t)
+    monitors[0].incarnation(3, 200, 4.0)  # heard directly: follower 3's new process
+    monitors[1].upstream_restarted(3, 4.0)  # not heard: its alive token came back
+    pulled = trajectory.at(4.5) + np.array([2.0, 0, 0, 0, 0, 0])
+    found = [m.check(_message(4, 4.5, pulled, S0, d4), 4.5) for m in monitors]
+    assert found[0] is None and found[1] is None and monitors[0].trusts(4) and monitors[1].trusts(4)
+    assert found[2] is not None and found[2].neighbour == 4 and found[2].check == "leader state beyond tolerance"
+    # A restart that reaches none of follower 2's in-neighbours (follower 5 has no out-edges) reopens nothing.
+    leaf = InsiderMonitor(ex2, 2)
+    for k in range(200):
+        t = 0.02 * k
+        leaf.check(_message(1, t, trajectory.at(t), S0, ex2.agent(1).displacement), t)
+    leaf.upstream_restarted(5, 4.0)
+    lie = leaf.check(_message(1, 4.5, trajectory.at(4.5) + 2.0, S0, ex2.agent(1).displacement), 4.5)
+    assert lie is not None and lie.neighbour == 1
+
+
 def test_a_lying_leader_login_is_caught_too(ex2: Scenario) -> None:
     monitor = InsiderMonitor(ex2, 1)
     xi = LeaderTrajectory(ex2).at(0.0)
