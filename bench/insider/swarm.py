@@ -9,7 +9,6 @@ lie moved their formation targets (``target_shift_m``).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -48,8 +47,7 @@ def run_swarm_lie(scenario: str, kind: str, size: float, out: Path, *, at_s: flo
         up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         acted_at: float | None = None
         try:
-            acted_at = _act_when_due(case, argparse.Namespace(at=at_s), endpoint, run_id, up, out, reports,
-                                     threads)
+            acted_at = _act_when_due(case, at_s, duration_s, endpoint, run_id, up, out, reports, threads)
             code = up.wait(timeout=duration_s + 180)
             for thread in threads:
                 thread.join(timeout=30)

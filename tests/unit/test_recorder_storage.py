@@ -157,7 +157,8 @@ def test_a_long_run_keeps_the_recorders_buffers_bounded(ex2: Scenario, tmp_path:
     status = json.loads(json.dumps({
         "agent": 1, "t": 0.0, "instant": 0.0, "pid": 7, "x": [0.0] * 6, "xi": [0.0] * 6, "S": [0.0] * 36,
         "D": [0.0] * 6, "u": [0.0] * 4, "source": "mpc", "solve_ms": 1.0, "solve_cpu_ms": 1.0, "sliding": 0.0,
-        "feasible": True, "cS": 1.0, "cD": 1.0, "weights": {}, "missed_deadlines": 0}))
+        "feasible": True, "cS": 1.0, "cD": 1.0, "weights": {}, "missed_deadlines": 0, "received": 0,
+        "rejected": {}, "fallbacks": 0}))
     log = LogStream(ex2, 1, "realtime", LeaderTruth(ex2), tmp_path / "log.csv")
     rows = stream.CompletenessRows()
     followers = ex2.num_followers
