@@ -241,22 +241,9 @@ def _run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(duration),
             "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs",
             *(["--insecure"] if case.insecure else [])]
-    started = time.monotonic()
-    reports: dict[str, Any] = {}
-    threads: list[threading.Thread] = []
     log_path = cfg.out / f"{case.name}.out"
-    with log_path.open("w") as log:
-        up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-        acted_at: float | None = None
-        try:
-            acted_at = _act_when_due(case, at, duration, endpoint, run_id, up, out, reports, threads)
-            code = up.wait(timeout=duration + 180)
-            for thread in threads:
-                thread.join(timeout=30)
-        finally:
-            stop_swarm_up(up)
-    result: dict[str, Any] = {"case": case.name, "exit_code": code, "acted_at_s": acted_at,
-                              "wall_s": round(time.monotonic() - started, 1)}
+    code, acted_at, reports, wall_s = run_with_damage(case, argv, at, duration, endpoint, run_id, out, log_path)
+    result: dict[str, Any] = {"case": case.name, "exit_code": code, "acted_at_s": acted_at, "wall_s": wall_s}
     if "memory" in reports:
         result["memory"] = reports.pop("memory")
     if case.disk is not None:  # what the launcher said about it, in its own words
@@ -266,6 +253,26 @@ def _run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
         result["attack"] = dict(reports)
     result.update(_judge(out, acted_at if acted_at is not None else at))
     return result
+
+
+def run_with_damage(case: Case, argv: list[str], at: float, duration: float, endpoint: str, run_id: str,
+                    out: Path, log_path: Path) -> tuple[int, float | None, dict[str, Any], float]:
+    """Run ``swarm up`` (``argv``, its output to ``log_path``), do ``case``'s damage once every follower is at
+    ``at``, wait for the end (its threads too), and stop it whatever happens: (exit code, run time acted, what
+    the damage reported, wall seconds)."""
+    started = time.monotonic()
+    reports: dict[str, Any] = {}
+    threads: list[threading.Thread] = []
+    with log_path.open("w") as log:
+        up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            acted_at = _act_when_due(case, at, duration, endpoint, run_id, up, out, reports, threads)
+            code = up.wait(timeout=duration + 180)
+            for thread in threads:
+                thread.join(timeout=30)
+        finally:
+            stop_swarm_up(up)
+    return code, acted_at, reports, round(time.monotonic() - started, 1)
 
 
 def _act_when_due(case: Case, at: float, duration: float, endpoint: str, run_id: str,

@@ -13,15 +13,12 @@ import csv
 import json
 import math
 import os
-import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 from typing import Any
 
 from bench.attacks import insider_lie
-from bench.chaos import ROOT, _act_when_due, _attack, stop_swarm_up
+from bench.chaos import _attack, run_with_damage
 from sim.cli.process import free_port
 
 AT_S = 23.0
@@ -39,22 +36,11 @@ def run_swarm_lie(scenario: str, kind: str, size: float, out: Path, *, at_s: flo
     argv = [sys.executable, "-m", "sim.cli", "up", scenario, "--mode", "realtime", "--duration", str(duration_s),
             "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs"]
     case = _attack(f"insider-{kind}", insider_lie(kind, size, lie_s), False)
-    reports: dict[str, Any] = {}
-    threads: list[threading.Thread] = []
-    started = time.monotonic()
     out.parent.mkdir(parents=True, exist_ok=True)
-    with (out.parent / f"{out.name}.out").open("w") as log:
-        up = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-        acted_at: float | None = None
-        try:
-            acted_at = _act_when_due(case, at_s, duration_s, endpoint, run_id, up, out, reports, threads)
-            code = up.wait(timeout=duration_s + 180)
-            for thread in threads:
-                thread.join(timeout=30)
-        finally:
-            stop_swarm_up(up)
+    code, acted_at, reports, wall_s = run_with_damage(case, argv, at_s, duration_s, endpoint, run_id, out,
+                                                      out.parent / f"{out.name}.out")
     result: dict[str, Any] = {"scenario": scenario, "lie": f"{kind} {size:g}", "exit_code": code,
-                              "acted_at_s": acted_at, "attack": reports, "wall_s": round(time.monotonic() - started, 1)}
+                              "acted_at_s": acted_at, "attack": reports, "wall_s": wall_s}
     result.update(judge(out, acted_at if acted_at is not None else at_s, liar=1,
                         first_lie_s=reports.get("first_lie_t_s")))
     return result
