@@ -43,6 +43,7 @@ import numpy as np
 from agents.estimate import Estimate
 from agents.observer import NeighbourEstimate, ObserverState, expm, expm_action
 from agents.scenario import LEADER_ID, Scenario
+from agents.scenario.model import reached_from
 
 REACHABLE_SET_FACTOR = 2.0
 """Before it settles, a neighbour's xi_hat_j may be this many times the leader's largest state entry (plus the
@@ -247,21 +248,7 @@ class InsiderMonitor:
 
 def _downstream(scenario: Scenario) -> dict[int, frozenset[int]]:
     """Per follower k, the followers its estimates reach along the graph's edges (k -> j -> ...)."""
-    out_of: dict[int, set[int]] = {}
-    for edge in scenario.edges:
-        if edge.source != LEADER_ID:
-            out_of.setdefault(edge.source, set()).add(edge.target)
-    reach: dict[int, frozenset[int]] = {}
-    for start in out_of:
-        seen: set[int] = set()
-        todo = list(out_of[start])
-        while todo:
-            j = todo.pop()
-            if j not in seen:
-                seen.add(j)
-                todo.extend(out_of.get(j, ()))
-        reach[start] = frozenset(seen)
-    return reach
+    return {spec.id: reached_from(scenario.edges, spec.id) for spec in scenario.agents}
 
 
 def _hull_margin(values: np.ndarray, low: np.ndarray, high: np.ndarray, tolerance: float) -> float:

@@ -80,6 +80,19 @@ class Edge:
         return f"{self.source}-{self.target}"
 
 
+def reached_from(edges: tuple[Edge, ...] | list[Edge], start: int) -> frozenset[int]:
+    """The nodes a directed path of one or more ``edges`` leads to from ``start`` (``start`` only on a cycle)."""
+    reached: set[int] = set()
+    frontier = [start]
+    while frontier:
+        node = frontier.pop()
+        for edge in edges:
+            if edge.source == node and edge.target not in reached:
+                reached.add(edge.target)
+                frontier.append(edge.target)
+    return frozenset(reached)
+
+
 @dataclass(frozen=True)
 class WeightFault:
     """A change of an edge's weight (eq. 4: a_ij^f = a_ij + theta_ij(t)), kept inside Assumption 2.

@@ -39,6 +39,7 @@ from agents.scenario.model import (
     Timing,
     Vehicles,
     WeightFault,
+    reached_from,
 )
 from agents.scenario.table import _matrix, _parse_edge_name, _Table
 
@@ -264,14 +265,7 @@ def _parse_graph(g: _Table, num_followers: int) -> tuple[Edge, ...]:
             edges.append(Edge(source, target, weight))
     g.finish()
     # Assumption 3 (via Lemma in Sec. II-C): the leader has a directed path to every follower.
-    reached, frontier = {LEADER_ID}, [LEADER_ID]
-    while frontier:
-        node = frontier.pop()
-        for edge in edges:
-            if edge.source == node and edge.target not in reached:
-                reached.add(edge.target)
-                frontier.append(edge.target)
-    missing = sorted(set(range(1, num_followers + 1)) - reached)
+    missing = sorted(set(range(1, num_followers + 1)) - reached_from(edges, LEADER_ID))
     if missing:
         raise ScenarioError(
             g.key("edges"),
