@@ -101,7 +101,6 @@ class Follower:
         self.clock_corrections = 0
         """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
-        self.last_tick = -1
         if settings.mode == Mode.REALTIME and wall_budget:
             core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
         self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.step_s, stop,
@@ -323,11 +322,6 @@ class Follower:
     def _lockstep_tick(self, tick: int, first: bool) -> None:
         """One lockstep tick, on Zenoh's thread (``agents.participant.LockstepParticipant``); ``first``: the clock
         that answered this process's join."""
-        if tick <= self.last_tick:
-            return  # a resynchronisation clock for someone else's join
-        if not first and tick != self.last_tick + 1:
-            self._reject("sequence")  # the proxy's clock only ever moves by one tick
-            return
         t_s = tick * self.step_s
         if not first and tick > 0:
             self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
@@ -337,7 +331,6 @@ class Follower:
             # The input is held over delta (eq. 18): the vehicle only needs to reach t_k when it is measured.
             self.link.tick(t_s)
             self._control(tick, t_s)
-        self.last_tick = tick
         self._publish(tick, t_s)
 
     def _run_realtime(self) -> str:

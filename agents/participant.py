@@ -118,7 +118,11 @@ class LockstepParticipant:
     The clock key is ``rx/<node>/clock``. A clock is decoded with the run's last tick as its bound; one that does
     not decode, or that answers another incarnation's join, is rejected (``reject(reason)``: the follower counts
     them); its deliveries (the rx messages of tick k - 1) go to ``take`` first, then a clock that ends the run
-    stops the participant, and any other goes to ``step``. Steps run in the clock's callback (``ClockDriven``).
+    stops the participant, and any other goes to ``step``: the first one this incarnation is answered with (a
+    restarted process joins mid-run), then only the tick after the last stepped. A clock of a tick already
+    stepped is the proxy's answer to a repeated join (``serve`` repeats it until answered, so one can cross the
+    first clock) and is ignored; one that skips a tick is rejected ('sequence'). Steps run in the clock's
+    callback (``ClockDriven``).
 
     Args:
         bus: the participant's bus.
@@ -144,6 +148,7 @@ class LockstepParticipant:
         self.driver = ClockDriven(stop)
         self._reject = reject
         self._no_clock_warning_s = no_clock_warning_s
+        self._stepped_tick = -1
 
     @property
     def joined(self) -> threading.Event:
@@ -167,8 +172,15 @@ class LockstepParticipant:
             self.stop.set(END_OF_RUN)
             return
         first = not self.joined.is_set()
+        if not first and clock.tick != self._stepped_tick + 1:
+            if clock.tick > self._stepped_tick:
+                self._reject("sequence")  # the proxy's clock only ever moves by one tick
+            # else: stepping it again would publish an estimate of a tick the proxy has moved past (it counts
+            # it 'stale'), or move a follower's observers twice
+            return
         self.joined.set()
         step(clock.tick, first)
+        self._stepped_tick = clock.tick
 
     def run(self, step: LockstepStep, *, take: Callable[[wire.Clock], None] | None = None,
             subscription: str | None = None, other: Callable[[str, bytes], None] | None = None) -> str:

@@ -252,6 +252,27 @@ def test_lockstep_hands_other_keys_of_its_subscription_elsewhere_and_announces_u
     assert list(bus.subscriptions) == [KEYS.rx(1, "*")]
 
 
+def test_a_clock_answering_a_repeated_join_is_not_stepped_again() -> None:
+    # The join is repeated until a clock answers; one repeat can cross the first clock, and the proxy answers it
+    # with the participant's current tick again. Stepping that tick twice made the leader publish an estimate of
+    # a tick the proxy had moved past (counted 'stale' in CI's ACL run) and would move a follower's observers
+    # twice; its deliveries still reach ``take``.
+    def answer(inc: int) -> list[tuple[str, bytes]]:
+        return [(KEYS.rx_clock(0), _clock(0, inc)), (KEYS.rx_clock(0), _clock(1, inc)),
+                (KEYS.rx_clock(0), _clock(1, inc, rx={"2": [b"late"]})), (KEYS.rx_clock(0), _clock(0, inc)),
+                (KEYS.rx_clock(0), _clock(2, inc)), (KEYS.rx_clock(0), _clock(3, inc, end=True))]
+
+    steps: list[int] = []
+    taken: list[dict[str, list[bytes]]] = []
+    rejected: list[str] = []
+    participant = LockstepParticipant(FakeProxyBus(answer), RunSettings(KEYS, "lockstep", 10 * H, None), 0, 3, H,
+                                      StopFlag(), reject=rejected.append)  # type: ignore[arg-type]
+    assert participant.run(lambda tick, _first: steps.append(tick), take=lambda c: taken.append(c.deliveries)) \
+        == END_OF_RUN
+    assert steps == [0, 1, 2] and rejected == []
+    assert {"2": [b"late"]} in taken
+
+
 # ------------------------------------------------------------------------------------ the leader through both
 def test_the_lockstep_leader_rejoining_mid_run_publishes_the_exact_state_of_the_clocks_tick() -> None:
     ex1 = load_scenario(ROOT / "deploy" / "scenarios" / "ex1.toml")
@@ -300,7 +321,7 @@ def test_the_lockstep_follower_rejoins_fresh_steps_once_per_tick_and_refuses_wha
         return [(KEYS.rx(1, 0), b"outside the clock"),  # lockstep delivers only inside the clock: unexpected
                 clock(5),  # a restarted follower: it joins at tick 5 with fresh estimates (no observer step)
                 clock(6), clock(8),  # 8 is not the tick after 6: refused
-                clock(7), clock(7),  # the second 7: a resynchronisation clock for someone else's join
+                clock(7), clock(7),  # the second 7: an answer to a repeated join, not stepped again
                 clock(8, end=True)]
 
     class Bus(FakeProxyBus):
