@@ -1,7 +1,7 @@
 """Fly real PX4 SIH and ArduCopter SITL and the matching simulated profile in the same run; print the figures.
 
     python -m bench.sitl_tracking [--cases px4x1 px4x5 apx1 apx3] [--px4-build DIR] [--ardupilot-build DIR]
-        [--duration 40] [--from 20] [--starts 10] [--out runs/sitl] [--param px4:SIH_KDV=0 ...]
+        [--duration 40] [--from 20] [--starts 10] [--out runs/sitl] [--param px4:SIH_KDV=0 ...] [--no-baseline]
 
 For each case (autopilot x followers, on its field template) it starts the real instances (``swarm sitl``),
 runs ``swarm up TEMPLATE --vehicles external`` against them, stops them, then runs the same template on the
@@ -14,6 +14,11 @@ starts each autopilot N more times for short runs and counts the lift-offs that 
 the ground, tilt <= 15 deg until 0.5 m up, no envelope breach, never 0.3 m below the take-off point); the starts
 cycle through ``--rest-offsets`` (default 0, +1, -1 m): the resting estimator's altitude forced that far off
 before the follower arms (``sim.sitl.rest_offset``).
+
+The baseline (``px4x1``, unless ``--no-baseline``): PX4's own offboard position control is given follower 1's
+whole reference on a fresh SIH instance (``bench.sitl_tracking.own_control``), and both flights are measured the
+same way, on what PX4 reports and on SIH's ground truth (HIL_STATE_QUATERNION, watched on the ground-station link
+during our follower's flight): what the autopilot itself achieves on that path, in the same run.
 
 The builds: ``--px4-build`` / ``$PX4_SITL_BUILD`` and ``--ardupilot-build`` / ``$ARDUPILOT_SITL_BUILD``
 (``deploy/field/README.md``); a case whose build is missing is skipped with the reason. Everything is written
@@ -28,14 +33,18 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from agents.scenario import load_scenario, resolve_scenario
+from bench.sitl_tracking import own_control
 from bench.sitl_tracking.metrics import FollowerFigures, follower_figures
 from sim.cli.process import t0_from_output
-from sim.sitl.fleet import AUTOPILOTS, SitlError, SitlFleet, parse_params, resolve_build
+from sim.sitl.fleet import AUTOPILOTS, GCS_PORT, SitlError, SitlFleet, parse_params, resolve_build
 from sim.sitl.rest_offset import offset_fleet_rest_altitude
 
 SWARM = [sys.executable, "-m", "sim.cli"]
@@ -88,18 +97,47 @@ def _figures(out: Path, scenario: str, stdout: str, from_s: float) -> list[Follo
 
 
 def fly_real(case: Case, build: Path | None, params: list[tuple[str, float]], out: Path, duration_s: float,
-             from_s: float, rest_offset_m: float = 0.0) -> list[FollowerFigures]:
+             from_s: float, rest_offset_m: float = 0.0, *, truth: bool = False) -> list[FollowerFigures]:
     """One real flight of ``case`` (the instances are stopped whatever happens), each vehicle's resting altitude
     forced ``rest_offset_m`` off first; build None: only the figures of the flight already in ``out``
-    (``--report``)."""
+    (``--report``). ``truth`` (one PX4 SIH vehicle): its ground-station link is watched for SIH's truth too."""
+    truth_file = out / "truth.npz"
     if build is not None:
+        samples, stop = own_control.Samples(), threading.Event()
         with SitlFleet(AUTOPILOTS[case.autopilot], build, case.count, params=params) as fleet:
             offset_fleet_rest_altitude(fleet, rest_offset_m)
-            code, _ = _swarm_up(case.scenario, out, duration_s,
-                                ["--vehicles", "external", "--start-timeout", repr(case.start_timeout_s)])
+            watcher = threading.Thread(target=own_control.watch, args=(f"udpin:0.0.0.0:{GCS_PORT}", stop, samples),
+                                       daemon=True)
+            if truth:
+                watcher.start()
+            try:
+                code, stdout = _swarm_up(case.scenario, out, duration_s,
+                                         ["--vehicles", "external", "--start-timeout", repr(case.start_timeout_s)])
+            finally:
+                stop.set()
+                if truth:
+                    watcher.join(5.0)
         if code not in (0, 2):
             raise RuntimeError(f"swarm up exited {code}: see {out}.out")
-    return _figures(out, case.scenario, (out.parent / f"{out.name}.out").read_text(), from_s)
+        if truth and samples.estimate:
+            samples.save(truth_file, t0_from_output(stdout))
+    figures = _figures(out, case.scenario, (out.parent / f"{out.name}.out").read_text(), from_s)
+    if truth and truth_file.exists() and len(figures) == 1:
+        seen = own_control.own_control_figures(load_scenario(resolve_scenario(case.scenario)), figures[0].agent,
+                                               np.load(truth_file), from_s)
+        figures[0].median_error_truth_m = seen.median_error_truth_m
+        figures[0].median_error_reported_m = seen.median_error_estimate_m
+    return figures
+
+
+def fly_baseline(case: Case, build: Path, params: list[tuple[str, float]], out: Path, duration_s: float,
+                 from_s: float) -> own_control.OwnControlFigures:
+    """PX4's own offboard position control on follower 1's reference of ``case``, on a fresh instance
+    (``bench.sitl_tracking.own_control``)."""
+    scenario = load_scenario(resolve_scenario(case.scenario))
+    with SitlFleet(AUTOPILOTS[case.autopilot], build, 1, params=params) as fleet:
+        return own_control.fly_own_control(f"udpin:0.0.0.0:{fleet.instances[0].api_port}", scenario,
+                                           scenario.agents[0].id, duration_s, out, from_s=from_s)
 
 
 def fly_simulated(case: Case, out: Path, duration_s: float, from_s: float, *,
@@ -145,6 +183,17 @@ def print_case(case: Case, real: list[FollowerFigures], sim: list[FollowerFigure
               f"{'  BREACH' if f.breach else ''}")
 
 
+def print_baseline(ours: FollowerFigures, own: own_control.OwnControlFigures) -> None:
+    """Our follower against PX4's own position control on the same reference and SIH (6-dim medians)."""
+    print(f"  baseline, PX4's own offboard position control on follower {own.agent}'s reference: median "
+          f"{own.median_error_estimate_m:.3f} m of its reported state (ours {_fmt(ours.median_error_reported_m)}: "
+          f"{_ratio(ours.median_error_reported_m, own.median_error_estimate_m)}; the log's "
+          f"{ours.median_error_log_m:.3f}), "
+          f"{_fmt(own.median_error_truth_m)} m of SIH's truth (ours {_fmt(ours.median_error_truth_m)}: "
+          f"{_ratio(ours.median_error_truth_m, own.median_error_truth_m)}); position alone "
+          f"{own.median_position_error_estimate_m:.3f} / {_fmt(own.median_position_error_truth_m)} m")
+
+
 def lift_off_ok(f: FollowerFigures) -> bool:
     """The issue's lift-off bounds: off the ground, tilt <= 15 deg until 0.5 m up, no breach, not 0.3 m below."""
     tilt_ok = f.max_tilt_until_lift_off_deg is not None and f.max_tilt_until_lift_off_deg <= TILT_LIMIT_DEG
@@ -168,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--param", action="append", default=[], metavar="AUTOPILOT:NAME=VALUE",
                    help="a parameter for that autopilot's instances (repeatable), e.g. px4:SIH_KDV=0")
     p.add_argument("--no-sim", action="store_true", help="real SITL only")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="do not fly PX4's own offboard position control on px4x1's reference")
     p.add_argument("--report", action="store_true", help="fly nothing: the figures of the runs already in --out")
     p.add_argument("--out", type=Path, default=Path("runs/sitl"))
     args = p.parse_args(argv)
@@ -188,12 +239,22 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(build, str) or (args.report and not (args.out / f"{name}-real").is_dir()):
             print(f"\n{name}: skipped: {build or 'no run in --out'}")
             continue
-        real = fly_real(case, build, params[case.autopilot], args.out / f"{name}-real", args.duration, args.from_s)
+        with_truth = case.autopilot == "px4" and case.count == 1  # SIH's truth; one vehicle on the GCS port
+        real = fly_real(case, build, params[case.autopilot], args.out / f"{name}-real", args.duration, args.from_s,
+                        truth=with_truth)
         sim_dir = args.out / f"{name}-sim"
         sim = [] if args.no_sim or (args.report and not sim_dir.is_dir()) else \
             fly_simulated(case, sim_dir, args.duration, args.from_s, fly=not args.report)
         print_case(case, real, sim)
         results["cases"][name] = {"real": [f.as_dict() for f in real], "sim": [f.as_dict() for f in sim]}  # type: ignore[index]
+        if with_truth and not args.no_baseline:
+            baseline = args.out / f"{name}-px4-own.npz"
+            scenario = load_scenario(resolve_scenario(case.scenario))
+            own = own_control.own_control_figures(scenario, real[0].agent, np.load(baseline), args.from_s) \
+                if args.report else fly_baseline(case, build, params[case.autopilot], baseline, args.duration,  # type: ignore[arg-type]
+                                                 args.from_s)
+            print_baseline(real[0], own)
+            results["cases"][name]["px4_own_control"] = own.as_dict()  # type: ignore[index]
     start_autopilots = args.start_autopilots if args.start_autopilots is not None else \
         sorted({CASES[n].autopilot for n in args.cases})
     for autopilot in start_autopilots:

@@ -52,6 +52,11 @@ class FollowerFigures:
     smoothness: dict[str, float] = field(default_factory=dict)
     """RMS change of each input per MPC period over t >= from_s: u_F [N], roll, pitch [deg]."""
     breach: bool = False
+    median_error_truth_m: float | None = None
+    """The 6-dim median of the simulator's true state (PX4 SIH's HIL_STATE_QUATERNION), where watched."""
+    median_error_reported_m: float | None = None
+    """The 6-dim median of the state as the autopilot reported it (LOCAL_POSITION_NED, before the bridge's
+    velocity consistency), where watched: the measure of the own-control baseline."""
 
     def as_dict(self) -> dict[str, Any]:
         """For JSON."""
