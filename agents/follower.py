@@ -68,8 +68,8 @@ NEIGHBOUR_SILENCE_S = 2.0
 class Follower:
     """Follower i as a process: ``run`` until the end of the run or a stop signal."""
 
-    def __init__(self, core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings, stop: StopFlag,
-                 *, wall_budget: bool = True) -> None:
+    def __init__(self, core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings,
+                 stop: StopFlag) -> None:
         self.core = core
         self.bus = bus
         self.link = link
@@ -77,16 +77,17 @@ class Follower:
         self.stop = stop
         self.keys = settings.keys
         self.id = core.id
-        self.step_s = core.step_s
+        self.observer_step_s = core.observer_step_s
         self.ticks_per_mpc = core.scenario.timing.ticks_per_mpc
         self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
         """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
-        self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.step_s)
-        self.order = RealtimeOrder(core.step_s) if settings.mode == Mode.REALTIME else None
+        self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.observer_step_s)
+        self.order = RealtimeOrder(core.observer_step_s) if settings.mode == Mode.REALTIME else None
         """Realtime: sequence numbers follow time, and so do the bounds on the neighbours' (``RealtimeOrder``)."""
         if self.order is not None:
             self.order.apply(self.decoder)
-        self._max_lead_s = (self.step_s + core.scenario.mpc.time_budget_s) if settings.links == "direct" else math.inf
+        self._max_lead_s = (self.observer_step_s + core.scenario.mpc.time_budget_s) \
+            if settings.routing == "direct" else math.inf
         """How long before the router's timestamp a neighbour's stamp may be (``message_age_s``): direct links,
         its loop's step and MPC budget between stamping and publishing; through the proxy, unbounded."""
         self.held: dict[int, tuple[Estimate, float, float | None]] = {}
@@ -101,9 +102,7 @@ class Follower:
         self.clock_corrections = 0
         """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
-        if settings.mode == Mode.REALTIME and wall_budget:
-            core.mpc.wall_budget_s = core.scenario.mpc.time_budget_s  # lockstep stays deterministic: no wall budget
-        self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.step_s, stop,
+        self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.observer_step_s, stop,
                                              reject=self._reject, no_clock_warning_s=NO_CLOCK_WARNING_S)
         """Lockstep: the proxy's clock paces the ticks, which run in its callback (``agents.participant``)."""
         self._ticker: RealtimeTicker | None = None
@@ -136,7 +135,7 @@ class Follower:
     def _validate(self, source: int, payload: bytes) -> tuple[wire.WireEstimate, float, float | None]:
         """A delivery from ``source`` decoded and validated: (estimate, edge weight, the proxy's forwarding time on
         the run's clock, None over direct links); raises WireError."""
-        if self.settings.links == "direct":
+        if self.settings.routing == "direct":
             weight = self.core.scenario.edge(f"{source}-{self.id}").weight  # nominal: no channel to stamp it
             return self.decoder.decode(payload, source), weight, None
         delivery = wire.decode_delivery(payload, self.decoder, source, self.id, self.plausibility.weight_bound)
@@ -198,7 +197,7 @@ class Follower:
         decision = self.core.decide(state)
         self.link.command(decision.input)
         if instant_s is not None and deadline_missed(time.monotonic() - self.settings.epoch, instant_s,
-                                                     self.ticks_per_mpc * self.step_s):
+                                                     self.ticks_per_mpc * self.observer_step_s):
             self.missed_deadlines += 1
         self.last_decision = decision
         self.fallbacks += int(decision.fallback)
@@ -249,7 +248,7 @@ class Follower:
         The liveliness subscription's current tokens may not have arrived yet: ask the router before deciding.
         """
         def heard() -> bool:
-            if self.settings.links == "proxy":
+            if self.settings.routing == "proxy":
                 return "proxy" in self._alive
             return any(str(j) in self._alive for j in self.core.in_sources)
 
@@ -264,7 +263,7 @@ class Follower:
         waited_since = time.monotonic()
         while not self._swarm_heard():
             if waited_since is not None and time.monotonic() - waited_since >= 1.0:
-                what = "the proxy (alive/proxy)" if self.settings.links == "proxy" else \
+                what = "the proxy (alive/proxy)" if self.settings.routing == "proxy" else \
                     f"no in-neighbour of {list(self.core.in_sources)}"
                 log.error("NOT ARMING: %s is not on the router %s under %s (wrong --router, --prefix or --run? the "
                           "proxy not running?); waiting", what, getattr(self.bus, "endpoint", "?"), self.keys.root)
@@ -322,9 +321,9 @@ class Follower:
     def _lockstep_tick(self, tick: int, first: bool) -> None:
         """One lockstep tick, on Zenoh's thread (``agents.participant.LockstepParticipant``); ``first``: the clock
         that answered this process's join."""
-        t_s = tick * self.step_s
+        t_s = tick * self.observer_step_s
         if not first and tick > 0:
-            self.core.step_observer(self._neighbours((tick - 1) * self.step_s))
+            self.core.step_observer(self._neighbours((tick - 1) * self.observer_step_s))
         elif tick > 0:
             log.warning("joined the run at tick %d (t = %.2f s) with fresh estimates", tick, t_s)
         if tick % self.ticks_per_mpc == 0 or self.last_decision is None:
@@ -356,13 +355,13 @@ class Follower:
                 if forward_s is not None and self.settings.epoch is not None:
                     self._clock.add(arrival.monotonic_s - self.settings.epoch, forward_s)
 
-        pattern = self.keys.tx("*") if self.settings.links == "direct" else self.keys.rx(self.id, "*")
+        pattern = self.keys.tx("*") if self.settings.routing == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe_timed(pattern, on_delivery)
         epoch = realtime_epoch(self.settings, self.bus, self.stop)  # alive (ready): the launcher may now fix it
         if epoch is None or not self._arm_for(epoch):
             return self.stop.reason
         self.settings = replace(self.settings, epoch=epoch)
-        h, per_mpc = self.step_s, self.ticks_per_mpc
+        h, per_mpc = self.observer_step_s, self.ticks_per_mpc
         phase = self.settings.mpc_phase_ticks  # MPC instants at ticks m P + phase (RunSettings)
         ticker = self._ticker = RealtimeTicker(epoch, h, self.settings.duration_s, self.stop)  # joins at now's tick
         last_stepped: int | None = None

@@ -46,9 +46,11 @@ class FollowerCore:
     """
 
     def __init__(self, scenario: Scenario, agent_id: int, *, mpc: FormationMpc | None = None,
-                 ground: Ground | None = None, observers_only: bool = False) -> None:
-        """``mpc``: a prebuilt MPC (default: built from the scenario); ``observers_only``: no MPC at all (the
-        observers alone, e.g. the observer-only reference run): ``decide`` is then an error."""
+                 ground: Ground | None = None, observers_only: bool = False,
+                 time_budget_s: float | None = None) -> None:
+        """``mpc``: a prebuilt MPC (default: built from the scenario, with ``time_budget_s``: see
+        ``FormationMpc``); ``observers_only``: no MPC at all (the observers alone, e.g. the observer-only
+        reference run): ``decide`` is then an error."""
         self.scenario = scenario
         self.id = agent_id
         self.spec = scenario.agent(agent_id)
@@ -62,7 +64,7 @@ class FollowerCore:
         self.observer = ObserverState.initial(
             self.state_dim, self.spec.initial_dynamics_gain, self.spec.initial_displacement_gain
         )
-        self.step_s = scenario.timing.observer_step_s
+        self.observer_step_s = scenario.timing.observer_step_s
         self.insider = InsiderMonitor(scenario, agent_id)
         """The checks of the in-neighbours' messages and who is no longer trusted (``agents.insider``)."""
         self.holding = False
@@ -78,7 +80,8 @@ class FollowerCore:
         model = self.spec.model()
         self._uav_model = model if isinstance(model, UavTranslationalModel) else None
         self._mpc = mpc if mpc is not None or observers_only else FormationMpc(
-            self.spec, scenario.timing, scenario.mpc, min_altitude_m=scenario.mpc.min_altitude_m)
+            self.spec, scenario.timing, scenario.mpc, min_altitude_m=scenario.mpc.min_altitude_m,
+            time_budget_s=time_budget_s)
         self.ground: Ground | None = None
         self.lifting = False
         """Lifting off: from a ground until ``Ground.clearance_m`` above it (again if it is back on the ground)."""
@@ -148,10 +151,10 @@ class FollowerCore:
         Beyond ``LONG_STEP_SUBSTEPS`` h the substeps are longer than h: stable, but less accurate (the adaptive
         gains' midpoint rule overestimates their growth over long substeps).
         """
-        length, substeps, long = self.step_s, self.scenario.observer.substeps, False
-        if step_s is not None and step_s != self.step_s:
+        length, substeps, long = self.observer_step_s, self.scenario.observer.substeps, False
+        if step_s is not None and step_s != self.observer_step_s:
             length, long = step_s, True
-            substeps *= max(1, min(LONG_STEP_SUBSTEPS, math.ceil(step_s / self.step_s - 1e-9)))
+            substeps *= max(1, min(LONG_STEP_SUBSTEPS, math.ceil(step_s / self.observer_step_s - 1e-9)))
         stepped = observer_step(
             self.observer, self._trusted(neighbours), self.spec.leader_state_gain, length,
             substeps=substeps,

@@ -79,9 +79,9 @@ class LeaderTrajectory:
 
     def __init__(self, scenario: Scenario) -> None:
         self.dynamics_matrix = scenario.leader_dynamics_matrix
-        self.step_s = scenario.timing.observer_step_s
-        transition = expm(self.dynamics_matrix * self.step_s)
-        ticks = math.ceil(scenario.timing.duration_s / self.step_s) + 2
+        self.observer_step_s = scenario.timing.observer_step_s
+        transition = expm(self.dynamics_matrix * self.observer_step_s)
+        ticks = math.ceil(scenario.timing.duration_s / self.observer_step_s) + 2
         grid = np.empty((ticks + 1, scenario.leader_initial_state.shape[0]))
         grid[0] = scenario.leader_initial_state
         for k in range(ticks):
@@ -92,8 +92,8 @@ class LeaderTrajectory:
 
     def at(self, t_s: float) -> np.ndarray:
         """xi_0(t_s), (r*n,); t_s < 0 is taken as 0."""
-        k = min(max(0, math.floor(t_s / self.step_s + 1e-9)), self._grid.shape[0] - 1)
-        rest_s = max(0.0, t_s) - k * self.step_s
+        k = min(max(0, math.floor(t_s / self.observer_step_s + 1e-9)), self._grid.shape[0] - 1)
+        rest_s = max(0.0, t_s) - k * self.observer_step_s
         return self._grid[k] if rest_s <= 1e-12 else expm_action(self.dynamics_matrix * rest_s, self._grid[k])
 
 

@@ -16,10 +16,10 @@ from agents.scenario import LEADER_ID
 class VirtualLeader:
     """xi_0(t) on the tick grid t = k h."""
 
-    def __init__(self, dynamics_matrix: np.ndarray, initial_state: np.ndarray, step_s: float) -> None:
+    def __init__(self, dynamics_matrix: np.ndarray, initial_state: np.ndarray, observer_step_s: float) -> None:
         self.dynamics_matrix = np.asarray(dynamics_matrix, dtype=float)
-        self.step_s = step_s
-        self._transition = expm(self.dynamics_matrix * step_s)
+        self.observer_step_s = observer_step_s
+        self._transition = expm(self.dynamics_matrix * observer_step_s)
         self.tick = 0
         self.state = np.asarray(initial_state, dtype=float).copy()
 
@@ -36,5 +36,5 @@ class VirtualLeader:
     def estimate(self) -> Estimate:
         """The leader's message on tx/0 at its tick: its state, S_0 and a zero displacement (node 0 has none),
         stamped t_k = k h. The one place it is built: the leader process, the reference and the benches use it."""
-        return Estimate(LEADER_ID, self.tick * self.step_s, self.state, self.dynamics_matrix,
+        return Estimate(LEADER_ID, self.tick * self.observer_step_s, self.state, self.dynamics_matrix,
                         np.zeros_like(self.state))

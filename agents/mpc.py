@@ -120,23 +120,25 @@ class FormationMpc:
     """Problem (16) for one follower; call ``decide`` at every MPC instant t_k."""
 
     def __init__(self, spec: AgentSpec, timing: Timing, options: MpcOptions, *, tight: bool = False,
-                 min_altitude_m: float | None = None) -> None:
+                 min_altitude_m: float | None = None, time_budget_s: float | None = None) -> None:
         """Build the NLP once. ``tight`` builds an IPOPT reference with strict tolerances (benchmarks, tests).
 
         ``min_altitude_m`` (UAV only, beyond the paper, off by default): an altitude floor (e.g. the take-off
         height) kept by ``agents.control.altitude_guard`` on every decision, MPC or fallback.
+        ``time_budget_s`` (realtime, ``[mpc] time_budget_s``): a solve that uses more of its thread's CPU time
+        (``time.thread_time``, so a preempted solve is not counted against itself) falls back ('timeout'); None:
+        no budget, the iteration limit bounds the solve (lockstep: deterministic).
         """
         self.min_altitude_m = min_altitude_m
         self.spec = spec
         self.model: FollowerModel = spec.model()
         self.options = options
         self.moves = timing.moves
-        self.move_s = timing.mpc_period_s
+        self.mpc_period_s = timing.mpc_period_s
+        """delta (16): the input is held over it."""
         self.substeps = options.substeps_per_move
         self.grid_points = self.moves * self.substeps + 1
-        # Realtime only: a solve using more of this thread's CPU time (time.thread_time) falls back ('timeout').
-        # The name is historical: it bounds CPU time, not wall time. None (no budget) in lockstep.
-        self.wall_budget_s: float | None = None
+        self.time_budget_s = time_budget_s
         self._warm_u: np.ndarray | None = None
         self._warm_lam_x: np.ndarray | None = None
         self._warm_lam_g: np.ndarray | None = None
@@ -178,7 +180,7 @@ class FormationMpc:
                 s = s + lambdas[l] * e[l * n:(l + 1) * n]
             return s
 
-        tau = self.move_s / self.substeps
+        tau = self.mpc_period_s / self.substeps
         x = x0
         slidings = [sliding(x, leader[:, 0])]
         for k in range(self.moves):
@@ -205,7 +207,7 @@ class FormationMpc:
         # The input cost about u_ref (zero: the paper's |u|_R^2; with [mpc] input_reference the input that holds
         # the reference trajectory, passed in per move: ``reference_inputs``).
         input_reference = ca.SX.sym("u_ref", m, self.moves) if self.input_reference else ca.SX.zeros(m, self.moves)
-        residuals += [math.sqrt(self.move_s) * ca.mtimes(root_r, u_moves[:, k] - input_reference[:, k])
+        residuals += [math.sqrt(self.mpc_period_s) * ca.mtimes(root_r, u_moves[:, k] - input_reference[:, k])
                       for k in range(self.moves)]
         residual = ca.vertcat(*residuals)
         cost = ca.dot(residual, residual)
@@ -272,7 +274,7 @@ class FormationMpc:
                                 disturbance)
         if self.min_altitude_m is None:
             return decision
-        brake = altitude_guard(self.model, state, decision.input, self.min_altitude_m, self.move_s)
+        brake = altitude_guard(self.model, state, decision.input, self.min_altitude_m, self.mpc_period_s)
         if brake is None:
             return decision
         self._remember(brake)
@@ -302,7 +304,7 @@ class FormationMpc:
             return self._from_fallback(fallback, "infeasible", 0.0, 0, sliding_norm)
 
         leader = leader_prediction(dynamics_matrix_estimate, leader_state_estimate,
-                                   self.move_s / self.substeps, self.grid_points)
+                                   self.mpc_period_s / self.substeps, self.grid_points)
         params = np.concatenate([state, leader.reshape(-1), displacement_estimate, terms.sliding, terms.drift])
         x_init = self._warm_start(fallback.input)
         if self.soft:
@@ -336,7 +338,7 @@ class FormationMpc:
         if not stats.get("success", False) or not np.all(np.isfinite(u_all)):
             self._remember(fallback.input)
             return self._from_fallback(fallback, "solver_failed", elapsed, iterations, sliding_norm, elapsed_cpu)
-        if self.wall_budget_s is not None and elapsed_cpu > self.wall_budget_s:
+        if self.time_budget_s is not None and elapsed_cpu > self.time_budget_s:
             self._remember(fallback.input)
             return self._from_fallback(fallback, "timeout", elapsed, iterations, sliding_norm, elapsed_cpu)
         u_first = u_all[: model.input_dim]

@@ -51,7 +51,7 @@ class RunSettings:
     duration_s: float
     epoch: float | None
     """The run's time origin on this host's monotonic clock (realtime); None: ask the launcher when ready."""
-    links: str = "proxy"
+    routing: str = "proxy"
     """'proxy': read rx/<i>/<j> from the proxy; 'direct': read tx/<j> with nominal weights."""
     mpc_phase_ticks: int = 0
     """Realtime: this follower's MPC instants are t_m = m delta + phase h (0 <= phase < delta / h). Spreading the

@@ -241,13 +241,18 @@ class MpcOptions:
     decision keeps, MPC or fallback (``agents.control.altitude_guard``); None: off (the paper's examples)."""
 
 
+ROUTINGS = ("proxy", "direct")
+"""``[runtime] routing``: how the estimates travel (``Runtime.routing``)."""
+
+
 @dataclass(frozen=True)
 class Runtime:
     """How the distributed swarm runs."""
 
     mode: Mode = Mode.LOCKSTEP
-    links: str = "proxy"
-    """'proxy' (through the fault-injecting router) or 'direct' (followers subscribe to tx/<j>)."""
+    routing: str = "proxy"
+    """How the estimates travel: 'proxy' (through the fault-injecting proxy) or 'direct' (followers subscribe to
+    tx/<j>). Was ``links`` (read with a deprecation warning)."""
     listen: str = "tcp/127.0.0.1:7447"
     """Endpoint the embedded router (the proxy) listens on."""
     key_prefix: str = "swarm"

@@ -25,6 +25,7 @@ from agents.scenario.limits import (
 )
 from agents.scenario.model import (
     LEADER_ID,
+    ROUTINGS,
     VEHICLE_KINDS,
     VEHICLE_PLACEMENTS,
     VEHICLE_PROFILES,
@@ -407,9 +408,10 @@ def _parse_mpc(m: _Table) -> MpcOptions:
 
 
 def _parse_runtime(r: _Table) -> Runtime:
+    r.renamed("links", "routing")  # "link" is a MAVLink link, and the paper's graph edge
     runtime = Runtime(
         mode=Mode(r.string("mode", Runtime.mode, choices=tuple(Mode))),
-        links=r.string("links", Runtime.links, choices=("proxy", "direct")),
+        routing=r.string("routing", Runtime.routing, choices=ROUTINGS),
         listen=r.string("listen", Runtime.listen),
         key_prefix=r.string("key_prefix", Runtime.key_prefix),
     )

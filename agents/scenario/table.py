@@ -5,6 +5,7 @@ Every check raises ``ScenarioError`` naming the offending key (dotted path, e.g.
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -12,6 +13,8 @@ import numpy as np
 
 from agents.errors import ScenarioError
 from agents.scenario.limits import MAX_MAGNITUDE
+
+log = logging.getLogger("swarm.scenario")
 
 
 class _Table:
@@ -23,6 +26,18 @@ class _Table:
         self.data = data
         self.path = path
         self.used: set[str] = set()
+
+    def renamed(self, old: str, new: str) -> None:
+        """Read the key ``old`` of a scenario written for an earlier version as ``new``, with a warning that
+        names both; both given is an error (which one was meant?)."""
+        if old not in self.data:
+            return
+        if new in self.data:
+            raise ScenarioError(self.key(old), f"is the old name of {self.key(new)}, which is given too: keep only "
+                                               f"{new}")
+        log.warning("scenario key %s is deprecated: it is now %s (read as that; rename it, the old name will "
+                    "go)", self.key(old), self.key(new))
+        self.data = {(new if name == old else name): value for name, value in self.data.items()}
 
     def key(self, name: str) -> str:
         return f"{self.path}.{name}" if self.path else name

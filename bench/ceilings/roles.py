@@ -38,7 +38,7 @@ class Schedule:
     start-up (imports, a session, the NLP) is not the loop being measured."""
 
     def __init__(self, start_at: float, step_s: float, seconds: float) -> None:
-        self.start_at, self.step_s, self.seconds = start_at, step_s, seconds
+        self.start_at, self.observer_step_s, self.seconds = start_at, step_s, seconds
         self.on_time = False
         self.ticks = 0
         """Ticks run since the first one on time."""
@@ -49,14 +49,14 @@ class Schedule:
         tick = 0
         while True:
             tick += 1
-            due = self.start_at + tick * self.step_s
+            due = self.start_at + tick * self.observer_step_s
             if due > self.start_at + self.seconds:
                 return
             wait = due - time.time()
             if wait > 0:
                 self.on_time = True
                 time.sleep(wait)
-            elif self.on_time and wait < -self.step_s:
+            elif self.on_time and wait < -self.observer_step_s:
                 self.late += 1
             self.ticks += int(self.on_time)
             yield tick, due
@@ -99,7 +99,7 @@ def role_lean_follower(endpoint: str, ident: int, scenario_path: str, start_at: 
         with contextlib.suppress(wire.WireError):
             held["parent"] = decoder.decode(payload, parent).estimate
 
-    step_s = core.step_s
+    step_s = core.observer_step_s
     per_mpc = round(scenario.timing.mpc_period_s / step_s)
     phase = ident % per_mpc  # the product phases MPC instants over delta too
     with Bus(endpoint) as bus:

@@ -36,7 +36,7 @@ def run_lie(scenario: Scenario, lie: Lie | None, *, seed: int = 1, end_s: float 
     honest = [f for f in loop.followers if f.id != liar]
     worst = {f.id: 0.0 for f in honest}
     loop.start()
-    for _ in range(round(end_s / loop.step_s)):
+    for _ in range(round(end_s / loop.observer_step_s)):
         loop.step()
         if loop.t_s >= onset_s:
             p0 = loop.leader.state[:3]

@@ -14,8 +14,16 @@ from agents.follower_core import FollowerCore
 from agents.kinds import Autopilot, Mode, words
 from agents.runtime import RunSettings, StopFlag, initial_epoch
 from agents.scenario import AgentSpec, Scenario
+from agents.scenario.model import ROUTINGS
 from agents.vehicle_link import VehicleLink
-from sim.cli.common import VEHICLE_REFUSED_EXIT_CODE, add_run_arguments, configure_logging, resolve_run, run_command
+from sim.cli.common import (
+    VEHICLE_REFUSED_EXIT_CODE,
+    DeprecatedAlias,
+    add_run_arguments,
+    configure_logging,
+    resolve_run,
+    run_command,
+)
 
 log = logging.getLogger("swarm.agent")
 
@@ -33,7 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                                      "drives an in-process truth plant")
     p.add_argument("--autopilot", choices=words(Autopilot),
                    help="the vehicle's autopilot (default: the scenario's [vehicles] autopilot)")
-    p.add_argument("--links", choices=("proxy", "direct"), help="default: the scenario's [runtime] links")
+    p.add_argument("--routing", choices=ROUTINGS,
+                   help="how the estimates travel: through the proxy, or direct (default: the scenario's [runtime] "
+                        "routing)")
+    p.add_argument("--links", choices=ROUTINGS, action=DeprecatedAlias, dest="routing", help=argparse.SUPPRESS)
     p.add_argument("--start-timeout", type=float, default=DEFAULT_START_TIMEOUT_S, metavar="S",
                    help=f"seconds the vehicle link may take to come up (default {DEFAULT_START_TIMEOUT_S:g}; "
                         "ArduPilot SITL needs ~60)")
@@ -100,11 +111,11 @@ def _run(args: argparse.Namespace) -> int:
     link = vehicle_link(args, scenario, spec, options.mode)
     settings = RunSettings(
         KeySpace(options.prefix, options.run or "default"), options.mode, options.duration_s,
-        initial_epoch(args.epoch), args.links or scenario.runtime.links, mpc_phase_ticks=args.mpc_phase,
+        initial_epoch(args.epoch), args.routing or scenario.runtime.routing, mpc_phase_ticks=args.mpc_phase,
     )
     # Real vehicles start on the ground, and so do the simulated ones and the plants of `swarm up`: the follower
     # takes its ground from the vehicle when it arms it (Follower._ground_from_vehicle).
-    core = FollowerCore(scenario, args.id)
+    core = follower_core(scenario, args.id, options.mode)
     try:
         with Bus(options.router) as bus:
             reason = run_follower(core, bus, link, settings, stop, start_timeout_s=args.start_timeout)
@@ -118,6 +129,13 @@ def _run(args: argparse.Namespace) -> int:
         return VEHICLE_REFUSED_EXIT_CODE
     log.info("follower %d stopping: %s", args.id, reason)
     return 0
+
+
+def follower_core(scenario: Scenario, agent_id: int, mode: Mode) -> FollowerCore:
+    """Follower ``agent_id``'s math; realtime: its MPC's solves are bounded by ``[mpc] time_budget_s`` of CPU
+    time (a late decision is Lemma 1's); lockstep: no budget, so a run is the same on any machine."""
+    budget = scenario.mpc.time_budget_s if mode == Mode.REALTIME else None
+    return FollowerCore(scenario, agent_id, time_budget_s=budget)
 
 
 def main(argv: list[str] | None = None) -> int:

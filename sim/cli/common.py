@@ -30,6 +30,16 @@ MODES = words(Mode)
 """``--mode``'s choices."""
 
 
+class DeprecatedAlias(argparse.Action):
+    """An old flag name that still works, saying which one replaced it (on stderr, once per use)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        replaced_by = "--" + self.dest.replace("_", "-")
+        print(f"{parser.prog}: warning: {option_string} is deprecated: use {replaced_by}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, *, scenario_positional: bool = False,
                       scenario_default: str | None = None, run_default: str | None = DEFAULT_RUN,
                       epoch: bool = True, seed: bool = True, router_help: str | None = None) -> None:

@@ -119,9 +119,9 @@ class Proxy:
         self.keys = keys
         self.mode = mode
         self.seed = seed
-        self.step_s = scenario.timing.observer_step_s
+        self.observer_step_s = scenario.timing.observer_step_s
         self.duration_s = duration_s
-        self.total_ticks = round(duration_s / self.step_s)
+        self.total_ticks = round(duration_s / self.observer_step_s)
         self.epoch = epoch
         self.join_timeout_s = join_timeout_s
         self.tick_timeout_s = tick_timeout_s
@@ -150,8 +150,8 @@ class Proxy:
         self.corrupt_rngs = {name: edge_rng(seed, f.edge, CORRUPTION_STREAM) for name, f in self.faults.edges.items()}
         # The same bounds as the followers': a well-formed absurd estimate is refused before it is forwarded.
         self.decoder = estimate_decoder(Plausibility(scenario, max(duration_s, scenario.timing.duration_s)),
-                                        duration_s, self.step_s)
-        self.rate_limit = realtime_admission(self.decoder, self.step_s) if mode == Mode.REALTIME else None
+                                        duration_s, self.observer_step_s)
+        self.rate_limit = realtime_admission(self.decoder, self.observer_step_s) if mode == Mode.REALTIME else None
         self.participants = set(range(0, scenario.num_followers + 1))
         self._mode_refused: set[int] = set()
         """Nodes refused for running in the other mode (reported once each)."""
@@ -181,7 +181,7 @@ class Proxy:
     def now_s(self) -> float:
         """The run's time: the tick's time in lockstep, the shared monotonic clock in realtime."""
         if self.mode == Mode.LOCKSTEP:
-            return max(0, self.tick) * self.step_s
+            return max(0, self.tick) * self.observer_step_s
         return time.monotonic() - self.epoch
 
     def _publish_event(self, event: dict[str, Any]) -> None:
@@ -223,7 +223,7 @@ class Proxy:
         """The proxy's status: every edge's faults, the recent fault events, the counters (at ``tick`` in
         lockstep, default the current one)."""
         tick = self.tick if tick is None else tick
-        now = max(0, tick) * self.step_s if self.mode == Mode.LOCKSTEP else self.now_s()
+        now = max(0, tick) * self.observer_step_s if self.mode == Mode.LOCKSTEP else self.now_s()
         return {"t_s": now, "mode": self.mode, "tick": tick, "edges": describe_edges(self.faults, now),
                 "events": self.admin.events[-50:], "stats": self.stats.as_dict(),
                 "restored_faults": self.restored is not None}
@@ -251,7 +251,7 @@ class Proxy:
             for delay_s in outcome.delays_s:
                 if self.mode == Mode.LOCKSTEP:
                     # A participant out of the tick set gets no clock to carry it; restarted, it starts fresh.
-                    if not self.clock.enqueue(self.edge_ends[name][1], due_tick(tick, delay_s, self.step_s),
+                    if not self.clock.enqueue(self.edge_ends[name][1], due_tick(tick, delay_s, self.observer_step_s),
                                               name, body):
                         self.stats.undeliverable += 1
                 elif delay_s <= 0.0:
@@ -377,7 +377,7 @@ class Proxy:
                 return
             if verdict == "duplicate":
                 return  # a duplicate of this tick's estimate
-            self._route(node, payload, decoded.tick * self.step_s, decoded.tick)
+            self._route(node, payload, decoded.tick * self.observer_step_s, decoded.tick)
             self._send(self.clock.advance_from(node))
 
     def _join_after_the_end(self, key: str, payload: bytes) -> None:
@@ -417,7 +417,7 @@ class Proxy:
         self.stop_reason = "end of run"
         self.finished.set()
         wall = time.monotonic() - (self.ticking_since or time.monotonic())
-        simulated = self.total_ticks * self.step_s
+        simulated = self.total_ticks * self.observer_step_s
         log.info("lockstep: %d ticks (%.1f s simulated) in %.2f s: %.1fx real time", self.total_ticks, simulated,
                  wall, simulated / wall if wall > 0 else math.inf)
 
@@ -437,13 +437,13 @@ class Proxy:
             newest = {name: (name, body) for name, body in due}
             self.stats.undeliverable += len(due) - len(newest)
             due = list(newest.values())
-        forward_s = (clock.tick - 1) * self.step_s
-        bundle: dict[str, list[bytes]] = {}
+        forward_s = (clock.tick - 1) * self.observer_step_s
+        rx: dict[str, list[bytes]] = {}  # the deliveries, by source
         for name, body in due:
-            bundle.setdefault(str(self.edge_ends[name][0]), []).append(self._delivery(name, body, forward_s))
+            rx.setdefault(str(self.edge_ends[name][0]), []).append(self._delivery(name, body, forward_s))
         self.clock_sent_at[clock.node] = time.monotonic()
         self.bus.put(self.keys.rx_clock(clock.node), wire.encode_clock(
-            clock.tick, clock.tick * self.step_s, self.join_incarnation.get(clock.node), bundle, end=clock.end))
+            clock.tick, clock.tick * self.observer_step_s, self.join_incarnation.get(clock.node), rx, end=clock.end))
 
     def run(self) -> None:
         """Serve until the end of the run (lockstep) or until stopped."""

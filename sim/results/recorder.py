@@ -48,19 +48,19 @@ class LeaderTruth:
     """xi_0(t): on the tick grid by the leader's own iteration (bit-identical to the reference)."""
 
     def __init__(self, scenario: Scenario) -> None:
-        self.step_s = scenario.timing.observer_step_s
+        self.observer_step_s = scenario.timing.observer_step_s
         self.matrix = scenario.leader_dynamics_matrix
         self.initial = scenario.leader_initial_state
         self._cache: dict[int, np.ndarray] = {}
-        self._leader = VirtualLeader(self.matrix, self.initial, self.step_s)
+        self._leader = VirtualLeader(self.matrix, self.initial, self.observer_step_s)
 
     def at(self, t_s: float) -> np.ndarray:
-        tick = round(t_s / self.step_s)
+        tick = round(t_s / self.observer_step_s)
         if tick < self._leader.tick:
-            self._leader = VirtualLeader(self.matrix, self.initial, self.step_s)
+            self._leader = VirtualLeader(self.matrix, self.initial, self.observer_step_s)
         self._leader.seek(tick)
         state = self._leader.state
-        rest = t_s - tick * self.step_s
+        rest = t_s - tick * self.observer_step_s
         return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state
 
 

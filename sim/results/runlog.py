@@ -132,7 +132,8 @@ class RunLog:
         """One row at an MPC instant (reference simulation: weights from the fault model)."""
         o = follower.observer
         weights = (
-            {name: faults.weight(name, max(0.0, t_s - follower.step_s)) for name in self.edge_names} if faults else {}
+            {name: faults.weight(name, max(0.0, t_s - follower.observer_step_s)) for name in self.edge_names}
+            if faults else {}
         )
         self.add_row(t_s, follower.id, state, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
                      o.displacement_estimate, decision.input, decision.source, decision.solve_s,
@@ -144,7 +145,7 @@ class RunLog:
         """Rows of an observers-only run (no states, no inputs)."""
         for f in followers:
             o = f.observer
-            weights = {name: faults.weight(name, max(0.0, t_s - f.step_s)) for name in self.edge_names}
+            weights = {name: faults.weight(name, max(0.0, t_s - f.observer_step_s)) for name in self.edge_names}
             self.add_row(t_s, f.id, None, leader_state, o.leader_state_estimate, o.dynamics_matrix_estimate,
                          o.displacement_estimate, None, "", 0.0, math.nan, True, o.dynamics_gain,
                          o.displacement_gain, weights)

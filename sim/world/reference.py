@@ -65,15 +65,16 @@ class ClosedLoop:
                  transmit: Callable[[str, Estimate], Estimate] | None = None,
                  observer_step: ObserverStepper | None = None, ground: bool = False) -> None:
         self.scenario = scenario
-        self.step_s = scenario.timing.observer_step_s
+        self.observer_step_s = scenario.timing.observer_step_s
         self.closed_loop = closed_loop
         self.faults = LinkFaults(scenario, seed)
-        self.leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state, self.step_s)
+        self.leader = VirtualLeader(scenario.leader_dynamics_matrix, scenario.leader_initial_state,
+                                    self.observer_step_s)
         self.followers = [FollowerCore(scenario, a.id, observers_only=not closed_loop,
                                        ground=take_off_ground(a) if ground else None)
                           for a in scenario.agents]
         self.plants = [Plant.for_agent(a, ground=ground) for a in scenario.agents] if closed_loop else []
-        self.channels = {name: LinkChannel(f, seed, self.step_s)
+        self.channels = {name: LinkChannel(f, seed, self.observer_step_s)
                          for name, f in (edge_faults if edge_faults is not None else self.faults.edges).items()}
         self.in_edges = {f.id: [e.name for e in scenario.in_edges(f.id)] for f in self.followers}
         self.held: dict[str, tuple[Estimate, float]] = {}  # per edge: the last delivered message and its weight
@@ -85,7 +86,7 @@ class ClosedLoop:
 
     @property
     def t_s(self) -> float:
-        return self.tick * self.step_s
+        return self.tick * self.observer_step_s
 
     def start(self) -> None:
         """Tick 0: publish the initial estimates; decide u_i(0)."""
@@ -101,7 +102,7 @@ class ClosedLoop:
                 held = self.held.get(name)
                 if held is None or message.stamp_s >= held[0].stamp_s:  # stale copies (reordering) are dropped
                     self.held[name] = (message, weight)
-        now_s = (self.tick - 1) * self.step_s
+        now_s = (self.tick - 1) * self.observer_step_s
         for f in self.followers:
             neighbours = [f.neighbour(*self.held[name], now_s=now_s) for name in self.in_edges[f.id]
                           if name in self.held]
@@ -110,7 +111,7 @@ class ClosedLoop:
             else:
                 self._observer_step(f, neighbours)
         for index, plant in enumerate(self.plants):
-            plant.advance(self.inputs[index], self.step_s)
+            plant.advance(self.inputs[index], self.observer_step_s)
         self.leader.advance()
         self._publish()
         mpc_instant = self.tick % self.scenario.timing.ticks_per_mpc == 0

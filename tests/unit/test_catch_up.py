@@ -58,7 +58,7 @@ def test_one_long_rk4_step_diverges_where_the_exact_step_does_not(ex1: Scenario)
 
 def test_the_core_steps_h_exactly_as_before_and_a_long_step_close_to_many(ex1: Scenario) -> None:
     core = FollowerCore(ex1, 1)  # pinned: hears the leader
-    h = core.step_s
+    h = core.observer_step_s
     leader = Estimate(0, 0.0, ex1.leader_initial_state, ex1.leader_dynamics_matrix, np.zeros(3))
     rng = np.random.default_rng(3)
     start = ObserverState(rng.standard_normal(3), rng.standard_normal((3, 3)), rng.standard_normal(3), 1.0, 1.0)
@@ -81,7 +81,7 @@ def test_a_long_catch_up_step_stays_close_to_the_nominal_steps(ex1: Scenario, mi
     # aging as in the loop. Measured max differences: 1e-3 (5 h) and 1.3e-2 (10 h) on xi_hat and S_hat, whose
     # scale is ~1; the tolerances leave a few times that.
     core = FollowerCore(ex1, 1)
-    h = core.step_s
+    h = core.observer_step_s
     leader = Estimate(0, 0.0, ex1.leader_initial_state, ex1.leader_dynamics_matrix, np.zeros(3))
     start = ObserverState.initial(3)
     core.observer = start

@@ -15,6 +15,7 @@ from typing import Any
 import pytest
 
 from agents.errors import RouterUnreachable, ScenarioError
+from agents.kinds import Mode
 from agents.scenario import BUILTIN_SCENARIO_DIR, parse_scenario, resolve_scenario
 from sim.cli import agent, dispatch, leader, proxy, recorder, up
 from sim.cli.common import DEFAULT_RUN, resolve_run, run_command
@@ -253,6 +254,26 @@ def test_the_field_scenario_defaults_every_process_to_realtime_on_external_vehic
     argv = _follower_argv(plan, 4)
     assert not _vehicles(plan)
     assert _flag(argv, "--vehicle") == "udpin:0.0.0.0:14544" and _flag(argv, "--mode") == "realtime"
+
+
+def test_the_old_links_flag_still_sets_the_routing_and_says_what_replaced_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    def routing(*flags: str) -> str | None:
+        return agent.build_parser().parse_args(["--id", "1", "--scenario", "ex2", *flags]).routing
+
+    assert routing("--routing", "direct") == "direct"
+    assert routing("--links", "direct") == "direct"
+    assert "--links is deprecated: use --routing" in capsys.readouterr().err
+    assert routing() is None  # the scenario's, then
+
+
+def test_a_realtime_followers_mpc_has_the_scenarios_time_budget_and_a_lockstep_one_none() -> None:
+    # Realtime: a solve over [mpc] time_budget_s of CPU falls back to Lemma 1 ('timeout'); lockstep must be the
+    # same on any machine, so its solves have no budget (only the iteration limit).
+    scenario = resolve_run(agent.build_parser().parse_args(["--id", "1", "--scenario", "ex2"])).scenario
+    realtime = agent.follower_core(scenario, 1, Mode.REALTIME).mpc
+    assert realtime.time_budget_s == scenario.mpc.time_budget_s and realtime.time_budget_s > 0.0
+    assert agent.follower_core(scenario, 1, Mode.LOCKSTEP).mpc.time_budget_s is None
 
 
 def test_the_safety_envelope_and_the_altitude_floor_come_from_the_scenario(tmp_path: Path) -> None:

@@ -44,7 +44,7 @@ def test_a_solve_preempted_past_the_budget_is_still_applied(ex1: Scenario) -> No
     # Each solve sleeps 300 ms (wall time, as if preempted) and uses a few ms of CPU, against a 100 ms budget.
     # On this VM a thread's CPU clock also runs while the host has its virtual CPU descheduled: measured jumps
     # of 10-20 ms in isolation and > 100 ms once in CI. So five tries: a wall-time budget would refuse all five.
-    mpc.wall_budget_s = 0.1
+    mpc.time_budget_s = 0.1
     solver = mpc._solver
     decisions = []
     for _ in range(5):
@@ -56,7 +56,7 @@ def test_a_solve_preempted_past_the_budget_is_still_applied(ex1: Scenario) -> No
 
 def test_a_solve_using_more_cpu_than_the_budget_falls_back_to_lemma_1(ex1: Scenario) -> None:
     mpc, args = _problem(ex1)
-    mpc.wall_budget_s = 0.1
+    mpc.time_budget_s = 0.1
     mpc._solver = _Slowed(mpc._solver, spin_s=0.2)  # twice the budget in CPU time
     decision = mpc.decide(*args)
     assert decision.source == "timeout" and decision.fallback
@@ -65,7 +65,7 @@ def test_a_solve_using_more_cpu_than_the_budget_falls_back_to_lemma_1(ex1: Scena
 
 def test_no_budget_means_no_timeout(ex1: Scenario) -> None:
     mpc, args = _problem(ex1)
-    assert mpc.wall_budget_s is None  # lockstep's MPC: deterministic, the iteration limit is the budget
+    assert mpc.time_budget_s is None  # lockstep's MPC: deterministic, the iteration limit is the budget
     mpc._solver = _Slowed(mpc._solver, spin_s=0.04)
     assert mpc.decide(*args).source == "mpc"
 

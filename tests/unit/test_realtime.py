@@ -207,21 +207,16 @@ class FakeLink:
         return {"kind": "fake"}
 
 
-class FakeMpc:
-    wall_budget_s: float | None = None
-
-
 class FakeCore:
     """FollowerCore's interface, recording observer steps and decisions."""
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.id = 1
-        self.step_s = scenario.timing.observer_step_s
+        self.observer_step_s = scenario.timing.observer_step_s
         self.state_dim = scenario.leader_initial_state.shape[0]
         self.in_sources: tuple[int, ...] = (0,)
         self.observer = ObserverState.initial(self.state_dim)
-        self.mpc = FakeMpc()
         self.steps: list[float | None] = []
         self.decisions = 0
         self.spec = scenario.agent(1)

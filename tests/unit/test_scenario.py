@@ -51,6 +51,24 @@ def test_unknown_top_level_key(ex2_doc: dict[str, Any]) -> None:
     _fails(ex2_doc, "timming", "unknown key")
 
 
+def test_a_renamed_key_is_read_under_its_new_name_with_a_warning_naming_both(
+        ex2_doc: dict[str, Any], caplog: pytest.LogCaptureFixture) -> None:
+    # [runtime] links (a word that also means a MAVLink link and the paper's graph edge) is now routing; a
+    # scenario written before still loads, as the value it gave, and says what to rename.
+    ex2_doc.setdefault("runtime", {})["links"] = "direct"
+    before = copy.deepcopy(ex2_doc)
+    with caplog.at_level("WARNING", logger="swarm.scenario"):
+        scenario = parse_scenario(ex2_doc)
+    assert scenario.runtime.routing == "direct"
+    assert "runtime.links is deprecated: it is now runtime.routing" in caplog.text
+    assert ex2_doc == before  # the caller's document is not rewritten
+    ex2_doc["runtime"]["routing"] = "proxy"
+    _fails(ex2_doc, "runtime.links", "old name of runtime.routing")  # both: which one was meant?
+    del ex2_doc["runtime"]["routing"]
+    ex2_doc["runtime"]["links"] = "sideways"
+    _fails(ex2_doc, "runtime.routing", "proxy")  # its value is checked as the new key's
+
+
 def test_wrong_dimension(ex2_doc: dict[str, Any]) -> None:
     ex2_doc["agents"][1]["initial_state"] = [7.0, 0.0, 0.0]
     _fails(ex2_doc, "agents[2].initial_state", "wrong dimension")

@@ -271,7 +271,7 @@ def test_mpc_and_fallback_meet_the_lyapunov_constraint_of_the_disturbed_plant(ex
     decision = mpc.decide(state, xi, scenario.leader_dynamics_matrix, spec.displacement, disturbance=w)
     assert decision.source == "mpc"
     assert lyapunov_margin(model, state, decision.input, disturbed, spec.control_gain) <= 1e-7
-    mpc.wall_budget_s = 0.0  # every solve "times out": Lemma 1's control is applied
+    mpc.time_budget_s = 0.0  # every solve "times out": Lemma 1's control is applied
     fallback = mpc.decide(state, xi, scenario.leader_dynamics_matrix, spec.displacement, disturbance=w)
     assert fallback.source == "timeout"
     assert lyapunov_margin(model, state, fallback.input, disturbed, spec.control_gain) <= 1e-7
