@@ -34,14 +34,14 @@ the in-degree d_i and the observers' integration are unchanged. A detected liar 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from agents.estimate import Estimate
-from agents.observer import NeighbourEstimate, ObserverState, expm, expm_action
+from agents.leader_core import LeaderTrajectory
+from agents.observer import NeighbourEstimate, ObserverState, expm_action
 from agents.scenario import LEADER_ID, Scenario
 from agents.scenario.model import reached_from
 
@@ -74,29 +74,6 @@ class Detection:
                 f"({self.residual:.3g} > {self.bound:.3g})")
 
 
-class LeaderTrajectory:
-    """xi_0(t) = exp(S_0 t) xi_0(0) (eq. 2), on the tick grid by the leader's own recursion, between by exp."""
-
-    def __init__(self, scenario: Scenario) -> None:
-        self.dynamics_matrix = scenario.leader_dynamics_matrix
-        self.observer_step_s = scenario.timing.observer_step_s
-        transition = expm(self.dynamics_matrix * self.observer_step_s)
-        ticks = math.ceil(scenario.timing.duration_s / self.observer_step_s) + 2
-        grid = np.empty((ticks + 1, scenario.leader_initial_state.shape[0]))
-        grid[0] = scenario.leader_initial_state
-        for k in range(ticks):
-            grid[k + 1] = transition @ grid[k]  # as agents.leader_core.VirtualLeader
-        self._grid = grid
-        self.largest = float(np.max(np.abs(grid)))
-        """max_t |xi_0(t)| (largest entry) over the scenario's duration."""
-
-    def at(self, t_s: float) -> np.ndarray:
-        """xi_0(t_s), (r*n,); t_s < 0 is taken as 0."""
-        k = min(max(0, math.floor(t_s / self.observer_step_s + 1e-9)), self._grid.shape[0] - 1)
-        rest_s = max(0.0, t_s) - k * self.observer_step_s
-        return self._grid[k] if rest_s <= 1e-12 else expm_action(self.dynamics_matrix * rest_s, self._grid[k])
-
-
 @dataclass
 class _Neighbour:
     """What follower i tracks of one in-neighbour."""
@@ -125,7 +102,11 @@ class InsiderMonitor:
     def __init__(self, scenario: Scenario, agent_id: int) -> None:
         self.options = scenario.insider
         self.agent_id = agent_id
-        self.leader = LeaderTrajectory(scenario) if self.options.detect else None
+        self.leader = LeaderTrajectory.of(scenario) if self.options.detect else None
+        timing = scenario.timing
+        self.leader_largest = 0.0 if self.leader is None else \
+            self.leader.largest_entry(timing.duration_s + 2 * timing.observer_step_s)
+        """max_t |xi_0(t)| (largest entry) over the scenario's duration: the reachable set's scale."""
         self.dynamics_matrix = scenario.leader_dynamics_matrix
         self.displacements = {a.id: a.displacement for a in scenario.agents}
         every = np.stack([-a.displacement for a in scenario.agents] + [np.zeros_like(scenario.agents[0].displacement)])
@@ -200,7 +181,7 @@ class InsiderMonitor:
         tolerances = (o.leader_state_tolerance, o.dynamics_tolerance, o.displacement_tolerance)
         residuals = (xi_residual, s_residual, d_residual)
         envelopes = (
-            REACHABLE_SET_FACTOR * self.leader.largest + o.leader_state_tolerance - xi_residual,
+            REACHABLE_SET_FACTOR * self.leader_largest + o.leader_state_tolerance - xi_residual,
             _hull_margin(message.dynamics_matrix_estimate, self._dynamics_low, self._dynamics_high,
                          o.dynamics_tolerance),
             _hull_margin(d_error, self._displacement_low, self._displacement_high, o.displacement_tolerance),

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.observer import expm
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import Scenario
 from bridge.tlog import read_follower_states
 
@@ -64,10 +64,10 @@ class FollowerFigures:
 
 
 def leader_positions(scenario: Scenario, times_s: np.ndarray) -> np.ndarray:
-    """The leader's true position at each time (eq. 2, exactly: xi_0 = exp(S_0 t) xi_0(0))."""
-    s0, x0 = scenario.leader_dynamics_matrix, scenario.leader_initial_state
-    n = x0.shape[0] // 2
-    return np.array([(expm(s0 * float(t)) @ x0)[:n] for t in times_s])
+    """The leader's true position at each time (eq. 2: ``agents.leader_core.LeaderTrajectory``)."""
+    leader = LeaderTrajectory.of(scenario)
+    n = scenario.leader_initial_state.shape[0] // 2
+    return np.array([leader.at(float(t))[:n] for t in times_s])
 
 
 def _rows(run: Path) -> list[dict[str, str]]:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.observer import expm
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import Scenario
 from bridge import frames
 
@@ -58,17 +58,26 @@ class OwnControlFigures:
         return asdict(self)
 
 
-def reference_local_ned(scenario: Scenario, agent_id: int, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Position, velocity and acceleration (NED, the vehicle's local frame) of follower ``agent_id``'s slot at
-    ``t_s``: xi_0(t) = exp(S_0 t) xi_0(0) (eq. 2) plus Delta_i, its derivative from S_0 xi_0(t)."""
-    spec = scenario.agent(agent_id)
-    leader = expm(scenario.leader_dynamics_matrix * t_s) @ scenario.leader_initial_state
-    n = leader.shape[0] // 2
-    placed = scenario.vehicles.local_origin_nwu_m(spec.initial_state)
-    origin = np.zeros(n) if placed is None else placed
-    slot = leader + spec.displacement
-    acceleration = (scenario.leader_dynamics_matrix @ leader)[n:]
-    return frames.nwu_to_ned(slot[:n] - origin), frames.nwu_to_ned(slot[n:]), frames.nwu_to_ned(acceleration)
+class SlotReference:
+    """Follower ``agent_id``'s slot in its vehicle's local frame (NED): xi_0(t) (eq. 2) plus Delta_i, with the
+    acceleration S_0 xi_0(t) for the feed-forward; the vehicle's origin is where ``[vehicles] placement`` puts it."""
+
+    def __init__(self, scenario: Scenario, agent_id: int) -> None:
+        spec = scenario.agent(agent_id)
+        self.leader = LeaderTrajectory.of(scenario)
+        self.dynamics_matrix = scenario.leader_dynamics_matrix
+        self.displacement = spec.displacement
+        self.n = spec.displacement.shape[0] // 2
+        placed = scenario.vehicles.local_origin_nwu_m(spec.initial_state)
+        self.origin_nwu = np.zeros(self.n) if placed is None else placed
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration (NED) at ``t_s``."""
+        leader = self.leader.at(t_s)
+        slot, n = leader + self.displacement, self.n
+        acceleration = (self.dynamics_matrix @ leader)[n:]
+        return frames.nwu_to_ned(slot[:n] - self.origin_nwu), frames.nwu_to_ned(slot[n:]), \
+            frames.nwu_to_ned(acceleration)
 
 
 class Samples:
@@ -137,6 +146,7 @@ def fly_own_control(url: str, scenario: Scenario, agent_id: int, duration_s: flo
 
 
 def _fly(link: Any, scenario: Scenario, agent_id: int, duration_s: float, samples: Samples) -> float:
+    reference = SlotReference(scenario, agent_id)
     t0: float | None = None
     armed = False
     next_setpoint = time.time()
@@ -150,7 +160,7 @@ def _fly(link: Any, scenario: Scenario, agent_id: int, duration_s: float, sample
             t = max(0.0, now - t0)
             if t >= duration_s:
                 return t0
-            position, velocity, acceleration = reference_local_ned(scenario, agent_id, t)
+            position, velocity, acceleration = reference.at(t)
             link.mav.set_position_target_local_ned_send(
                 0, link.target_system, link.target_component, mavutil.mavlink.MAV_FRAME_LOCAL_NED,
                 USE_POSITION_VELOCITY_ACCELERATION, *position, *velocity, *acceleration, 0.0, 0.0)
@@ -195,8 +205,9 @@ def own_control_figures(scenario: Scenario, agent_id: int, saved: Any, from_s: f
 def _errors(scenario: Scenario, agent_id: int, times: np.ndarray, states_ned: np.ndarray,
             from_s: float) -> np.ndarray:
     keep = times >= from_s
-    wanted = np.array([np.concatenate(reference_local_ned(scenario, agent_id, float(t))[:2]) for t in times[keep]])
+    reference = SlotReference(scenario, agent_id)
+    wanted = np.array([np.concatenate(reference.at(float(t))[:2]) for t in times[keep]])
     return states_ned[keep] - wanted.reshape(-1, 6)
 
 
-__all__ = ["OwnControlFigures", "Samples", "fly_own_control", "own_control_figures", "reference_local_ned", "watch"]
+__all__ = ["OwnControlFigures", "Samples", "SlotReference", "fly_own_control", "own_control_figures", "watch"]

@@ -24,13 +24,10 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from agents import wire
 from agents.errors import WireError
 from agents.kinds import Mode
-from agents.leader_core import VirtualLeader
-from agents.observer import expm
+from agents.leader_core import LeaderTrajectory
 from agents.realtime import CLOCK_OFFSET_BOUND_S
 from agents.scenario import Scenario
 from sim.results.completeness import INSIDER_PREFIX, insider_events, insider_summary, run_completeness, suspects
@@ -42,26 +39,6 @@ DEDUP_WINDOW_S = BACKLOG_WINDOW_S + 60.0
 """A taken message's digest is kept this long: what the launcher's backlog can repeat, and the start-up's margin."""
 COUNTERS = ("missed_deadlines", "late_ticks", "superseded")
 """The real-time counters a follower reports (the leader reports late_ticks)."""
-
-
-class LeaderTruth:
-    """xi_0(t): on the tick grid by the leader's own iteration (bit-identical to the reference)."""
-
-    def __init__(self, scenario: Scenario) -> None:
-        self.observer_step_s = scenario.timing.observer_step_s
-        self.matrix = scenario.leader_dynamics_matrix
-        self.initial = scenario.leader_initial_state
-        self._cache: dict[int, np.ndarray] = {}
-        self._leader = VirtualLeader(self.matrix, self.initial, self.observer_step_s)
-
-    def at(self, t_s: float) -> np.ndarray:
-        tick = round(t_s / self.observer_step_s)
-        if tick < self._leader.tick:
-            self._leader = VirtualLeader(self.matrix, self.initial, self.observer_step_s)
-        self._leader.seek(tick)
-        state = self._leader.state
-        rest = t_s - tick * self.observer_step_s
-        return expm(self.matrix * rest) @ state if abs(rest) > 1e-12 else state
 
 
 def report_shape(scenario: Scenario, agent: int) -> wire.ReportShape:
@@ -149,7 +126,7 @@ class Recorder:
         self.out = out
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
-        self.stream = LogStream(scenario, seed, mode, LeaderTruth(scenario),
+        self.stream = LogStream(scenario, seed, mode, LeaderTrajectory.of(scenario),
                                 out / "log.csv" if out is not None else None)
         self.event_stream = EventStream(out / "events.jsonl" if out is not None else None)
         self.completeness_rows = CompletenessRows()

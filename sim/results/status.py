@@ -16,10 +16,11 @@ from typing import Any, Protocol
 
 from agents import wire
 from agents.errors import WireError
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import Scenario
 from sim.results.completeness import suspects
 from sim.results.journal import Backlog
-from sim.results.recorder import LeaderTruth, health_agent, valid_counters, valid_status
+from sim.results.recorder import health_agent, valid_counters, valid_status
 from sim.results.runlog import ERROR_COLUMNS, FollowerStatus
 
 STALE_AFTER_S = 3.0
@@ -41,7 +42,7 @@ class StatusBoard:
     def __init__(self, scenario: Scenario, duration_s: float | None = None) -> None:
         self.scenario = scenario
         self.duration_s = scenario.timing.duration_s if duration_s is None else duration_s
-        self.truth = LeaderTruth(scenario)
+        self.truth = LeaderTrajectory.of(scenario)
         self.lock = threading.Lock()
         self.last: dict[int, dict[str, Any]] = {}
         self.vehicle: dict[int, dict[str, Any]] = {}

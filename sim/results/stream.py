@@ -165,7 +165,7 @@ class LogStream:
 
     def __init__(self, scenario: Scenario, seed: int, mode: str, truth: LeaderState, path: Path | None = None,
                  reorder_s: float = REORDER_S) -> None:
-        """``truth``: the leader's state at a run time (``sim.results.recorder.LeaderTruth``)."""
+        """``truth``: the leader's state at a run time (``agents.leader_core.LeaderTrajectory``)."""
         self.scenario = scenario
         self.reorder_s = reorder_s
         self._log = RunLog(scenario, seed, mode)

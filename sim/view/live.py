@@ -23,8 +23,9 @@ from typing import Any
 from agents import wire
 from agents.bus import Bus, KeySpace
 from agents.errors import WireError
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import Scenario
-from sim.results.recorder import LeaderTruth, valid_status
+from sim.results.recorder import valid_status
 from sim.view.model import Timeline, sample_from_status
 
 log = logging.getLogger(__name__)
@@ -52,7 +53,7 @@ class LiveFeed:
         self.keys = keys
         self.bus = bus
         self.timeline = timeline
-        self.truth = LeaderTruth(scenario)
+        self.truth = LeaderTrajectory.of(scenario)
         self.raw: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=QUEUE_LIMIT)
         self.lock = threading.Lock()
         self.launcher: dict[str, Any] | None = None

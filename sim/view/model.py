@@ -14,9 +14,9 @@ import threading
 from collections import deque
 from typing import Any
 
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import Scenario
 from sim.export.rundir import ERROR_COLUMNS, Row, position_dims, position_xyz
-from sim.results.recorder import LeaderTruth
 from sim.results.runlog import FollowerStatus
 
 MAX_SAMPLES = 60_000
@@ -57,7 +57,7 @@ def sample_from_row(scenario: Scenario, row: Row) -> dict[str, Any]:
     }
 
 
-def sample_from_status(scenario: Scenario, truth: LeaderTruth, status: dict[str, Any]) -> dict[str, Any]:
+def sample_from_status(scenario: Scenario, truth: LeaderTrajectory, status: dict[str, Any]) -> dict[str, Any]:
     """A sample from a follower's status (already checked with ``sim.results.recorder.valid_status``)."""
     s = FollowerStatus.from_report(status)
     spec = scenario.agent(s.agent)

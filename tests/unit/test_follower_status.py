@@ -14,8 +14,9 @@ import numpy as np
 
 from agents import wire
 from agents.kinds import Mode
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import load_scenario
-from sim.results.recorder import LeaderTruth, Recorder
+from sim.results.recorder import Recorder
 from sim.results.runlog import ERROR_COLUMNS, FollowerStatus, formation_error
 from sim.results.status import StatusBoard
 from sim.view.model import sample_from_status
@@ -34,7 +35,7 @@ def _body(agent: int = 2, t: float = 0.4) -> dict[str, Any]:
 
 
 def _by_hand(body: dict[str, Any]) -> dict[str, float]:
-    xi0 = LeaderTruth(EX1).at(body["t"])
+    xi0 = LeaderTrajectory.of(EX1).at(body["t"])
     d = EX1.agent(body["agent"]).displacement
     return {
         "formation_error": float(np.linalg.norm(np.array(body["x"]) - xi0 - d)),
@@ -67,7 +68,7 @@ def test_the_log_the_table_and_the_view_show_the_same_errors_the_papers_norms() 
     board = StatusBoard(EX1)
     board.take(f"{ROOT}/status/2", payload)
     table_row = board.rows({})[1]
-    sample = sample_from_status(EX1, LeaderTruth(EX1), body)
+    sample = sample_from_status(EX1, LeaderTrajectory.of(EX1), body)
 
     assert {c: log_row[c] for c in ERROR_COLUMNS} == expected
     assert {c: table_row[c] for c in ERROR_COLUMNS} == expected

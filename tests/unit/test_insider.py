@@ -13,8 +13,8 @@ import pytest
 
 from agents.errors import ScenarioError
 from agents.estimate import Estimate
-from agents.insider import InsiderMonitor, LeaderTrajectory, resilient_neighbours, trimmed
-from agents.leader_core import VirtualLeader
+from agents.insider import InsiderMonitor, resilient_neighbours, trimmed
+from agents.leader_core import LeaderTrajectory, VirtualLeader
 from agents.observer import NeighbourEstimate, ObserverState
 from agents.scenario import Scenario, load_scenario, parse_scenario
 from bench.insider.lies import Lie
@@ -77,7 +77,7 @@ def test_the_leader_trajectory_is_the_leader_process_own(ex2: Scenario) -> None:
     """The follower's prediction of xi_0(t) is what the leader publishes: the same recursion, so equal to the
     bit on the tick grid; half-way between two ticks the flow is within 1e-3 of their midpoint (this leader moves
     at most ~3 m/s, curving slowly: the midpoint's error over 20 ms is ~1e-4)."""
-    trajectory = LeaderTrajectory(ex2)
+    trajectory = LeaderTrajectory.of(ex2)
     leader = VirtualLeader(ex2.leader_dynamics_matrix, ex2.leader_initial_state, ex2.timing.observer_step_s)
     for _ in range(1234):
         leader.advance()
@@ -89,7 +89,7 @@ def test_the_leader_trajectory_is_the_leader_process_own(ex2: Scenario) -> None:
 
 def test_a_settled_neighbour_that_jumps_is_distrusted_at_once(ex2: Scenario) -> None:
     monitor = InsiderMonitor(ex2, 2)
-    trajectory = LeaderTrajectory(ex2)
+    trajectory = LeaderTrajectory.of(ex2)
     d1 = ex2.agent(1).displacement
     for k in range(200):  # 4 s of an honest, converged follower 1: everything settles (2 s dwell)
         t = 0.02 * k
@@ -106,7 +106,7 @@ def test_a_lie_with_the_stamp_of_the_genuine_message_it_replaces_is_checked(ex2:
     """The insider's messages carry the genuine ones' stamps (bench.attacks.insider_lie): each message object is
     checked, whatever its stamp (a lie once slipped through one step this way, and moved Delta_hat_3 2.6 m)."""
     monitor = InsiderMonitor(ex2, 2)
-    trajectory = LeaderTrajectory(ex2)
+    trajectory = LeaderTrajectory.of(ex2)
     d1 = ex2.agent(1).displacement
     for k in range(201):
         t = 0.02 * k
@@ -142,7 +142,7 @@ def test_a_neighbour_that_never_settles_is_distrusted_at_settle_s(ex2: Scenario)
     monitor = InsiderMonitor(ex2, 2)
     d1 = ex2.agent(1).displacement
     t = ex2.insider.settle_s
-    xi = LeaderTrajectory(ex2).at(t) + 0.9 * 2  # 1.8 > the 1.0 tolerance, well inside the reachable set
+    xi = LeaderTrajectory.of(ex2).at(t) + 0.9 * 2  # 1.8 > the 1.0 tolerance, well inside the reachable set
     assert monitor.check(_message(1, t - 1.0, xi, ex2.leader_dynamics_matrix, d1), t - 1.0) is None
     detection = monitor.check(_message(1, t, xi, ex2.leader_dynamics_matrix, d1), t)
     assert detection is not None and detection.check == "leader state did not settle by 30 s"
@@ -152,7 +152,7 @@ def test_a_restarted_neighbour_settles_again(ex2: Scenario) -> None:
     """A restarted follower (a new incarnation on the wire) starts its observers from zero again: not a lie. The
     same estimates from the same incarnation are one."""
     monitors = [InsiderMonitor(ex2, 2), InsiderMonitor(ex2, 2)]
-    trajectory = LeaderTrajectory(ex2)
+    trajectory = LeaderTrajectory.of(ex2)
     d1 = ex2.agent(1).displacement
     for monitor in monitors:
         monitor.incarnation(1, 100, 0.0)
@@ -172,7 +172,7 @@ def test_a_follower_downstream_of_a_restart_settles_again_without_being_accused(
     restart (bench.chaos, kill-follower3): a restart upstream reopens the settling of every in-neighbour it
     reaches, seen as follower 3's new incarnation or, where follower 3 is not heard, as its alive token coming
     back (``upstream_restarted``). A jump of follower 4 with no restart upstream is still a lie."""
-    trajectory = LeaderTrajectory(ex2)
+    trajectory = LeaderTrajectory.of(ex2)
     d3, d4 = ex2.agent(3).displacement, ex2.agent(4).displacement
     S0 = ex2.leader_dynamics_matrix
     monitors = [InsiderMonitor(ex2, 5) for _ in range(3)]
@@ -201,7 +201,7 @@ def test_a_follower_downstream_of_a_restart_settles_again_without_being_accused(
 
 def test_a_lying_leader_login_is_caught_too(ex2: Scenario) -> None:
     monitor = InsiderMonitor(ex2, 1)
-    xi = LeaderTrajectory(ex2).at(0.0)
+    xi = LeaderTrajectory.of(ex2).at(0.0)
     assert monitor.check(_message(0, 0.0, xi, ex2.leader_dynamics_matrix, np.zeros(6)), 0.0) is None
     detection = monitor.check(_message(0, 0.02, xi + 2.0, ex2.leader_dynamics_matrix, np.zeros(6)), 0.02)
     assert detection is not None and detection.neighbour == 0

@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from agents.bus import KeySpace
+from agents.leader_core import LeaderTrajectory
 from agents.scenario import Scenario
 from sim.cli import recorder as recorder_cli
 from sim.cli.common import STORAGE_EXIT_CODE
@@ -24,7 +25,7 @@ from sim.cli.supervisor import Action, ExitContext, RestartPolicy, last_line_wit
 from sim.results import stream
 from sim.results.completeness import launcher_verdict
 from sim.results.journal import Journal
-from sim.results.recorder import LeaderTruth, Recorder
+from sim.results.recorder import Recorder
 from sim.results.stream import LogStream, RecentDigests, StorageError
 from tests.unit.test_reliable_journal import HEADER, _status
 
@@ -159,7 +160,7 @@ def test_a_long_run_keeps_the_recorders_buffers_bounded(ex2: Scenario, tmp_path:
         "D": [0.0] * 6, "u": [0.0] * 4, "source": "mpc", "solve_ms": 1.0, "solve_cpu_ms": 1.0, "sliding": 0.0,
         "feasible": True, "cS": 1.0, "cD": 1.0, "weights": {}, "missed_deadlines": 0, "received": 0,
         "rejected": {}, "fallbacks": 0}))
-    log = LogStream(ex2, 1, "realtime", LeaderTruth(ex2), tmp_path / "log.csv")
+    log = LogStream(ex2, 1, "realtime", LeaderTrajectory.of(ex2), tmp_path / "log.csv")
     rows = stream.CompletenessRows()
     followers = ex2.num_followers
 

@@ -9,24 +9,25 @@ import numpy as np
 import pytest
 
 from agents.scenario import load_scenario
-from bench.sitl_tracking.own_control import EARTH_RADIUS_M, Samples, own_control_figures, reference_local_ned
+from bench.sitl_tracking.own_control import EARTH_RADIUS_M, Samples, SlotReference, own_control_figures
 
 ROOT = Path(__file__).resolve().parents[2]
 FIELD_ONE = load_scenario(ROOT / "deploy" / "scenarios" / "field_one.toml")
+SLOT = SlotReference(FIELD_ONE, 1)
 
 
 def test_the_reference_starts_at_the_slot_in_the_placed_vehicles_frame_and_its_derivatives_agree() -> None:
     # field_one places vehicle 1's origin at its agent's initial position (10, 0, 0) NWU; its slot at t = 0 is
     # xi_0(0) + Delta_1 = (10, 1.1, 0) NWU, i.e. 1.1 m west: NED (0, -1.1, 0), moving at (0, -3, -1.2) NED.
-    position, velocity, _ = reference_local_ned(FIELD_ONE, 1, 0.0)
+    position, velocity, _ = SLOT.at(0.0)
     np.testing.assert_allclose(position, [0.0, -1.1, 0.0], atol=1e-12)
     np.testing.assert_allclose(velocity, [0.0, -3.0, -1.2], atol=1e-12)
     # Central differences over 1 ms: the velocity is the position's derivative and the acceleration the
     # velocity's (to 1e-6: the O(dt^2) error of the difference, on accelerations below 1 m/s^2).
     for t in (3.0, 17.5, 31.0):
-        p_before, v_before, _ = reference_local_ned(FIELD_ONE, 1, t - 1e-3)
-        p_after, v_after, _ = reference_local_ned(FIELD_ONE, 1, t + 1e-3)
-        _, v, a = reference_local_ned(FIELD_ONE, 1, t)
+        p_before, v_before, _ = SLOT.at(t - 1e-3)
+        p_after, v_after, _ = SLOT.at(t + 1e-3)
+        _, v, a = SLOT.at(t)
         np.testing.assert_allclose((p_after - p_before) / 2e-3, v, atol=1e-6)
         np.testing.assert_allclose((v_after - v_before) / 2e-3, a, atol=1e-6)
 
@@ -40,7 +41,7 @@ def _flight(tmp_path: Path, offset_ned: np.ndarray, truth_offset_ned: np.ndarray
     lat0, lon0, alt0 = 47.0, 8.0, 400.0
     rng = np.random.default_rng(3)
     for k, t in enumerate(np.arange(-3.0, 30.0, 0.02)):
-        p, v, _ = reference_local_ned(FIELD_ONE, 1, max(t, 0.0))
+        p, v, _ = SLOT.at(max(t, 0.0))
         jitter = 0.0 if k == 0 else float(rng.uniform(0.0, 0.01))
         arrival = t0 + t + jitter
         samples.estimate.append((arrival, boot_at_t0 + t, *(p + offset_ned), *v))
