@@ -307,6 +307,10 @@ class EstimateDecoder:
         """If set, an order not after the remembered one is accepted once nothing has advanced that one for this
         long (receiver's monotonic clock): its sender is gone, or was a forger with a newer incarnation, and the
         live sender must be heard again. Safe with an ``order_bound`` that refuses orders too old for the time."""
+        self.latest_stamp: Callable[[], float] | None = None
+        """If set, the latest stamp a sender may give now (the receiver's run clock plus a bound): a sender whose
+        clock runs ahead stamps its state from the run's future, and receivers never take an age below zero, so
+        they would fly that far ahead of the leader (``sim.network.ratelimit.realtime_admission``)."""
         self._last: dict[int, tuple[int, int]] = {}
         self._accepted_at: dict[int, float] = {}
 
@@ -326,6 +330,9 @@ class EstimateDecoder:
             raise WireError("range", f"incarnation {incarnation} outside 0..{self.max_incarnation}")
         if self.max_sequence is not None and not 0 <= sequence <= self.max_sequence:
             raise WireError("range", f"sequence {sequence} outside 0..{self.max_sequence}")
+        if self.latest_stamp is not None and stamp > (latest := self.latest_stamp()):
+            raise WireError("clock", f"stamped t = {stamp:.3f} s, after the latest this receiver takes now "
+                                     f"({latest:.3f} s): the sender's clock runs ahead of the run's")
         if self.order_bound is not None:
             why = self.order_bound(incarnation, sequence)
             if why is not None:

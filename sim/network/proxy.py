@@ -37,6 +37,7 @@ from agents.bounds import Plausibility, estimate_decoder
 from agents.bus import Bus, KeySpace
 from agents.errors import WireError
 from agents.kinds import Mode
+from agents.realtime import CLOCK_OFFSET_BOUND_S
 from agents.scenario import Scenario
 from sim.network.admin import FaultAdmin, describe_edges
 from sim.network.fate import CORRUPTION_STREAM, IDEAL_FATE, corrupt_bytes, due_tick, edge_rng, fate
@@ -75,6 +76,13 @@ def load_fault_state(path: Path) -> dict[str, Any] | None:
     except FileNotFoundError:
         return None
     return state if isinstance(state, dict) else {}
+
+
+LOUD_REFUSALS = {
+    "mode": "start every process of a run with the same --mode",
+    "clock": f"CLOCK OFFSET: synchronise its host's clock; refused while over {CLOCK_OFFSET_BOUND_S} s ahead",
+}
+"""Refusals said loudly, once per node: each is a misconfigured process, not a message to count and forget."""
 
 
 @dataclass
@@ -151,10 +159,11 @@ class Proxy:
         # The same bounds as the followers': a well-formed absurd estimate is refused before it is forwarded.
         self.decoder = estimate_decoder(Plausibility(scenario, max(duration_s, scenario.timing.duration_s)),
                                         duration_s, self.observer_step_s)
-        self.rate_limit = realtime_admission(self.decoder, self.observer_step_s) if mode == Mode.REALTIME else None
+        self.rate_limit = realtime_admission(self.decoder, self.observer_step_s, self.now_s) if mode == Mode.REALTIME \
+            else None
         self.participants = set(range(0, scenario.num_followers + 1))
-        self._mode_refused: set[int] = set()
-        """Nodes refused for running in the other mode (reported once each)."""
+        self._said: set[tuple[int, str]] = set()
+        """(node, reason) of the refusals said loudly: once each (another --mode, a clock that runs ahead)."""
         self.clock = LockstepClock.for_scenario(scenario, self.total_ticks, awaited)
         # Both modes validate and route samples on Zenoh's threads as they arrive (no queue and no hand-off to
         # another thread per message). This lock serialises them (the router has several threads) with the
@@ -307,10 +316,9 @@ class Proxy:
             return "est", node, decoded
         except WireError as exc:
             self._reject(exc.reason)
-            if exc.reason == "mode" and node not in self._mode_refused:
-                # Refused, and said loudly once per node: a process started without the run's --mode.
-                self._mode_refused.add(node)
-                log.error("refusing node %d: %s (start every process of a run with the same --mode)", node, exc)
+            if exc.reason in LOUD_REFUSALS and (node, exc.reason) not in self._said:
+                self._said.add((node, exc.reason))
+                log.error("refusing node %d: %s (%s)", node, exc, LOUD_REFUSALS[exc.reason])
             return None
 
     # --------------------------------------------------------------------------------------------- loops

@@ -9,8 +9,10 @@ before they are even parsed, and counted (``rate``).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from agents.realtime import CLOCK_OFFSET_BOUND_S
 from agents.runtime import RealtimeOrder
 from agents.wire import EstimateDecoder
 
@@ -77,11 +79,15 @@ class NodeRateLimit:
         return dropped
 
 
-def realtime_admission(decoder: EstimateDecoder, step_s: float) -> NodeRateLimit:
+def realtime_admission(decoder: EstimateDecoder, step_s: float, run_clock_s: Callable[[], float]) -> NodeRateLimit:
     """What a realtime receiver of estimates admits: ``decoder``'s sequences bounded by time instead of by a
-    count (``agents.runtime.RealtimeOrder``: a flood cannot push a node's order ahead of its genuine sender),
-    and the per-node rate limit to check before decoding."""
+    count (``agents.runtime.RealtimeOrder``: a flood cannot push a node's order ahead of its genuine sender), its
+    stamps by the run's clock ``run_clock_s`` (no later than ``CLOCK_OFFSET_BOUND_S`` after its now: a sender
+    whose clock runs ahead, the leader above all, which has no delivery to correct its own clock by, would
+    have every follower fly that far ahead of the leader; refused, 'clock'), and the per-node rate limit to
+    check before decoding."""
     RealtimeOrder(step_s).apply(decoder)
+    decoder.latest_stamp = lambda: run_clock_s() + CLOCK_OFFSET_BOUND_S
     return NodeRateLimit.for_step(step_s)
 
 

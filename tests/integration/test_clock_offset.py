@@ -11,6 +11,10 @@ delivery. On main it flew 3 s ahead of the run, and its rows, carrying its own t
   with the offset, to within 50 ms, after 100 deliveries);
 - the recorder, which knows the run's t = 0, refuses every status from the future (``clock``): no row of
   follower 1 is logged at a time the run had not reached.
+
+The leader, given t = 0 three seconds early, has no delivery to measure its clock by: the proxy, on the run's
+clock, refuses its estimates stamped in the run's future and says so, rather than let the followers fly its
+xi_0 of t + 3 s.
 """
 
 from __future__ import annotations
@@ -37,24 +41,26 @@ def _iso(wall_s: float) -> str:
     return dt.datetime.fromtimestamp(wall_s, dt.UTC).isoformat().replace("+00:00", "Z")
 
 
-def test_a_follower_three_seconds_ahead_is_corrected_and_its_future_rows_refused(tmp_path: Path) -> None:
+def _run(tmp_path: Path, ahead: str) -> Path:
+    """Example 1 in realtime by hand, process ``ahead`` given a t = 0 ``OFFSET_S`` early; returns the logs."""
     router = f"tcp/127.0.0.1:{free_port()}"
     t0 = time.time() + START_IN_S
     run = f"clock{free_port()}"
 
-    def common(epoch_wall: float) -> list[str]:
+    def common(name: str) -> list[str]:
+        epoch_wall = t0 - (OFFSET_S if name == ahead else 0.0)
         return ["--scenario", "ex1", "--mode", "realtime", "--run", run, "--duration", str(DURATION_S),
                 "--epoch", _iso(epoch_wall)]
 
     logs = tmp_path / "logs"
     logs.mkdir()
     commands = {
-        "proxy": swarm_cmd("proxy", *common(t0), "--listen", router),
-        "leader": swarm_cmd("leader", *common(t0), "--router", router),
-        "recorder": swarm_cmd("recorder", *common(t0), "--router", router, "--out", str(tmp_path / "run"),
+        "proxy": swarm_cmd("proxy", *common("proxy"), "--listen", router),
+        "leader": swarm_cmd("leader", *common("leader"), "--router", router),
+        "recorder": swarm_cmd("recorder", *common("recorder"), "--router", router, "--out", str(tmp_path / "run"),
                               "--no-figures"),
-        **{f"follower{i}": swarm_cmd("agent", *common(t0 - (OFFSET_S if i == 1 else 0.0)), "--id", str(i),
-                                     "--router", router, "--mpc-phase", str(i - 1)) for i in (1, 2, 3)},
+        **{f"follower{i}": swarm_cmd("agent", *common(f"follower{i}"), "--id", str(i), "--router", router,
+                                     "--mpc-phase", str(i - 1)) for i in (1, 2, 3)},
     }
     processes: dict[str, subprocess.Popen[bytes]] = {}
     try:
@@ -70,6 +76,11 @@ def test_a_follower_three_seconds_ahead_is_corrected_and_its_future_rows_refused
             if process.poll() is None:
                 process.kill()
                 process.wait()
+    return logs
+
+
+def test_a_follower_three_seconds_ahead_is_corrected_and_its_future_rows_refused(tmp_path: Path) -> None:
+    logs = _run(tmp_path, "follower1")
     follower1 = (logs / "follower1.log").read_text()
     said = re.findall(r"CLOCK OFFSET: this process's run clock is ([0-9.]+) s ahead of", follower1)
     assert said, follower1[-3000:]  # on main: nothing measured, nothing said
@@ -83,3 +94,18 @@ def test_a_follower_three_seconds_ahead_is_corrected_and_its_future_rows_refused
     assert rows and max(float(r["t_s"]) for r in rows) > DURATION_S - 1.0
     late = [float(r["formation_error"]) for r in rows if float(r["t_s"]) >= DURATION_S - 3.0]
     assert late and max(late) < 0.5, late
+
+
+def test_a_leader_three_seconds_ahead_is_refused_by_the_proxy_and_said_so_not_followed(tmp_path: Path) -> None:
+    # The leader has no delivery to measure its clock by, and its xi_0 of t + 3 s would make every follower
+    # fly 3 s ahead of the run's leader (the age of a message is never taken below zero). The proxy, on the
+    # run's clock, refuses every estimate stamped beyond the bound, and says so once, naming the node.
+    logs = _run(tmp_path, "leader")
+    proxy = (logs / "proxy.log").read_text()
+    assert "refusing node 0" in proxy and "CLOCK OFFSET" in proxy, proxy[-3000:]
+    assert "refusing node 1" not in proxy  # the followers' clocks are the run's
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    refused = summary["messages"]["rejected_by_proxy"].get("clock", 0)
+    ticks = DURATION_S / 0.02
+    assert refused > 0.8 * ticks, summary["messages"]  # all the leader's estimates (a few may be late or lost)
+    assert all("CLOCK OFFSET" not in (logs / f"follower{i}.log").read_text() for i in (1, 2, 3))

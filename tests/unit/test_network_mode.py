@@ -53,7 +53,7 @@ def test_a_lockstep_proxy_refuses_realtime_estimates(ex1: Scenario) -> None:
     proxy, _ = _proxy(ex1, "lockstep")
     proxy.on_tx_lockstep(KEYS.tx(1), _estimate(ex1, 1, 1, tick=-1))
     assert proxy.stats.rejected == {"mode": 1}
-    assert proxy._mode_refused == {1}
+    assert proxy._said == {(1, "mode")}
 
 
 def test_a_realtime_proxy_ends_by_itself_after_the_run(ex1: Scenario) -> None:

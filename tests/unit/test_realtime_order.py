@@ -4,6 +4,7 @@ run's future is not logged: pure, the clocks are arguments."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,27 @@ def test_the_recorder_refuses_a_status_from_a_clock_ahead_of_the_runs() -> None:
     assert not recorder.take("swarm/r/status/1", payload, received_run_s=2.0)  # 3 s in the run's future
     assert recorder.rejected == {"clock": 1}
     assert recorder.take("swarm/r/status/1", payload, received_run_s=5.01)  # 10 ms after its instant
+
+
+def test_an_estimate_stamped_in_the_runs_future_is_refused_by_the_realtime_admission_and_remembers_nothing() -> None:
+    # A leader whose host clock runs 3 s ahead stamps xi_0 of t + 3 at the run's t; receivers never take an age
+    # below zero, so the followers would fly 3 s ahead of it. The proxy's admission bounds stamps by its clock.
+    from sim.network.ratelimit import CLOCK_OFFSET_BOUND_S, realtime_admission
+
+    run_now = _Wall(10.0)
+    decoder = wire.EstimateDecoder(2)
+    realtime_admission(decoder, H, run_now)
+
+    inc = int(time.time() * 1e8)  # a sender started now (the admission's sequences follow the real wall clock)
+
+    def stamped(t_s: float, seq: int) -> bytes:
+        return wire.encode_estimate(Estimate(1, t_s, np.zeros(2), np.zeros((2, 2)), np.zeros(2)), inc, seq, -1)
+
+    seq = 0
+    with pytest.raises(WireError) as refused:
+        decoder.decode(stamped(13.0, seq), 1)
+    assert refused.value.reason == "clock" and "runs ahead" in str(refused.value)
+    # Within the bound (network and scheduling jitter) it is taken; the refused one advanced no order.
+    assert decoder.decode(stamped(10.0 + CLOCK_OFFSET_BOUND_S, seq), 1).estimate.stamp_s == 10.0 + CLOCK_OFFSET_BOUND_S
+    run_now.now = 13.0  # once the run's clock is there, that stamp is fine
+    assert decoder.decode(stamped(13.0, seq + 1), 1).sequence == seq + 1
