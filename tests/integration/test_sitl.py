@@ -19,6 +19,9 @@ from pathlib import Path
 
 import pytest
 
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink's mavutil is imported
+from pymavlink import mavutil
+
 from agents.scenario import load_scenario, resolve_scenario
 from bench.sitl_tracking.metrics import follower_figures
 from sim.cli.process import t0_from_output
@@ -33,6 +36,19 @@ CASES = {
     "px4": ("field_one", "LOITER", 60.0),
     "ardupilot": ("field_ardupilot_one", "BRAKE", 120.0),
 }
+
+
+def _altitude_when_armed(tlog: Path) -> float:
+    """The vehicle's own altitude (z up, its local frame) in the last LOCAL_POSITION_NED before its first armed
+    heartbeat, from the follower's .tlog."""
+    reader = mavutil.mavlink_connection(str(tlog))
+    altitude = None
+    while (msg := reader.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT"])) is not None:
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            altitude = -float(msg.z)
+        elif msg.get_srcComponent() == 1 and msg.autopilot != 8 and msg.base_mode & 128 and altitude is not None:
+            return altitude
+    raise AssertionError(f"{tlog}: no armed heartbeat after a position")
 
 
 def _build_or_skip(autopilot: str) -> Path:
@@ -59,11 +75,13 @@ def test_a_real_autopilot_lifts_off_flies_the_formation_and_is_held_at_the_end(
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     [f] = follower_figures(out, load_scenario(resolve_scenario(template)), from_s=10.0,
                            t0_unix=t0_from_output(done.stdout))
-    if rested:
-        # The flight starts where the vehicle said it rested once offset, give or take the estimator's wander in
-        # the ~15 s to arming (PX4 SIH: -0.07 and +0.16 m measured; ArduCopter ~0.01 m). Not a sign test against
-        # z = 0: SIH's own resting offset (-0.7 to +0.5 m) can cancel 1 m of forced offset.
-        assert abs(f.take_off_altitude_m - rested[0]) <= 0.4, (f, rested)
+    # The flight starts where the vehicle said it was when armed (its own LOCAL_POSITION_NED in the .tlog), not
+    # where it rested when offset, nor at z = 0: SIH's EKF wanders at rest by up to 0.6 m in the ~20 s from the
+    # offset to arming (+0.50 and +0.61 m measured: a check against the offset-time altitude failed 2 runs in 3
+    # on correct code), and its own resting offset (-0.7 to +0.5 m) can cancel 1 m of forced offset. Within
+    # 0.25 m: the wander over the ~1 s from arming to the first decision, and the lift-off's first centimetres.
+    armed_at = _altitude_when_armed(out / "follower1.tlog")
+    assert abs(f.take_off_altitude_m - armed_at) <= 0.25, (f, armed_at, rested)
     assert f.lift_off_s is not None and f.lift_off_s <= 5.0, f
     assert f.max_tilt_until_lift_off_deg is not None and f.max_tilt_until_lift_off_deg <= 15.0, f
     assert f.lowest_below_take_off_m <= 0.3 and f.highest_above_leader_m <= 2.0, f
