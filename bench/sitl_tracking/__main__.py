@@ -247,8 +247,8 @@ def main(argv: list[str] | None = None) -> int:
             fly_simulated(case, sim_dir, args.duration, args.from_s, fly=not args.report)
         print_case(case, real, sim)
         results["cases"][name] = {"real": [f.as_dict() for f in real], "sim": [f.as_dict() for f in sim]}  # type: ignore[index]
-        if with_truth and not args.no_baseline:
-            baseline = args.out / f"{name}-px4-own.npz"
+        baseline = args.out / f"{name}-px4-own.npz"
+        if with_truth and not args.no_baseline and not (args.report and not baseline.exists()):
             scenario = load_scenario(resolve_scenario(case.scenario))
             own = own_control.own_control_figures(scenario, real[0].agent, np.load(baseline), args.from_s) \
                 if args.report else fly_baseline(case, build, params[case.autopilot], baseline, args.duration,  # type: ignore[arg-type]
