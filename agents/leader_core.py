@@ -73,13 +73,9 @@ class LeaderTrajectory:
         return state if abs(rest_s) <= 1e-12 else expm_action(self.dynamics_matrix * rest_s, state)
 
     def largest_entry(self, until_s: float) -> float:
-        """max |xi_0(t)| (largest entry) over the ticks of [0, until_s], by a pass of its own."""
-        leader = VirtualLeader(self.dynamics_matrix, self._checkpoints[0], self.observer_step_s)
-        largest = float(np.max(np.abs(leader.state)))
-        for _ in range(math.ceil(until_s / self.observer_step_s)):
-            leader.advance()
-            largest = max(largest, float(np.max(np.abs(leader.state))))
-        return largest
+        """max |xi_0(t)| (largest entry) over the ticks of [0, until_s] (a pass over them)."""
+        ticks = range(math.ceil(until_s / self.observer_step_s) + 1)
+        return max(float(np.max(np.abs(self._state_at_tick(tick)))) for tick in ticks)
 
     def _state_at_tick(self, tick: int) -> np.ndarray:
         if tick < self._leader.tick:
@@ -87,7 +83,6 @@ class LeaderTrajectory:
             self._leader.tick, self._leader.state = checkpoint * CHECKPOINT_TICKS, self._checkpoints[checkpoint]
         while self._leader.tick < tick:
             self._leader.advance()
-            if self._leader.tick % CHECKPOINT_TICKS == 0 and self._leader.tick // CHECKPOINT_TICKS == len(
-                    self._checkpoints):
+            if self._leader.tick == len(self._checkpoints) * CHECKPOINT_TICKS:
                 self._checkpoints.append(self._leader.state)
         return self._leader.state

@@ -248,11 +248,13 @@ def main(argv: list[str] | None = None) -> int:
         print_case(case, real, sim)
         results["cases"][name] = {"real": [f.as_dict() for f in real], "sim": [f.as_dict() for f in sim]}  # type: ignore[index]
         baseline = args.out / f"{name}-px4-own.npz"
-        if with_truth and not args.no_baseline and not (args.report and not baseline.exists()):
-            scenario = load_scenario(resolve_scenario(case.scenario))
-            own = own_control.own_control_figures(scenario, real[0].agent, np.load(baseline), args.from_s) \
-                if args.report else fly_baseline(case, build, params[case.autopilot], baseline, args.duration,  # type: ignore[arg-type]
-                                                 args.from_s)
+        if with_truth and not args.no_baseline and (baseline.exists() or not args.report):
+            if args.report:  # a run directory from before the baseline has none: reported without it
+                scenario = load_scenario(resolve_scenario(case.scenario))
+                own = own_control.own_control_figures(scenario, real[0].agent, np.load(baseline), args.from_s)
+            else:
+                own = fly_baseline(case, build, params[case.autopilot], baseline,  # type: ignore[arg-type]
+                                   args.duration, args.from_s)
             print_baseline(real[0], own)
             results["cases"][name]["px4_own_control"] = own.as_dict()  # type: ignore[index]
     start_autopilots = args.start_autopilots if args.start_autopilots is not None else \

@@ -13,7 +13,6 @@ so a resting estimate that is off (SIH's EKF reads -0.7 to +0.5 m at rest) count
 
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -37,7 +36,6 @@ PRE_STREAM_S = 2.0
 USE_POSITION_VELOCITY_ACCELERATION = 0b0000_1000_0000_0000  # type_mask: ignore only the yaw rate
 HIL_STATE_QUATERNION_ID = 115
 LOCAL_POSITION_NED_ID = 32
-EARTH_RADIUS_M = 6378137.0
 
 
 @dataclass
@@ -188,10 +186,9 @@ def own_control_figures(scenario: Scenario, agent_id: int, saved: Any, from_s: f
     truth = saved["truth"]
     if len(truth) and np.any(truth[:, 0] < t0):
         # HIL_STATE_QUATERNION carries no stamp on SIH: its arrival less the estimate's median latency.
-        rest = truth[truth[:, 0] < t0][-1]
-        north = np.radians(truth[:, 1] - rest[1]) * EARTH_RADIUS_M
-        east = np.radians(truth[:, 2] - rest[2]) * EARTH_RADIUS_M * math.cos(math.radians(rest[1]))
-        states = np.column_stack([north, east, -(truth[:, 3] - rest[3]), truth[:, 4:7]])
+        rest = tuple(truth[truth[:, 0] < t0][-1, 1:4])
+        positions = np.array([frames.ned_offset_m(tuple(row), rest) for row in truth[:, 1:4]])
+        states = np.column_stack([positions, truth[:, 4:7]])
         err_truth = _errors(scenario, agent_id, truth[:, 0] - latency - t0, states, from_s)
     return OwnControlFigures(
         agent=agent_id, median_error_estimate_m=float(np.median(np.linalg.norm(err_estimate, axis=1))),

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from agents.scenario import load_scenario
-from bench.sitl_tracking.own_control import EARTH_RADIUS_M, Samples, SlotReference, own_control_figures
+from bench.sitl_tracking.own_control import Samples, SlotReference, own_control_figures
+from bridge.frames import EARTH_RADIUS_M
 
 ROOT = Path(__file__).resolve().parents[2]
 FIELD_ONE = load_scenario(ROOT / "deploy" / "scenarios" / "field_one.toml")
