@@ -235,6 +235,8 @@ class Arrival:
     stamp_age_s: float | None
     """How old the sample's Zenoh timestamp was at receipt, on the stamping clock (``StampClocks``); None if the
     sample had no timestamp (a router with ``timestamping`` off)."""
+    stamp_wall_s: float | None = None
+    """The Zenoh timestamp itself: the stamping clock's wall time (s since 1970; the router's clock)."""
 
     @property
     def stamped_monotonic_s(self) -> float | None:
@@ -327,12 +329,12 @@ class Bus:
             try:
                 stamp = sample.timestamp
                 if stamp is None:
-                    age_s = None
+                    age_s = stamp_s = None
                 else:
+                    stamp_s = stamp.get_time_as_ntp64().as_secs_f64()
                     with lock:  # a router session's callbacks may run on several of Zenoh's threads
-                        age_s = clocks.age_s(bytes(stamp.get_id()), stamp.get_time_as_ntp64().as_secs_f64(),
-                                             received_wall_s)
-                callback(str(sample.key_expr), sample.payload.to_bytes(), Arrival(received_s, age_s))
+                        age_s = clocks.age_s(bytes(stamp.get_id()), stamp_s, received_wall_s)
+                callback(str(sample.key_expr), sample.payload.to_bytes(), Arrival(received_s, age_s, stamp_s))
             except Exception:  # a callback must never take Zenoh's thread down
                 log.exception("subscriber callback failed on %s", sample.key_expr)
 

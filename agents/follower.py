@@ -40,8 +40,6 @@ from agents.mpc import ControlDecision
 from agents.observer import NeighbourEstimate
 from agents.participant import LockstepParticipant, RealtimeTicker
 from agents.realtime import (
-    CLOCK_OFFSET_BOUND_S,
-    ClockOffset,
     catch_up_steps,
     deadline_missed,
     first_mpc_instant,
@@ -49,6 +47,7 @@ from agents.realtime import (
     mpc_due,
     undecided_until,
 )
+from agents.run_clock import RunClock
 from agents.runtime import ARM_LEAD_S, RealtimeOrder, RunSettings, StopFlag, incarnation, realtime_epoch
 from agents.scenario import LEADER_ID
 from agents.vehicle_link import VehicleLink
@@ -82,10 +81,14 @@ class Follower:
         self.plausibility = Plausibility(core.scenario, max(settings.duration_s, core.scenario.timing.duration_s))
         """What a neighbour's estimate and edge weight may be (``agents.bounds``)."""
         self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.observer_step_s)
+        self._clock = RunClock(settings.mode == Mode.REALTIME and settings.routing == "direct")
+        """Realtime: this process's run clock against the run's, the proxy's or the router's (``agents.run_clock``)."""
         self.order = RealtimeOrder(core.observer_step_s) if settings.mode == Mode.REALTIME else None
         """Realtime: sequence numbers follow time, and so do the bounds on the neighbours' (``RealtimeOrder``)."""
         if self.order is not None:
             self.order.apply(self.decoder)
+            if settings.routing == "direct":
+                self.decoder.latest_stamp = self._clock.latest_stamp
         self._max_lead_s = (self.observer_step_s + core.scenario.mpc.time_budget_s) \
             if settings.routing == "direct" else math.inf
         """How long before the router's timestamp a neighbour's stamp may be (``message_age_s``): direct links,
@@ -99,7 +102,6 @@ class Follower:
         self.missed_deadlines = 0
         self.superseded = 0
         self.fallbacks = 0
-        self.clock_corrections = 0
         """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
         self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.observer_step_s, stop,
@@ -110,8 +112,6 @@ class Follower:
         self._latest: dict[int, tuple[wire.WireEstimate, float, Arrival]] = {}
         """Realtime: the newest *validated* delivery per in-neighbour (estimate, weight), filled on Zenoh's thread."""
         self._latest_lock = threading.Lock()
-        self._clock = ClockOffset()
-        """Realtime: this process's run clock against the proxy's forwarding times (``agents.realtime``)."""
         self._inbox_counts: dict[str | None, int] = {}
         """Realtime: what the callback saw since the loop last looked, counted (None: accepted, else by reason)."""
         self._alive: set[str] = set()
@@ -185,9 +185,11 @@ class Follower:
     def _control(self, tick: int, t_s: float, instant_s: float | None = None) -> None:
         """Measure, decide, command, report. ``instant_s`` (realtime): the MPC instant this decision is due at;
         a decision issued later than it + delta counts as a missed deadline, in this decision's own status."""
-        # Realtime: the state at t_k on this host's clock, not at whenever the last sample came (bridge/sample_time).
+        # Realtime: the state at t_k on this host's clock, not at whenever the last sample came (the link says when
+        # it was taken; agents.state_prediction moves it).
         realtime = self.settings.mode == Mode.REALTIME and self.settings.epoch is not None
-        state = self.link.state(self.settings.epoch + t_s if realtime else None)
+        sample = self.link.sample()
+        state = None if sample is None else self.core.state_at(sample, self.settings.epoch + t_s if realtime else None)
         if state is None or not np.all(np.isfinite(state)):
             log.warning("t=%.2f: no fresh vehicle state: holding the last command", t_s)
             # Still say so: the status table must show a lost vehicle, not the last good row.
@@ -343,23 +345,27 @@ class Follower:
                     if source is not None and source != self.id:
                         self._inbox_counts["source"] = self._inbox_counts.get("source", 0) + 1
                     return
+                self._clock.before(arrival)  # direct links: the router's time bounds the stamp
                 try:
                     message, weight, forward_s = self._validate(source, payload)
                 except WireError as exc:
                     self._inbox_counts[exc.reason] = self._inbox_counts.get(exc.reason, 0) + 1
+                    if exc.reason == "clock":
+                        self._clock.refused(source, str(exc))
                     return
                 self._inbox_counts[None] = self._inbox_counts.get(None, 0) + 1
                 if source in self._latest:
                     self.superseded += 1  # a newer message came before the loop read this one: not an error
                 self._latest[source] = (message, weight, arrival)
-                if forward_s is not None and self.settings.epoch is not None:
-                    self._clock.add(arrival.monotonic_s - self.settings.epoch, forward_s)
+                self._clock.accepted(arrival, forward_s)
 
         pattern = self.keys.tx("*") if self.settings.routing == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe_timed(pattern, on_delivery)
         epoch = realtime_epoch(self.settings, self.bus, self.stop)  # alive (ready): the launcher may now fix it
         if epoch is None or not self._arm_for(epoch):
             return self.stop.reason
+        with self._latest_lock:
+            self._clock.start(epoch)
         self.settings = replace(self.settings, epoch=epoch)
         h, per_mpc = self.observer_step_s, self.ticks_per_mpc
         phase = self.settings.mpc_phase_ticks  # MPC instants at ticks m P + phase (RunSettings)
@@ -380,11 +386,14 @@ class Follower:
                     self.rejected[reason] = self.rejected.get(reason, 0) + count
             for source, (message, weight, arrival) in fresh.items():
                 self._hold(source, message, weight, arrival)
-            shift_s = self._clock_correction()
+            with self._latest_lock:
+                shift_s = self._clock.correction()
             if shift_s is not None:
                 # On the run's clock from here: t = 0 moved by the offset, the loop goes on from the run's now.
                 last_stepped = ticker.rebase(shift_s)
                 self.settings = replace(self.settings, epoch=ticker.epoch)
+                with self._latest_lock:
+                    self._clock.rebase(ticker.epoch)  # deliveries measured on the old clock are forgotten
                 next_instant = first_mpc_instant(last_stepped - phase, per_mpc)
                 continue
             if last_stepped is not None:
@@ -408,21 +417,6 @@ class Follower:
             self.missed_deadlines += undecided_until(ticker.end_tick - phase, next_instant, per_mpc)
         self._report_counters(min(ticker.t_s, self.settings.duration_s))
         return self.stop.reason
-
-    def _clock_correction(self) -> float | None:
-        """Realtime: the correction of this process's t = 0 if its run clock is off the run's (the proxy's) by
-        more than ``CLOCK_OFFSET_BOUND_S`` (said loudly), else None."""
-        with self._latest_lock:
-            offset_s = self._clock.offset_s()
-        if offset_s is None or abs(offset_s) <= CLOCK_OFFSET_BOUND_S:
-            return None
-        self.clock_corrections += 1
-        log.error("CLOCK OFFSET: this process's run clock is %.3f s %s the run's (the proxy's forwarding times; "
-                  "bound %.2f s): correcting its t = 0 by it (synchronise this host's clock: chrony, PTP)",
-                  abs(offset_s), "ahead of" if offset_s > 0 else "behind", CLOCK_OFFSET_BOUND_S)
-        with self._latest_lock:
-            self._clock = ClockOffset()  # deliveries measured on the old clock
-        return offset_s
 
     def _report_counters(self, t_s: float) -> None:
         """The final counters (``counters`` on status/<i>): what changed after the last status reaches the recorder."""

@@ -22,6 +22,7 @@ from agents.models import UavTranslationalModel
 from agents.mpc import ControlDecision, FormationMpc
 from agents.observer import NeighbourEstimate, ObserverState, leader_prediction, message_age_s, observer_step
 from agents.scenario import LEADER_ID, Scenario
+from agents.state_prediction import TimedState, predicted_state
 from agents.tracking import DisturbanceTracker, from_options
 
 RESTING_TILT_RAD = 0.05
@@ -77,7 +78,9 @@ class FollowerCore:
         self.tracker = DisturbanceTracker(self.spec.model(), tracking, scenario.timing.mpc_period_s) \
             if tracking.active else None
         """Offset-free control and setpoint delay compensation (``agents.tracking``), when the scenario asks."""
-        model = self.spec.model()
+        model = self._model = self.spec.model()
+        self.position_dim = model.output_dim
+        """n: x_{i,1}, the follower's position (the first n entries of x_i)."""
         self._uav_model = model if isinstance(model, UavTranslationalModel) else None
         self._mpc = mpc if mpc is not None or observers_only else FormationMpc(
             self.spec, scenario.timing, scenario.mpc, min_altitude_m=scenario.mpc.min_altitude_m,
@@ -171,6 +174,12 @@ class FollowerCore:
             # Only values nothing genuine produces get here (received values are bounded first): keep the
             # estimates as they were rather than hand NaN to the MPC, and count it.
             self.observer_guards += 1
+
+    def state_at(self, sample: TimedState, at_s: float | None) -> np.ndarray | None:
+        """x_i at the MPC instant ``at_s`` (this host's monotonic time) from the link's sample, moved there with
+        this follower's own model under the command the link streams (``agents.state_prediction``); None if the
+        sample is too far from it."""
+        return predicted_state(sample, at_s, self._model.highest_derivative, order=self._model.order)
 
     def decide(self, state: np.ndarray) -> ControlDecision:
         """The MPC decision at an MPC instant from the measured state x_i (the lift-off's input while lifting)."""

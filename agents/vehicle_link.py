@@ -16,6 +16,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.state_prediction import TimedState
+
 
 class VehicleLink(Protocol):
     """What a follower needs from its vehicle."""
@@ -36,12 +38,11 @@ class VehicleLink(Protocol):
     def tick(self, t_s: float) -> None:
         """Advance to simulated time t_s (lockstep) under the held command; a no-op bookkeeping call otherwise."""
 
-    def state(self, at_s: float | None = None) -> np.ndarray | None:
-        """The measured state x_i (r*n,) in the paper's frame, or None if none is fresh.
-
-        ``at_s`` (realtime): this host's monotonic time the state is wanted at, the MPC instant. A link whose
-        measurements are taken at known times moves the latest one there (the MAVLink bridge); one that is
-        advanced to the instant by ``tick`` ignores it (the in-process plant)."""
+    def sample(self) -> TimedState | None:
+        """The latest measured state x_i (r*n,) in the paper's frame, with when it was taken and the command in
+        force, or None if none is fresh. The link measures; the follower moves it to its MPC instant
+        (``agents.state_prediction``). A link advanced to the instant by ``tick`` (the in-process plant, a
+        lockstep vehicle) gives no time: its state is the instant's."""
 
     def command(self, u: np.ndarray) -> None:
         """Hold u (m,) from now on, until the next call; the link keeps it applied (or streamed)."""

@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+from agents.kinds import Mode
 from sim.cli.process import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +75,7 @@ def stalls(out: Path) -> dict[int, int]:
 
 def fly(scenario: Path, profile: str, duration_s: float, from_s: float, out: Path) -> dict[str, object]:
     """One realtime swarm; returns its per-follower medians, fallbacks and wall time."""
-    command = [*SWARM, "up", str(scenario), "--mode", "realtime", "--duration", str(duration_s),
+    command = [*SWARM, "up", str(scenario), "--mode", Mode.REALTIME, "--duration", str(duration_s),
                "--vehicle-profile", profile, "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_port()}",
                "--quiet", "--no-gcs"]
     started, load_before = time.monotonic(), os.getloadavg()[0]

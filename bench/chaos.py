@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.bus import Bus, KeySpace
+from agents.kinds import Mode
 from bench.attacks import ATTACKS, Sender, Target
 from bench.chaos_long import (
     SOAK_STOP_BEFORE_END_S,
@@ -238,7 +239,7 @@ def _run_case(case: Case, cfg: argparse.Namespace, out: Path) -> dict[str, Any]:
     endpoint, run_id = f"tcp/127.0.0.1:{port}", f"chaos-{case.name}-{os.getpid()}"
     duration = case.duration_s if case.duration_s is not None else cfg.duration
     at = case.at_s if case.at_s is not None else cfg.at
-    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(duration),
+    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", Mode.REALTIME, "--duration", str(duration),
             "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs",
             *(["--insecure"] if case.insecure else [])]
     log_path = cfg.out / f"{case.name}.out"

@@ -31,6 +31,7 @@ from typing import Any
 import msgpack
 
 from agents.bus import Bus
+from agents.kinds import Mode
 from bench.attacks import ATTACK_S, Sender, Target, _session
 from sim.cli.process import free_port
 from sim.cli.rundir import unix_socket_path
@@ -159,7 +160,7 @@ def _digests(target: Target) -> str:
 
 def shared_out(target: Target, stop: threading.Event) -> dict[str, Any]:
     before = _digests(target)
-    second = _swarm("up", "ex2", "--mode", "realtime", "--out", str(target.out), "--quiet", "--no-gcs",
+    second = _swarm("up", "ex2", "--mode", Mode.REALTIME, "--out", str(target.out), "--quiet", "--no-gcs",
                     "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "5", timeout_s=120)
     lines = second.stderr.strip().splitlines()
     return {"second_exit": second.returncode, "second_said": lines[-1][-160:] if lines else "",

@@ -58,6 +58,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.kinds import Autopilot
+
 G_MPS2 = 9.80665  # PX4's and ArduPilot's CONSTANTS_ONE_G / GRAVITY_MSS
 PX4_OFFBOARD = 6 << 16
 ARDUCOPTER_GUIDED_NOGPS = 20
@@ -94,8 +96,7 @@ class Recording:
     """Arrival time of the tlog's first frame [s, Unix] (``--rest`` is relative to it)."""
     flown: list[tuple[float, float]]
     """Intervals [start, end) armed in the offboard mode with setpoints arriving."""
-    autopilot: str
-    """'px4' or 'ardupilot' (from the HEARTBEAT)."""
+    autopilot: Autopilot
 
 
 def quat_to_euler(q: np.ndarray) -> tuple[float, float, float]:
@@ -142,7 +143,7 @@ def read_recording(path: str) -> Recording:
     pos: list[tuple[float, int, float, float, float]] = []
     beats: list[tuple[float, bool]] = []
     armed_beats: list[tuple[float, bool]] = []
-    autopilot = "px4"
+    autopilot = Autopilot.PX4
     t0: float | None = None
     while True:
         msg = log.recv_match()
@@ -161,7 +162,7 @@ def read_recording(path: str) -> Recording:
             pos.append((t, int(msg.time_boot_ms), msg.vx, msg.vy, msg.vz, msg.x, msg.y, msg.z))
         elif not sent and kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != 6:
             if msg.autopilot == 3:  # MAV_AUTOPILOT_ARDUPILOTMEGA
-                autopilot = "ardupilot"
+                autopilot = Autopilot.ARDUPILOT
                 flying = msg.custom_mode == ARDUCOPTER_GUIDED_NOGPS
             else:
                 flying = msg.custom_mode == PX4_OFFBOARD
@@ -318,7 +319,7 @@ def hover_thrust(rec: Recording, thrust_delay_s: float) -> HoverFit:
         a_down = (np.interp(t + 0.1, t, vd) - np.interp(t - 0.1, t, vd)) / 0.2
         keep = (t > t[0] + 0.2) & (t < t[-1] - 0.2)
         # ArduCopter's angle boost divides the thrust by the actual cos(tilt): its vertical part is u itself
-        tilt_factor = 1.0 if rec.autopilot == "ardupilot" else np.cos(roll) * np.cos(pitch)
+        tilt_factor = 1.0 if rec.autopilot == Autopilot.ARDUPILOT else np.cos(roll) * np.cos(pitch)
         xs.append((u * tilt_factor)[keep])
         vs.append(vd[keep])
         ys.append(G_MPS2 - a_down[keep])
@@ -374,7 +375,7 @@ def horizontal_drag(rec: Recording, hover_thrust_n: float, thrust_delay_s: float
             # body down axis in NED, north and east components (ZYX Euler)
             cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
             body_z = cy * sp * cr + sy * sr if axis == 0 else sy * sp * cr - cy * sr
-            if rec.autopilot == "ardupilot":
+            if rec.autopilot == Autopilot.ARDUPILOT:
                 u = u / np.maximum(0.1, cr * cp)  # boosted by the actual tilt
             thrust_acc = -G_MPS2 * u / hover_thrust_n * body_z
             keep = (t > t[0] + 0.2) & (t < t[-1] - 0.2)
@@ -576,10 +577,8 @@ def main(argv: list[str] | None = None) -> int:
             for axes, name in (((0,), "roll"), ((1,), "pitch"), ((2,), "yaw"), ((0, 1), "roll+pitch")):
                 fit = fit_axis(rec, axes)
                 fits.append(fit)
-                print(
-                    f"  {name:10s}: delay {fit.delay_s * 1e3:5.0f} ms, lag tau {fit.lag_s * 1e3:5.0f} ms, rms "
-                    f"{math.degrees(fit.rms_rad):.3f} deg (ideal response: {math.degrees(fit.ideal_rms_rad):.3f} deg)"
-                )
+                print(f"  {name:10s}: delay {fit.delay_s * 1e3:5.0f} ms, lag tau {fit.lag_s * 1e3:5.0f} ms, rms "
+                      f"{math.degrees(fit.rms_rad):.3f} deg (ideal: {math.degrees(fit.ideal_rms_rad):.3f} deg)")
             delay = fits[3].delay_s
         if rec.flown:
             (own_delay, own_rms), at_attitude = thrust_delay(rec), thrust_delay(rec, np.array([delay]))[1]

@@ -28,12 +28,12 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from agents.errors import SwarmError, VehicleLost
+from agents.state_prediction import TimedState
 from bridge import frames
 from bridge._mavlink import mavutil
 from bridge.envelope import SafetyEnvelope
@@ -47,7 +47,7 @@ from bridge.recovery import Recovery
 from bridge.settings import CommandRejected, HandshakeTimeout, LinkConfigError, LinkSettings, LinkSetupError
 from bridge.stream import SetpointStream
 from bridge.sync import LinkSync, Workers
-from bridge.telemetry import Telemetry, VehicleView, moved_state, neutral_setpoint
+from bridge.telemetry import Telemetry, VehicleView, neutral_setpoint
 from bridge.transport import MavlinkTransport
 
 _LOG = logging.getLogger(__name__)
@@ -86,11 +86,8 @@ class MavlinkVehicleLink:
         /,
         *,
         logger: logging.Logger | None = None,
-        acceleration: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
         **fields_: Any,
     ) -> None:
-        """``acceleration(x, u)``: the follower model's x_i'' in the paper's frame (the MPC's own model). With it,
-        realtime ``state(at_s)`` moves the velocity too, under the held command; without, the velocity is held."""
         if settings is None:
             settings = LinkSettings(**fields_)
         elif fields_:
@@ -133,7 +130,6 @@ class MavlinkVehicleLink:
         self._hover_thrust: float | None = settings.hover_thrust
         self._hover_thrust_source = "configuration" if settings.hover_thrust is not None else "unknown"
         self._tilt_compensation = bool(settings.angle_boost_compensation)
-        self._acceleration = acceleration
         self._take_off_altitude: float | None = None
 
     # ------------------------------------------------------------------------------------------------ public
@@ -284,29 +280,29 @@ class MavlinkVehicleLink:
                     f"{self.settings.lockstep_timeout_s} s (last stamp seen: {seen})"
                 )
 
-    def state(self, at_s: float | None = None) -> np.ndarray | None:
-        """The follower state x_i (6,) = [position (m); velocity (m/s)] in NWU, or None if none is fresh.
+    def sample(self) -> TimedState | None:
+        """The latest state x_i (6,) = [position (m); velocity (m/s)] in NWU, when it was taken and the command
+        streamed since (``agents.vehicle_link.VehicleLink``), or None if none is fresh or the vehicle is lost.
 
-        Realtime: fresh = LOCAL_POSITION_NED received within ``state_max_age_s``. With ``at_s`` (this host's
-        monotonic time, the MPC instant) and ``align_state``, the sample is moved from when the vehicle took it
-        to ``at_s`` (``bridge.sample_time``; the velocity with ``acceleration`` under the held command); None if
-        that is more than ``state_max_age_s`` away. Lockstep: the state of the last stamped telemetry (``at_s``
-        is ignored: the stamp is the instant). None while the vehicle is lost.
+        Realtime: fresh = LOCAL_POSITION_NED received within ``state_max_age_s``; taken = its ``time_boot_ms`` on
+        this host's monotonic clock (``bridge.sample_time``), None with ``align_state`` off. Lockstep: the last
+        stamped telemetry, untimed (its stamp is the tick).
         """
         s = self.settings
         with self._lock:
             if self._telemetry.state_nwu is None or self._health.lost:
                 return None
+            held = None if self._stream.held_input is None else self._stream.held_input.copy()
             if s.lockstep:
-                return self._telemetry.state_nwu.copy()
-            found = self._telemetry.realtime_state(
-                time.monotonic(), at_s, max_age_s=s.state_max_age_s, align=s.align_state
-            )
-            held = self._stream.held_input
-        if found is None or isinstance(found, np.ndarray):
-            return found
-        # The model's acceleration under the command flown since the sample: outside the lock (follower code).
-        return moved_state(found, held, self._acceleration)
+                return TimedState(self._telemetry.state_nwu.copy(), None, held)
+            found = self._telemetry.realtime_state(time.monotonic(), max_age_s=s.state_max_age_s,
+                                                   timed=s.align_state)
+        return None if found is None else TimedState(found[0], found[1], held)
+
+    def state(self) -> np.ndarray | None:
+        """The latest state of ``sample`` as it was measured (for tools and tests: the follower uses ``sample``)."""
+        found = self.sample()
+        return None if found is None else found.state
 
     def command(self, u: np.ndarray) -> None:
         """Hold u (4,) = [u_F (N), phi, theta, psi (rad)] from now on and send it at once.

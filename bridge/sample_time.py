@@ -1,4 +1,4 @@
-"""When a telemetry sample was taken, on this host's clock, and the follower state moved to the MPC instant.
+"""When a telemetry sample was taken, on this host's clock (the follower moves it to its MPC instant).
 
 An autopilot stamps LOCAL_POSITION_NED with its own clock (``time_boot_ms``, the estimate's time). PX4 sends it
 at 30 Hz on an onboard link, so the newest sample is up to 33 ms old when a follower measures x_i(t_k); at
@@ -11,15 +11,13 @@ error 2.8-3.3e-2 for one follower with the sample as it is, 2.4e-3 with it moved
 input): moving only the position left five followers at 2.8e-3 to 2.0e-2 (docs/architecture.md, "Time").
 
 This module is pure: no I/O, no clock reads. ``SampleClock`` maps the vehicle's stamps to this host's monotonic
-clock, and ``state_at`` moves a sample to the instant the MPC decides for.
+clock; ``agents.state_prediction`` moves a sample to the instant the MPC decides for, with the follower's model.
 """
 
 from __future__ import annotations
 
 import collections
 import math
-
-import numpy as np
 
 OFFSET_WINDOW = 150
 """Samples the clock offset is the minimum over (5 s of LOCAL_POSITION_NED at 30 Hz): long enough that one
@@ -59,25 +57,4 @@ class SampleClock:
         self._last_stamp_s = -math.inf
 
 
-def state_at(state: np.ndarray, sample_s: float, at_s: float, acceleration: np.ndarray | None = None,
-             order: int = 2) -> np.ndarray:
-    """x_i at ``at_s`` from a sample of x_i = [position; velocity] taken at ``sample_s`` (eq. 1 with r = 2).
-
-    With ``acceleration`` (the model's x_i'' under the held input, constant over the move: exact for Example 2's
-    UAV, whose acceleration depends on the input only) position += v dt + a dt^2 / 2 and velocity += a dt;
-    without it the velocity is held, off by |a| dt (~1e-2 m/s at 0.3 m/s^2 and 33 ms). Works backwards too (a
-    sample newer than the instant).
-    """
-    if order != 2:
-        raise ValueError(f"only states [position; velocity] (order 2) can be moved in time, got order {order}")
-    n = state.shape[0] // 2
-    dt = at_s - sample_s
-    moved = np.array(state, dtype=float, copy=True)
-    moved[:n] += moved[n:] * dt
-    if acceleration is not None:
-        moved[:n] += 0.5 * acceleration * dt * dt
-        moved[n:] += acceleration * dt
-    return moved
-
-
-__all__ = ["OFFSET_WINDOW", "SampleClock", "state_at"]
+__all__ = ["OFFSET_WINDOW", "SampleClock"]

@@ -7,7 +7,6 @@ in), under the link's lock; nothing here reads a clock or does I/O. Frame conver
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +16,7 @@ from bridge import frames
 from bridge._mavlink import mavutil
 from bridge.consistency import VelocityConsistency
 from bridge.profiles import FlightMode
-from bridge.sample_time import SampleClock, state_at
+from bridge.sample_time import SampleClock
 
 _MAV = mavutil.mavlink
 
@@ -159,42 +158,16 @@ class Telemetry:
         return self.received_s is not None and since_s is not None and self.received_s > since_s
 
     def realtime_state(
-        self,
-        now_s: float,
-        at_s: float | None,
-        *,
-        max_age_s: float,
-        align: bool,
-    ) -> tuple[np.ndarray, float, float] | np.ndarray | None:
-        """Realtime: the state to hand over, or what moving it to ``at_s`` needs.
-
-        None if there is no sample, it arrived more than ``max_age_s`` before ``now_s``, or ``at_s`` is more than
-        ``max_age_s`` from when it was taken. A copy of the sample if ``at_s`` is None or ``align`` is off.
-        Otherwise (sample, sample time, at_s) for `moved_state`, which runs the follower's model outside the lock.
-        """
+        self, now_s: float, *, max_age_s: float, timed: bool
+    ) -> tuple[np.ndarray, float | None] | None:
+        """Realtime: (a copy of the sample, when it was taken on this host's monotonic clock), or None if there is
+        no sample or it arrived more than ``max_age_s`` before ``now_s``. The time is None unless ``timed``."""
         if self.state_nwu is None or self.received_s is None or self.stamp_ms is None:
             return None
         if now_s - self.received_s > max_age_s:
             return None
-        if at_s is None or not align:
-            return self.state_nwu.copy()
-        sample_s = self._sample_clock.local(self.stamp_ms / 1000.0)
-        assert sample_s is not None  # the sample itself went into the clock
-        if abs(at_s - sample_s) > max_age_s:
-            return None
-        return self.state_nwu, sample_s, at_s
-
-
-def moved_state(
-    sample: tuple[np.ndarray, float, float],
-    held_input: np.ndarray | None,
-    acceleration: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
-) -> np.ndarray:
-    """The sample moved to the instant (`bridge.sample_time.state_at`), the velocity with the follower model's
-    ``acceleration(x, u)`` under the held command if both are known, else held."""
-    state, sample_s, at_s = sample
-    accel = None if acceleration is None or held_input is None else acceleration(state, held_input)
-    return state_at(state, sample_s, at_s, None if accel is None else np.asarray(accel, float))
+        taken_s = self._sample_clock.local(self.stamp_ms / 1000.0) if timed else None
+        return self.state_nwu.copy(), taken_s
 
 
 def neutral_setpoint(
@@ -213,5 +186,5 @@ def neutral_setpoint(
     return frames.level_hover_setpoint(hover, yaw_paper_rad)
 
 
-__all__ = ["Telemetry", "VehicleView", "moved_state", "neutral_setpoint"]
+__all__ = ["Telemetry", "VehicleView", "neutral_setpoint"]
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import bench.ceilings
+from agents.kinds import Mode
 from bench.swarm.machine import read_cpu_s
 from sim.cli.process import free_port
 
@@ -199,7 +200,7 @@ def measure_product_lockstep(ticks: int) -> dict[str, Any]:
     duration_s = ticks * EX2_STEP_S
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            run = run_swarm_up("ex2", Path(tmp) / "up", ["--mode", "lockstep", "--duration", repr(duration_s),
+            run = run_swarm_up("ex2", Path(tmp) / "up", ["--mode", Mode.LOCKSTEP, "--duration", repr(duration_s),
                                                          "--vehicles", "plant"], timeout_s=600)
         finally:
             PROCS.stop_all()

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import random
 import time
 from typing import Any
 
+from agents.kinds import Autopilot
 from bench.fuzz.core import SPECIAL_FLOATS, Mutator, SurfaceReport, finite_tree
 
 # ------------------------------------------------------------------------------------------------ MAVLink
@@ -355,7 +357,7 @@ def fuzz_vehicle_param_set(rng: random.Random, n: int, report: SurfaceReport) ->
         vehicle_log.removeHandler(captured)
 
 
-def _bridge_link(autopilot: str, key: bytes | None) -> Any:
+def _bridge_link(autopilot: Autopilot, key: bytes | None) -> Any:
     """A bridge link whose transport parses bytes handed to it (no socket), pymavlink's parser as open() sets it."""
     from types import SimpleNamespace
 
@@ -377,9 +379,9 @@ def fuzz_bridge(rng: random.Random, n: int, report: SurfaceReport) -> None:
     """The bridge's parser (MavlinkTransport._ingest) and message handling (LinkIO._handle): PX4, ArduPilot, signed."""
     key = bytes(range(32, 64))
     m = Mutator(rng)
-    links = [(_bridge_link("px4", None), FrameMaker(rng, (176, 400, 511, 512))),
-             (_bridge_link("ardupilot", None), FrameMaker(rng, (176, 400, 511, 512))),
-             (_bridge_link("px4", key), FrameMaker(rng, (176, 400, 511, 512), key))]
+    links = [(_bridge_link(Autopilot.PX4, None), FrameMaker(rng, (176, 400, 511, 512))),
+             (_bridge_link(Autopilot.ARDUPILOT, None), FrameMaker(rng, (176, 400, 511, 512))),
+             (_bridge_link(Autopilot.PX4, key), FrameMaker(rng, (176, 400, 511, 512), key))]
     for link, maker in links:  # the autopilot's heartbeat: the link knows its vehicle from then on
         hb = maker.mavlink2.MAVLink_heartbeat_message(2, 12, 1 | 128, 6 << 16, 4, 3)
         link._io._handle(link._p.transport._ingest(bytes(hb.pack(maker.autopilot)), datagram=True, address=None))
@@ -392,14 +394,15 @@ def fuzz_bridge(rng: random.Random, n: int, report: SurfaceReport) -> None:
         try:
             messages = p.transport._ingest(data, datagram=True, address=None)
             link._io._handle(messages)
-            state = link.state()  # what the follower reads, and what the launcher shows
+            sample = link.sample()  # what the follower reads, and what the launcher shows
+            state = None if sample is None else dataclasses.astuple(sample)
             link.status()
         except Exception as exc:
             report.fail(f"(link {k % 3}: px4, ardupilot, signed) transport._ingest(bytes.fromhex({data.hex()!r}), "
-                        "datagram=True, address=None), then LinkIO._handle, state() and status()", exc)
+                        "datagram=True, address=None), then LinkIO._handle, sample() and status()", exc)
             continue
         if not finite_tree(state):
-            report.non_finite["bridge state()"] += 1
+            report.non_finite["bridge sample()"] += 1
         after = collections.Counter(p.transport.counters()) + collections.Counter({"malformed": p.counts["malformed"]})
         report.accepted += len(messages)
         report.rejections.update(after - before)

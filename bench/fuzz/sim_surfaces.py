@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.errors import ScenarioError
+from agents.kinds import Mode
 from agents.scenario import BUILTIN_SCENARIO_DIR, Scenario, load_scenario, parse_scenario
 from bench.fuzz.core import Mutator, SurfaceReport, builtin, finite_tree, variant
 from bench.fuzz.decoders import counters_map, status_map
@@ -95,7 +96,7 @@ def fuzz_recorder(rng: random.Random, n: int, report: SurfaceReport, batch: int 
         out = Path(tmp)
         for start in range(0, n, batch):
             # Streamed to ``out`` as `swarm recorder` does (rows go out, and fail, as they are taken).
-            recorder = Recorder(scenario, 1, rng.choice(("lockstep", "realtime")), out=out)
+            recorder = Recorder(scenario, 1, rng.choice((Mode.LOCKSTEP, Mode.REALTIME)), out=out)
             taken: list[tuple[str, bytes]] = []
             for k in range(min(batch, n - start)):
                 key, data = _results_input(rng, m, k * scenario.timing.duration_s / batch)

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from agents.kinds import Mode
 from bench.attacks import insider_lie
 from bench.chaos import _attack, run_with_damage
 from sim.cli.process import free_port
@@ -33,7 +34,7 @@ def run_swarm_lie(scenario: str, kind: str, size: float, out: Path, *, at_s: flo
     """One realtime ``swarm up scenario`` with lie ``kind`` of ``size`` from ``at_s``; the judged result."""
     port = free_port()
     endpoint, run_id = f"tcp/127.0.0.1:{port}", f"insider-{kind}-{os.getpid()}"
-    argv = [sys.executable, "-m", "sim.cli", "up", scenario, "--mode", "realtime", "--duration", str(duration_s),
+    argv = [sys.executable, "-m", "sim.cli", "up", scenario, "--mode", Mode.REALTIME, "--duration", str(duration_s),
             "--out", str(out), "--listen", endpoint, "--run", run_id, "--quiet", "--no-gcs"]
     case = _attack(f"insider-{kind}", insider_lie(kind, size, lie_s), False)
     out.parent.mkdir(parents=True, exist_ok=True)

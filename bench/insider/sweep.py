@@ -13,13 +13,12 @@ import math
 import time
 from typing import Any
 
-import numpy as np
-
 from agents.scenario import Scenario
 from bench.insider.lies import Lie
 from sim.resilience.engine import configure
 from sim.resilience.links import edge_faults
 from sim.resilience.plan import ADAPTIVE, DELAYS_MS, FADING_EPS, LOSSES, OFF_FRACTIONS, Case
+from sim.results.runlog import formation_error
 from sim.world.reference import ClosedLoop
 
 END_AFTER_ONSET_S = 12.0
@@ -39,11 +38,9 @@ def run_lie(scenario: Scenario, lie: Lie | None, *, seed: int = 1, end_s: float 
     for _ in range(round(end_s / loop.observer_step_s)):
         loop.step()
         if loop.t_s >= onset_s:
-            p0 = loop.leader.state[:3]
             for index, f in enumerate(loop.followers):
                 if f.id in worst:
-                    error = float(np.linalg.norm(loop.plants[index].state[:3] - p0 - f.spec.displacement[:3]))
-                    worst[f.id] = max(worst[f.id], error)
+                    worst[f.id] = max(worst[f.id], _position_error(loop, index))
     detections = [(f.id, d) for f in honest for d in f.insider.distrusted.values()]
     of_liar = [d.t_s - onset_s for _, d in detections if d.neighbour == liar]
     out_neighbours = {e.target for e in scenario.edges if e.source == liar} if liar is not None else set()
@@ -58,6 +55,13 @@ def run_lie(scenario: Scenario, lie: Lie | None, *, seed: int = 1, end_s: float 
         "honest_max_error_m": max(worst.values()), "per_follower_m": worst,
         "wall_s": time.perf_counter() - started,
     }
+
+
+def _position_error(loop: ClosedLoop, index: int) -> float:
+    """|p_i - p_0 - Delta_i| of the truth plant of follower ``loop.followers[index]`` (m)."""
+    core = loop.followers[index]
+    return formation_error(core.spec.displacement, loop.plants[index].state, loop.leader.state,
+                           position_dim=core.position_dim)
 
 
 def fault_cases(example: str, quick: bool) -> list[Case]:
@@ -85,9 +89,8 @@ def run_faults(scenario: Scenario, case: Case, seed: int) -> dict[str, Any]:
     worst = 0.0
     for _ in range(round(case.duration_s / case.step_s)):
         loop.step()
-    for index, f in enumerate(loop.followers):
-        p = loop.plants[index].state[:3]
-        worst = max(worst, float(np.linalg.norm(p - loop.leader.state[:3] - f.spec.displacement[:3])))
+    for index in range(len(loop.followers)):
+        worst = max(worst, _position_error(loop, index))
     alarms = [f"{f.id} distrusts {d.neighbour} at {d.t_s:.2f} s: {d.check} ({d.residual:.3g} > {d.bound:.3g})"
               for f in loop.followers for d in f.insider.distrusted.values()]
     return {"scenario": scenario.name, "case": case.label, "seed": seed, "false_alarms": alarms,

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.kinds import Autopilot, Mode
 from agents.scenario import load_scenario, resolve_scenario
 from bench.sitl_tracking import own_control
 from bench.sitl_tracking.metrics import FollowerFigures, follower_figures
@@ -57,7 +58,7 @@ class Case:
     """One flight: an autopilot, how many followers, the field template they fly, the matching profile."""
 
     name: str
-    autopilot: str
+    autopilot: Autopilot
     count: int
     scenario: str
     profile: str
@@ -65,10 +66,10 @@ class Case:
 
 
 CASES = {
-    "px4x1": Case("px4x1", "px4", 1, "field_one", "px4", 60.0),
-    "px4x5": Case("px4x5", "px4", 5, "field", "px4", 60.0),
-    "apx1": Case("apx1", "ardupilot", 1, "field_ardupilot_one", "ardupilot", 120.0),
-    "apx3": Case("apx3", "ardupilot", 3, "field_ardupilot", "ardupilot", 120.0),
+    "px4x1": Case("px4x1", Autopilot.PX4, 1, "field_one", "px4", 60.0),
+    "px4x5": Case("px4x5", Autopilot.PX4, 5, "field", "px4", 60.0),
+    "apx1": Case("apx1", Autopilot.ARDUPILOT, 1, "field_ardupilot_one", "ardupilot", 120.0),
+    "apx3": Case("apx3", Autopilot.ARDUPILOT, 3, "field_ardupilot", "ardupilot", 120.0),
 }
 
 
@@ -146,7 +147,7 @@ def fly_simulated(case: Case, out: Path, duration_s: float, from_s: float, *,
     figures of the run already in ``out``)."""
     if fly:
         code, _ = _swarm_up(case.scenario, out, duration_s,
-                            ["--vehicles", "sim", "--vehicle-profile", case.profile, "--mode", "realtime"])
+                            ["--vehicles", "sim", "--vehicle-profile", case.profile, "--mode", Mode.REALTIME])
         if code not in (0, 2):
             raise RuntimeError(f"swarm up exited {code}: see {out}.out")
     return _figures(out, case.scenario, (out.parent / f"{out.name}.out").read_text(), from_s)
@@ -224,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     builds: dict[str, Path | str] = {}
-    for name, given in (("px4", args.px4_build), ("ardupilot", args.ardupilot_build)):
+    for name, given in ((Autopilot.PX4, args.px4_build), (Autopilot.ARDUPILOT, args.ardupilot_build)):
         try:
             builds[name] = resolve_build(AUTOPILOTS[name], given)
         except SitlError as exc:
@@ -239,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(build, str) or (args.report and not (args.out / f"{name}-real").is_dir()):
             print(f"\n{name}: skipped: {build or 'no run in --out'}")
             continue
-        with_truth = case.autopilot == "px4" and case.count == 1  # SIH's truth; one vehicle on the GCS port
+        with_truth = case.autopilot == Autopilot.PX4 and case.count == 1  # SIH's truth; one vehicle on the GCS port
         real = fly_real(case, build, params[case.autopilot], args.out / f"{name}-real", args.duration, args.from_s,
                         truth=with_truth)
         sim_dir = args.out / f"{name}-sim"

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from agents.bus import KeySpace
+from agents.kinds import Mode
 from bench.swarm.machine import PROCS, PYTHON, ROOT, LoadWindow, median, swarm_argv
 from bench.swarm.profiles import informative_frames, summarize_profile
 from bench.swarm.runs import UpRun, open_monitor, phases, run_swarm_up
@@ -53,7 +54,7 @@ def bench_lockstep(cfg: argparse.Namespace, work: Path, report: Report) -> dict[
         for vehicles in variants:
             out = work / f"lockstep-{vehicles}{k}"
             load = LoadWindow()
-            extra = ["--mode", "lockstep", "--duration", str(duration), "--vehicles", vehicles, *gcs]
+            extra = ["--mode", Mode.LOCKSTEP, "--duration", str(duration), "--vehicles", vehicles, *gcs]
             try:
                 run = run_swarm_up("ex2", out, extra, timeout_s=900, sample_every_s=1.0)
                 if run.code != 0 or run.error:
@@ -114,7 +115,7 @@ def _profile_lockstep(work: Path, out_dir: Path, duration: float, report: Report
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = KeySpace("swarm", f"benchprof{os.getpid()}p{port}")
     out = work / "lockstep-profile"
-    argv = swarm_argv("up", "ex2", "--mode", "lockstep", "--vehicles", "plant", "--duration", str(duration),
+    argv = swarm_argv("up", "ex2", "--mode", Mode.LOCKSTEP, "--vehicles", "plant", "--duration", str(duration),
                       "--quiet", "--listen", endpoint, "--run", keys.run, "--out", str(out))
     process = PROCS.start(argv, work / "lockstep-profile.out")
     monitor = None

@@ -19,6 +19,7 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus, KeySpace
 from agents.estimate import Estimate
+from agents.kinds import Mode
 from agents.scenario import load_scenario
 from bench.swarm.machine import PROCS, PYTHON, LoadWindow, median, pct, read_cpu_s, wait_for_port
 from bench.swarm.profiles import informative_frames, summarize_profile
@@ -64,7 +65,7 @@ class ProxyUnderTest:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.keys = KeySpace("swarm", f"benchproxy{os.getpid()}{tag}")
         self.argv = [PYTHON, "-m", "sim.cli.proxy", "--scenario", str(self.scenario), "--run", self.keys.run,
-                     "--mode", "realtime", "--listen", self.endpoint, "--duration", "3600", "--log-level", "WARNING"]
+                     "--mode", Mode.REALTIME, "--listen", self.endpoint, "--duration", "3600", "--log-level", "WARNING"]
         self.process = PROCS.start(self.argv, work / f"proxy-{tag}.log")
         wait_for_port(self.port, 30.0, lambda: self.process.poll() is None)
         self.sender = Bus(self.endpoint)

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents import wire
+from agents.kinds import Mode
 from bench.swarm.machine import PYTHON, LoadWindow, median, pct
 from bench.swarm.runs import Monitor, UpRun, run_swarm_up
 from bench.swarm.scenarios import generate_scenario
@@ -258,7 +259,7 @@ def bench_scale(cfg: argparse.Namespace, work: Path, report: Report) -> dict[str
         for k in range(2 if retry else 1):
             out = work / f"scale{n}-{k}"
             load = LoadWindow()
-            extra = ["--mode", "realtime", "--vehicles", "plant", "--duration", str(duration)]
+            extra = ["--mode", Mode.REALTIME, "--vehicles", "plant", "--duration", str(duration)]
             entry: dict[str, Any] = {"n": n, "attempt": k + 1, "duration_s": duration}
             try:
                 run = run_swarm_up(str(scenario), out, extra, timeout_s=duration + 120 + 0.5 * n, tx=True,

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agents.kinds import Mode
 from sim.cli.process import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -75,7 +76,7 @@ VARIANTS = ("none", "view", "browser")
 def one_run(out: Path, duration_s: float, variant: str) -> dict[str, Any]:
     """One `swarm up` realtime Example 2 run as ``variant`` (``VARIANTS``); its figures."""
     view = variant != "none"
-    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", "realtime", "--duration", str(duration_s),
+    argv = [sys.executable, "-m", "sim.cli", "up", "ex2", "--mode", Mode.REALTIME, "--duration", str(duration_s),
             "--listen", f"tcp/127.0.0.1:{free_port()}", "--out", str(out), "--quiet", "--no-gcs"]
     started = time.monotonic()
     load = os.getloadavg()[0]

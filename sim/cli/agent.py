@@ -68,10 +68,7 @@ def vehicle_link(args: argparse.Namespace, scenario: Scenario, spec: AgentSpec, 
         if spec.model_name != "uav":
             raise SwarmError(f"--vehicle: follower {spec.id} is a {spec.model_name} model, not a UAV")
 
-        model = spec.model()
         return MavlinkVehicleLink(
-            # The MPC's own model moves a telemetry sample to the MPC instant (bridge/sample_time.py).
-            acceleration=lambda x, u: model.highest_derivative(x, u),
             url=url, autopilot=Autopilot(args.autopilot) if args.autopilot else scenario.vehicles.autopilot,
             mass_kg=float(spec.model_params["mass_kg"]), gravity_mps2=float(spec.model_params["gravity_mps2"]),
             source_system=200 + args.id, hover_thrust=scenario.vehicles.hover_thrust,

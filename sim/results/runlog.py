@@ -32,9 +32,14 @@ ERROR_COLUMNS = ("formation_error", "leader_state_error", "dynamics_error", "dis
 """The error norms ``errors`` computes, in the order of log.csv's columns (the status table and the view use it)."""
 
 
-def formation_error(displacement: np.ndarray, state: np.ndarray | None, leader_state: np.ndarray) -> float:
-    """||x_i - xi_0 - Delta_i|| over the full state (eq. 5); NaN without a state (an observers-only run)."""
-    return float(np.linalg.norm(state - leader_state - displacement)) if state is not None else math.nan
+def formation_error(displacement: np.ndarray, state: np.ndarray | None, leader_state: np.ndarray, *,
+                    position_dim: int | None = None) -> float:
+    """||x_i - xi_0 - Delta_i|| over the full state (eq. 5); NaN without a state (an observers-only run).
+    ``position_dim`` n: over the first n entries only, x_{i,1} (the position: what "m from formation" means)."""
+    if state is None:
+        return math.nan
+    entries = slice(None) if position_dim is None else slice(0, position_dim)
+    return float(np.linalg.norm((state - leader_state - displacement)[entries]))
 
 
 def errors(scenario: Scenario, agent_id: int, state: np.ndarray | None, leader_state: np.ndarray,

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from agents.scenario import AgentSpec
+from agents.state_prediction import TimedState
 from sim.world.dynamics import Plant
 
 CHECKPOINT_RECORD_BYTES = 1024
@@ -65,8 +66,13 @@ class PlantLink:
             self.plant.advance(self.held, t_s - self.time_s)
             self.time_s = t_s
 
-    def state(self, at_s: float | None = None) -> np.ndarray | None:
-        return self.plant.state.copy()  # tick(t_s) advanced the plant to the instant: at_s adds nothing
+    def sample(self) -> TimedState:
+        """The plant's state, untimed: ``tick(t_s)`` advanced it to the instant."""
+        return TimedState(self.plant.state.copy(), None, self.held.copy())
+
+    def state(self) -> np.ndarray:
+        """The plant's state x_i (for tools and tests: the follower uses ``sample``)."""
+        return self.plant.state.copy()
 
     def command(self, u: np.ndarray) -> None:
         self.held = np.asarray(u, dtype=float).copy()

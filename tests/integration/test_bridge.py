@@ -365,11 +365,11 @@ def test_px4_handshake_order_stream_rate_and_conventions(closer: contextlib.Exit
     np.testing.assert_allclose(link.state(), [1.0, -2.0, 3.0, 0.1, -0.2, 0.3], atol=1e-6)
 
 
-def test_realtime_state_is_moved_to_the_instant_along_the_sampled_velocity(closer: contextlib.ExitStack) -> None:
+def test_realtime_sample_says_when_it_was_taken_and_what_is_streamed(closer: contextlib.ExitStack) -> None:
     # The fake stamps LOCAL_POSITION_NED with this host's monotonic clock (in ms), so when each sample was taken
-    # is known here. state(at_s) must move the last sample from then to at_s along its velocity; the bridge
-    # learns the vehicle's clock from the samples' arrivals, within the ms the stamps are truncated to plus the
-    # loopback transit (tolerance 3 ms x |v| ~ 1.1 mm, against a 0.3 s move of ~0.11 m).
+    # is known here. sample() must say it, on this host's clock: the bridge learns the vehicle's clock from the
+    # samples' arrivals, within the ms the stamps are truncated to plus the loopback transit (3 ms). The follower
+    # moves it to its instant (tests/unit/test_state_prediction.py): 3 ms x |v| ~ 1.1 mm off there.
     link, fake = make_pair(closer)
     link.start(timeout_s=10.0)
     assert wait_for(lambda: len(fake.sent_stamps_ms) > 10, 2.0)
@@ -377,46 +377,28 @@ def test_realtime_state_is_moved_to_the_instant_along_the_sampled_velocity(close
     time.sleep(0.1)  # the last sample has arrived; no other comes
     last_s = fake.sent_stamps_ms[-1] / 1000.0
     sampled = np.array([1.0, -2.0, 3.0, 0.1, -0.2, 0.3])  # PX4_POSITION_NED in the paper's NWU
-    np.testing.assert_allclose(link.state(), sampled, atol=1e-6)  # no instant: the sample as it is
-    for dt_s in (0.3, -0.2):  # forwards, and backwards (an instant before the sample)
-        moved = link.state(last_s + dt_s)
-        assert moved is not None
-        np.testing.assert_allclose(moved[3:], sampled[3:], atol=1e-6)  # the velocity is held
-        np.testing.assert_allclose(moved[:3], sampled[:3] + sampled[3:] * dt_s, atol=1.1e-3)
-    assert link.state(last_s + 0.6) is None  # further from the sample than state_max_age_s (0.5 s)
+    found = link.sample()
+    assert found is not None and found.taken_s is not None
+    np.testing.assert_allclose(found.state, sampled, atol=1e-6)
+    assert found.taken_s == pytest.approx(last_s, abs=3e-3)
+    assert found.input_held is None  # the neutral hover setpoint: no paper-frame input behind it
+    u = np.array([1.5, 0.0, 0.0, 0.0])
+    link.command(u)
+    found = link.sample()
+    assert found is not None and found.input_held is not None
+    np.testing.assert_array_equal(found.input_held, u)
+    found.input_held[0] = 99.0  # a copy: the follower cannot change what the link streams
+    again = link.sample()
+    assert again is not None and again.input_held is not None and again.input_held[0] == 1.5
 
 
-def test_realtime_state_moves_the_velocity_with_the_models_acceleration_under_the_held_command(
-    closer: contextlib.ExitStack,
-) -> None:
-    # With the follower's model (here a stand-in that depends on u only), the velocity is moved too, under the
-    # command held since the sample; before any command (the neutral hover setpoint) it is held.
-    def acceleration(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.array([u[0], 0.0, -2.0 * u[0]])
-
-    link, fake = make_pair(closer, acceleration=acceleration)
-    link.start(timeout_s=10.0)
-    assert wait_for(lambda: len(fake.sent_stamps_ms) > 10, 2.0)
-    fake.telemetry_on = False
-    time.sleep(0.1)
-    last_s = fake.sent_stamps_ms[-1] / 1000.0
-    sampled = np.array([1.0, -2.0, 3.0, 0.1, -0.2, 0.3])
-    np.testing.assert_allclose(link.state(last_s + 0.3)[3:], sampled[3:], atol=1e-6)  # no command yet
-    link.command(np.array([1.5, 0.0, 0.0, 0.0]))
-    a, dt_s = np.array([1.5, 0.0, -3.0]), 0.3
-    moved = link.state(last_s + dt_s)
-    assert moved is not None
-    # Tolerances: 3 ms of sample-time error (the stamps' ms plus transit), times |a| and times the speed
-    # (~1.1 m/s at the end); leaving the acceleration out would be off by 1 m/s and 0.15 m.
-    np.testing.assert_allclose(moved[3:], sampled[3:] + a * dt_s, atol=3e-3 * np.linalg.norm(a))
-    np.testing.assert_allclose(moved[:3], sampled[:3] + sampled[3:] * dt_s + 0.5 * a * dt_s**2, atol=4e-3)
-
-
-def test_realtime_state_is_the_sample_as_it_is_with_align_state_off(closer: contextlib.ExitStack) -> None:
+def test_realtime_sample_is_untimed_with_align_state_off(closer: contextlib.ExitStack) -> None:
     link, _fake = make_pair(closer, align_state=False)
     link.start(timeout_s=10.0)
-    assert wait_for(lambda: link.state() is not None, 2.0)
-    np.testing.assert_allclose(link.state(time.monotonic() + 0.3), [1.0, -2.0, 3.0, 0.1, -0.2, 0.3], atol=1e-6)
+    assert wait_for(lambda: link.sample() is not None, 2.0)
+    found = link.sample()
+    assert found is not None and found.taken_s is None
+    np.testing.assert_allclose(found.state, [1.0, -2.0, 3.0, 0.1, -0.2, 0.3], atol=1e-6)
 
 
 def test_lost_vehicle_stops_the_stream_and_sends_no_stale_command(closer: contextlib.ExitStack) -> None:

@@ -80,3 +80,10 @@ def test_the_formation_error_is_over_the_full_state_and_nan_without_one() -> Non
     d = np.array([1.0, 0.0, 0.0])
     assert formation_error(d, np.array([4.0, 4.0, 0.0]), np.array([0.0, 0.0, 0.0])) == 5.0
     assert math.isnan(formation_error(d, None, np.zeros(3)))
+
+
+def test_the_position_formation_error_is_over_the_first_n_entries_only() -> None:
+    # x = [p; v] with n = 2: a 3-4-5 position error and a velocity error of 12 that must not count (13 with it).
+    state, leader, d = np.array([3.0, 4.0, 12.0, 0.0]), np.zeros(4), np.zeros(4)
+    assert formation_error(d, state, leader, position_dim=2) == 5.0
+    assert formation_error(d, state, leader) == 13.0

@@ -36,6 +36,7 @@ from agents.realtime import (
 )
 from agents.runtime import RunSettings
 from agents.scenario import Scenario, load_scenario
+from agents.state_prediction import TimedState
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -196,8 +197,8 @@ class FakeLink:
     def take_off_altitude(self) -> float | None:
         return None  # Example 1's scalar followers have no ground
 
-    def state(self, at_s: float | None = None) -> np.ndarray:
-        return np.zeros(self.state_dim)
+    def sample(self) -> TimedState:
+        return TimedState(np.zeros(self.state_dim), None)
 
     def command(self, u: np.ndarray) -> None:
         self.clock.now += self.costs.get(self.commands, 0.001)
@@ -235,6 +236,9 @@ class FakeCore:
 
     def step_observer(self, neighbours: list[Any], step_s: float | None = None) -> None:
         self.steps.append(step_s)
+
+    def state_at(self, sample: TimedState, at_s: float | None) -> np.ndarray:
+        return sample.state  # the fake link's samples are untimed
 
     def decide(self, state: np.ndarray) -> ControlDecision:
         self.decisions += 1

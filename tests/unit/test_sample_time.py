@@ -1,11 +1,10 @@
-"""bridge.sample_time: the vehicle's stamps on our clock, and the state moved to an instant (pure, no I/O)."""
+"""bridge.sample_time: the vehicle's stamps on our clock (pure, no I/O)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
-from bridge.sample_time import SampleClock, state_at
+from bridge.sample_time import SampleClock
 
 
 def test_the_offset_is_the_least_delayed_sample() -> None:
@@ -38,25 +37,3 @@ def test_the_window_follows_a_drifting_clock() -> None:
     for k in range(30):
         clock.add(float(k), float(k) + 0.001 * k)
     assert clock.local(30.0) == pytest.approx(30.0 + 0.020)
-
-
-def test_state_at_moves_the_position_along_the_velocity_and_holds_the_velocity() -> None:
-    sample = np.array([1.0, -2.0, 3.0, 0.5, 0.0, -1.0])
-    moved = state_at(sample, 10.0, 10.03)
-    np.testing.assert_allclose(moved, [1.015, -2.0, 2.97, 0.5, 0.0, -1.0], atol=1e-12)
-    np.testing.assert_allclose(state_at(sample, 10.0, 9.98)[:3], [0.99, -2.0, 3.02], atol=1e-12)  # backwards
-    np.testing.assert_array_equal(sample, [1.0, -2.0, 3.0, 0.5, 0.0, -1.0])  # the input is not modified
-
-
-def test_state_at_with_the_models_acceleration_moves_the_velocity_too() -> None:
-    # Constant acceleration (Example 2's UAV under a held input): the move is exact, forwards and backwards.
-    sample, a = np.array([1.0, -2.0, 3.0, 0.5, 0.0, -1.0]), np.array([0.2, -0.4, 1.0])
-    for dt in (0.03, -0.02):
-        moved = state_at(sample, 10.0, 10.0 + dt, acceleration=a)
-        np.testing.assert_allclose(moved[:3], sample[:3] + sample[3:] * dt + 0.5 * a * dt * dt, atol=1e-12)
-        np.testing.assert_allclose(moved[3:], sample[3:] + a * dt, atol=1e-12)
-
-
-def test_state_at_refuses_a_state_of_another_order() -> None:
-    with pytest.raises(ValueError, match="order 2"):
-        state_at(np.zeros(3), 0.0, 1.0, order=3)
