@@ -40,7 +40,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -237,6 +237,8 @@ class Arrival:
     sample had no timestamp (a router with ``timestamping`` off)."""
     stamp_wall_s: float | None = None
     """The Zenoh timestamp itself: the stamping clock's wall time (s since 1970; the router's clock)."""
+    received_wall_s: float | None = None
+    """This host's wall clock at receipt."""
 
     @property
     def stamped_monotonic_s(self) -> float | None:
@@ -244,8 +246,36 @@ class Arrival:
         return None if self.stamp_age_s is None else self.monotonic_s - self.stamp_age_s
 
 
+class BusPort(Protocol):
+    """What the leader and the follower processes use of a session (``Bus`` is it; the unit tests drive the
+    processes through fakes of it)."""
+
+    endpoint: str
+
+    def put(self, key: str, payload: bytes, *, express: bool = True) -> None:
+        """Publish ``payload`` on ``key``."""
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:
+        """Every sample on ``key_expr``: ``callback(key, payload)`` on Zenoh's thread."""
+
+    def subscribe_timed(self, key_expr: str, callback: Callable[[str, bytes, Arrival], None]) -> None:
+        """Like ``subscribe``, with each sample's ``Arrival``."""
+
+    def token(self, key: str) -> None:
+        """Declare a liveliness token for as long as the session lives."""
+
+    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(key, alive)`` as tokens under ``key_expr`` appear and go."""
+
+    def alive(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        """The tokens under ``key_expr`` now, as the router knows them."""
+
+    def query(self, selector: str, payload: bytes = b"", timeout_s: float = 3.0) -> list[tuple[str, bytes]]:
+        """Ask the queryables on ``selector``; their (key, payload) replies."""
+
+
 class Bus:
-    """A Zenoh session with the few operations the processes use; a context manager."""
+    """A Zenoh session with the few operations the processes use; a context manager. Implements ``BusPort``."""
 
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, *, router: bool = False, connect_timeout_s: float = 10.0,
                  single_thread: bool | None = None, config_file: str | os.PathLike[str] | None = None):
@@ -334,7 +364,8 @@ class Bus:
                     stamp_s = stamp.get_time_as_ntp64().as_secs_f64()
                     with lock:  # a router session's callbacks may run on several of Zenoh's threads
                         age_s = clocks.age_s(bytes(stamp.get_id()), stamp_s, received_wall_s)
-                callback(str(sample.key_expr), sample.payload.to_bytes(), Arrival(received_s, age_s, stamp_s))
+                arrival = Arrival(received_s, age_s, stamp_s, received_wall_s)
+                callback(str(sample.key_expr), sample.payload.to_bytes(), arrival)
             except Exception:  # a callback must never take Zenoh's thread down
                 log.exception("subscriber callback failed on %s", sample.key_expr)
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from agents import wire
 from agents.bounds import Plausibility, estimate_decoder
-from agents.bus import Arrival, Bus
+from agents.bus import Arrival, BusPort
 from agents.errors import SwarmError, WireError
 from agents.estimate import Estimate
 from agents.follower_core import FollowerCore
@@ -67,7 +67,7 @@ NEIGHBOUR_SILENCE_S = 2.0
 class Follower:
     """Follower i as a process: ``run`` until the end of the run or a stop signal."""
 
-    def __init__(self, core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings,
+    def __init__(self, core: FollowerCore, bus: BusPort, link: VehicleLink, settings: RunSettings,
                  stop: StopFlag) -> None:
         self.core = core
         self.bus = bus
@@ -83,7 +83,8 @@ class Follower:
         self.decoder = estimate_decoder(self.plausibility, settings.duration_s, core.observer_step_s)
         self._clock = RunClock(settings.mode == Mode.REALTIME and settings.routing == "direct")
         """Realtime: this process's run clock against the run's, the proxy's or the router's (``agents.run_clock``)."""
-        self.order = RealtimeOrder(core.observer_step_s) if settings.mode == Mode.REALTIME else None
+        self.order = RealtimeOrder(core.observer_step_s, wall_clock_s=self._clock.wall_s) \
+            if settings.mode == Mode.REALTIME else None
         """Realtime: sequence numbers follow time, and so do the bounds on the neighbours' (``RealtimeOrder``)."""
         if self.order is not None:
             self.order.apply(self.decoder)
@@ -254,7 +255,7 @@ class Follower:
                 return "proxy" in self._alive
             return any(str(j) in self._alive for j in self.core.in_sources)
 
-        if not heard() and hasattr(self.bus, "alive"):
+        if not heard():
             self._alive.update(key.rsplit("/", 1)[1] for key in self.bus.alive(self.keys.alive("*"), timeout_s=0.5))
         return heard()
 
@@ -268,7 +269,7 @@ class Follower:
                 what = "the proxy (alive/proxy)" if self.settings.routing == "proxy" else \
                     f"no in-neighbour of {list(self.core.in_sources)}"
                 log.error("NOT ARMING: %s is not on the router %s under %s (wrong --router, --prefix or --run? the "
-                          "proxy not running?); waiting", what, getattr(self.bus, "endpoint", "?"), self.keys.root)
+                          "proxy not running?); waiting", what, self.bus.endpoint, self.keys.root)
                 waited_since = None
             if self.stop.sleep(0.1):
                 return False
@@ -362,10 +363,11 @@ class Follower:
         pattern = self.keys.tx("*") if self.settings.routing == "direct" else self.keys.rx(self.id, "*")
         self.bus.subscribe_timed(pattern, on_delivery)
         epoch = realtime_epoch(self.settings, self.bus, self.stop)  # alive (ready): the launcher may now fix it
+        if epoch is not None:
+            with self._latest_lock:  # the stamps of what arrives while arming are bounded too
+                self._clock.start(epoch)
         if epoch is None or not self._arm_for(epoch):
             return self.stop.reason
-        with self._latest_lock:
-            self._clock.start(epoch)
         self.settings = replace(self.settings, epoch=epoch)
         h, per_mpc = self.observer_step_s, self.ticks_per_mpc
         phase = self.settings.mpc_phase_ticks  # MPC instants at ticks m P + phase (RunSettings)
@@ -388,6 +390,9 @@ class Follower:
                 self._hold(source, message, weight, arrival)
             with self._latest_lock:
                 shift_s = self._clock.correction()
+                if self._clock.wall_correction() is not None:
+                    # A new incarnation numbered on the corrected wall clock (its order counts from its start).
+                    self.incarnation, self.sequence = incarnation(self._clock.wall_s()), 0
             if shift_s is not None:
                 # On the run's clock from here: t = 0 moved by the offset, the loop goes on from the run's now.
                 last_stepped = ticker.rebase(shift_s)
@@ -443,7 +448,7 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def run_follower(core: FollowerCore, bus: Bus, link: VehicleLink, settings: RunSettings, stop: StopFlag, *,
+def run_follower(core: FollowerCore, bus: BusPort, link: VehicleLink, settings: RunSettings, stop: StopFlag, *,
                  start_timeout_s: float = 30.0) -> str:
     """Start the vehicle link (within ``start_timeout_s``), run the follower, always close the link; returns why
     it stopped."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 
 from agents import wire
-from agents.bus import Bus
+from agents.bus import BusPort
 from agents.kinds import Mode
 from agents.leader_core import VirtualLeader
 from agents.participant import LockstepParticipant, RealtimeTicker
@@ -18,7 +18,7 @@ from agents.runtime import RealtimeOrder, RunSettings, StopFlag, incarnation, re
 from agents.scenario import LEADER_ID, Scenario
 
 
-def run_leader(scenario: Scenario, bus: Bus, settings: RunSettings, stop: StopFlag) -> str:
+def run_leader(scenario: Scenario, bus: BusPort, settings: RunSettings, stop: StopFlag) -> str:
     """The leader process: publish xi_0 and S_0 on tx/0 every tick (the proxy forwards them to pinned followers).
 
     Its time is the participant skeleton's (``agents.participant``): the proxy's clock in lockstep, the tick grid

@@ -27,7 +27,7 @@ from agents.realtime import last_tick, ticks_behind
 from agents.runtime import ClockDriven, RunSettings, StopFlag
 
 if TYPE_CHECKING:
-    from agents.bus import Bus
+    from agents.bus import BusPort
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +135,7 @@ class LockstepParticipant:
         no_clock_warning_s: after this long without a clock, say once that none came (None: never).
     """
 
-    def __init__(self, bus: Bus, settings: RunSettings, node: int, incarnation: int, step_s: float,
+    def __init__(self, bus: BusPort, settings: RunSettings, node: int, incarnation: int, step_s: float,
                  stop: StopFlag, *, reject: Callable[[str], None] = _ignore,
                  no_clock_warning_s: float | None = None) -> None:
         self.bus = bus

@@ -28,7 +28,7 @@ from agents.errors import SwarmError
 from agents.kinds import Mode
 
 if TYPE_CHECKING:
-    from agents.bus import Bus
+    from agents.bus import BusPort
     from agents.wire import EstimateDecoder
 
 log = logging.getLogger(__name__)
@@ -157,9 +157,11 @@ class ClockDriven:
         return self.stop.reason
 
 
-def incarnation() -> int:
-    """A number that grows across restarts of a process (wall-clock us at start, x 100, pid to break ties)."""
-    return (time.time_ns() // 1000) * 100 + os.getpid() % 100  # < 2**63 until the year 2262
+def incarnation(wall_s: float | None = None) -> int:
+    """A number that grows across restarts of a process (wall-clock us at start, x 100, pid to break ties);
+    ``wall_s``: the wall-clock time to take instead of this host's (its clock corrected: ``agents.run_clock``)."""
+    wall_us = time.time_ns() // 1000 if wall_s is None else round(wall_s * 1e6)
+    return wall_us * 100 + os.getpid() % 100  # < 2**63 until the year 2262
 
 
 def incarnation_start_s(value: int) -> float:
@@ -302,7 +304,7 @@ epoch_of = _epoch_of
 """The launcher's epoch answer parsed and bounded: (well-formed, epoch or None)."""
 
 
-def await_epoch(bus: Bus, keys: KeySpace, stop: threading.Event, *, silence_s: float = 15.0,
+def await_epoch(bus: BusPort, keys: KeySpace, stop: threading.Event, *, silence_s: float = 15.0,
                 poll_s: float = 0.5) -> float | None:
     """Wait for the launcher to fix the realtime epoch; returns it, or None if ``stop`` was set first.
 
@@ -343,7 +345,7 @@ def await_epoch(bus: Bus, keys: KeySpace, stop: threading.Event, *, silence_s: f
     return None
 
 
-def realtime_epoch(settings: RunSettings, bus: Bus, stop: StopFlag) -> float | None:
+def realtime_epoch(settings: RunSettings, bus: BusPort, stop: StopFlag) -> float | None:
     """The realtime epoch: as given, or from the launcher once this process is ready (None if stopped first).
 
     Call it after declaring the process's liveliness token: the launcher fixes the epoch when it has seen every

@@ -152,11 +152,14 @@ class FakeStop:
 
 @dataclass
 class FakeBus:
+    """``agents.bus.BusPort``: what is put is kept; the proxy is alive."""
+
     clock: FakeClock
     on_put: Any = None
     puts: list[tuple[str, bytes]] = field(default_factory=list)
+    endpoint: str = "fake"
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, *, express: bool = True) -> None:
         self.puts.append((key, payload))
         if self.on_put is not None:
             self.on_put(key, payload)
@@ -172,6 +175,12 @@ class FakeBus:
 
     def watch_alive(self, key: str, callback: Any) -> None:
         callback(key.replace("*", "proxy"), True)  # the proxy is there: the follower may arm
+
+    def alive(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        return [key_expr.replace("*", "proxy")]
+
+    def query(self, selector: str, payload: bytes = b"", timeout_s: float = 3.0) -> list[tuple[str, bytes]]:
+        return []  # no launcher: the epoch is the settings'
 
     def messages(self, kind: str) -> list[dict[str, Any]]:
         out = []

@@ -9,6 +9,7 @@ true run clock, and its own receipt times ``error_s`` ahead of it.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -30,10 +31,11 @@ def _clock(error_s: float, direct: bool = True) -> RunClock:
     return clock
 
 
-def _arrival(run_s: float) -> Arrival:
-    """A delivery the router stamped at true run time ``run_s``, received ``TRANSIT_S`` later."""
+def _arrival(run_s: float, wall_error_s: float = 0.0) -> Arrival:
+    """A delivery the router stamped at true run time ``run_s``, received ``TRANSIT_S`` later by a host whose
+    wall clock is ``wall_error_s`` ahead."""
     stamp_wall = T0_WALL + run_s
-    return Arrival(stamp_wall + TRANSIT_S - W, 0.0, stamp_wall)
+    return Arrival(stamp_wall + TRANSIT_S - W, 0.0, stamp_wall, stamp_wall + TRANSIT_S + wall_error_s)
 
 
 @pytest.mark.parametrize("error_s", [1.0, -0.6])
@@ -86,3 +88,35 @@ def test_a_neighbour_stamp_beyond_the_routers_time_is_refused_as_clock_whatever_
                 assert excinfo.value.reason == "clock"
             else:
                 assert decoder.decode(payload, 0).estimate.stamp_s == stamp_s
+
+
+def test_a_host_wall_clock_off_is_corrected_for_the_order_of_its_messages() -> None:
+    # Its incarnations and sequences are on the wall clock (RealtimeOrder): 3 s ahead, its receivers would
+    # refuse them for good. Measured against the router's timestamps, in either routing (here: the proxy's).
+    clock = _clock(3.0, direct=False)
+    for k in range(CLOCK_SAMPLES):
+        assert clock.wall_correction() is None
+        clock.accepted(_arrival(5.0 + 0.01 * k, 3.0), None)
+    assert clock.wall_correction() == pytest.approx(3.0 + TRANSIT_S, abs=1e-6)
+    assert clock.wall_s() - time.time() == pytest.approx(-3.0 - TRANSIT_S, abs=0.05)  # 50 ms: this test's run
+    for k in range(CLOCK_SAMPLES):  # measured again on the corrected clock: nothing more to correct
+        clock.accepted(_arrival(7.0 + 0.01 * k, 3.0), None)
+    assert clock.wall_correction() is None and clock.wall_error_s == pytest.approx(3.0 + TRANSIT_S, abs=1e-6)
+
+
+def test_after_its_correction_the_routers_times_stay_the_run_clocks_and_nothing_more_is_corrected() -> None:
+    # The router's timestamps are converted with the t = 0 as it was converted (its error cancels the wall's);
+    # converted with the corrected one they would be 1 s early: the leader refused, the clock corrected back.
+    clock = _clock(1.0)
+    for k in range(CLOCK_SAMPLES):
+        clock.before(_arrival(5.0 + 0.01 * k))
+        clock.accepted(_arrival(5.0 + 0.01 * k), None)
+    shift = clock.correction()
+    assert shift == pytest.approx(1.0 + TRANSIT_S, abs=1e-6)
+    clock.rebase(T0_WALL - W - 1.0 + shift)
+    clock.before(_arrival(7.0))
+    assert clock.latest_stamp() == pytest.approx(7.0 + CLOCK_OFFSET_BOUND_S, abs=1e-6)
+    for k in range(CLOCK_SAMPLES):
+        clock.before(_arrival(7.0 + 0.01 * k))
+        clock.accepted(_arrival(7.0 + 0.01 * k), None)
+    assert clock.correction() is None and clock.corrections == 1
