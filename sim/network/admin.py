@@ -15,10 +15,8 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import replace
 from typing import Any
 
-from agents.scenario import NetworkFault
 from sim.network.fate import KNOBS
 from sim.network.faults import FaultRequestError, LinkFaults
 
@@ -175,16 +173,9 @@ class FaultAdmin:
         """Apply a ``set`` request (under ``self.lock``); raises FaultRequestError, changing nothing."""
         now = self._now_s()
         edges, changes = parse_fault_request(request, self.faults)
-        network = None
-        net_changes = {k: v for k, v in changes.items() if k in KNOBS or k == "cut_s"}
-        if net_changes:
-            # Merge with what is already set at runtime on the (first) edge; a cut lasts cut_s from now.
-            base = self.faults.edges[edges[0]].runtime_network or NetworkFault(edge=edges[0], start_s=now)
-            fields = {k: v for k, v in net_changes.items() if k != "cut_s"}
-            network = replace(base, start_s=now, **fields)
-            if "cut_s" in net_changes:
-                network = replace(network, cut=True, stop_s=now + net_changes["cut_s"])
-        self.faults.set_runtime(edges, weight_scale=changes.get("weight_scale"), network=network)
+        knobs = {k: v for k, v in changes.items() if k in KNOBS}
+        self.faults.set_runtime(edges, weight_scale=changes.get("weight_scale"), knobs=knobs,
+                                cut_s=changes.get("cut_s"), now_s=now)
         self._event("set", edges, changes, now)
 
     def clear(self, request: dict[str, Any]) -> None:

@@ -48,6 +48,9 @@ class EdgeFaults:
     runtime_scale: float = 1.0
     network: list[NetworkFault] = field(default_factory=list)
     runtime_network: NetworkFault | None = None
+    """What ``swarm fault set`` set on the edge (loss, delay, ...): in force until cleared."""
+    runtime_cut: NetworkFault | None = None
+    """A runtime outage (``--cut-s``): nothing passes over its window, then ``runtime_network`` holds again."""
 
     def weight(self, t_s: float) -> float:
         """a_ij^f(t) (or b_i^f(t)): the nominal weight changed by every active weight fault."""
@@ -65,9 +68,14 @@ class EdgeFaults:
         return value * self.runtime_scale
 
     def network_at(self, t_s: float) -> NetworkFault | None:
-        """The network fault in force at t_s (a runtime one overrides the scheduled ones)."""
+        """The network fault in force at t_s (a runtime cut, then a runtime fault, override the scheduled ones)."""
         runtime = self.runtime_network
-        if runtime is not None and runtime.start_s <= t_s < runtime.stop_s:
+        if runtime is not None and not runtime.start_s <= t_s < runtime.stop_s:
+            runtime = None
+        cut = self.runtime_cut
+        if cut is not None and cut.start_s <= t_s < cut.stop_s:  # nothing passes; what holds after it is shown
+            return replace(runtime or cut, cut=True, start_s=cut.start_s, stop_s=cut.stop_s)
+        if runtime is not None:
             return runtime
         active = [f for f in self.network if f.start_s <= t_s < f.stop_s]
         return active[-1] if active else None
@@ -106,8 +114,13 @@ class LinkFaults:
         return low * (faults.runtime_scale if scale is None else scale)
 
     def set_runtime(self, edge_names: list[str], *, weight_scale: float | None = None,
-                    network: NetworkFault | None = None) -> None:
-        """Apply a runtime fault to edges atomically: validate all first, then change (or raise, changing nothing)."""
+                    knobs: dict[str, float] | None = None, cut_s: float | None = None, now_s: float = 0.0) -> None:
+        """Apply a runtime fault to edges atomically: validate all first, then change (or raise, changing nothing).
+
+        ``knobs`` (drop, delay_ms, ...) are merged into each edge's own runtime network fault, in force from
+        ``now_s`` until cleared; ``cut_s`` is an outage over [now_s, now_s + cut_s) on top of it, after which the
+        edge's runtime fault holds again. (One window for both let a cut's end switch off what was set with it
+        or after it, and ``--edge all`` gave every edge the first edge's fault.)"""
         for name in edge_names:
             if name not in self.edges:
                 raise FaultRequestError(f"unknown edge {name!r}; edges: {', '.join(sorted(self.edges))}")
@@ -117,8 +130,11 @@ class LinkFaults:
             faults = self.edges[name]
             if weight_scale is not None:
                 faults.runtime_scale = weight_scale
-            if network is not None:
-                faults.runtime_network = replace(network, edge=name)
+            if knobs:
+                base = faults.runtime_network or NetworkFault(edge=name, start_s=now_s)
+                faults.runtime_network = replace(base, start_s=min(base.start_s, now_s), **knobs)
+            if cut_s is not None:
+                faults.runtime_cut = NetworkFault(edge=name, start_s=now_s, stop_s=now_s + cut_s, cut=True)
 
     def _check_runtime_scale(self, edge_names: list[str], weight_scale: float) -> None:
         """Raise FaultRequestError unless ``weight_scale`` is a fading scale that keeps every edge's weight positive."""
@@ -140,21 +156,27 @@ class LinkFaults:
                 raise FaultRequestError(f"unknown edge {name!r}")
         for name in edge_names:
             self.edges[name].runtime_scale = 1.0
-            self.edges[name].runtime_network = None
+            self.edges[name].runtime_network = self.edges[name].runtime_cut = None
 
     def runtime_state(self) -> dict[str, Any]:
-        """What ``swarm fault`` set, as plain JSON values: per edge with a runtime fault, its weight scale and its
-        network fault (times in run seconds, ``stop_s`` None for never). ``restore_runtime`` takes it back."""
+        """What ``swarm fault`` set, as plain JSON values: per edge with a runtime fault, its weight scale, its
+        network fault and its cut (times in run seconds, ``stop_s`` None for never). ``restore_runtime`` takes it
+        back."""
+        def plain(fault: NetworkFault | None) -> dict[str, Any] | None:
+            if fault is None:
+                return None
+            values = {k: v for k, v in asdict(fault).items() if k != "edge"}
+            if math.isinf(values["stop_s"]):
+                values["stop_s"] = None  # JSON has no infinity
+            return values
+
         state: dict[str, Any] = {}
         for name, f in sorted(self.edges.items()):
-            if f.runtime_scale == 1.0 and f.runtime_network is None:
+            if f.runtime_scale == 1.0 and f.runtime_network is None and f.runtime_cut is None:
                 continue
-            network = None
-            if f.runtime_network is not None:
-                network = {k: v for k, v in asdict(f.runtime_network).items() if k != "edge"}
-                if math.isinf(network["stop_s"]):
-                    network["stop_s"] = None  # JSON has no infinity
-            state[name] = {"weight_scale": f.runtime_scale, "network": network}
+            state[name] = {"weight_scale": f.runtime_scale, "network": plain(f.runtime_network)}
+            if f.runtime_cut is not None:
+                state[name]["cut"] = plain(f.runtime_cut)
         return state
 
     def restore_runtime(self, state: dict[str, Any]) -> list[str]:
@@ -163,9 +185,25 @@ class LinkFaults:
         if not isinstance(state, dict):
             raise FaultRequestError("runtime fault state: not an object")
         known = {f.name: f.type for f in fields(NetworkFault) if f.name != "edge"}
-        parsed: dict[str, tuple[float, NetworkFault | None]] = {}
+
+        def network_fault(name: str, network: Any) -> NetworkFault | None:
+            if network is None:
+                return None
+            if not isinstance(network, dict) or set(network) - set(known):
+                raise FaultRequestError(f"runtime fault state: edge {name}: bad network fault {network!r}")
+            values = dict(network)
+            if values.get("stop_s") is None:
+                values["stop_s"] = math.inf
+            for key, value in values.items():
+                ok = isinstance(value, bool) if key == "cut" else (
+                    not isinstance(value, bool) and isinstance(value, (int, float)) and not math.isnan(value))
+                if not ok:
+                    raise FaultRequestError(f"runtime fault state: edge {name}: {key} = {value!r}")
+            return NetworkFault(edge=name, **values)
+
+        parsed: dict[str, tuple[float, NetworkFault | None, NetworkFault | None]] = {}
         for name, entry in state.items():
-            if name not in self.edges or not isinstance(entry, dict):
+            if name not in self.edges or not isinstance(entry, dict) or set(entry) - {"weight_scale", "network", "cut"}:
                 raise FaultRequestError(f"runtime fault state: unknown edge {name!r}")
             scale = entry.get("weight_scale", 1.0)
             try:
@@ -175,21 +213,9 @@ class LinkFaults:
             except (TypeError, OverflowError):  # a flag, a string, an integer beyond any float
                 raise FaultRequestError(f"runtime fault state: edge {name}: weight scale {scale!r}") from None
             self._check_runtime_scale([name], scale)
-            network = entry.get("network")
-            if network is not None:
-                if not isinstance(network, dict) or set(network) - set(known):
-                    raise FaultRequestError(f"runtime fault state: edge {name}: bad network fault {network!r}")
-                values = dict(network)
-                if values.get("stop_s") is None:
-                    values["stop_s"] = math.inf
-                for key, value in values.items():
-                    ok = isinstance(value, bool) if key == "cut" else (
-                        not isinstance(value, bool) and isinstance(value, (int, float)) and not math.isnan(value))
-                    if not ok:
-                        raise FaultRequestError(f"runtime fault state: edge {name}: {key} = {value!r}")
-                network = NetworkFault(edge=name, **values)
-            parsed[name] = (scale, network)
-        for name, (scale, network) in parsed.items():
+            parsed[name] = (scale, network_fault(name, entry.get("network")), network_fault(name, entry.get("cut")))
+        for name, (scale, network, cut) in parsed.items():
             self.edges[name].runtime_scale = scale
             self.edges[name].runtime_network = network
+            self.edges[name].runtime_cut = cut
         return sorted(parsed)

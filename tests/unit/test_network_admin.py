@@ -69,6 +69,54 @@ def test_a_set_starts_now_merges_with_the_edges_runtime_fault_and_is_an_event() 
     assert admin.events == published
 
 
+def _clocked_admin() -> tuple[FaultAdmin, list[float]]:
+    """An admin whose run clock is ``clock[0]``, for requests at different times."""
+    faults, clock = LinkFaults(EX2, 3), [1.5]
+    admin = FaultAdmin(faults, threading.Lock(), now_s=lambda: clock[0],
+                       describe=lambda: {"edges": describe_edges(faults, clock[0])}, publish_event=lambda e: None)
+    return admin, clock
+
+
+def test_a_cut_ends_by_itself_and_what_is_set_with_it_or_after_it_holds() -> None:
+    # One window for both used to end with the cut: a drop set after a cut had ended never took effect (the
+    # merged fault kept the cut's past end), and one set with a cut ended with it.
+    admin, clock = _clocked_admin()
+    edges = admin.faults.edges
+    assert _ask(admin, {"op": "set", "edge": "0-1", "cut_s": 5.0})["ok"]
+    assert edges["0-1"].network_at(3.0).cut  # type: ignore[union-attr]
+    assert edges["0-1"].network_at(6.6) is None  # over, and nothing else was set
+    clock[0] = 10.0
+    assert _ask(admin, {"op": "set", "edge": "0-1", "drop": 0.3})["ok"]
+    after = edges["0-1"].network_at(10.5)
+    assert after is not None and after.drop == 0.3 and not after.cut
+    assert _ask(admin, {"op": "set", "edge": "1-2", "drop": 0.2, "cut_s": 1.0})["ok"]
+    during, later = edges["1-2"].network_at(10.5), edges["1-2"].network_at(12.0)
+    assert during is not None and during.cut and during.stop_s == 11.0
+    assert later is not None and later.drop == 0.2 and not later.cut and math.isinf(later.stop_s)
+
+
+def test_a_set_on_all_edges_merges_into_each_edges_own_fault() -> None:
+    # It merged into the first edge's fault and gave that to every edge: 1-2's loss and delay were lost.
+    admin, _ = _clocked_admin()
+    assert _ask(admin, {"op": "set", "edge": "1-2", "drop": 0.5, "delay_ms": 150.0})["ok"]
+    assert _ask(admin, {"op": "set", "edge": "all", "corrupt": 0.2})["ok"]
+    mixed, plain = admin.faults.edges["1-2"].network_at(2.0), admin.faults.edges["0-1"].network_at(2.0)
+    assert mixed is not None and (mixed.drop, mixed.delay_ms, mixed.corrupt) == (0.5, 150.0, 0.2)
+    assert plain is not None and (plain.drop, plain.delay_ms, plain.corrupt) == (0.0, 0.0, 0.2)
+
+
+def test_a_restarted_proxy_takes_back_a_cut_and_what_holds_after_it() -> None:
+    admin, _ = _clocked_admin()
+    assert _ask(admin, {"op": "set", "edge": "2-4", "delay_ms": 80.0, "cut_s": 2.0})["ok"]
+    state = json.loads(json.dumps(admin.faults.runtime_state()))  # what is written to the run's directory
+    restored = LinkFaults(EX2, 3)
+    assert restored.restore_runtime(state) == ["2-4"]
+    for t_s in (2.0, 3.4, 3.6, 100.0):
+        assert restored.edges["2-4"].network_at(t_s) == admin.faults.edges["2-4"].network_at(t_s)
+    assert restored.edges["2-4"].network_at(2.0).cut  # type: ignore[union-attr]
+    assert restored.edges["2-4"].network_at(3.6).delay_ms == 80.0  # type: ignore[union-attr]
+
+
 def test_a_weight_fault_that_breaks_assumption_2_changes_nothing() -> None:
     admin, published = _admin()
     for scale in (0.0, -0.5, 1.5):
