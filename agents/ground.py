@@ -38,8 +38,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.leader_core import LeaderTrajectory
 from agents.models import UavTranslationalModel
-from agents.scenario import AgentSpec
+from agents.scenario import AgentSpec, Scenario
 
 CLEARANCE_M = 0.8
 """Height above the take-off point at which the formation's commands take over: above the 0.5 m within which a
@@ -102,6 +103,28 @@ def ground_at(spec: AgentSpec, altitude_m: float | None) -> Ground | None:
     if spec.model_name != "uav" or altitude_m is None or not np.isfinite(altitude_m):
         return None
     return Ground(float(altitude_m))
+
+
+def slots_below_ground(scenario: Scenario, duration_s: float, step_s: float = 0.1) -> tuple[float, list[int]] | None:
+    """When the formation first puts a UAV follower's slot, xi_0(t) + Delta_i (eq. 5), below its ground, over
+    [0, ``duration_s``] every ``step_s`` (on the leader's tick grid), and whose; None if never. The ground is
+    the scenario's initial altitude, where a simulated vehicle starts (a real one's is off by its estimator's
+    error at rest). A vehicle is then held at its altitude floor, off formation (``agents.control``): Example
+    2's leader descends below it from t = 64.2 s."""
+    grounded = [(spec.id, float(spec.initial_state[2]), float(spec.displacement[2])) for spec in scenario.agents
+                if spec.model_name == "uav"]
+    if not grounded:
+        return None
+    trajectory = LeaderTrajectory.of(scenario)
+    every = max(1, round(step_s / scenario.timing.observer_step_s))
+    last = math.floor(duration_s / scenario.timing.observer_step_s + 1e-9)
+    for tick in range(0, last + 1, every):
+        t_s = tick * scenario.timing.observer_step_s
+        leader_altitude = float(trajectory.at(t_s)[2])
+        below = [agent for agent, ground, offset in grounded if leader_altitude + offset < ground - 1e-9]
+        if below:
+            return t_s, below
+    return None
 
 
 def lift_off_input(model: UavTranslationalModel, ground: Ground, state: np.ndarray,

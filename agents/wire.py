@@ -8,7 +8,8 @@ dropped). Every rejection raises ``WireError`` with a short reason; receivers co
 
 Message kinds:
   est    an estimate on tx/<j>: src, inc (sender incarnation: start time in ns, so a restarted sender is newer),
-         seq, tick (lockstep tick, -1 in realtime), t (sender time, s), xi, S, D (xi_hat_j, S_hat_j, Delta_hat_j)
+         seq, tick (lockstep tick, -1 in realtime), t (sender time, s), xi, S, D (xi_hat_j, S_hat_j, Delta_hat_j),
+         crc (CRC-32 of all of them: ``estimate_checksum``)
   join   a participant announcing itself on tx/<j> (lockstep) before it has a tick
   rx     what the proxy delivers on rx/<i>/<j>: edge "j-i", w (the edge weight at forwarding), ft (forwarding time)
          and est (the estimate's bytes, as sent)
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -115,13 +117,33 @@ class WireEstimate:
     tick: int
 
 
+def estimate_checksum(obj: dict[str, Any]) -> int:
+    """CRC-32 of an estimate map's fields (src, inc, seq, tick, t and the arrays' bytes), what a link-layer CRC
+    gives a radio frame: a corrupted byte is found and the estimate dropped ('checksum'), where a flipped float
+    byte would otherwise pass every check and reach the observers (the proxy's corruption fault did: its honest
+    senders were taken for insiders). No secret: it authenticates nothing (the logins do). Raises WireError for
+    a map whose fields are not there to sum."""
+    try:
+        head = msgpack.packb([obj["src"], obj["inc"], obj["seq"], obj["tick"], obj["t"]])
+        arrays = b"".join(obj[name][1] for name in ("xi", "S", "D"))
+    except (KeyError, IndexError, TypeError, ValueError, OverflowError) as exc:
+        raise WireError("type", f"an estimate's fields cannot be summed: {type(exc).__name__}") from None
+    return zlib.crc32(arrays, zlib.crc32(head))
+
+
+def with_checksum(obj: dict[str, Any]) -> dict[str, Any]:
+    """An estimate map with its ``crc`` made for its fields (``encode_estimate``'s; also what a test or a
+    crafted sender uses to change a field and still reach the checks after the checksum)."""
+    return {**{k: v for k, v in obj.items() if k != "crc"}, "crc": estimate_checksum(obj)}
+
+
 def encode_estimate(estimate: Estimate, incarnation: int, sequence: int, tick: int) -> bytes:
     """Bytes for tx/<j>."""
-    return msgpack.packb({
+    return msgpack.packb(with_checksum({
         "v": VERSION, "k": "est", "src": estimate.source, "inc": incarnation, "seq": sequence, "tick": tick,
         "t": float(estimate.stamp_s), "xi": _pack_array(estimate.leader_state_estimate),
         "S": _pack_array(estimate.dynamics_matrix_estimate), "D": _pack_array(estimate.displacement_estimate),
-    }, use_bin_type=True)
+    }), use_bin_type=True)
 
 
 def encode_join(source: int, incarnation: int) -> bytes:
@@ -326,6 +348,9 @@ class EstimateDecoder:
         stamp = _number(obj, "t")
         rn = self.state_dim
         xi, s_hat, delta = _unpack_arrays(obj, (("xi", (rn,)), ("S", (rn, rn)), ("D", (rn,))))
+        checksum = obj.get("crc")
+        if isinstance(checksum, bool) or not isinstance(checksum, int) or checksum != estimate_checksum(obj):
+            raise WireError("checksum", "the estimate's CRC-32 does not match its fields: corrupted on the way")
         if self.max_incarnation is not None and not 0 <= incarnation <= self.max_incarnation:
             raise WireError("range", f"incarnation {incarnation} outside 0..{self.max_incarnation}")
         if self.max_sequence is not None and not 0 <= sequence <= self.max_sequence:

@@ -50,6 +50,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from agents import wire
 from agents.bus import Bus
 
 ATTACK_S = 5.0
@@ -121,7 +122,7 @@ def forged_estimate(target: Target, stop: threading.Event) -> dict[str, Any]:
             shape, raw = obj["xi"]
             obj["xi"] = [shape, np.full(len(raw) // 8, 1e300, dtype="<f8").tobytes()]
             obj["seq"] = int(obj["seq"]) + 1  # newer than the genuine one: only the values are wrong
-            bus.put(f"{target.root}/tx/1", msgpack.packb(obj, use_bin_type=True))
+            bus.put(f"{target.root}/tx/1", msgpack.packb(wire.with_checksum(obj), use_bin_type=True))  # CRC: no secret
 
         return {"rounds": _rounds(stop, one_round), "captured": bool(genuine)}
 

@@ -30,6 +30,7 @@ from typing import Any
 
 import msgpack
 
+from agents import wire
 from agents.bus import Bus
 from agents.kinds import Mode
 from bench.attacks import ATTACK_S, Sender, Target, _session
@@ -110,10 +111,10 @@ def login_flood(target: Target, stop: threading.Event) -> dict[str, Any]:
         while genuine and time.monotonic() < end and not stop.is_set():
             obj = msgpack.unpackb(genuine[-1], raw=False)
             for jump in (1, 10, 100, 1000, 10**4, 10**5):
-                attacker.put(f"{target.root}/tx/1", msgpack.packb({**obj, "seq": obj["seq"] + jump},
+                attacker.put(f"{target.root}/tx/1", msgpack.packb(wire.with_checksum({**obj, "seq": obj["seq"] + jump}),
                                                                   use_bin_type=True))
-                attacker.put(f"{target.root}/tx/1", msgpack.packb(
-                    {**obj, "inc": (time.time_ns() // 1000) * 100, "seq": jump}, use_bin_type=True))
+                attacker.put(f"{target.root}/tx/1", msgpack.packb(wire.with_checksum(
+                    {**obj, "inc": (time.time_ns() // 1000) * 100, "seq": jump}), use_bin_type=True))
                 sent += 2
             time.sleep(0.004)
         flood_end = time.monotonic()

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import copy
 import math
 import random
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -187,13 +188,19 @@ def packb(obj: Any) -> bytes | None:
         return None
 
 
-def variant(m: Mutator, valid: dict[str, Any]) -> bytes:
-    """One input derived from a valid message: itself, a structured mutation, a byte mutation or random bytes."""
+def variant(m: Mutator, valid: dict[str, Any], seal: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> bytes:
+    """One input derived from a valid message: itself, a structured mutation, a byte mutation or random bytes.
+    ``seal``: remakes a mutated map's checksum (half the structured mutations), so that they reach the checks
+    after it, as a forger's would (``agents.wire.with_checksum``)."""
     roll = m.rng.random()
     if roll < 0.15:
         return msgpack.packb(valid, use_bin_type=True)
     if roll < 0.7:
-        packed = packb(m.mutate(valid))
+        mutated = m.mutate(valid)
+        if seal is not None and isinstance(mutated, dict) and m.rng.random() < 0.5:
+            with contextlib.suppress(Exception):  # a map without the fields to sum stays as it is
+                mutated = seal(mutated)
+        packed = packb(mutated)
         if packed is not None:
             return packed
     if roll < 0.95:

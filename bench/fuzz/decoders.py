@@ -30,7 +30,7 @@ def fuzz_wire_estimate(rng: random.Random, n: int, report: SurfaceReport) -> Non
     for k in range(n):
         if k % 200 == 0:  # a new receiver: one accepted forged sequence makes every later one stale
             decoder = wire.EstimateDecoder(RN, max_incarnation=2**62, max_sequence=2**62)
-        data = variant(m, _estimate_map(rng, k + 1))
+        data = variant(m, _estimate_map(rng, k + 1), wire.with_checksum)
         report.inputs += 1
         try:
             got = decoder.decode(data, 2)
@@ -55,7 +55,7 @@ def fuzz_wire_delivery(rng: random.Random, n: int, report: SurfaceReport) -> Non
             decoder = wire.EstimateDecoder(RN, max_incarnation=2**62, max_sequence=2**62)
         inner = msgpack.packb(_estimate_map(rng, k + 1), use_bin_type=True)
         if rng.random() < 0.3:
-            inner = variant(m, _estimate_map(rng, k + 1))
+            inner = variant(m, _estimate_map(rng, k + 1), wire.with_checksum)
         valid = msgpack.unpackb(wire.encode_delivery("2-1", rng.uniform(0.1, 3.0), 0.02 * k, inner), raw=False)
         data = variant(m, valid)
         report.inputs += 1

@@ -37,6 +37,7 @@ from typing import Any
 
 from agents.bus import CONFIG_ENV, Bus, role_environment
 from agents.errors import SwarmError
+from agents.ground import slots_below_ground
 from agents.runtime import ARM_LEAD_S, epoch_reply
 from agents.scenario import LEADER_ID, VEHICLE_KINDS, VEHICLE_PROFILES
 from sim.cli.admin import register_run, unregister_run
@@ -148,7 +149,7 @@ def run_record(config: RunConfig, secrets: dict[str, Path]) -> dict[str, Any]:
 
 
 def announce(config: RunConfig) -> None:
-    """What runs, where, and how secure."""
+    """What runs, where, how secure, and whether the formation goes below the ground."""
     what = f"{config.scenario.name}, {config.mode}, seed {config.seed}, {len(config.scenario.agents)} followers"
     print(f"swarm up: {what} ({config.vehicles} vehicles); router {config.endpoint}; keys {config.keys.root}/**;"
           f" results -> {config.out}", flush=True)
@@ -167,6 +168,12 @@ def announce(config: RunConfig) -> None:
     else:
         print("swarm up: INSECURE (--insecure): no logins, no access control, no MAVLink signing: any "
               "local process can publish on the swarm's keys and command the vehicles", flush=True)
+    below = slots_below_ground(config.scenario, config.duration_s) if config.vehicles != "plant" else None
+    if below is not None:
+        t_s, agents = below
+        print(f"swarm up: note: from t = {t_s:.1f} s the leader's trajectory puts the slots of followers "
+              f"{', '.join(map(str, agents))} below the ground they start on: their vehicles are held at their "
+              f"altitude floor there, off formation (a --duration up to {t_s:.0f} s stays above it)", flush=True)
 
 
 # ------------------------------------------------------------------------------------ realtime start

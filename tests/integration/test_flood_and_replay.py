@@ -25,6 +25,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
+from agents import wire
 from agents.bus import Bus
 from tests.integration.swarm_helpers import ROOT, Swarm
 
@@ -63,9 +64,11 @@ def test_a_flood_with_a_stolen_login_does_not_silence_the_node_once_it_stops(tmp
             while time.monotonic() < end:
                 obj = msgpack.unpackb(genuine[-1], raw=False)
                 for jump in (1, 10, 100, 1000, 10**4, 10**5):
-                    attacker.put(f"{root}/tx/1", msgpack.packb({**obj, "seq": obj["seq"] + jump}, use_bin_type=True))
+                    # A CRC is no secret: the forger makes its own (wire.with_checksum).
+                    attacker.put(f"{root}/tx/1", msgpack.packb(wire.with_checksum({**obj, "seq": obj["seq"] + jump}),
+                                                               use_bin_type=True))
                     restart = (time.time_ns() // 1000) * 100  # a newer incarnation: a fake restart of node 1
-                    attacker.put(f"{root}/tx/1", msgpack.packb({**obj, "inc": restart, "seq": jump},
+                    attacker.put(f"{root}/tx/1", msgpack.packb(wire.with_checksum({**obj, "inc": restart, "seq": jump}),
                                                                use_bin_type=True))
                     sent += 2
                 time.sleep(0.004)  # ~3000 messages/s

@@ -16,6 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from agents import wire
 from agents.bus import Bus
 from agents.scenario import load_scenario
 from sim.world.reference import run_reference
@@ -30,11 +31,11 @@ def _arr(a: np.ndarray) -> list:
 
 
 def _estimate(src: int, seq: int, xi=None, S=None, D=None, version: int = 1) -> bytes:  # type: ignore[no-untyped-def]
-    return msgpack.packb({
+    return msgpack.packb(wire.with_checksum({  # a forger makes its own CRC (no secret)
         "v": version, "k": "est", "src": src, "inc": 1, "seq": seq, "tick": 0, "t": 0.0,
         "xi": _arr(np.zeros(3) if xi is None else xi), "S": _arr(np.zeros((3, 3)) if S is None else S),
         "D": _arr(np.zeros(3) if D is None else D),
-    }, use_bin_type=True)
+    }), use_bin_type=True)
 
 
 def _attack(endpoint: str, root: str, stop: threading.Event, sent: dict[str, int]) -> None:

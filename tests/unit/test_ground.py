@@ -10,10 +10,19 @@ import numpy as np
 import pytest
 
 from agents.follower_core import FollowerCore
-from agents.ground import LOW_ALTITUDE_BAND_M, Ground, ground_at, hold_altitude_input, lift_off_input, take_off_ground
+from agents.ground import (
+    LOW_ALTITUDE_BAND_M,
+    Ground,
+    ground_at,
+    hold_altitude_input,
+    lift_off_input,
+    slots_below_ground,
+    take_off_ground,
+)
+from agents.leader_core import LeaderTrajectory
 from agents.models import UavTranslationalModel
 from agents.mpc import ControlDecision, FormationMpc
-from agents.scenario import load_scenario
+from agents.scenario import BUILTIN_SCENARIO_DIR, load_scenario
 from sim.world.dynamics import Plant
 from sim.world.reference import ClosedLoop
 from tests.conftest import SCENARIOS
@@ -241,3 +250,22 @@ def test_a_level_command_at_the_ground_is_left_alone_and_a_tilted_one_lifts_off_
     core.lifting = False
     shaped = core._near_ground(climbing, tilted)
     assert not core.lifting and shaped.input[1] > 0.0  # the band's rule only: tilt kept, scaled to hold height
+
+
+def test_the_slots_going_below_the_ground_are_found_from_the_first_instant_they_do() -> None:
+    # Example 2's leader descends: xi_0's altitude is below 0 (every follower starts at z = 0, Delta_z = 0)
+    # first at t = 64.2 s; a 64 s run stays above, and the paper's Example 1 has no UAV and no ground.
+    ex2 = load_scenario(BUILTIN_SCENARIO_DIR / "ex2.toml")
+    assert slots_below_ground(ex2, 64.1) is None
+    found = slots_below_ground(ex2, 300.0)
+    assert found is not None
+    t_s, agents = found
+    assert agents == [1, 2, 3, 4, 5] and t_s == pytest.approx(64.2, abs=1e-9)
+    trajectory = LeaderTrajectory.of(ex2)
+    assert trajectory.at(t_s)[2] < 0.0 <= trajectory.at(t_s - 0.1)[2]  # the first one, on the 0.1 s grid
+    # Follower 3's slot 10 m higher: xi_0's lowest altitude over 300 s is -9.56 m, so it never goes below.
+    up = np.array([0.0, 0.0, 10.0, 0.0, 0.0, 0.0])
+    lifted = dataclasses.replace(ex2, agents=tuple(
+        dataclasses.replace(a, displacement=a.displacement + up) if a.id == 3 else a for a in ex2.agents))
+    assert slots_below_ground(lifted, 300.0) == (t_s, [1, 2, 4, 5])
+    assert slots_below_ground(load_scenario(BUILTIN_SCENARIO_DIR / "ex1.toml"), 300.0) is None

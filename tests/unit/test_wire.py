@@ -64,3 +64,27 @@ def test_a_refused_message_does_not_advance_the_sequence() -> None:
     decoder.decode(_estimate(seq=4), 2)  # still accepted: the refused seq 5 was not remembered
     with pytest.raises(WireError, match=r"^stale"):
         decoder.decode(_estimate(seq=4), 2)
+
+
+def test_the_proxys_corruption_never_passes_the_checksum_and_a_remade_one_reaches_the_later_checks() -> None:
+    # The proxy's corruption fault inverts one byte in 50: a flipped float byte passed every check before and
+    # reached the observers (the honest senders of a PX4 SIH x5 run were taken for insiders). A CRC-32 misses
+    # one corruption in 2^32: none of these 2000.
+    from sim.network.fate import corrupt_bytes
+
+    rng = np.random.default_rng(7)
+    genuine = _estimate()
+    reasons: dict[str, int] = {}
+    for _ in range(2000):
+        with pytest.raises(WireError) as excinfo:
+            wire.EstimateDecoder(DIM).decode(corrupt_bytes(genuine, rng), 2)
+        reasons[excinfo.value.reason] = reasons.get(excinfo.value.reason, 0) + 1
+    # About a third (727 with this seed) change only values, which nothing but the CRC sees: accepted before.
+    assert reasons.get("checksum", 0) > 500, reasons
+    obj = msgpack.unpackb(genuine, raw=False)
+    forged = {**obj, "seq": obj["seq"] + 1}
+    with pytest.raises(WireError) as excinfo:
+        wire.EstimateDecoder(DIM).decode(msgpack.packb(forged, use_bin_type=True), 2)
+    assert excinfo.value.reason == "checksum"
+    remade = msgpack.packb(wire.with_checksum(forged), use_bin_type=True)
+    assert wire.EstimateDecoder(DIM).decode(remade, 2).sequence == obj["seq"] + 1  # no secret: judged on the rest
