@@ -103,7 +103,6 @@ class Follower:
         self.missed_deadlines = 0
         self.superseded = 0
         self.fallbacks = 0
-        """Realtime: how often this process's t = 0 was moved onto the run's clock (``_clock_correction``)."""
         self.last_decision: ControlDecision | None = None
         self._lockstep = LockstepParticipant(bus, settings, self.id, self.incarnation, self.observer_step_s, stop,
                                              reject=self._reject, no_clock_warning_s=NO_CLOCK_WARNING_S)

@@ -93,6 +93,10 @@ queueing for an offset), far below what the formation notices (a 3 s offset flew
 its own log said 1.8 mm)."""
 CLOCK_SAMPLES = 100
 """Deliveries a clock-offset estimate needs (2 s of one in-neighbour at 50 Hz)."""
+CLOCK_SPAN_S = 1.0
+"""... received over at least this long: a process that was stalled (SIGSTOP, a swap storm) receives what
+queued meanwhile in one burst, every one of them late by the stall, which is no offset of its clock; the
+deliveries after the burst, on time again, are in the same estimate."""
 
 
 class ClockOffset:
@@ -100,29 +104,41 @@ class ClockOffset:
 
     Each delivery carries ``ft``, the run time at which the proxy forwarded it (the run's clock: the proxy's).
     ``lag = (this process's run time at receipt) - ft`` is this clock's offset plus the transit (>= 0); the
-    minimum over ``CLOCK_SAMPLES`` deliveries is the offset plus the least transit (well under a millisecond on
-    loopback). ``offset_s`` gives it once enough deliveries are in, then starts a new estimate.
+    minimum over ``CLOCK_SAMPLES`` deliveries received over ``CLOCK_SPAN_S`` or more is the offset plus the least
+    transit (well under a millisecond on loopback). ``offset_s`` gives it once enough deliveries are in, then
+    starts a new estimate.
     """
 
-    def __init__(self, samples: int = CLOCK_SAMPLES) -> None:
+    def __init__(self, samples: int = CLOCK_SAMPLES, span_s: float = CLOCK_SPAN_S) -> None:
         self.samples = samples
+        self.span_s = span_s
         self._lags: list[float] = []
+        self._first_received_s: float | None = None
+        self._last_received_s: float | None = None
 
     def add(self, received_run_s: float, forwarded_run_s: float) -> None:
         """One delivery: when it arrived on this clock, when the proxy forwarded it on the run's."""
+        if self._first_received_s is None:
+            self._first_received_s = received_run_s
+        self._last_received_s = received_run_s
         self._lags.append(received_run_s - forwarded_run_s)
 
     def offset_s(self) -> float | None:
-        """This clock's offset from the run's (s, > 0: ahead) once ``samples`` deliveries are in, else None."""
-        if len(self._lags) < self.samples:
+        """This clock's offset from the run's (s, > 0: ahead) once ``samples`` deliveries received over ``span_s``
+        are in, else None."""
+        if len(self._lags) < self.samples or self._first_received_s is None or self._last_received_s is None \
+                or self._last_received_s - self._first_received_s < self.span_s:
             return None
         offset, self._lags = min(self._lags), []
+        self._first_received_s = self._last_received_s = None
         return offset
 
 
 __all__ = [
     "CATCH_UP_STEPS",
     "CLOCK_OFFSET_BOUND_S",
+    "CLOCK_SAMPLES",
+    "CLOCK_SPAN_S",
     "ClockOffset",
     "MpcDue",
     "catch_up_steps",

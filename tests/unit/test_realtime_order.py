@@ -91,12 +91,25 @@ def test_the_rate_limit_admits_the_nominal_rate_and_drops_a_flood() -> None:
 
 
 def test_a_clock_offset_is_the_least_lag_of_the_proxys_forwarding_times() -> None:
-    meter = ClockOffset(samples=4)
-    for transit_s in (0.004, 0.0006, 0.030, 0.002):  # a clock 3 s ahead, deliveries 0.6-30 ms in transit
+    meter = ClockOffset(samples=4, span_s=1.0)
+    for k, transit_s in enumerate((0.004, 0.0006, 0.030, 0.002)):  # a clock 3 s ahead, 0.6-30 ms in transit
         assert meter.offset_s() is None
-        meter.add(10.0 + 3.0 + transit_s, 10.0)
+        forwarded = 10.0 + 0.4 * k  # received over 1.2 s
+        meter.add(forwarded + 3.0 + transit_s, forwarded)
     assert meter.offset_s() == pytest.approx(3.0006)
     assert meter.offset_s() is None  # a new estimate starts
+
+
+def test_a_burst_of_what_queued_during_a_stall_is_not_taken_for_an_offset() -> None:
+    # A process stopped for 5 s (SIGSTOP) receives the 500 deliveries queued meanwhile in 50 ms, each late by
+    # 0.31 to 5.3 s: its clock is right, and the deliveries on time after them say so.
+    meter = ClockOffset(samples=100, span_s=1.0)
+    for k in range(500):
+        meter.add(15.3 + k * 1e-4, 10.0 + k * 0.01)  # forwarded over 10.0-14.99 s, received at 15.3-15.35 s
+    assert meter.offset_s() is None  # 500 samples, but received within 50 ms
+    for k in range(100):  # then on time: 0.5 ms of transit, over 1 s
+        meter.add(15.4 + 0.01 * k + 0.0005, 15.4 + 0.01 * k)
+    assert meter.offset_s() == pytest.approx(0.0005, abs=1e-9)
 
 
 def test_the_recorder_refuses_a_status_from_a_clock_ahead_of_the_runs() -> None:

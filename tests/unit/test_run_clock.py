@@ -42,8 +42,8 @@ def _arrival(run_s: float, wall_error_s: float = 0.0) -> Arrival:
 def test_a_host_clock_off_is_measured_against_the_routers_timestamps_and_corrected(error_s: float) -> None:
     clock = _clock(error_s)
     for k in range(CLOCK_SAMPLES - 1):
-        clock.before(_arrival(5.0 + 0.01 * k))
-        clock.accepted(_arrival(5.0 + 0.01 * k), None)
+        clock.before(_arrival(5.0 + 0.011 * k))
+        clock.accepted(_arrival(5.0 + 0.011 * k), None)
         assert clock.correction() is None  # not before enough deliveries
     clock.before(_arrival(6.0))
     clock.accepted(_arrival(6.0), None)
@@ -56,8 +56,8 @@ def test_a_host_clock_off_is_measured_against_the_routers_timestamps_and_correct
 def test_a_clock_within_the_bound_is_not_corrected() -> None:
     clock = _clock(0.1)
     for k in range(CLOCK_SAMPLES):
-        clock.before(_arrival(5.0 + 0.01 * k))
-        clock.accepted(_arrival(5.0 + 0.01 * k), None)
+        clock.before(_arrival(5.0 + 0.011 * k))
+        clock.accepted(_arrival(5.0 + 0.011 * k), None)
     assert clock.correction() is None and clock.corrections == 0
 
 
@@ -66,7 +66,7 @@ def test_through_the_proxy_its_forwarding_times_are_the_run_clock_not_the_router
     clock.before(_arrival(5.0))
     assert clock.latest_stamp() == math.inf  # the proxy bounds the stamps there
     for k in range(CLOCK_SAMPLES):
-        clock.accepted(_arrival(5.0 + 0.01 * k), 5.0 + 0.01 * k - 3.0)  # a proxy 3 s behind this clock
+        clock.accepted(_arrival(5.0 + 0.011 * k), 5.0 + 0.011 * k - 3.0)  # a proxy 3 s behind this clock
     assert clock.correction() == pytest.approx(3.0 + TRANSIT_S, abs=1e-6)
 
 
@@ -96,11 +96,11 @@ def test_a_host_wall_clock_off_is_corrected_for_the_order_of_its_messages() -> N
     clock = _clock(3.0, direct=False)
     for k in range(CLOCK_SAMPLES):
         assert clock.wall_correction() is None
-        clock.accepted(_arrival(5.0 + 0.01 * k, 3.0), None)
+        clock.accepted(_arrival(5.0 + 0.011 * k, 3.0), None)
     assert clock.wall_correction() == pytest.approx(3.0 + TRANSIT_S, abs=1e-6)
     assert clock.wall_s() - time.time() == pytest.approx(-3.0 - TRANSIT_S, abs=0.05)  # 50 ms: this test's run
     for k in range(CLOCK_SAMPLES):  # measured again on the corrected clock: nothing more to correct
-        clock.accepted(_arrival(7.0 + 0.01 * k, 3.0), None)
+        clock.accepted(_arrival(7.0 + 0.011 * k, 3.0), None)
     assert clock.wall_correction() is None and clock.wall_error_s == pytest.approx(3.0 + TRANSIT_S, abs=1e-6)
 
 
@@ -109,14 +109,14 @@ def test_after_its_correction_the_routers_times_stay_the_run_clocks_and_nothing_
     # converted with the corrected one they would be 1 s early: the leader refused, the clock corrected back.
     clock = _clock(1.0)
     for k in range(CLOCK_SAMPLES):
-        clock.before(_arrival(5.0 + 0.01 * k))
-        clock.accepted(_arrival(5.0 + 0.01 * k), None)
+        clock.before(_arrival(5.0 + 0.011 * k))
+        clock.accepted(_arrival(5.0 + 0.011 * k), None)
     shift = clock.correction()
     assert shift == pytest.approx(1.0 + TRANSIT_S, abs=1e-6)
     clock.rebase(T0_WALL - W - 1.0 + shift)
     clock.before(_arrival(7.0))
     assert clock.latest_stamp() == pytest.approx(7.0 + CLOCK_OFFSET_BOUND_S, abs=1e-6)
     for k in range(CLOCK_SAMPLES):
-        clock.before(_arrival(7.0 + 0.01 * k))
-        clock.accepted(_arrival(7.0 + 0.01 * k), None)
+        clock.before(_arrival(7.0 + 0.011 * k))
+        clock.accepted(_arrival(7.0 + 0.011 * k), None)
     assert clock.correction() is None and clock.corrections == 1
