@@ -165,7 +165,7 @@ def insider_lie(kind: str, size: float, duration_s: float = ATTACK_S, liar: int 
                         obj[name] = [list(value.shape), np.ascontiguousarray(value, dtype="<f8").tobytes()]
                     obj["seq"] = int(genuine["seq"]) + INSIDER_SEQUENCE_LEAD
                     ours.add(obj["seq"])
-                    bus.put(key, msgpack.packb(obj, use_bin_type=True))
+                    bus.put(key, msgpack.packb(wire.with_checksum(obj), use_bin_type=True))  # its CRC: no secret
                     sent += 1
                     if first_t_s is None:
                         first_t_s = float(genuine["t"])  # the run time the first lie is stamped with
