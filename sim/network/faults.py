@@ -132,7 +132,9 @@ class LinkFaults:
                 faults.runtime_scale = weight_scale
             if knobs:
                 base = faults.runtime_network or NetworkFault(edge=name, start_s=now_s)
-                faults.runtime_network = replace(base, start_s=min(base.start_s, now_s), **knobs)
+                # Indefinite and never a cut (cuts are ``runtime_cut``), whatever an older saved state said.
+                faults.runtime_network = replace(base, start_s=min(base.start_s, now_s), stop_s=math.inf, cut=False,
+                                                 **knobs)
             if cut_s is not None:
                 faults.runtime_cut = NetworkFault(edge=name, start_s=now_s, stop_s=now_s + cut_s, cut=True)
 
