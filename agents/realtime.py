@@ -94,9 +94,9 @@ its own log said 1.8 mm)."""
 CLOCK_SAMPLES = 100
 """Deliveries a clock-offset estimate needs (2 s of one in-neighbour at 50 Hz)."""
 CLOCK_SPAN_S = 1.0
-"""... received over at least this long: a process that was stalled (SIGSTOP, a swap storm) receives what
+"""... received over at least this long: a process that was stalled (SIGSTOP, a swap storm) may receive what
 queued meanwhile in one burst, every one of them late by the stall, which is no offset of its clock; the
-deliveries after the burst, on time again, are in the same estimate."""
+deliveries after the burst, on time again, are then in the same estimate."""
 
 
 class ClockOffset:
