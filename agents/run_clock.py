@@ -87,8 +87,8 @@ class RunClock:
     def wall_correction(self) -> float | None:
         """How far this host's wall clock (as corrected so far) was found off the router's, if beyond
         ``CLOCK_OFFSET_BOUND_S``: ``wall_s`` is corrected by it from now (said loudly); else None."""
-        offset_s = self._wall.offset_s()
-        if offset_s is None or abs(offset_s) <= CLOCK_OFFSET_BOUND_S:
+        offset_s = _beyond_bound(self._wall)
+        if offset_s is None:
             return None
         self.wall_error_s += offset_s
         log.error("CLOCK OFFSET: this host's wall clock is %.3f s %s the router's (bound %.2f s): the order of this "
@@ -106,8 +106,8 @@ class RunClock:
     def correction(self) -> float | None:
         """The correction of this process's t = 0 if its run clock is off the run's by more than
         ``CLOCK_OFFSET_BOUND_S`` (said loudly), else None."""
-        offset_s = self._offset.offset_s()
-        if offset_s is None or abs(offset_s) <= CLOCK_OFFSET_BOUND_S:
+        offset_s = _beyond_bound(self._offset)
+        if offset_s is None:
             return None
         self.corrections += 1
         log.error("CLOCK OFFSET: this process's run clock is %.3f s %s the run's (the %s; bound %.2f s): "
@@ -115,6 +115,12 @@ class RunClock:
                   abs(offset_s), "ahead of" if offset_s > 0 else "behind",
                   "router's timestamps" if self.direct else "proxy's forwarding times", CLOCK_OFFSET_BOUND_S)
         return offset_s
+
+
+def _beyond_bound(meter: ClockOffset) -> float | None:
+    """``meter``'s estimate when it has one and it is beyond ``CLOCK_OFFSET_BOUND_S``, else None."""
+    offset_s = meter.offset_s()
+    return None if offset_s is None or abs(offset_s) <= CLOCK_OFFSET_BOUND_S else offset_s
 
 
 __all__ = ["RunClock"]
